@@ -1,0 +1,164 @@
+//! The CPU backend: rayon over fixed-size chunks. Every reduction sums fixed chunks in order,
+//! so results do not depend on how many threads run.
+
+use crate::ComputeBackend;
+use rayon::prelude::*;
+use sim_core::grid::CellGrid;
+use sim_core::linalg::CsrMatrix;
+use sim_core::resources::NeighbourList;
+
+/// Elements per chunk of a parallel loop: large enough to amortise scheduling, small enough
+/// to balance two to sixteen threads on 10^4..10^7 particles.
+pub const CHUNK: usize = 4096;
+
+/// Below this length a vector kernel runs on the calling thread: waking the pool costs more
+/// than the work (measured: tens of microseconds per parallel call on the 2-core VMs).
+/// The chunked summation order is the same either way, so results do not change.
+pub const PARALLEL_MIN_LEN: usize = 1 << 16;
+
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CpuBackend;
+
+impl ComputeBackend for CpuBackend {
+    fn name(&self) -> &'static str {
+        "cpu"
+    }
+
+    fn dot(&self, a: &[f64], b: &[f64]) -> f64 {
+        debug_assert_eq!(a.len(), b.len());
+        let chunk_dot = |(x, y): (&[f64], &[f64])| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>();
+        if a.len() < PARALLEL_MIN_LEN {
+            return a
+                .chunks(CHUNK)
+                .zip(b.chunks(CHUNK))
+                .map(chunk_dot)
+                .fold(0.0, |s, v| s + v);
+        }
+        let partial: Vec<f64> = a
+            .par_chunks(CHUNK)
+            .zip(b.par_chunks(CHUNK))
+            .map(chunk_dot)
+            .collect();
+        partial.iter().fold(0.0, |s, v| s + v)
+    }
+
+    fn axpy(&self, alpha: f64, x: &[f64], y: &mut [f64]) {
+        if y.len() < PARALLEL_MIN_LEN {
+            y.iter_mut().zip(x).for_each(|(y, x)| *y += alpha * x);
+            return;
+        }
+        y.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, x)| *y += alpha * x));
+    }
+
+    fn xpby(&self, x: &[f64], beta: f64, y: &mut [f64]) {
+        if y.len() < PARALLEL_MIN_LEN {
+            y.iter_mut().zip(x).for_each(|(y, x)| *y = x + beta * *y);
+            return;
+        }
+        y.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, x)| *y = x + beta * *y));
+    }
+
+    fn hadamard(&self, d: &[f64], x: &[f64], y: &mut [f64]) {
+        if y.len() < PARALLEL_MIN_LEN {
+            y.iter_mut()
+                .zip(x.iter().zip(d))
+                .for_each(|(y, (x, d))| *y = d * x);
+            return;
+        }
+        y.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK).zip(d.par_chunks(CHUNK)))
+            .for_each(|(y, (x, d))| {
+                y.iter_mut()
+                    .zip(x.iter().zip(d))
+                    .for_each(|(y, (x, d))| *y = d * x)
+            });
+    }
+
+    fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]) {
+        let rows = |r0: usize, ys: &mut [f64]| {
+            for (k, y) in ys.iter_mut().enumerate() {
+                let r = r0 + k;
+                let mut s = 0.0;
+                for e in a.row_start[r]..a.row_start[r + 1] {
+                    s += a.val[e] * x[a.col[e] as usize];
+                }
+                *y = s;
+            }
+        };
+        // A row holds about 20 (2D) to 60 (3D) entries: parallel from fewer rows than vectors.
+        if y.len() * 8 < PARALLEL_MIN_LEN {
+            rows(0, y);
+            return;
+        }
+        y.par_chunks_mut(CHUNK / 4)
+            .enumerate()
+            .for_each(|(c, ys)| rows(c * (CHUNK / 4), ys));
+    }
+
+    fn neighbour_list(
+        &self,
+        positions: &[f64],
+        dim: usize,
+        cell_of: &[u32],
+        wants: &[bool],
+        grid: &CellGrid,
+        cell_range: &[(u32, u32)],
+        radius_m: f64,
+    ) -> NeighbourList {
+        let n = wants.len();
+        let r2 = radius_m * radius_m;
+        let chunk = 1024;
+        let parts: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(chunk))
+            .into_par_iter()
+            .map(|c| {
+                let lo = c * chunk;
+                let hi = (lo + chunk).min(n);
+                let mut counts = Vec::with_capacity(hi - lo);
+                let mut index = Vec::with_capacity((hi - lo) * 24);
+                for i in lo..hi {
+                    let before = index.len();
+                    if wants[i] {
+                        let pi = &positions[i * dim..i * dim + dim];
+                        let ci = grid.coord_of_linear(cell_of[i] as usize);
+                        grid.for_each_neighbour_cell(ci, |cell| {
+                            let (first, end) = cell_range[cell];
+                            for j in first..end {
+                                let j = j as usize;
+                                if j == i {
+                                    continue;
+                                }
+                                let pj = &positions[j * dim..j * dim + dim];
+                                let mut d2 = 0.0;
+                                for k in 0..dim {
+                                    let d = pi[k] - pj[k];
+                                    d2 += d * d;
+                                }
+                                if d2 < r2 {
+                                    index.push(j as u32);
+                                }
+                            }
+                        });
+                    }
+                    counts.push((index.len() - before) as u32);
+                }
+                (counts, index)
+            })
+            .collect();
+        let total: usize = parts.iter().map(|p| p.1.len()).sum();
+        let mut start = Vec::with_capacity(n + 1);
+        let mut index = Vec::with_capacity(total);
+        start.push(0u32);
+        for (counts, idx) in parts {
+            for c in counts {
+                let last = *start.last().expect("non-empty");
+                start.push(last + c);
+            }
+            index.extend_from_slice(&idx);
+        }
+        NeighbourList { start, index }
+    }
+}

@@ -1,0 +1,59 @@
+//! Compute backends. The scheduled systems call the heavy kernels (sparse matrix-vector
+//! product, dot products and vector updates, the neighbour-list build) through the
+//! [`Backend`] resource, so a device implementation plugs in without touching the physics.
+//! This crate holds the CPU implementation ([`CpuBackend`], rayon); the wgpu device backend
+//! is the next step and implements the same trait.
+
+pub mod cpu;
+
+pub use cpu::CpuBackend;
+
+use bevy_ecs::prelude::*;
+use sim_core::grid::CellGrid;
+use sim_core::linalg::CsrMatrix;
+use sim_core::resources::NeighbourList;
+
+/// Kernels a backend provides. Reductions must not depend on the thread count, so that runs
+/// with 1 and N threads agree bit for bit.
+pub trait ComputeBackend: Send + Sync {
+    fn name(&self) -> &'static str;
+    /// `a . b`
+    fn dot(&self, a: &[f64], b: &[f64]) -> f64;
+    /// `y += alpha x`
+    fn axpy(&self, alpha: f64, x: &[f64], y: &mut [f64]);
+    /// `y = x + beta y`
+    fn xpby(&self, x: &[f64], beta: f64, y: &mut [f64]);
+    /// `y = d ∘ x` (elementwise product; the Jacobi preconditioner)
+    fn hadamard(&self, d: &[f64], x: &[f64], y: &mut [f64]);
+    /// `y = A x`
+    fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]);
+    /// Neighbours within `radius_m` of every particle with `wants[i]`, from the cell-sorted
+    /// positions (`dim` coordinates per particle, flattened) and the cell ranges of `grid`.
+    fn neighbour_list(
+        &self,
+        positions: &[f64],
+        dim: usize,
+        cell_of: &[u32],
+        wants: &[bool],
+        grid: &CellGrid,
+        cell_range: &[(u32, u32)],
+        radius_m: f64,
+    ) -> NeighbourList;
+}
+
+/// The backend the systems use, as an ECS resource.
+#[derive(Resource)]
+pub struct Backend(pub Box<dyn ComputeBackend>);
+
+impl Default for Backend {
+    fn default() -> Self {
+        Backend(Box::new(CpuBackend))
+    }
+}
+
+impl std::ops::Deref for Backend {
+    type Target = dyn ComputeBackend;
+    fn deref(&self) -> &Self::Target {
+        self.0.as_ref()
+    }
+}

@@ -1,0 +1,545 @@
+//! The case format: one RON file describes a scene, its physics and its outputs.
+//! Every key is documented in `docs/case_reference.md`; unknown keys are errors.
+
+use crate::error::CaseError;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The case-format version this build reads.
+pub const CASE_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Case {
+    /// Format version; must equal [`CASE_VERSION`].
+    pub version: u32,
+    /// Free-text name, used in outputs.
+    #[serde(default)]
+    pub name: String,
+    /// Number of spatial dimensions: 2 or 3.
+    pub dimension: usize,
+    /// Initial particle spacing in m (fluid and walls alike).
+    pub spacing_m: f64,
+    /// Kernel support radius over spacing; the support radius is also the background-cell size.
+    #[serde(default = "default_support_over_spacing")]
+    pub support_over_spacing: f64,
+    pub fluid: Fluid,
+    /// Gravity vector in m/s^2, `dimension` entries.
+    pub gravity_m_s2: Vec<f64>,
+    pub tank: Tank,
+    /// Boxes filled with fluid particles on a lattice of `spacing_m`.
+    pub fluid_blocks: Vec<FluidBlock>,
+    pub time: TimeControl,
+    #[serde(default)]
+    pub ppe: PpeParams,
+    #[serde(default)]
+    pub solver: SolverChoice,
+    /// What a non-converged pressure solve does.
+    #[serde(default)]
+    pub on_solver_failure: FailurePolicy,
+    /// Particle shifting; `None` disables it.
+    #[serde(default)]
+    pub shifting: Option<Shifting>,
+    /// Include laminar viscosity (Morris et al. 1997). `false` drops the system from the schedule.
+    #[serde(default = "default_true")]
+    pub viscosity: bool,
+    #[serde(default)]
+    pub output: OutputParams,
+    #[serde(default)]
+    pub probes: Vec<Probe>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Fluid {
+    /// Rest density in kg/m^3.
+    pub density_kg_m3: f64,
+    /// Kinematic viscosity in m^2/s.
+    pub kinematic_viscosity_m2_s: f64,
+}
+
+/// A rectangular tank `[0, size_m]` with walls of boundary particles outside it.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Tank {
+    /// Interior extent in m, `dimension` entries; the interior starts at the origin.
+    pub size_m: Vec<f64>,
+    /// Boundary-particle layers; default: enough to cover one support radius.
+    #[serde(default)]
+    pub wall_layers: Option<usize>,
+    /// Put a lid on the tank (a wall at the top); default open.
+    #[serde(default)]
+    pub closed_top: bool,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FluidBlock {
+    pub min_m: Vec<f64>,
+    pub max_m: Vec<f64>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TimeControl {
+    /// Simulated end time in s.
+    pub end_s: f64,
+    /// Largest time step in s.
+    #[serde(default = "default_dt_max")]
+    pub dt_max_s: f64,
+    /// Velocity CFL number: dt <= cfl * spacing / u_max.
+    #[serde(default = "default_cfl")]
+    pub cfl: f64,
+    /// Viscous limit: dt <= viscous * spacing^2 / nu.
+    #[serde(default = "default_viscous")]
+    pub viscous: f64,
+    /// Body-force limit: dt <= force * sqrt(spacing / |a|max).
+    #[serde(default = "default_force")]
+    pub force: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PpeParams {
+    /// Density-invariance relaxation coefficient alpha of stabilised ISPH
+    /// (Asai et al. 2012): source += alpha (rho - rho0) / dt^2. 0 gives pure divergence-free ISPH.
+    #[serde(default = "default_relaxation")]
+    pub relaxation: f64,
+    /// A fluid particle whose kernel-sum density is below this fraction of the lattice
+    /// reference density is on the free surface (Dirichlet p = 0).
+    #[serde(default = "default_free_surface_threshold")]
+    pub free_surface_threshold: f64,
+}
+
+impl Default for PpeParams {
+    fn default() -> Self {
+        Self {
+            relaxation: default_relaxation(),
+            free_surface_threshold: default_free_surface_threshold(),
+        }
+    }
+}
+
+/// The pressure solver and its stopping rule.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub enum SolverChoice {
+    /// Conjugate gradient, no preconditioner.
+    Cg {
+        #[serde(default = "default_tol")]
+        tol: f64,
+        #[serde(default = "default_max_iter")]
+        max_iter: usize,
+    },
+    /// Conjugate gradient preconditioned by the matrix diagonal.
+    JacobiCg {
+        #[serde(default = "default_tol")]
+        tol: f64,
+        #[serde(default = "default_max_iter")]
+        max_iter: usize,
+    },
+}
+
+impl Default for SolverChoice {
+    fn default() -> Self {
+        SolverChoice::Cg {
+            tol: default_tol(),
+            max_iter: default_max_iter(),
+        }
+    }
+}
+
+impl SolverChoice {
+    pub fn tolerance(&self) -> f64 {
+        match self {
+            SolverChoice::Cg { tol, .. } | SolverChoice::JacobiCg { tol, .. } => *tol,
+        }
+    }
+    pub fn max_iterations(&self) -> usize {
+        match self {
+            SolverChoice::Cg { max_iter, .. } | SolverChoice::JacobiCg { max_iter, .. } => {
+                *max_iter
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum FailurePolicy {
+    /// Stop the run with an error naming the step.
+    #[default]
+    Abort,
+    /// Keep the last iterate, warn, and count the failure in the summary.
+    Warn,
+}
+
+/// Particle shifting schemes.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub enum Shifting {
+    /// Fickian shifting (Lind et al. 2012, J. Comput. Phys. 231, eq. 13) with the
+    /// velocity-scaled diffusion coefficient D = coefficient * h * |u| * dt of
+    /// Skillen et al. 2013; at the free surface only the tangential part is kept.
+    Lind {
+        #[serde(default = "default_shift_coefficient")]
+        coefficient: f64,
+        /// Largest shift per step, as a fraction of the spacing.
+        #[serde(default = "default_shift_max")]
+        max_fraction_of_spacing: f64,
+    },
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OutputParams {
+    /// Probe sampling interval in s; 0 samples every step.
+    #[serde(default = "default_probe_interval")]
+    pub probe_interval_s: f64,
+}
+
+impl Default for OutputParams {
+    fn default() -> Self {
+        Self {
+            probe_interval_s: default_probe_interval(),
+        }
+    }
+}
+
+/// A measurement written to `probes.csv` as one column.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub enum Probe {
+    /// Pressure in Pa at a point. `on_wall: false`: Shepard-normalised SPH interpolation of the
+    /// fluid pressure. `on_wall: true`: the wall-pressure estimate of Adami et al. 2012
+    /// (J. Comput. Phys. 231, eq. 27), which adds the hydrostatic part between the fluid
+    /// particles and the wall point, as a pressure sensor in the wall would read.
+    Pressure {
+        name: String,
+        at_m: Vec<f64>,
+        #[serde(default)]
+        on_wall: bool,
+    },
+    /// Water height in m above the floor at horizontal position `x_m`: the top of the highest
+    /// fluid particle within one spacing of x.
+    WaterHeight { name: String, x_m: f64 },
+    /// Surge front in m from the back wall (x = 0): the largest x of fluid particle centres
+    /// less than two spacings above the floor, plus half a spacing.
+    Front { name: String },
+}
+
+impl Probe {
+    pub fn name(&self) -> &str {
+        match self {
+            Probe::Pressure { name, .. }
+            | Probe::WaterHeight { name, .. }
+            | Probe::Front { name } => name,
+        }
+    }
+}
+
+fn default_true() -> bool {
+    true
+}
+fn default_support_over_spacing() -> f64 {
+    // 2.6 spacings (h = 1.3 dx in the usual h notation): about 21 neighbours in 2D,
+    // enough for a stable Laplacian without paying for a wider support.
+    2.6
+}
+fn default_dt_max() -> f64 {
+    1e-3
+}
+fn default_cfl() -> f64 {
+    // ISPH has no acoustic limit; 0.2 keeps the shift per step well under a spacing.
+    0.2
+}
+fn default_viscous() -> f64 {
+    0.125
+}
+fn default_force() -> f64 {
+    0.25
+}
+fn default_relaxation() -> f64 {
+    // Small: enough to stop density drift without the pressure noise of density-only ISPH.
+    0.01
+}
+fn default_free_surface_threshold() -> f64 {
+    // Flags the outermost particle layer (density ratio about 0.6-0.8) and not the second
+    // (about 0.97 or more), for the default support of 2.6 spacings.
+    0.9
+}
+fn default_tol() -> f64 {
+    1e-8
+}
+fn default_max_iter() -> usize {
+    2000
+}
+fn default_shift_coefficient() -> f64 {
+    2.0
+}
+fn default_shift_max() -> f64 {
+    0.2
+}
+fn default_probe_interval() -> f64 {
+    0.0
+}
+
+impl Case {
+    /// Read, parse and validate a case file. Errors name the file and the line and column
+    /// (syntax, unknown key, wrong type) or the key (inconsistent values).
+    pub fn load(path: &Path) -> Result<Case, CaseError> {
+        Self::load_with_overrides(path, &[])
+    }
+
+    /// As [`Case::load`], then apply `KEY=VALUE` overrides (dotted path, RON value).
+    pub fn load_with_overrides(path: &Path, overrides: &[String]) -> Result<Case, CaseError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| CaseError::Io {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+        let mut case = Self::parse(&text, &file)?;
+        for item in overrides {
+            case = crate::overrides::apply(&case, item).map_err(|message| CaseError::Override {
+                file: file.clone(),
+                item: item.clone(),
+                message,
+            })?;
+        }
+        case.validate()
+            .map_err(|(key, message)| CaseError::Invalid {
+                file: file.clone(),
+                key,
+                message,
+            })?;
+        Ok(case)
+    }
+
+    /// Parse RON text (not yet validated).
+    pub fn parse(text: &str, file: &str) -> Result<Case, CaseError> {
+        ron::from_str::<Case>(text).map_err(|e| CaseError::Syntax {
+            file: file.to_string(),
+            line: e.span.start.line,
+            column: e.span.start.col,
+            message: e.code.to_string(),
+        })
+    }
+
+    /// Check values for consistency. Returns the offending key and why.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let bad = |key: &str, msg: String| Err((key.to_string(), msg));
+        if self.version != CASE_VERSION {
+            return bad(
+                "version",
+                format!(
+                    "this build reads case version {CASE_VERSION}, the file says {}",
+                    self.version
+                ),
+            );
+        }
+        if self.dimension != 2 && self.dimension != 3 {
+            return bad(
+                "dimension",
+                format!("must be 2 or 3, got {}", self.dimension),
+            );
+        }
+        let d = self.dimension;
+        if !(self.spacing_m.is_finite() && self.spacing_m > 0.0) {
+            return bad(
+                "spacing_m",
+                format!("must be a positive length in m, got {}", self.spacing_m),
+            );
+        }
+        if !(self.support_over_spacing.is_finite()
+            && self.support_over_spacing >= 1.5
+            && self.support_over_spacing <= 4.0)
+        {
+            return bad(
+                "support_over_spacing",
+                format!(
+                    "must lie in [1.5, 4] spacings, got {}",
+                    self.support_over_spacing
+                ),
+            );
+        }
+        if !(self.fluid.density_kg_m3 > 0.0 && self.fluid.density_kg_m3.is_finite()) {
+            return bad(
+                "fluid.density_kg_m3",
+                format!("must be positive, got {}", self.fluid.density_kg_m3),
+            );
+        }
+        if !(self.fluid.kinematic_viscosity_m2_s >= 0.0
+            && self.fluid.kinematic_viscosity_m2_s.is_finite())
+        {
+            return bad(
+                "fluid.kinematic_viscosity_m2_s",
+                format!(
+                    "must be zero or positive, got {}",
+                    self.fluid.kinematic_viscosity_m2_s
+                ),
+            );
+        }
+        check_len("gravity_m_s2", &self.gravity_m_s2, d)?;
+        check_len("tank.size_m", &self.tank.size_m, d)?;
+        for (k, s) in self.tank.size_m.iter().enumerate() {
+            if !(s.is_finite() && *s > 0.0) {
+                return bad(
+                    "tank.size_m",
+                    format!("entry {k} must be positive, got {s}"),
+                );
+            }
+        }
+        let support = self.spacing_m * self.support_over_spacing;
+        if let Some(k) = self.tank.size_m.iter().position(|s| *s < 2.0 * support) {
+            return bad(
+                "tank.size_m",
+                format!(
+                    "entry {k} ({} m) is smaller than two support radii ({} m): the support radius does not fit the cell grid",
+                    self.tank.size_m[k],
+                    2.0 * support
+                ),
+            );
+        }
+        let cells: f64 = self.tank.size_m.iter().map(|s| s / support + 8.0).product();
+        if cells > 5e8 {
+            return bad(
+                "spacing_m",
+                format!("the cell grid would need {cells:.3e} cells; use a larger spacing"),
+            );
+        }
+        if let Some(layers) = self.tank.wall_layers {
+            if (layers as f64) * self.spacing_m < support * 0.999 {
+                return bad(
+                    "tank.wall_layers",
+                    format!("{layers} layers do not cover one support radius ({support} m)"),
+                );
+            }
+        }
+        if self.fluid_blocks.is_empty() {
+            return bad("fluid_blocks", "no fluid: give at least one block".into());
+        }
+        for (b, block) in self.fluid_blocks.iter().enumerate() {
+            let key = format!("fluid_blocks[{b}]");
+            check_len(&format!("{key}.min_m"), &block.min_m, d)?;
+            check_len(&format!("{key}.max_m"), &block.max_m, d)?;
+            for k in 0..d {
+                if !(block.min_m[k] < block.max_m[k]) {
+                    return bad(&key, format!("min_m[{k}] must be below max_m[{k}]"));
+                }
+                if block.min_m[k] < -1e-12 || block.max_m[k] > self.tank.size_m[k] + 1e-12 {
+                    return bad(
+                        &key,
+                        format!(
+                            "fluid outside the tank on axis {k}: [{}, {}] m is not inside [0, {}] m",
+                            block.min_m[k], block.max_m[k], self.tank.size_m[k]
+                        ),
+                    );
+                }
+                if block.max_m[k] - block.min_m[k] < self.spacing_m {
+                    return bad(
+                        &key,
+                        format!("thinner than one spacing on axis {k}: no fluid particles"),
+                    );
+                }
+            }
+        }
+        let t = &self.time;
+        for (key, v) in [
+            ("time.end_s", t.end_s),
+            ("time.dt_max_s", t.dt_max_s),
+            ("time.cfl", t.cfl),
+            ("time.viscous", t.viscous),
+            ("time.force", t.force),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(key, format!("must be positive, got {v}"));
+            }
+        }
+        if !(self.ppe.relaxation >= 0.0 && self.ppe.relaxation.is_finite()) {
+            return bad(
+                "ppe.relaxation",
+                format!("must be zero or positive, got {}", self.ppe.relaxation),
+            );
+        }
+        if !(self.ppe.free_surface_threshold > 0.0 && self.ppe.free_surface_threshold < 1.0) {
+            return bad(
+                "ppe.free_surface_threshold",
+                format!(
+                    "must lie in (0, 1), got {}",
+                    self.ppe.free_surface_threshold
+                ),
+            );
+        }
+        let (tol, max_iter) = (self.solver.tolerance(), self.solver.max_iterations());
+        if !(tol > 0.0 && tol < 1.0) {
+            return bad("solver.tol", format!("must lie in (0, 1), got {tol}"));
+        }
+        if max_iter == 0 {
+            return bad("solver.max_iter", "must be at least 1".into());
+        }
+        if let Some(Shifting::Lind {
+            coefficient,
+            max_fraction_of_spacing,
+        }) = &self.shifting
+        {
+            if !(*coefficient >= 0.0 && coefficient.is_finite()) {
+                return bad(
+                    "shifting.coefficient",
+                    format!("must be zero or positive, got {coefficient}"),
+                );
+            }
+            if !(*max_fraction_of_spacing > 0.0 && *max_fraction_of_spacing <= 1.0) {
+                return bad(
+                    "shifting.max_fraction_of_spacing",
+                    format!("must lie in (0, 1], got {max_fraction_of_spacing}"),
+                );
+            }
+        }
+        if !(self.output.probe_interval_s >= 0.0 && self.output.probe_interval_s.is_finite()) {
+            return bad("output.probe_interval_s", "must be zero or positive".into());
+        }
+        let mut names = std::collections::HashSet::new();
+        for (p, probe) in self.probes.iter().enumerate() {
+            let key = format!("probes[{p}]");
+            if probe.name().is_empty() || probe.name().contains(',') || probe.name() == "t" {
+                return bad(
+                    &key,
+                    format!(
+                        "name {:?} must be non-empty, without commas, and not \"t\"",
+                        probe.name()
+                    ),
+                );
+            }
+            if !names.insert(probe.name().to_string()) {
+                return bad(&key, format!("probe name {:?} is used twice", probe.name()));
+            }
+            if let Probe::Pressure { at_m, .. } = probe {
+                check_len(&format!("{key}.at_m"), at_m, d)?;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn support_radius_m(&self) -> f64 {
+        self.spacing_m * self.support_over_spacing
+    }
+
+    /// Boundary-particle layers: the case's value or enough to cover one support radius.
+    pub fn wall_layers(&self) -> usize {
+        self.tank
+            .wall_layers
+            .unwrap_or_else(|| (self.support_over_spacing - 1e-9).ceil() as usize)
+    }
+}
+
+fn check_len(key: &str, v: &[f64], d: usize) -> Result<(), (String, String)> {
+    if v.len() != d {
+        return Err((
+            key.to_string(),
+            format!("needs {d} entries (dimension {d}), got {}", v.len()),
+        ));
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err((
+            key.to_string(),
+            "entries must be finite numbers".to_string(),
+        ));
+    }
+    Ok(())
+}

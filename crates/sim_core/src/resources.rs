@@ -1,0 +1,304 @@
+//! ECS resources: parameters, time, the packed particle arrays of the hot loops, the grid
+//! index, the PPE system, solver statistics, timers, faults and probe records.
+
+use crate::case::{Case, FailurePolicy, Probe, Shifting, SolverChoice};
+use crate::components::ParticleKind;
+use crate::grid::CellGrid;
+use crate::kernel::WendlandC2;
+use crate::linalg::CsrMatrix;
+use crate::vector::Vector;
+use bevy_ecs::prelude::*;
+use std::time::Instant;
+
+/// Physical and numerical parameters resolved from the case.
+#[derive(Resource, Clone, Debug)]
+pub struct SimParams<V: Vector> {
+    pub spacing_m: f64,
+    pub kernel: WendlandC2,
+    pub rest_density_kg_m3: f64,
+    pub kinematic_viscosity_m2_s: f64,
+    pub gravity_m_s2: V,
+    /// Particle volume spacing^D in m^D.
+    pub particle_volume_m: f64,
+    /// Kernel-sum density of a particle deep inside a perfect lattice (fluid or boundary
+    /// neighbours alike): the reference for the free-surface test and the relaxation term,
+    /// so that lattice discretisation error is not read as compression.
+    pub lattice_density_kg_m3: f64,
+    pub tank_size_m: V,
+    pub closed_top: bool,
+    pub dt_max_s: f64,
+    pub cfl: f64,
+    pub viscous_coefficient: f64,
+    pub force_coefficient: f64,
+    pub relaxation: f64,
+    pub free_surface_threshold: f64,
+    pub solver: SolverChoice,
+    pub on_solver_failure: FailurePolicy,
+    pub shifting: Option<Shifting>,
+    pub probes: Vec<Probe>,
+    pub probe_interval_s: f64,
+    pub end_time_s: f64,
+}
+
+impl<V: Vector> SimParams<V> {
+    pub fn from_case(case: &Case) -> Self {
+        let d = V::DIM;
+        let spacing = case.spacing_m;
+        let kernel = WendlandC2::new(case.support_radius_m(), d);
+        let volume = spacing.powi(d as i32);
+        let rho0 = case.fluid.density_kg_m3;
+        Self {
+            spacing_m: spacing,
+            kernel,
+            rest_density_kg_m3: rho0,
+            kinematic_viscosity_m2_s: case.fluid.kinematic_viscosity_m2_s,
+            gravity_m_s2: V::from_slice(&case.gravity_m_s2),
+            particle_volume_m: volume,
+            lattice_density_kg_m3: rho0 * lattice_kernel_sum(&kernel, spacing, d) * volume,
+            tank_size_m: V::from_slice(&case.tank.size_m),
+            closed_top: case.tank.closed_top,
+            dt_max_s: case.time.dt_max_s,
+            cfl: case.time.cfl,
+            viscous_coefficient: case.time.viscous,
+            force_coefficient: case.time.force,
+            relaxation: case.ppe.relaxation,
+            free_surface_threshold: case.ppe.free_surface_threshold,
+            solver: case.solver.clone(),
+            on_solver_failure: case.on_solver_failure,
+            shifting: case.shifting.clone(),
+            probes: case.probes.clone(),
+            probe_interval_s: case.output.probe_interval_s,
+            end_time_s: case.time.end_s,
+        }
+    }
+
+    pub fn particle_mass_kg(&self) -> f64 {
+        self.rest_density_kg_m3 * self.particle_volume_m
+    }
+}
+
+/// Sum of W over a square or cubic lattice of `spacing` around a lattice point (itself included).
+pub fn lattice_kernel_sum(kernel: &WendlandC2, spacing: f64, dim: usize) -> f64 {
+    let n = (kernel.support_m / spacing).ceil() as i64 + 1;
+    let mut sum = 0.0;
+    let zr = if dim == 3 { -n..=n } else { 0..=0 };
+    for z in zr {
+        for y in -n..=n {
+            for x in -n..=n {
+                let r = spacing * ((x * x + y * y + z * z) as f64).sqrt();
+                sum += kernel.w(r);
+            }
+        }
+    }
+    sum
+}
+
+/// Simulated time and step.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct SimClock {
+    pub time_s: f64,
+    pub step: u64,
+    /// Time step chosen for the step in progress (or the last one).
+    pub dt_s: f64,
+    /// Which limit chose dt: "cfl", "viscous", "force" or "max".
+    pub dt_limit: &'static str,
+}
+
+/// Packed, cell-sorted particle data: the hot loops' view of the particle components.
+/// Index `i` is the particle's position along the Morton curve of its cell for this step.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct ParticleArrays<V: Vector> {
+    pub entity: Vec<Entity>,
+    pub kind: Vec<ParticleKind>,
+    pub position: Vec<V>,
+    pub velocity: Vec<V>,
+    /// Intermediate velocity u* of the projection method.
+    pub velocity_star: Vec<V>,
+    /// Non-pressure acceleration (gravity, viscosity, user forces) in m/s^2.
+    pub acceleration: Vec<V>,
+    pub pressure: Vec<f64>,
+    pub density: Vec<f64>,
+    pub volume: Vec<f64>,
+    /// Boundary normal (into the fluid); zero for fluid.
+    pub normal: Vec<V>,
+    pub free_surface: Vec<bool>,
+    /// Linear index of the particle's cell.
+    pub cell: Vec<u32>,
+}
+
+impl<V: Vector> ParticleArrays<V> {
+    pub fn len(&self) -> usize {
+        self.position.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.position.is_empty()
+    }
+    pub fn memory_bytes(&self) -> usize {
+        let v = std::mem::size_of::<V>();
+        self.entity.capacity() * std::mem::size_of::<Entity>()
+            + self.kind.capacity()
+            + (self.position.capacity()
+                + self.velocity.capacity()
+                + self.velocity_star.capacity()
+                + self.acceleration.capacity()
+                + self.normal.capacity())
+                * v
+            + (self.pressure.capacity() + self.density.capacity() + self.volume.capacity()) * 8
+            + self.free_surface.capacity()
+            + self.cell.capacity() * 4
+    }
+}
+
+/// The background-cell grid and, per cell, the range of sorted particles it holds.
+#[derive(Resource, Clone, Debug)]
+pub struct GridIndex {
+    pub grid: CellGrid,
+    /// `cell_range[c].0..cell_range[c].1` are the sorted particles of linear cell `c`
+    /// (a contiguous run, since particles are sorted by the Morton code of their cell).
+    pub cell_range: Vec<(u32, u32)>,
+}
+
+impl GridIndex {
+    pub fn memory_bytes(&self) -> usize {
+        self.cell_range.capacity() * 8
+    }
+}
+
+/// Neighbours within the support radius (self excluded), CSR by particle: the neighbours of
+/// particle i are `index[start[i]..start[i + 1]]`. Only fluid particles have neighbours listed.
+#[derive(Resource, Clone, Debug, Default, PartialEq)]
+pub struct NeighbourList {
+    pub start: Vec<u32>,
+    pub index: Vec<u32>,
+}
+
+impl NeighbourList {
+    #[inline]
+    pub fn of(&self, i: usize) -> &[u32] {
+        &self.index[self.start[i] as usize..self.start[i + 1] as usize]
+    }
+    pub fn memory_bytes(&self) -> usize {
+        (self.start.capacity() + self.index.capacity()) * 4
+    }
+}
+
+/// The assembled pressure Poisson system A p = b over the unknown (non-free-surface fluid)
+/// particles, in their sorted order.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct PpeSystem {
+    pub matrix: CsrMatrix,
+    pub rhs: Vec<f64>,
+    /// Sorted particle index of each unknown.
+    pub particle_of_unknown: Vec<u32>,
+    /// Unknown index of each sorted particle, `u32::MAX` if not an unknown.
+    pub unknown_of_particle: Vec<u32>,
+    pub solution: Vec<f64>,
+}
+
+impl PpeSystem {
+    pub fn memory_bytes(&self) -> usize {
+        self.matrix.memory_bytes()
+            + (self.rhs.capacity() + self.solution.capacity()) * 8
+            + (self.particle_of_unknown.capacity() + self.unknown_of_particle.capacity()) * 4
+    }
+}
+
+/// Running statistics of the pressure solves.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct SolverStats {
+    pub solves: u64,
+    pub iterations_total: u64,
+    pub iterations_max: u64,
+    pub last_iterations: u64,
+    pub last_relative_residual: f64,
+    /// Solves that stopped at max_iter above tolerance (continued under `Warn`).
+    pub failures: u64,
+    pub unknowns_last: usize,
+}
+
+/// The stages of a time step, in order; each owns a wall-time accumulator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Stage {
+    NeighbourSearch,
+    Forces,
+    Predictor,
+    PpeAssembly,
+    PressureSolve,
+    Corrector,
+    Output,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 7] = [
+        Stage::NeighbourSearch,
+        Stage::Forces,
+        Stage::Predictor,
+        Stage::PpeAssembly,
+        Stage::PressureSolve,
+        Stage::Corrector,
+        Stage::Output,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::NeighbourSearch => "neighbour_search",
+            Stage::Forces => "forces",
+            Stage::Predictor => "predictor",
+            Stage::PpeAssembly => "ppe_assembly",
+            Stage::PressureSolve => "pressure_solve",
+            Stage::Corrector => "corrector",
+            Stage::Output => "output",
+        }
+    }
+}
+
+/// Wall time per stage in s, plus the ECS bookkeeping (gather, scatter, cell-entity sync)
+/// measured on its own so its share of a step can be reported.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct StageTimers {
+    pub seconds: [f64; 7],
+    pub ecs_sync_s: f64,
+}
+
+impl StageTimers {
+    pub fn add(&mut self, stage: Stage, since: Instant) {
+        self.seconds[stage as usize] += since.elapsed().as_secs_f64();
+    }
+    pub fn total_s(&self) -> f64 {
+        self.seconds.iter().sum()
+    }
+}
+
+/// The first fault of a run: a non-finite value or a failed solve under `Abort`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Fault {
+    pub step: u64,
+    pub stage: &'static str,
+    pub message: String,
+}
+
+/// Holds the first fault; every system set is skipped once it is set.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct RunFault(pub Option<Fault>);
+
+/// Probe samples: one row per sample, `t` first then one column per probe.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct ProbeLog {
+    pub names: Vec<String>,
+    pub rows: Vec<Vec<f64>>,
+    pub next_sample_s: f64,
+}
+
+/// Counts of the wall-penetration guard (a fluid particle that would end a step inside a wall
+/// is put back at the wall surface). Physics should keep this at zero; the summary reports it.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct WallGuard {
+    pub events: u64,
+}
+
+/// Kinematic summary of the last step (for progress display and summaries).
+#[derive(Resource, Clone, Debug, Default)]
+pub struct StepDiagnostics {
+    pub max_speed_m_s: f64,
+    pub kinetic_energy_j: f64,
+    pub free_surface_particles: usize,
+}

@@ -1,0 +1,171 @@
+//! Corrector of the projection method (Cummins & Rudman 1999, eq. 11):
+//! u^{n+1} = u* - dt / rho0 grad p, x^{n+1} = x^n + dt u^{n+1}.
+//! The gradient is the difference form sum_j V_j (p_j - p_i) grad_i W_ij with the kernel-gradient
+//! renormalisation of Bonet & Lok (1999, eq. 36), so it is exact for linear pressure fields also
+//! where the support is truncated (free surface). Boundary neighbours carry ghost pressures: the
+//! wall-normal part from the Neumann condition of the PPE (see `ppe_assembly`), the tangential
+//! part from a first, fluid-only estimate of the gradient, so that a side wall sees the vertical
+//! pressure variation of the water next to it.
+
+use crate::fault::{first_non_finite_vector, report};
+use crate::ppe_assembly::wall_ghost_jump;
+use bevy_ecs::prelude::*;
+use rayon::prelude::*;
+use sim_core::prelude::*;
+use std::time::Instant;
+
+/// Smallest determinant of the renormalisation matrix that is inverted; below it (a splash
+/// particle with few neighbours) the plain sum is used.
+fn min_renormalisation_det(dim: usize) -> f64 {
+    if dim == 2 {
+        0.1
+    } else {
+        0.03
+    }
+}
+
+/// Renormalised difference-form gradient of particle i; `jump(j, r_ij)` gives p_j - p_i and
+/// `use_j(j)` selects the neighbours.
+#[inline]
+fn renormalised_gradient<V: Vector>(
+    a: &ParticleArrays<V>,
+    kernel: &WendlandC2,
+    neighbours: &[u32],
+    i: usize,
+    use_j: impl Fn(usize) -> bool,
+    jump: impl Fn(usize, V) -> f64,
+) -> V {
+    let mut grad = V::zero();
+    let mut m = [0.0f64; 9];
+    for &j in neighbours {
+        let j = j as usize;
+        if !use_j(j) {
+            continue;
+        }
+        let rij = a.position[i] - a.position[j];
+        let grad_w = rij * (a.volume[j] * kernel.dw_dr_over_r(rij.norm()));
+        // M = sum_j V_j grad_i W_ij (x) (r_j - r_i); M grad p = sum_j V_j (p_j - p_i) grad_i W_ij.
+        grad_w.add_outer(-rij, 1.0, &mut m);
+        grad += grad_w * jump(j, rij);
+    }
+    solve_small(&m, grad, min_renormalisation_det(V::DIM)).unwrap_or(grad)
+}
+
+pub fn correct_velocity_and_position<V: Vector>(
+    mut arrays: ResMut<ParticleArrays<V>>,
+    list: Res<NeighbourList>,
+    params: Res<SimParams<V>>,
+    clock: Res<SimClock>,
+    mut fault: ResMut<RunFault>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let dt = clock.dt_s;
+    let rho0 = params.rest_density_kg_m3;
+    let rho0_over_dt = rho0 / dt;
+    let kernel = params.kernel;
+    let a = &mut *arrays;
+    let new_velocity: Vec<V> = (0..a.len())
+        .into_par_iter()
+        .map(|i| {
+            if !a.kind[i].is_fluid() {
+                return a.velocity[i];
+            }
+            let (pi, usi) = (a.pressure[i], a.velocity_star[i]);
+            let nbrs = list.of(i);
+            let near_wall = nbrs.iter().any(|&j| !a.kind[j as usize].is_fluid());
+            let fluid_jump = |j: usize, _r: V| a.pressure[j] - pi;
+            let grad = if near_wall {
+                let fluid_only = renormalised_gradient(
+                    a,
+                    &kernel,
+                    nbrs,
+                    i,
+                    |j| a.kind[j].is_fluid(),
+                    fluid_jump,
+                );
+                renormalised_gradient(
+                    a,
+                    &kernel,
+                    nbrs,
+                    i,
+                    |_| true,
+                    |j, rij| {
+                        if a.kind[j].is_fluid() {
+                            return a.pressure[j] - pi;
+                        }
+                        let (n, d) = (a.normal[j], -rij);
+                        let tangential = fluid_only.dot(d.tangential_to(n));
+                        wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], n, d) + tangential
+                    },
+                )
+            } else {
+                renormalised_gradient(a, &kernel, nbrs, i, |_| true, fluid_jump)
+            };
+            usi - grad * (dt / rho0)
+        })
+        .collect();
+    a.velocity = new_velocity;
+    let (vel, kind) = (&a.velocity, &a.kind);
+    a.position.par_iter_mut().enumerate().for_each(|(i, x)| {
+        if kind[i].is_fluid() {
+            *x += vel[i] * dt;
+        }
+    });
+    if let Some(i) =
+        first_non_finite_vector(&a.velocity).or_else(|| first_non_finite_vector(&a.position))
+    {
+        report(
+            &mut fault,
+            &clock,
+            "corrector",
+            a,
+            i,
+            "velocity or position",
+        );
+    }
+    timers.add(Stage::Corrector, start);
+}
+
+/// Wall-penetration guard: a fluid particle whose centre ends a step beyond a tank face is put
+/// back on the face and loses its outward velocity. It is a safety net, counted in
+/// [`WallGuard`] and reported in the summary; the tests require it never to fire.
+pub fn guard_walls<V: Vector>(
+    mut arrays: ResMut<ParticleArrays<V>>,
+    params: Res<SimParams<V>>,
+    mut guard: ResMut<WallGuard>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let size = params.tank_size_m;
+    let closed_top = params.closed_top;
+    let a = &mut *arrays;
+    let mut events = 0u64;
+    for i in 0..a.len() {
+        if !a.kind[i].is_fluid() {
+            continue;
+        }
+        let mut hit = false;
+        for k in 0..V::DIM {
+            let x = a.position[i].axis(k);
+            if x < 0.0 {
+                a.position[i].set_axis(k, 0.0);
+                if a.velocity[i].axis(k) < 0.0 {
+                    a.velocity[i].set_axis(k, 0.0);
+                }
+                hit = true;
+            }
+            let top_open = k == 1 && !closed_top;
+            if !top_open && x > size.axis(k) {
+                a.position[i].set_axis(k, size.axis(k));
+                if a.velocity[i].axis(k) > 0.0 {
+                    a.velocity[i].set_axis(k, 0.0);
+                }
+                hit = true;
+            }
+        }
+        events += hit as u64;
+    }
+    guard.events += events;
+    timers.add(Stage::Corrector, start);
+}

@@ -1,0 +1,39 @@
+//! Stopping a run that goes non-finite: the first bad particle, its stage and step.
+
+use rayon::prelude::*;
+use sim_core::prelude::*;
+
+pub fn first_non_finite_vector<V: Vector>(values: &[V]) -> Option<usize> {
+    values.par_iter().position_first(|v| !v.is_finite())
+}
+
+pub fn first_non_finite(values: &[f64]) -> Option<usize> {
+    values.par_iter().position_first(|v| !v.is_finite())
+}
+
+/// Record the first fault (later ones are ignored): every system is skipped from then on.
+pub fn report<V: Vector>(
+    fault: &mut RunFault,
+    clock: &SimClock,
+    stage: &'static str,
+    arrays: &ParticleArrays<V>,
+    i: usize,
+    what: &str,
+) {
+    if fault.0.is_some() {
+        return;
+    }
+    fault.0 = Some(Fault {
+        step: clock.step + 1,
+        stage,
+        message: format!(
+            "non-finite {what} at particle {:?} ({:?}, position {:?} m, velocity {:?} m/s)",
+            arrays.entity[i], arrays.kind[i], arrays.position[i], arrays.velocity[i]
+        ),
+    });
+}
+
+/// Run condition: no fault so far.
+pub fn no_fault(fault: bevy_ecs::prelude::Res<RunFault>) -> bool {
+    fault.0.is_none()
+}

@@ -1,0 +1,288 @@
+//! The scheduled systems of the ISPH time step, in pipeline order. One step is one run of the
+//! [`Simulation`]'s bevy_ecs schedule:
+//!
+//! ```text
+//! NeighbourSearch -> Forces -> Predictor -> PpeAssembly -> PressureSolve -> Corrector -> Output
+//! ```
+//!
+//! Each physics system is one file; it is registered by one line in [`Simulation::new`]
+//! (or, for a user's force, one call of [`Simulation::add_force_system`]).
+
+pub mod corrector;
+pub mod fault;
+pub mod forces;
+pub mod free_surface;
+pub mod lind2012_shifting;
+pub mod neighbour_search;
+pub mod output;
+pub mod ppe_assembly;
+pub mod predictor;
+pub mod pressure_solve;
+pub mod setup;
+pub mod solver;
+pub mod summary;
+pub mod time_step;
+
+use bevy_ecs::prelude::*;
+use bevy_ecs::schedule::{LogLevel, ScheduleBuildSettings};
+use bevy_ecs::system::ScheduleSystem;
+use gpu::Backend;
+use sim_core::prelude::*;
+
+/// The stages of one time step, chained in this order.
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SimSet {
+    /// Gather components into cell-sorted arrays, update cells, build the neighbour list.
+    NeighbourSearch,
+    /// Non-pressure accelerations (gravity, viscosity, user forces), in registration order.
+    Forces,
+    /// Adaptive dt and the intermediate velocity u*.
+    Predictor,
+    /// Free-surface detection and the PPE matrix and right-hand side.
+    PpeAssembly,
+    /// The linear solve for the pressure.
+    PressureSolve,
+    /// Pressure-gradient correction, position update, shifting, wall guard.
+    Corrector,
+    /// Clock, diagnostics, probes, and the scatter back to the components.
+    Output,
+}
+
+/// Force systems run one after another in the order they were added, so that results do not
+/// depend on scheduling (and the schedule has no ambiguities).
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ForceSlot(pub u32);
+
+/// A world and its time-step schedule.
+pub struct Simulation {
+    pub world: World,
+    pub schedule: Schedule,
+    pub dimension: usize,
+    pub particle_counts: ParticleCounts,
+    force_slots: u32,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ParticleCounts {
+    pub fluid: usize,
+    pub wall: usize,
+    pub dummy: usize,
+}
+
+impl ParticleCounts {
+    pub fn total(&self) -> usize {
+        self.fluid + self.wall + self.dummy
+    }
+}
+
+impl Simulation {
+    /// Build the world and schedule of a validated case. Systems that the case does not use
+    /// (viscosity off, no shifting) are not in the schedule at all.
+    pub fn new(case: &Case) -> Self {
+        match case.dimension {
+            2 => Self::build::<DVec2>(case),
+            _ => Self::build::<DVec3>(case),
+        }
+    }
+
+    fn build<V: Vector>(case: &Case) -> Self {
+        use fault::no_fault;
+        let mut world = World::new();
+        let (fluid, wall, dummy) = setup::populate_world::<V>(&mut world, case);
+        world.insert_resource(Backend::default());
+        world.insert_resource(pressure_solve::PressureSolverRes(
+            solver::solver_from_choice(&case.solver),
+        ));
+        let mut schedule = Schedule::default();
+        schedule.set_build_settings(ScheduleBuildSettings {
+            ambiguity_detection: LogLevel::Error,
+            ..Default::default()
+        });
+        schedule.configure_sets(
+            (
+                SimSet::NeighbourSearch,
+                SimSet::Forces,
+                SimSet::Predictor,
+                SimSet::PpeAssembly,
+                SimSet::PressureSolve,
+                SimSet::Corrector,
+                SimSet::Output,
+            )
+                .chain(),
+        );
+        schedule.add_systems(
+            (
+                neighbour_search::gather_particles::<V>,
+                neighbour_search::update_cells::<V>,
+                neighbour_search::build_neighbour_list::<V>,
+            )
+                .chain()
+                .distributive_run_if(no_fault)
+                .in_set(SimSet::NeighbourSearch),
+        );
+        schedule.add_systems(
+            forces::reset_accelerations::<V>
+                .before(ForceSlot(0))
+                .run_if(no_fault)
+                .in_set(SimSet::Forces),
+        );
+        schedule.add_systems(
+            (
+                time_step::choose_time_step::<V>,
+                predictor::predict_velocity::<V>,
+            )
+                .chain()
+                .distributive_run_if(no_fault)
+                .in_set(SimSet::Predictor),
+        );
+        schedule.add_systems(
+            (
+                free_surface::detect_free_surface::<V>,
+                ppe_assembly::assemble_ppe::<V>,
+            )
+                .chain()
+                .distributive_run_if(no_fault)
+                .in_set(SimSet::PpeAssembly),
+        );
+        schedule.add_systems(
+            pressure_solve::solve_pressure::<V>
+                .run_if(no_fault)
+                .in_set(SimSet::PressureSolve),
+        );
+        let shifting_on = case.shifting.is_some();
+        schedule.add_systems(
+            (
+                corrector::correct_velocity_and_position::<V>,
+                lind2012_shifting::shift_particles::<V>.run_if(move || shifting_on),
+                corrector::guard_walls::<V>,
+            )
+                .chain()
+                .distributive_run_if(no_fault)
+                .in_set(SimSet::Corrector),
+        );
+        schedule.add_systems(
+            (
+                output::advance_clock,
+                output::record_diagnostics::<V>,
+                output::sample_probes::<V>,
+                output::scatter_particles::<V>,
+            )
+                .chain()
+                .distributive_run_if(no_fault)
+                .in_set(SimSet::Output),
+        );
+        let mut sim = Simulation {
+            world,
+            schedule,
+            dimension: V::DIM,
+            particle_counts: ParticleCounts { fluid, wall, dummy },
+            force_slots: 0,
+        };
+        // Built-in forces: one line each.
+        sim.add_force_system(forces::gravity::apply_gravity::<V>);
+        if case.viscosity && case.fluid.kinematic_viscosity_m2_s > 0.0 {
+            sim.add_force_system(forces::morris1997_viscosity::apply_viscosity::<V>);
+        }
+        sim
+    }
+
+    /// Register a force system: it runs in [`SimSet::Forces`] after every force added before
+    /// it, and adds to `ParticleArrays::acceleration`.
+    pub fn add_force_system<M>(&mut self, system: impl IntoScheduleConfigs<ScheduleSystem, M>) {
+        let slot = ForceSlot(self.force_slots);
+        let configs = system.in_set(slot).run_if(fault::no_fault);
+        self.schedule.add_systems(configs);
+        self.schedule.configure_sets(slot.in_set(SimSet::Forces));
+        if self.force_slots > 0 {
+            self.schedule
+                .configure_sets(slot.after(ForceSlot(self.force_slots - 1)));
+        }
+        self.force_slots += 1;
+    }
+
+    /// Build the schedule now; an ambiguity or cycle is an error with the systems named.
+    pub fn initialize(&mut self) -> Result<(), String> {
+        self.schedule
+            .initialize(&mut self.world)
+            .map(|_| ())
+            .map_err(|e| e.to_string(self.schedule.graph(), &self.world))
+    }
+
+    /// Advance one time step. Returns the fault that stopped it, if any.
+    pub fn step(&mut self) -> Result<(), Fault> {
+        self.schedule.run(&mut self.world);
+        match &self.world.resource::<RunFault>().0 {
+            Some(f) => Err(f.clone()),
+            None => Ok(()),
+        }
+    }
+
+    /// Step until `end_s` (or the case end time if `None`), calling `on_step` after each step.
+    pub fn run_until(
+        &mut self,
+        end_s: f64,
+        mut on_step: impl FnMut(&mut Simulation),
+    ) -> Result<(), Fault> {
+        while self.time_s() < end_s - 1e-12 {
+            let r = self.step();
+            on_step(self);
+            r?;
+        }
+        Ok(())
+    }
+
+    pub fn time_s(&self) -> f64 {
+        self.world.resource::<SimClock>().time_s
+    }
+    pub fn steps(&self) -> u64 {
+        self.world.resource::<SimClock>().step
+    }
+    pub fn end_time_s(&self) -> f64 {
+        if self.dimension == 2 {
+            self.world.resource::<SimParams<DVec2>>().end_time_s
+        } else {
+            self.world.resource::<SimParams<DVec3>>().end_time_s
+        }
+    }
+    /// Set the end time (the time-step rule lands on it exactly).
+    pub fn set_end_time_s(&mut self, end_s: f64) {
+        if self.dimension == 2 {
+            self.world.resource_mut::<SimParams<DVec2>>().end_time_s = end_s;
+        } else {
+            self.world.resource_mut::<SimParams<DVec3>>().end_time_s = end_s;
+        }
+    }
+    pub fn arrays<V: Vector>(&self) -> &ParticleArrays<V> {
+        self.world.resource::<ParticleArrays<V>>()
+    }
+
+    /// Bytes held per particle by the solver's data: packed arrays, neighbour list, cell
+    /// index, PPE system and solver scratch.
+    pub fn memory_bytes(&self) -> usize {
+        let arrays = if self.dimension == 2 {
+            self.world
+                .resource::<ParticleArrays<DVec2>>()
+                .memory_bytes()
+        } else {
+            self.world
+                .resource::<ParticleArrays<DVec3>>()
+                .memory_bytes()
+        };
+        arrays
+            + self.world.resource::<NeighbourList>().memory_bytes()
+            + self.world.resource::<GridIndex>().memory_bytes()
+            + self.world.resource::<PpeSystem>().memory_bytes()
+            + self
+                .world
+                .resource::<pressure_solve::PressureSolverRes>()
+                .0
+                .memory_bytes()
+    }
+}
+
+pub mod prelude {
+    pub use crate::solver::{Preconditioner, PressureSolver, SolveError, SolveInfo, SolveParams};
+    pub use crate::summary::Summary;
+    pub use crate::{ForceSlot, ParticleCounts, SimSet, Simulation};
+    pub use gpu::{Backend, ComputeBackend, CpuBackend};
+}

@@ -1,0 +1,150 @@
+//! Stage 7, output: advance the clock, sample the probes, and scatter the packed arrays back to
+//! the particle components (the ECS state between steps).
+
+use bevy_ecs::prelude::*;
+use rayon::prelude::*;
+use sim_core::prelude::*;
+use std::time::Instant;
+
+pub fn advance_clock(mut clock: ResMut<SimClock>, mut timers: ResMut<StageTimers>) {
+    let start = Instant::now();
+    clock.time_s += clock.dt_s;
+    clock.step += 1;
+    timers.add(Stage::Output, start);
+}
+
+pub fn record_diagnostics<V: Vector>(
+    arrays: Res<ParticleArrays<V>>,
+    params: Res<SimParams<V>>,
+    mut diag: ResMut<StepDiagnostics>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let m = params.particle_mass_kg();
+    let (u2_max, ke) = arrays
+        .velocity
+        .par_iter()
+        .zip(arrays.kind.par_iter())
+        .filter(|(_, k)| k.is_fluid())
+        .map(|(u, _)| (u.norm_squared(), 0.5 * m * u.norm_squared()))
+        .reduce(|| (0.0, 0.0), |x, y| (x.0.max(y.0), x.1 + y.1));
+    diag.max_speed_m_s = u2_max.sqrt();
+    // Summed per fixed chunk would be thread-independent; KE is a diagnostic only.
+    diag.kinetic_energy_j = ke;
+    timers.add(Stage::Output, start);
+}
+
+/// Evaluate one probe on the current particle state.
+pub fn evaluate_probe<V: Vector>(
+    probe: &Probe,
+    arrays: &ParticleArrays<V>,
+    grid_index: &GridIndex,
+    params: &SimParams<V>,
+) -> f64 {
+    let dx = params.spacing_m;
+    let fluid = || (0..arrays.len()).filter(|&i| arrays.kind[i].is_fluid());
+    match probe {
+        Probe::Front { .. } => fluid()
+            .filter(|&i| arrays.position[i].axis(1) < 2.0 * dx)
+            .map(|i| arrays.position[i].axis(0) + 0.5 * dx)
+            .fold(0.0, f64::max),
+        Probe::WaterHeight { x_m, .. } => fluid()
+            .filter(|&i| (arrays.position[i].axis(0) - x_m).abs() < dx)
+            .map(|i| arrays.position[i].axis(1) + 0.5 * dx)
+            .fold(0.0, f64::max),
+        Probe::Pressure { at_m, on_wall, .. } => {
+            let x = V::from_slice(at_m);
+            let grid = &grid_index.grid;
+            let kernel = params.kernel;
+            let rho0 = params.rest_density_kg_m3;
+            let g = params.gravity_m_s2;
+            let (mut num, mut den) = (0.0, 0.0);
+            grid.for_each_neighbour_cell(grid.cell_of(x), |cell| {
+                let (first, end) = grid_index.cell_range[cell];
+                for j in first as usize..end as usize {
+                    if !arrays.kind[j].is_fluid() {
+                        continue;
+                    }
+                    let w = arrays.volume[j] * kernel.w((x - arrays.position[j]).norm());
+                    let mut p = arrays.pressure[j];
+                    if *on_wall {
+                        // Adami et al. 2012, eq. 27: hydrostatic part between fluid and wall point.
+                        p += rho0 * g.dot(x - arrays.position[j]);
+                    }
+                    num += w * p;
+                    den += w;
+                }
+            });
+            if den > 0.0 {
+                num / den
+            } else {
+                0.0
+            }
+        }
+    }
+}
+
+pub fn sample_probes<V: Vector>(
+    arrays: Res<ParticleArrays<V>>,
+    grid_index: Res<GridIndex>,
+    params: Res<SimParams<V>>,
+    clock: Res<SimClock>,
+    mut log: ResMut<ProbeLog>,
+    mut timers: ResMut<StageTimers>,
+) {
+    if params.probes.is_empty() || clock.time_s + 1e-12 < log.next_sample_s {
+        return;
+    }
+    let start = Instant::now();
+    let mut row = Vec::with_capacity(params.probes.len() + 1);
+    row.push(clock.time_s);
+    for probe in &params.probes {
+        row.push(evaluate_probe(probe, &arrays, &grid_index, &params));
+    }
+    log.rows.push(row);
+    let interval = params.probe_interval_s;
+    while log.next_sample_s <= clock.time_s + 1e-12 {
+        if interval <= 0.0 {
+            log.next_sample_s = clock.time_s + 1e-12;
+            break;
+        }
+        log.next_sample_s += interval;
+    }
+    timers.add(Stage::Output, start);
+}
+
+type ScatterQuery<'w, 's, V> = Query<
+    'w,
+    's,
+    (
+        &'static mut Position<V>,
+        &'static mut Velocity<V>,
+        &'static mut Pressure,
+        &'static mut Density,
+        &'static mut FreeSurface,
+    ),
+>;
+
+/// Packed arrays -> ECS components of the fluid particles (boundary particles do not move).
+pub fn scatter_particles<V: Vector>(
+    arrays: Res<ParticleArrays<V>>,
+    mut particles: ScatterQuery<V>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    for i in 0..arrays.len() {
+        if !arrays.kind[i].is_fluid() {
+            continue;
+        }
+        if let Ok((mut x, mut u, mut p, mut rho, mut fs)) = particles.get_mut(arrays.entity[i]) {
+            x.0 = arrays.position[i];
+            u.0 = arrays.velocity[i];
+            p.0 = arrays.pressure[i];
+            rho.0 = arrays.density[i];
+            fs.0 = arrays.free_surface[i];
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    timers.seconds[Stage::Output as usize] += elapsed;
+    timers.ecs_sync_s += elapsed;
+}

@@ -1,0 +1,134 @@
+//! PPE assembly: the pressure Poisson equation of the projection method,
+//!   div(grad p / rho) = div(u*) / dt   (Cummins & Rudman 1999, eq. 12),
+//! plus the density-invariance relaxation of stabilised ISPH (Asai et al. 2012, eq. 20):
+//!   source += alpha (rho_i - rho_ref) / (rho_ref dt^2) rho0.
+//! Laplacian: the symmetric form of Cummins & Rudman (1999, eq. 13) / Shao & Lo (2003):
+//!   lap(p)_i = sum_j (V_i + V_j) (p_i - p_j) F_ij, F_ij = (r_ij . grad_i W_ij) / (r_ij^2 + eta^2),
+//! so A = -lap is symmetric with a positive diagonal; Dirichlet (free-surface) unknowns are
+//! eliminated, which makes it positive definite.
+//! Walls are Neumann: a boundary particle b seen from fluid particle i carries the ghost pressure
+//!   p_b = p_i + (rho0 / dt) ((u*_i - u_b) . n_b) (n_b . (r_b - r_i)),
+//! the linear extension of p with the normal gradient that makes the corrected velocity's
+//! normal component equal the wall's. Its Laplacian term is then known and moves to the
+//! right-hand side, and the corrector uses the same ghost pressures in its gradient.
+
+use bevy_ecs::prelude::*;
+use rayon::prelude::*;
+use sim_core::prelude::*;
+use std::time::Instant;
+
+pub const NOT_UNKNOWN: u32 = u32::MAX;
+
+/// Ghost-pressure jump p_b - p_i of boundary particle b as seen from fluid particle i.
+#[inline]
+pub fn wall_ghost_jump<V: Vector>(
+    rho0_over_dt: f64,
+    us_i: V,
+    u_b: V,
+    n_b: V,
+    r_b_minus_r_i: V,
+) -> f64 {
+    rho0_over_dt * (us_i - u_b).dot(n_b) * n_b.dot(r_b_minus_r_i)
+}
+
+pub fn assemble_ppe<V: Vector>(
+    arrays: Res<ParticleArrays<V>>,
+    list: Res<NeighbourList>,
+    params: Res<SimParams<V>>,
+    clock: Res<SimClock>,
+    mut ppe: ResMut<PpeSystem>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let a = &*arrays;
+    let n = a.len();
+    let ppe = &mut *ppe;
+    // Unknowns: fluid particles off the free surface, in sorted (Morton) order.
+    ppe.unknown_of_particle.clear();
+    ppe.unknown_of_particle.resize(n, NOT_UNKNOWN);
+    ppe.particle_of_unknown.clear();
+    for i in 0..n {
+        if a.kind[i].is_fluid() && !a.free_surface[i] {
+            ppe.unknown_of_particle[i] = ppe.particle_of_unknown.len() as u32;
+            ppe.particle_of_unknown.push(i as u32);
+        }
+    }
+    let m = ppe.particle_of_unknown.len();
+    let dt = clock.dt_s;
+    let rho0 = params.rest_density_kg_m3;
+    let rho0_over_dt = rho0 / dt;
+    let relax = params.relaxation * rho0 / (params.lattice_density_kg_m3 * dt * dt);
+    let rho_ref = params.lattice_density_kg_m3;
+    let kernel = params.kernel;
+    let eta2 = 0.01 * params.spacing_m * params.spacing_m;
+    let unknown_of = &ppe.unknown_of_particle;
+    let rows = &ppe.particle_of_unknown;
+    let chunk = 1024;
+    let parts: Vec<(Vec<usize>, Vec<u32>, Vec<f64>, Vec<f64>)> = (0..m.div_ceil(chunk))
+        .into_par_iter()
+        .map(|c| {
+            let lo = c * chunk;
+            let hi = (lo + chunk).min(m);
+            let mut counts = Vec::with_capacity(hi - lo);
+            let mut cols = Vec::with_capacity((hi - lo) * 24);
+            let mut vals = Vec::with_capacity((hi - lo) * 24);
+            let mut rhs = Vec::with_capacity(hi - lo);
+            let mut row: Vec<(u32, f64)> = Vec::with_capacity(64);
+            for u in lo..hi {
+                let i = rows[u] as usize;
+                let (ri, usi, vi) = (a.position[i], a.velocity_star[i], a.volume[i]);
+                let mut diag = 0.0;
+                let mut div = 0.0;
+                let mut b = 0.0;
+                row.clear();
+                for &j in list.of(i) {
+                    let j = j as usize;
+                    let rij = ri - a.position[j];
+                    let r2 = rij.norm_squared();
+                    let dwr = kernel.dw_dr_over_r(r2.sqrt());
+                    let coeff = -(vi + a.volume[j]) * dwr * r2 / (r2 + eta2);
+                    if a.kind[j].is_fluid() {
+                        // div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij
+                        div += a.volume[j] * (a.velocity_star[j] - usi).dot(rij) * dwr;
+                        diag += coeff;
+                        let uj = unknown_of[j];
+                        if uj != NOT_UNKNOWN {
+                            row.push((uj, -coeff));
+                        }
+                    } else {
+                        let jump =
+                            wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], a.normal[j], -rij);
+                        b += coeff * jump;
+                    }
+                }
+                b += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
+                row.push((u as u32, diag));
+                row.sort_unstable_by_key(|e| e.0);
+                counts.push(row.len());
+                for &(col, v) in &row {
+                    cols.push(col);
+                    vals.push(v);
+                }
+                rhs.push(b);
+            }
+            (counts, cols, vals, rhs)
+        })
+        .collect();
+    let mat = &mut ppe.matrix;
+    mat.rows = m;
+    mat.row_start.clear();
+    mat.row_start.push(0);
+    mat.col.clear();
+    mat.val.clear();
+    ppe.rhs.clear();
+    for (counts, cols, vals, rhs) in parts {
+        for c in counts {
+            let last = *mat.row_start.last().expect("non-empty");
+            mat.row_start.push(last + c);
+        }
+        mat.col.extend_from_slice(&cols);
+        mat.val.extend_from_slice(&vals);
+        ppe.rhs.extend_from_slice(&rhs);
+    }
+    timers.add(Stage::PpeAssembly, start);
+}

@@ -1,0 +1,86 @@
+//! Pressure solve: the case's solver on the assembled PPE, warm-started from the pressure of
+//! the previous step (carried by each particle through the renumbering).
+
+use crate::solver::{PressureSolver, SolveError};
+use bevy_ecs::prelude::*;
+use gpu::Backend;
+use sim_core::prelude::*;
+use std::time::Instant;
+
+/// The pressure solver as a resource (chosen from the case; MGCG plugs in here).
+#[derive(Resource)]
+pub struct PressureSolverRes(pub Box<dyn PressureSolver>);
+
+#[allow(clippy::too_many_arguments)]
+pub fn solve_pressure<V: Vector>(
+    mut arrays: ResMut<ParticleArrays<V>>,
+    mut ppe: ResMut<PpeSystem>,
+    mut solver: ResMut<PressureSolverRes>,
+    backend: Res<Backend>,
+    params: Res<SimParams<V>>,
+    clock: Res<SimClock>,
+    mut stats: ResMut<SolverStats>,
+    mut fault: ResMut<RunFault>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let ppe = &mut *ppe;
+    let a = &mut *arrays;
+    ppe.solution.clear();
+    ppe.solution.extend(
+        ppe.particle_of_unknown
+            .iter()
+            .map(|&i| a.pressure[i as usize]),
+    );
+    let result = solver
+        .0
+        .solve(&ppe.matrix, &ppe.rhs, &mut ppe.solution, &**backend);
+    stats.solves += 1;
+    stats.unknowns_last = ppe.matrix.rows;
+    let info = match result {
+        Ok(info) => info,
+        Err(SolveError::NoConvergence { info, tol }) => {
+            stats.failures += 1;
+            if params.on_solver_failure == FailurePolicy::Abort && fault.0.is_none() {
+                fault.0 = Some(Fault {
+                    step: clock.step + 1,
+                    stage: "pressure_solve",
+                    message: format!(
+                        "pressure solve did not converge: relative residual {:.3e} after {} iterations (tolerance {tol:.1e}); \
+                         raise solver.max_iter or set on_solver_failure: Warn",
+                        info.relative_residual, info.iterations
+                    ),
+                });
+            }
+            info
+        }
+        Err(e) => {
+            stats.failures += 1;
+            if fault.0.is_none() {
+                fault.0 = Some(Fault {
+                    step: clock.step + 1,
+                    stage: "pressure_solve",
+                    message: e.to_string(),
+                });
+            }
+            timers.add(Stage::PressureSolve, start);
+            return;
+        }
+    };
+    stats.iterations_total += info.iterations as u64;
+    stats.iterations_max = stats.iterations_max.max(info.iterations as u64);
+    stats.last_iterations = info.iterations as u64;
+    stats.last_relative_residual = info.relative_residual;
+    for (i, p) in a.pressure.iter_mut().enumerate() {
+        if a.kind[i].is_fluid() {
+            *p = 0.0; // free surface: Dirichlet p = 0
+        }
+    }
+    for (u, &i) in ppe.particle_of_unknown.iter().enumerate() {
+        a.pressure[i as usize] = ppe.solution[u];
+    }
+    if let Some(i) = crate::fault::first_non_finite(&a.pressure) {
+        crate::fault::report(&mut fault, &clock, "pressure_solve", a, i, "pressure");
+    }
+    timers.add(Stage::PressureSolve, start);
+}

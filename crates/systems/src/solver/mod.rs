@@ -1,0 +1,104 @@
+//! Linear solvers for the pressure Poisson equation. A solver takes the assembled matrix,
+//! the right-hand side and an initial guess, and calls the compute backend for every vector
+//! kernel. Preconditioners are a separate trait, so the background-cell multigrid is just
+//! another [`Preconditioner`].
+
+pub mod cg;
+
+pub use cg::{ConjugateGradient, IdentityPreconditioner, JacobiPreconditioner};
+
+use gpu::ComputeBackend;
+use sim_core::case::SolverChoice;
+use sim_core::linalg::CsrMatrix;
+use thiserror::Error;
+
+/// Stopping rule and options of an iterative solve.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SolveParams {
+    /// Stop when ||b - A x|| <= tol ||b||.
+    pub tol: f64,
+    pub max_iter: usize,
+    /// Record ||r_k|| / ||b|| at every iteration in [`SolveInfo::residual_history`].
+    pub record_history: bool,
+}
+
+impl Default for SolveParams {
+    fn default() -> Self {
+        Self {
+            tol: 1e-8,
+            max_iter: 2000,
+            record_history: false,
+        }
+    }
+}
+
+/// What a solve did.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SolveInfo {
+    pub iterations: usize,
+    /// Final ||b - A x|| / ||b|| (0 for b = 0).
+    pub relative_residual: f64,
+    pub residual_history: Vec<f64>,
+}
+
+#[derive(Clone, Debug, Error, PartialEq)]
+pub enum SolveError {
+    #[error("no convergence: relative residual {} after {} iterations (tolerance {tol})", .info.relative_residual, .info.iterations)]
+    NoConvergence { info: SolveInfo, tol: f64 },
+    #[error("breakdown at iteration {iteration}: {what} (the matrix is not symmetric positive definite)")]
+    Breakdown {
+        iteration: usize,
+        what: &'static str,
+    },
+    #[error("non-finite value in the {what}")]
+    NonFinite { what: &'static str },
+}
+
+/// A solver for A x = b with A symmetric positive definite. `x` holds the initial guess on
+/// entry and the solution on exit (the last iterate on `NoConvergence`).
+pub trait PressureSolver: Send + Sync {
+    fn name(&self) -> String;
+    fn params(&self) -> &SolveParams;
+    fn solve(
+        &mut self,
+        a: &CsrMatrix,
+        b: &[f64],
+        x: &mut [f64],
+        backend: &dyn ComputeBackend,
+    ) -> Result<SolveInfo, SolveError>;
+    /// Bytes of scratch memory the solver holds.
+    fn memory_bytes(&self) -> usize;
+}
+
+/// M^-1 applied as `z = M^-1 r`; must be symmetric positive definite for CG.
+pub trait Preconditioner: Send + Sync {
+    fn name(&self) -> &'static str;
+    /// Called once per matrix, before the iterations.
+    fn setup(&mut self, a: &CsrMatrix);
+    fn apply(&self, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend);
+    fn memory_bytes(&self) -> usize {
+        0
+    }
+}
+
+/// The solver a case asks for.
+pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
+    match choice {
+        SolverChoice::Cg { tol, max_iter } => Box::new(ConjugateGradient::new(
+            SolveParams {
+                tol: *tol,
+                max_iter: *max_iter,
+                record_history: false,
+            },
+            IdentityPreconditioner,
+        )),
+        SolverChoice::JacobiCg { tol, max_iter } => Box::new(ConjugateGradient::new(
+            SolveParams {
+                tol: *tol,
+                max_iter: *max_iter,
+                record_history: false,
+            },
+            JacobiPreconditioner::default(),
+        )),
+    }
+}

@@ -1,0 +1,57 @@
+//! Adaptive time step: dt = min(cfl dx / u_max, viscous dx^2 / nu, force sqrt(dx / a_max),
+//! dt_max), the usual limits of incompressible SPH (Cummins & Rudman 1999, sec. 4; Shao & Lo
+//! 2003). There is no acoustic limit: the pressure comes from the Poisson equation.
+
+use bevy_ecs::prelude::*;
+use rayon::prelude::*;
+use sim_core::prelude::*;
+use std::time::Instant;
+
+pub fn choose_time_step<V: Vector>(
+    arrays: Res<ParticleArrays<V>>,
+    params: Res<SimParams<V>>,
+    mut clock: ResMut<SimClock>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let dx = params.spacing_m;
+    let (u2_max, a2_max) = arrays
+        .velocity
+        .par_iter()
+        .zip(arrays.acceleration.par_iter())
+        .zip(arrays.kind.par_iter())
+        .filter(|(_, k)| k.is_fluid())
+        .map(|((u, a), _)| (u.norm_squared(), a.norm_squared()))
+        .reduce(|| (0.0, 0.0), |x, y| (x.0.max(y.0), x.1.max(y.1)));
+    let mut dt = params.dt_max_s;
+    let mut limit = "max";
+    let mut consider = |candidate: f64, name: &'static str| {
+        if candidate.is_finite() && candidate < dt {
+            dt = candidate;
+            limit = name;
+        }
+    };
+    if u2_max > 0.0 {
+        consider(params.cfl * dx / u2_max.sqrt(), "cfl");
+    }
+    if params.kinematic_viscosity_m2_s > 0.0 {
+        consider(
+            params.viscous_coefficient * dx * dx / params.kinematic_viscosity_m2_s,
+            "viscous",
+        );
+    }
+    if a2_max > 0.0 {
+        consider(
+            params.force_coefficient * (dx / a2_max.sqrt()).sqrt(),
+            "force",
+        );
+    }
+    // Land exactly on the end time rather than overshooting it.
+    let remaining = params.end_time_s - clock.time_s;
+    if remaining > 0.0 && remaining < dt * 1.000001 {
+        dt = remaining;
+    }
+    clock.dt_s = dt;
+    clock.dt_limit = limit;
+    timers.add(Stage::Predictor, start);
+}
