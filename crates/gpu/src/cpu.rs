@@ -26,7 +26,7 @@ impl ComputeBackend for CpuBackend {
 
     fn dot(&self, a: &[f64], b: &[f64]) -> f64 {
         debug_assert_eq!(a.len(), b.len());
-        let chunk_dot = |(x, y): (&[f64], &[f64])| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>();
+        let chunk_dot = |(x, y): (&[f64], &[f64])| dot_unrolled(x, y);
         if a.len() < PARALLEL_MIN_LEN {
             return a
                 .chunks(CHUNK)
@@ -82,11 +82,8 @@ impl ComputeBackend for CpuBackend {
         let rows = |r0: usize, ys: &mut [f64]| {
             for (k, y) in ys.iter_mut().enumerate() {
                 let r = r0 + k;
-                let mut s = 0.0;
-                for e in a.row_start[r]..a.row_start[r + 1] {
-                    s += a.val[e] * x[a.col[e] as usize];
-                }
-                *y = s;
+                let (lo, hi) = (a.row_start[r], a.row_start[r + 1]);
+                *y = row_dot(&a.val[lo..hi], &a.col[lo..hi], x);
             }
         };
         // A row holds about 20 (2D) to 60 (3D) entries: parallel from fewer rows than vectors.
@@ -161,4 +158,44 @@ impl ComputeBackend for CpuBackend {
         }
         NeighbourList { start, index }
     }
+}
+
+/// Dot product with four independent accumulators: a single running sum is bound by the
+/// floating-point add latency (about 4 cycles per element); four keep the FMA units busy.
+/// The summation order is fixed, so the result is the same on any thread count.
+#[inline]
+pub fn dot_unrolled(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len().min(y.len());
+    let (x, y) = (&x[..n], &y[..n]);
+    let mut acc = [0.0f64; 4];
+    let mut xc = x.chunks_exact(4);
+    let mut yc = y.chunks_exact(4);
+    for (a, b) in (&mut xc).zip(&mut yc) {
+        for k in 0..4 {
+            acc[k] += a[k] * b[k];
+        }
+    }
+    let mut tail = 0.0;
+    for (a, b) in xc.remainder().iter().zip(yc.remainder()) {
+        tail += a * b;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+/// One CSR row times x, with four accumulators (see [`dot_unrolled`]).
+#[inline]
+pub fn row_dot(val: &[f64], col: &[u32], x: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let mut vc = val.chunks_exact(4);
+    let mut cc = col.chunks_exact(4);
+    for (v, c) in (&mut vc).zip(&mut cc) {
+        for k in 0..4 {
+            acc[k] += v[k] * x[c[k] as usize];
+        }
+    }
+    let mut tail = 0.0;
+    for (v, c) in vc.remainder().iter().zip(cc.remainder()) {
+        tail += v * x[*c as usize];
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }

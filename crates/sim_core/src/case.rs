@@ -43,6 +43,12 @@ pub struct Case {
     /// Include laminar viscosity (Morris et al. 1997). `false` drops the system from the schedule.
     #[serde(default = "default_true")]
     pub viscosity: bool,
+    /// Artificial viscosity coefficient alpha (Monaghan 1992): adds
+    /// nu_art = alpha h c_ref / (2 (d + 2)) to nu in the viscosity system, with h half the
+    /// support radius and c_ref = 10 sqrt(|g| H) (H the initial fluid height), the numerical
+    /// sound speed a weakly compressible run of the scene would use. 0 disables it.
+    #[serde(default = "default_artificial_viscosity")]
+    pub artificial_viscosity_alpha: f64,
     #[serde(default)]
     pub output: OutputParams,
     #[serde(default)]
@@ -237,6 +243,12 @@ impl Probe {
 fn default_true() -> bool {
     true
 }
+fn default_artificial_viscosity() -> f64 {
+    // Measured: still water 0.4 m deep at dx = 5 mm develops a growing mode at the wall
+    // contact lines with water's nu = 1e-6 alone, and stays at rest with nu_art ~ 1e-4 or more;
+    // alpha = 0.02 gives 3e-4 there and 1.6e-4 m^2/s in the default dam break.
+    0.02
+}
 fn default_support_over_spacing() -> f64 {
     // 2.6 spacings (h = 1.3 dx in the usual h notation): about 21 neighbours in 2D,
     // enough for a stable Laplacian without paying for a wider support.
@@ -372,6 +384,16 @@ impl Case {
                 format!(
                     "must be zero or positive, got {}",
                     self.fluid.kinematic_viscosity_m2_s
+                ),
+            );
+        }
+        if !(self.artificial_viscosity_alpha >= 0.0 && self.artificial_viscosity_alpha.is_finite())
+        {
+            return bad(
+                "artificial_viscosity_alpha",
+                format!(
+                    "must be zero or positive, got {}",
+                    self.artificial_viscosity_alpha
                 ),
             );
         }
@@ -514,6 +536,20 @@ impl Case {
             }
         }
         Ok(())
+    }
+
+    /// Kinematic viscosity of the viscosity system: physical plus artificial, in m^2/s.
+    pub fn effective_viscosity_m2_s(&self) -> f64 {
+        let h = 0.5 * self.support_radius_m();
+        let g = self.gravity_m_s2.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let height = self
+            .fluid_blocks
+            .iter()
+            .map(|b| b.max_m.get(1).copied().unwrap_or(0.0))
+            .fold(0.0, f64::max);
+        let c_ref = 10.0 * (g * height).sqrt();
+        self.fluid.kinematic_viscosity_m2_s
+            + self.artificial_viscosity_alpha * h * c_ref / (2.0 * (self.dimension as f64 + 2.0))
     }
 
     pub fn support_radius_m(&self) -> f64 {

@@ -300,3 +300,34 @@ impl Parser<'_> {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn parses_ron_values_into_serde_shapes() {
+        assert_eq!(parse_ron_value("0.5").unwrap(), json!(0.5));
+        assert_eq!(parse_ron_value("12").unwrap(), json!(12));
+        assert_eq!(
+            parse_ron_value("[1.0, -2e-3]").unwrap(),
+            json!([1.0, -0.002])
+        );
+        assert_eq!(parse_ron_value("Warn").unwrap(), json!("Warn"));
+        assert_eq!(parse_ron_value("None").unwrap(), json!(null));
+        assert_eq!(parse_ron_value("Some(3)").unwrap(), json!(3));
+        assert_eq!(parse_ron_value("true").unwrap(), json!(true));
+        assert_eq!(parse_ron_value("\"front\"").unwrap(), json!("front"));
+        assert_eq!(
+            parse_ron_value("Cg(tol: 1e-6, max_iter: 10)").unwrap(),
+            json!({"Cg": {"tol": 1e-6, "max_iter": 10}})
+        );
+        assert_eq!(
+            parse_ron_value("(min_m: [0, 0])").unwrap(),
+            json!({"min_m": [0, 0]})
+        );
+        assert!(parse_ron_value("[1, 2").is_err());
+        assert!(parse_ron_value("1 2").is_err());
+    }
+}

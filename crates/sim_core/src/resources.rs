@@ -16,6 +16,7 @@ pub struct SimParams<V: Vector> {
     pub spacing_m: f64,
     pub kernel: WendlandC2,
     pub rest_density_kg_m3: f64,
+    /// Physical plus artificial kinematic viscosity (see `Case::effective_viscosity_m2_s`).
     pub kinematic_viscosity_m2_s: f64,
     pub gravity_m_s2: V,
     /// Particle volume spacing^D in m^D.
@@ -25,6 +26,9 @@ pub struct SimParams<V: Vector> {
     /// so that lattice discretisation error is not read as compression.
     pub lattice_density_kg_m3: f64,
     pub tank_size_m: V,
+    /// Height of the initial fluid above the floor (top of the highest block), for the
+    /// gravity-wave speed sqrt(g H) of the time-step rule.
+    pub initial_fluid_height_m: f64,
     pub closed_top: bool,
     pub dt_max_s: f64,
     pub cfl: f64,
@@ -51,11 +55,16 @@ impl<V: Vector> SimParams<V> {
             spacing_m: spacing,
             kernel,
             rest_density_kg_m3: rho0,
-            kinematic_viscosity_m2_s: case.fluid.kinematic_viscosity_m2_s,
+            kinematic_viscosity_m2_s: case.effective_viscosity_m2_s(),
             gravity_m_s2: V::from_slice(&case.gravity_m_s2),
             particle_volume_m: volume,
             lattice_density_kg_m3: rho0 * lattice_kernel_sum(&kernel, spacing, d) * volume,
             tank_size_m: V::from_slice(&case.tank.size_m),
+            initial_fluid_height_m: case
+                .fluid_blocks
+                .iter()
+                .map(|b| b.max_m[1])
+                .fold(0.0, f64::max),
             closed_top: case.tank.closed_top,
             dt_max_s: case.time.dt_max_s,
             cfl: case.time.cfl,

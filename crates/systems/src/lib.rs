@@ -180,7 +180,7 @@ impl Simulation {
         };
         // Built-in forces: one line each.
         sim.add_force_system(forces::gravity::apply_gravity::<V>);
-        if case.viscosity && case.fluid.kinematic_viscosity_m2_s > 0.0 {
+        if case.viscosity && case.effective_viscosity_m2_s() > 0.0 {
             sim.add_force_system(forces::morris1997_viscosity::apply_viscosity::<V>);
         }
         sim

@@ -1,6 +1,10 @@
-//! Adaptive time step: dt = min(cfl dx / u_max, viscous dx^2 / nu, force sqrt(dx / a_max),
+//! Adaptive time step: dt = min(cfl dx / u_ref, viscous dx^2 / nu, force sqrt(dx / a_max),
 //! dt_max), the usual limits of incompressible SPH (Cummins & Rudman 1999, sec. 4; Shao & Lo
-//! 2003). There is no acoustic limit: the pressure comes from the Poisson equation.
+//! 2003). There is no acoustic limit: the pressure comes from the Poisson equation. The CFL
+//! speed is u_ref = max(u_max, sqrt(|g| H)), H the initial fluid height: the free surface is
+//! advanced explicitly, and long gravity waves of speed sqrt(g H) must not cross more than a
+//! fraction of a spacing per step, even in water at rest (measured: still water 0.4 m deep
+//! at dx = 5 mm goes unstable with dt = 2 ms, a wave CFL of 0.8, and stays at rest at 0.5 ms).
 
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
@@ -31,8 +35,10 @@ pub fn choose_time_step<V: Vector>(
             limit = name;
         }
     };
-    if u2_max > 0.0 {
-        consider(params.cfl * dx / u2_max.sqrt(), "cfl");
+    let wave_speed = (params.gravity_m_s2.norm() * params.initial_fluid_height_m).sqrt();
+    let u_ref = u2_max.sqrt().max(wave_speed);
+    if u_ref > 0.0 {
+        consider(params.cfl * dx / u_ref, "cfl");
     }
     if params.kinematic_viscosity_m2_s > 0.0 {
         consider(

@@ -1,7 +1,9 @@
 //! Laminar viscosity of Morris, Fox & Zhu (1997), J. Comput. Phys. 136, eq. 8:
 //! a_i += sum_j m_j (mu_i + mu_j) / (rho_i rho_j) (r_ij . grad_i W_ij) / (r_ij^2 + eta^2) u_ij,
 //! here with uniform nu and rest density: a_i += sum_j 2 nu V_j F_ij u_ij. Boundary particles
-//! enter with their own (wall) velocity, which gives a no-slip wall.
+//! enter with their own (wall) velocity, which gives a no-slip wall. nu is the physical
+//! viscosity plus the case's artificial viscosity (Monaghan 1992, in the Morris form with
+//! nu_art = alpha h c / (2 (d + 2)); Monaghan 2005, sec. 4.5).
 
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;

@@ -1,0 +1,104 @@
+//! The neighbour search of the schedule (gather, Morton sort, cell ranges, neighbour list)
+//! finds exactly the pairs a brute-force search finds, with particles on cell edges and walls.
+
+mod common;
+use isph::prelude::*;
+use isph::systems::neighbour_search::{build_neighbour_list, gather_particles, update_cells};
+
+/// Small deterministic generator (no external crate needed).
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+fn check<V: Vector>(case_name: &str, seed: u64) {
+    let case = common::load_case(case_name, &[]);
+    let mut world = World::new();
+    isph::systems::setup::populate_world::<V>(&mut world, &case);
+    world.insert_resource(Backend::default());
+    let grid = world.resource::<GridIndex>().grid.clone();
+    let mut rng = Lcg(seed);
+    // Random fluid particles, a third of them snapped onto cell edges.
+    for k in 0..3000 {
+        let mut c = [0.0; 3];
+        for (a, ca) in c.iter_mut().enumerate().take(V::DIM) {
+            let len = case.tank.size_m[a];
+            let mut x = rng.next() * len;
+            if k % 3 == 0 {
+                let cell = ((x - grid.origin_m[a]) / grid.cell_size_m).round();
+                x = grid.origin_m[a] + cell * grid.cell_size_m;
+            }
+            *ca = x;
+        }
+        world.spawn((
+            ParticleKind::Fluid,
+            Position(V::from_slice(&c[..V::DIM])),
+            Velocity(V::zero()),
+            Pressure(0.0),
+            Density(1000.0),
+            Volume(1.0),
+            FreeSurface(false),
+        ));
+    }
+    let mut schedule = Schedule::default();
+    schedule.add_systems(
+        (
+            gather_particles::<V>,
+            update_cells::<V>,
+            build_neighbour_list::<V>,
+        )
+            .chain(),
+    );
+    schedule.run(&mut world);
+    let a = world.resource::<ParticleArrays<V>>();
+    let list = world.resource::<NeighbourList>();
+    let r = world.resource::<SimParams<V>>().kernel.support_m;
+    let n = a.len();
+    let mut pairs = 0usize;
+    for i in 0..n {
+        let mut found: Vec<u32> = list.of(i).to_vec();
+        found.sort_unstable();
+        let mut brute: Vec<u32> = if a.kind[i].is_fluid() {
+            (0..n)
+                .filter(|&j| j != i && (a.position[i] - a.position[j]).norm() < r)
+                .map(|j| j as u32)
+                .collect()
+        } else {
+            vec![]
+        };
+        brute.sort_unstable();
+        assert_eq!(found, brute, "particle {i} at {:?}", a.position[i]);
+        pairs += found.len();
+    }
+    assert!(pairs > n, "the test must exercise real neighbourhoods");
+    // Cell entities hold exactly the particles of their range, and every particle is in one.
+    let mut held = 0;
+    let mut cells = world
+        .try_query::<(&CellCoord, &CellParticles)>()
+        .expect("cells");
+    let grid_index = world.resource::<GridIndex>();
+    for (coord, cp) in cells.iter(&world) {
+        let lin = grid_index.grid.linear(coord.0) as u32;
+        for i in cp.first..cp.first + cp.count {
+            assert_eq!(a.cell[i as usize], lin);
+        }
+        held += cp.count as usize;
+    }
+    assert_eq!(held, n);
+}
+
+#[test]
+fn neighbour_search_matches_brute_force_2d() {
+    check::<DVec2>("hydrostatic_2d.ron", 7);
+}
+
+#[test]
+fn neighbour_search_matches_brute_force_3d() {
+    check::<DVec3>("dam_break_3d.ron", 11);
+}
