@@ -96,6 +96,7 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
     };
     let wall = Instant::now();
     let mut written_rows = 0usize;
+    let mut failures_reported = 0u64;
     let mut io_error: Option<std::io::Error> = None;
     let result = sim.run_until(end_s, |sim| {
         let log = sim.world.resource::<ProbeLog>();
@@ -112,6 +113,17 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
             }
         }
         let clock = sim.world.resource::<SimClock>();
+        let stats = sim.world.resource::<SolverStats>();
+        if stats.failures > failures_reported {
+            failures_reported = stats.failures;
+            bar.suspend(|| {
+                eprintln!(
+                    "warning: step {}: pressure solve stopped at max_iter with relative residual {:.3e} \
+                     (on_solver_failure: Warn; {} so far, counted in summary.json)",
+                    clock.step, stats.last_relative_residual, stats.failures
+                )
+            });
+        }
         if clock.step % 10 == 0 {
             let stats = sim.world.resource::<SolverStats>();
             bar.set_position(((clock.time_s / end_s) * 1000.0) as u64);

@@ -73,6 +73,46 @@ fn unknown_key_is_an_error() {
 }
 
 #[test]
+fn unknown_key_inside_a_variant_is_an_error() {
+    check_case(
+        "variantkey",
+        &GOOD.replace(
+            "time: (end_s: 0.01),",
+            "time: (end_s: 0.01),\n    solver: Cg(tol: 1e-6, max_iters: 10),",
+        ),
+        &["max_iters", ":10:"],
+    );
+}
+
+/// Under `Warn` a solve that stops at max_iter continues, warns, and is counted.
+#[test]
+fn warn_policy_continues_and_counts() {
+    let dir = common::temp_dir("warn-policy");
+    let case = common::case_path("dam_break_2d.ron");
+    let (code, out) = isph(&[
+        "run",
+        case.to_str().expect("utf8"),
+        "--out",
+        dir.to_str().expect("utf8"),
+        "--until",
+        "0.002",
+        "--set",
+        "solver=Cg(tol: 1e-12, max_iter: 2)",
+        "--set",
+        "on_solver_failure=Warn",
+    ]);
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("warning: step 1"), "{out}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).expect("summary"))
+            .expect("json");
+    assert_eq!(summary["status"], "completed");
+    let steps = summary["steps"].as_u64().expect("steps");
+    assert!(steps >= 1);
+    assert_eq!(summary["solver_failures"].as_u64(), Some(steps));
+}
+
+#[test]
 fn wrong_type_is_an_error() {
     check_case(
         "wrongtype",

@@ -128,6 +128,7 @@ impl Default for PpeParams {
 
 /// The pressure solver and its stopping rule.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
 pub enum SolverChoice {
     /// Conjugate gradient, no preconditioner.
     Cg {
@@ -180,6 +181,7 @@ pub enum FailurePolicy {
 
 /// Particle shifting schemes.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
 pub enum Shifting {
     /// Fickian shifting (Lind et al. 2012, J. Comput. Phys. 231, eq. 13) with the
     /// velocity-scaled diffusion coefficient D = coefficient * h * |u| * dt of
@@ -211,6 +213,7 @@ impl Default for OutputParams {
 
 /// A measurement written to `probes.csv` as one column.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
 pub enum Probe {
     /// Pressure in Pa at a point. `on_wall: false`: Shepard-normalised SPH interpolation of the
     /// fluid pressure. `on_wall: true`: the wall-pressure estimate of Adami et al. 2012

@@ -29,7 +29,7 @@ pub fn record_diagnostics<V: Vector>(
         .map(|(u, _)| (u.norm_squared(), 0.5 * m * u.norm_squared()))
         .reduce(|| (0.0, 0.0), |x, y| (x.0.max(y.0), x.1 + y.1));
     diag.max_speed_m_s = u2_max.sqrt();
-    // Summed per fixed chunk would be thread-independent; KE is a diagnostic only.
+    // rayon's reduction order depends on the thread count; KE is reported, never fed back.
     diag.kinetic_energy_j = ke;
     timers.add(Stage::Output, start);
 }

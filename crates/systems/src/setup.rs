@@ -108,7 +108,6 @@ pub fn cell_grid(case: &Case) -> CellGrid {
     let d = case.dimension;
     let dx = case.spacing_m;
     let pad = case.wall_layers() as f64 * dx;
-    let support = case.support_radius_m();
     let min: Vec<f64> = (0..d).map(|_| -pad).collect();
     let max: Vec<f64> = (0..d)
         .map(|k| {
@@ -120,7 +119,6 @@ pub fn cell_grid(case: &Case) -> CellGrid {
             case.tank.size_m[k] + pad + extra
         })
         .collect();
-    let _ = support;
     CellGrid::new(d, &min, &max, case.support_radius_m())
 }
 
