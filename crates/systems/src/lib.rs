@@ -217,7 +217,7 @@ impl Simulation {
         }
     }
 
-    /// Step until `end_s` (or the case end time if `None`), calling `on_step` after each step.
+    /// Step until `end_s`, calling `on_step` after each step (also after a step that faulted).
     pub fn run_until(
         &mut self,
         end_s: f64,
