@@ -8,6 +8,7 @@ use sim_core::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+use systems::ppe_assembly::{PpeDumpRequest, PpeSnapshot};
 use systems::prelude::*;
 
 #[derive(Clone, Debug, Default)]
@@ -23,6 +24,8 @@ pub struct RunOptions {
     pub until_s: Option<f64>,
     /// Show a progress bar (hidden anyway when stderr is not a terminal).
     pub progress: bool,
+    /// Write the PPE system of this step (1-based) in Matrix Market format.
+    pub dump_ppe_step: Option<u64>,
 }
 
 /// Load, validate and build a case; returns the case and its simulation.
@@ -81,6 +84,8 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
     writeln!(probes, "t,{}", names.join(",")).context("writing probes.csv")?;
     probes.flush()?;
 
+    sim.world
+        .insert_resource(PpeDumpRequest(options.dump_ppe_step));
     let end_s = case.time.end_s;
     let bar = if options.progress {
         let bar = ProgressBar::new(1000);
@@ -113,6 +118,11 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
             }
         }
         let clock = sim.world.resource::<SimClock>();
+        if options.dump_ppe_step == Some(clock.step) {
+            if let Err(e) = write_ppe_dump(sim.world.resource::<PpeSnapshot>(), &out_dir) {
+                io_error.get_or_insert(e);
+            }
+        }
         let stats = sim.world.resource::<SolverStats>();
         if stats.failures > failures_reported {
             failures_reported = stats.failures;
@@ -156,4 +166,49 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
         );
     }
     Ok(summary)
+}
+
+/// `ppe_step{N}.mtx` (matrix, symmetric lower triangle), `ppe_step{N}_rhs.mtx` and
+/// `ppe_step{N}_particles.csv` (every particle at assembly time: kind, free-surface flag,
+/// unknown index or -1, position in m).
+pub fn write_ppe_dump(snap: &PpeSnapshot, dir: &Path) -> std::io::Result<()> {
+    use sim_core::matrix_market::{write_symmetric_matrix, write_vector};
+    let stem = dir.join(format!("ppe_step{}", snap.step));
+    let comment = format!(
+        "isph PPE system, step {}: A p = b over the {} unknown (non-free-surface fluid) particles, SPD",
+        snap.step, snap.matrix.rows
+    );
+    let mut f = std::io::BufWriter::new(std::fs::File::create(stem.with_extension("mtx"))?);
+    write_symmetric_matrix(&mut f, &snap.matrix, &comment)?;
+    f.flush()?;
+    let mut f = std::io::BufWriter::new(std::fs::File::create(
+        dir.join(format!("ppe_step{}_rhs.mtx", snap.step)),
+    )?);
+    write_vector(&mut f, &snap.rhs, &comment)?;
+    f.flush()?;
+    let mut f = std::io::BufWriter::new(std::fs::File::create(
+        dir.join(format!("ppe_step{}_particles.csv", snap.step)),
+    )?);
+    let axes = ["x_m", "y_m", "z_m"];
+    writeln!(
+        f,
+        "kind,free_surface,unknown,{}",
+        axes[..snap.dimension].join(",")
+    )?;
+    for i in 0..snap.kinds.len() {
+        let u = snap.unknown_of_particle[i];
+        let u = if u == u32::MAX { -1 } else { u as i64 };
+        let p: Vec<String> = (0..snap.dimension)
+            .map(|k| format!("{:.17e}", snap.positions_m[i * snap.dimension + k]))
+            .collect();
+        writeln!(
+            f,
+            "{:?},{},{},{}",
+            snap.kinds[i],
+            snap.free_surface[i] as u8,
+            u,
+            p.join(",")
+        )?;
+    }
+    f.flush()
 }

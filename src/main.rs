@@ -34,6 +34,9 @@ enum Command {
         /// Stop at this simulated time in s.
         #[arg(long)]
         until: Option<f64>,
+        /// Write step N's PPE system (Matrix Market) and particles into the output folder.
+        #[arg(long = "dump-ppe", value_name = "STEP")]
+        dump_ppe: Option<u64>,
     },
     /// Parse and validate a case; print the resolved parameters and particle counts.
     Check {
@@ -58,6 +61,7 @@ fn run() -> Result<()> {
             overrides,
             threads,
             until,
+            dump_ppe,
         } => {
             if threads == Some(0) {
                 anyhow::bail!("--threads: must be at least 1");
@@ -69,6 +73,7 @@ fn run() -> Result<()> {
                 threads,
                 until_s: until,
                 progress: true,
+                dump_ppe_step: dump_ppe,
             };
             let out_dir = options
                 .out_dir

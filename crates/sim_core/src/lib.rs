@@ -7,6 +7,7 @@ pub mod error;
 pub mod grid;
 pub mod kernel;
 pub mod linalg;
+pub mod matrix_market;
 pub mod overrides;
 pub mod resources;
 pub mod vector;

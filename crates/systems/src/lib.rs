@@ -90,6 +90,8 @@ impl Simulation {
         let mut world = World::new();
         let (fluid, wall, dummy) = setup::populate_world::<V>(&mut world, case);
         world.insert_resource(Backend::default());
+        world.insert_resource(ppe_assembly::PpeDumpRequest::default());
+        world.insert_resource(ppe_assembly::PpeSnapshot::default());
         world.insert_resource(pressure_solve::PressureSolverRes(
             solver::solver_from_choice(&case.solver),
         ));
@@ -139,6 +141,7 @@ impl Simulation {
             (
                 free_surface::detect_free_surface::<V>,
                 ppe_assembly::assemble_ppe::<V>,
+                ppe_assembly::snapshot_ppe::<V>,
             )
                 .chain()
                 .distributive_run_if(no_fault)

@@ -132,3 +132,44 @@ pub fn assemble_ppe<V: Vector>(
     }
     timers.add(Stage::PpeAssembly, start);
 }
+
+/// Which step's PPE system to keep for `--dump-ppe` (1-based step number), if any.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct PpeDumpRequest(pub Option<u64>);
+
+/// The particle geometry at assembly time of the requested step (positions move in the
+/// corrector, so they are copied here, beside the matrix that was built from them).
+#[derive(Resource, Clone, Debug, Default)]
+pub struct PpeSnapshot {
+    pub step: u64,
+    pub dimension: usize,
+    /// Flattened positions, `dimension` entries per sorted particle.
+    pub positions_m: Vec<f64>,
+    pub kinds: Vec<ParticleKind>,
+    pub free_surface: Vec<bool>,
+    pub unknown_of_particle: Vec<u32>,
+    pub matrix: CsrMatrix,
+    pub rhs: Vec<f64>,
+}
+
+pub fn snapshot_ppe<V: Vector>(
+    request: Res<PpeDumpRequest>,
+    clock: Res<SimClock>,
+    arrays: Res<ParticleArrays<V>>,
+    ppe: Res<PpeSystem>,
+    mut snapshot: ResMut<PpeSnapshot>,
+) {
+    if request.0 != Some(clock.step + 1) {
+        return;
+    }
+    *snapshot = PpeSnapshot {
+        step: clock.step + 1,
+        dimension: V::DIM,
+        positions_m: V::flatten(&arrays.position).to_vec(),
+        kinds: arrays.kind.clone(),
+        free_surface: arrays.free_surface.clone(),
+        unknown_of_particle: ppe.unknown_of_particle.clone(),
+        matrix: ppe.matrix.clone(),
+        rhs: ppe.rhs.clone(),
+    };
+}
