@@ -113,6 +113,18 @@ fn warn_policy_continues_and_counts() {
 }
 
 #[test]
+fn asymmetric_multigrid_smoothing_is_an_error() {
+    check_case(
+        "mgsmooth",
+        &GOOD.replace(
+            "time: (end_s: 0.01),",
+            "time: (end_s: 0.01),\n    solver: Mgcg(pre_smooth: 1, post_smooth: 2),",
+        ),
+        &["solver.pre_smooth", "symmetric"],
+    );
+}
+
+#[test]
 fn wrong_type_is_an_error() {
     check_case(
         "wrongtype",

@@ -3,7 +3,8 @@
 //! with bytes per particle and the ECS bookkeeping share; optionally the time to solution of
 //! dam_break_2d at about 20k fluid particles to T = 3.5.
 //!
-//! `cargo run --release --bin bench [-- --steps N] [-- --time-to-solution]`
+//! `cargo run --release --bin bench [-- --steps N] [--solver RON] [--time-to-solution]`
+//! (`--solver 'Mgcg(levels: 3)'` runs every scene with that pressure solver).
 
 use isph::prelude::*;
 use std::path::PathBuf;
@@ -62,6 +63,18 @@ fn main() {
         .and_then(|k| args.get(k + 1))
         .and_then(|s| s.parse().ok())
         .unwrap_or(5usize);
+    let mut extra: Vec<String> = vec![];
+    if let Some(solver) = args
+        .iter()
+        .position(|a| a == "--solver")
+        .and_then(|k| args.get(k + 1))
+    {
+        extra.push(format!("solver={solver}"));
+    }
+    let with = |mut v: Vec<String>| {
+        v.extend(extra.iter().cloned());
+        v
+    };
     println!("threads: {}", rayon::current_num_threads());
     let a = 0.146;
     for (per_a, label) in [
@@ -72,19 +85,25 @@ fn main() {
         let dx = a / per_a;
         report(
             label,
-            case("dam_break_2d.ron", &[format!("spacing_m={dx}")]),
+            case("dam_break_2d.ron", &with(vec![format!("spacing_m={dx}")])),
             3,
             steps,
         );
     }
     report(
         "dam_break_3d ~64k",
-        case("dam_break_3d.ron", &[format!("spacing_m={}", a / 40.0)]),
+        case(
+            "dam_break_3d.ron",
+            &with(vec![format!("spacing_m={}", a / 40.0)]),
+        ),
         3,
         steps,
     );
     if args.iter().any(|a| a == "--time-to-solution") {
-        let c = case("dam_break_2d.ron", &[format!("spacing_m={}", a / 100.0)]);
+        let c = case(
+            "dam_break_2d.ron",
+            &with(vec![format!("spacing_m={}", a / 100.0)]),
+        );
         let mut sim = Simulation::new(&c);
         let wall = Instant::now();
         sim.run_until(c.time.end_s, |_| {}).expect("run");

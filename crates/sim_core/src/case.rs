@@ -144,6 +144,20 @@ pub enum SolverChoice {
         #[serde(default = "default_max_iter")]
         max_iter: usize,
     },
+    /// Conjugate gradient preconditioned by the background-cell multigrid (additive form
+    /// M = D^-1 + P V R; `levels` cell levels, the first being the neighbour-search cells).
+    Mgcg {
+        #[serde(default = "default_tol")]
+        tol: f64,
+        #[serde(default = "default_max_iter")]
+        max_iter: usize,
+        #[serde(default = "default_mg_levels")]
+        levels: usize,
+        #[serde(default = "default_smooth")]
+        pre_smooth: usize,
+        #[serde(default = "default_smooth")]
+        post_smooth: usize,
+    },
 }
 
 impl Default for SolverChoice {
@@ -158,14 +172,16 @@ impl Default for SolverChoice {
 impl SolverChoice {
     pub fn tolerance(&self) -> f64 {
         match self {
-            SolverChoice::Cg { tol, .. } | SolverChoice::JacobiCg { tol, .. } => *tol,
+            SolverChoice::Cg { tol, .. }
+            | SolverChoice::JacobiCg { tol, .. }
+            | SolverChoice::Mgcg { tol, .. } => *tol,
         }
     }
     pub fn max_iterations(&self) -> usize {
         match self {
-            SolverChoice::Cg { max_iter, .. } | SolverChoice::JacobiCg { max_iter, .. } => {
-                *max_iter
-            }
+            SolverChoice::Cg { max_iter, .. }
+            | SolverChoice::JacobiCg { max_iter, .. }
+            | SolverChoice::Mgcg { max_iter, .. } => *max_iter,
         }
     }
 }
@@ -278,6 +294,12 @@ fn default_free_surface_threshold() -> f64 {
     // Flags the outermost particle layer (density ratio about 0.6-0.8) and not the second
     // (about 0.97 or more), for the default support of 2.6 spacings.
     0.9
+}
+fn default_mg_levels() -> usize {
+    3
+}
+fn default_smooth() -> usize {
+    2
 }
 fn default_tol() -> f64 {
     1e-8
@@ -497,6 +519,23 @@ impl Case {
         }
         if max_iter == 0 {
             return bad("solver.max_iter", "must be at least 1".into());
+        }
+        if let SolverChoice::Mgcg {
+            levels,
+            pre_smooth,
+            post_smooth,
+            ..
+        } = &self.solver
+        {
+            if *levels == 0 || *levels > 16 {
+                return bad("solver.levels", format!("must lie in 1..=16, got {levels}"));
+            }
+            if pre_smooth != post_smooth || *pre_smooth == 0 {
+                return bad(
+                    "solver.pre_smooth",
+                    "pre_smooth and post_smooth must be equal and at least 1 (a symmetric V-cycle keeps the preconditioner SPD)".into(),
+                );
+            }
         }
         if let Some(Shifting::Lind {
             coefficient,

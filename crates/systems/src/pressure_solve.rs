@@ -17,6 +17,7 @@ pub fn solve_pressure<V: Vector>(
     mut ppe: ResMut<PpeSystem>,
     mut solver: ResMut<PressureSolverRes>,
     backend: Res<Backend>,
+    grid_index: Res<GridIndex>,
     params: Res<SimParams<V>>,
     clock: Res<SimClock>,
     mut stats: ResMut<SolverStats>,
@@ -32,6 +33,15 @@ pub fn solve_pressure<V: Vector>(
             .iter()
             .map(|&i| a.pressure[i as usize]),
     );
+    if solver.0.wants_cells() {
+        let grid = &grid_index.grid;
+        let cells = ppe
+            .particle_of_unknown
+            .iter()
+            .map(|&i| grid.coord_of_linear(a.cell[i as usize] as usize))
+            .collect();
+        solver.0.set_cells(cells);
+    }
     let result = solver
         .0
         .solve(&ppe.matrix, &ppe.rhs, &mut ppe.solution, &**backend);

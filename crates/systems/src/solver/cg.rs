@@ -161,6 +161,14 @@ impl<P: Preconditioner> PressureSolver for ConjugateGradient<P> {
         })
     }
 
+    fn wants_cells(&self) -> bool {
+        self.preconditioner.wants_cells()
+    }
+
+    fn set_cells(&mut self, cell_coord_of_unknown: Vec<[i32; 3]>) {
+        self.preconditioner.set_cells(cell_coord_of_unknown);
+    }
+
     fn memory_bytes(&self) -> usize {
         (self.r.capacity() + self.z.capacity() + self.p.capacity() + self.q.capacity()) * 8
             + self.preconditioner.memory_bytes()

@@ -4,8 +4,10 @@
 //! another [`Preconditioner`].
 
 pub mod cg;
+pub mod mgcg;
 
 pub use cg::{ConjugateGradient, IdentityPreconditioner, JacobiPreconditioner};
+pub use mgcg::MultigridPreconditioner;
 
 use gpu::ComputeBackend;
 use sim_core::case::SolverChoice;
@@ -68,6 +70,12 @@ pub trait PressureSolver: Send + Sync {
     ) -> Result<SolveInfo, SolveError>;
     /// Bytes of scratch memory the solver holds.
     fn memory_bytes(&self) -> usize;
+    /// Whether the solver uses the background cell of each unknown (geometric multigrid).
+    fn wants_cells(&self) -> bool {
+        false
+    }
+    /// The level-1 (neighbour-search) cell coordinate of each unknown, before `solve`.
+    fn set_cells(&mut self, _cell_coord_of_unknown: Vec<[i32; 3]>) {}
 }
 
 /// M^-1 applied as `z = M^-1 r`; must be symmetric positive definite for CG.
@@ -79,6 +87,11 @@ pub trait Preconditioner: Send + Sync {
     fn memory_bytes(&self) -> usize {
         0
     }
+    /// See [`PressureSolver::wants_cells`].
+    fn wants_cells(&self) -> bool {
+        false
+    }
+    fn set_cells(&mut self, _cell_coord_of_unknown: Vec<[i32; 3]>) {}
 }
 
 /// The solver a case asks for.
@@ -99,6 +112,20 @@ pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
                 record_history: false,
             },
             JacobiPreconditioner::default(),
+        )),
+        SolverChoice::Mgcg {
+            tol,
+            max_iter,
+            levels,
+            pre_smooth,
+            post_smooth,
+        } => Box::new(ConjugateGradient::new(
+            SolveParams {
+                tol: *tol,
+                max_iter: *max_iter,
+                record_history: false,
+            },
+            MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth),
         )),
     }
 }
