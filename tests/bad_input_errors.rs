@@ -29,6 +29,21 @@ fn isph(args: &[&str]) -> (i32, String) {
     (out.status.code().unwrap_or(-1), text)
 }
 
+/// `isph run` of the default dam break into a fresh folder, with extra arguments.
+fn run_dam_break(tag: &str, extra: &[&str]) -> (i32, String, std::path::PathBuf) {
+    let dir = common::temp_dir(tag);
+    let case = common::case_path("dam_break_2d.ron");
+    let mut args = vec![
+        "run",
+        case.to_str().expect("utf8"),
+        "--out",
+        dir.to_str().expect("utf8"),
+    ];
+    args.extend_from_slice(extra);
+    let (code, out) = isph(&args);
+    (code, out, dir)
+}
+
 fn check_case(tag: &str, text: &str, expect: &[&str]) {
     let dir = common::temp_dir(&format!("bad-input-{tag}"));
     let path = dir.join(format!("{tag}.ron"));
@@ -87,20 +102,17 @@ fn unknown_key_inside_a_variant_is_an_error() {
 /// Under `Warn` a solve that stops at max_iter continues, warns, and is counted.
 #[test]
 fn warn_policy_continues_and_counts() {
-    let dir = common::temp_dir("warn-policy");
-    let case = common::case_path("dam_break_2d.ron");
-    let (code, out) = isph(&[
-        "run",
-        case.to_str().expect("utf8"),
-        "--out",
-        dir.to_str().expect("utf8"),
-        "--until",
-        "0.002",
-        "--set",
-        "solver=Cg(tol: 1e-12, max_iter: 2)",
-        "--set",
-        "on_solver_failure=Warn",
-    ]);
+    let (code, out, dir) = run_dam_break(
+        "warn-policy",
+        &[
+            "--until",
+            "0.002",
+            "--set",
+            "solver=Cg(tol: 1e-12, max_iter: 2)",
+            "--set",
+            "on_solver_failure=Warn",
+        ],
+    );
     assert_eq!(code, 0, "{out}");
     assert!(out.contains("warning: step 1"), "{out}");
     let summary: serde_json::Value =
@@ -234,16 +246,10 @@ fn missing_file_is_an_error() {
 /// step and stage, and leaves summary.json and probes.csv on disk.
 #[test]
 fn failed_run_keeps_its_outputs() {
-    let dir = common::temp_dir("failed-run");
-    let case = common::case_path("dam_break_2d.ron");
-    let (code, out) = isph(&[
-        "run",
-        case.to_str().expect("utf8"),
-        "--out",
-        dir.to_str().expect("utf8"),
-        "--set",
-        "solver=Cg(tol: 1e-12, max_iter: 2)",
-    ]);
+    let (code, out, dir) = run_dam_break(
+        "failed-run",
+        &["--set", "solver=Cg(tol: 1e-12, max_iter: 2)"],
+    );
     assert_ne!(code, 0, "{out}");
     assert!(
         out.contains("step 1") && out.contains("pressure_solve"),

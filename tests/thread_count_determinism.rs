@@ -3,7 +3,7 @@
 mod common;
 use isph::prelude::*;
 
-fn run(threads: usize, case: &str, steps: usize) -> Vec<(u64, [u64; 3], [u64; 3], u64)> {
+fn run(threads: usize, case: &str, steps: usize) -> Vec<StateBits> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -13,42 +13,27 @@ fn run(threads: usize, case: &str, steps: usize) -> Vec<(u64, [u64; 3], [u64; 3]
         for _ in 0..steps {
             sim.step().expect("step");
         }
-        let bits = |v: &[f64]| {
-            let mut b = [0u64; 3];
-            for (k, x) in v.iter().enumerate() {
-                b[k] = x.to_bits();
-            }
-            b
-        };
-        let mut out = vec![];
-        if sim.dimension == 2 {
-            let mut q = sim
-                .world
-                .query::<(Entity, &Position<DVec2>, &Velocity<DVec2>, &Pressure)>();
-            for (e, x, u, p) in q.iter(&sim.world) {
-                out.push((
-                    e.to_bits(),
-                    bits(&x.0.to_array()),
-                    bits(&u.0.to_array()),
-                    p.0.to_bits(),
-                ));
-            }
+        let mut out = if sim.dimension == 2 {
+            state_bits::<DVec2>(&mut sim)
         } else {
-            let mut q = sim
-                .world
-                .query::<(Entity, &Position<DVec3>, &Velocity<DVec3>, &Pressure)>();
-            for (e, x, u, p) in q.iter(&sim.world) {
-                out.push((
-                    e.to_bits(),
-                    bits(&x.0.to_array()),
-                    bits(&u.0.to_array()),
-                    p.0.to_bits(),
-                ));
-            }
-        }
+            state_bits::<DVec3>(&mut sim)
+        };
         out.sort_unstable();
         out
     })
+}
+
+type StateBits = (u64, Vec<u64>, Vec<u64>, u64);
+
+/// Every particle's entity, position, velocity and pressure as raw bits.
+fn state_bits<V: Vector>(sim: &mut Simulation) -> Vec<StateBits> {
+    let bits = |v: V| v.to_vec().iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
+    let mut q = sim
+        .world
+        .query::<(Entity, &Position<V>, &Velocity<V>, &Pressure)>();
+    q.iter(&sim.world)
+        .map(|(e, x, u, p)| (e.to_bits(), bits(x.0), bits(u.0), p.0.to_bits()))
+        .collect()
 }
 
 #[test]

@@ -25,6 +25,9 @@ pub struct Summary {
     pub solver_iterations_max: u64,
     pub solver_failures: u64,
     pub last_dt_s: f64,
+    /// Largest fluid speed and fluid kinetic energy after the last step.
+    pub final_max_speed_m_s: f64,
+    pub final_kinetic_energy_j: f64,
     pub wall_guard_events: u64,
     pub peak_rss_bytes: u64,
     pub bytes_per_particle: f64,
@@ -62,6 +65,8 @@ impl Summary {
             solver_iterations_max: stats.iterations_max,
             solver_failures: stats.failures,
             last_dt_s: clock.dt_s,
+            final_max_speed_m_s: w.resource::<StepDiagnostics>().max_speed_m_s,
+            final_kinetic_energy_j: w.resource::<StepDiagnostics>().kinetic_energy_j,
             wall_guard_events: w.resource::<WallGuard>().events,
             peak_rss_bytes: peak_rss_bytes(),
             bytes_per_particle: sim.memory_bytes() as f64 / counts.total().max(1) as f64,

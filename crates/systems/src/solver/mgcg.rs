@@ -22,8 +22,6 @@ struct Level {
     inv_diag: Vec<f64>,
     /// Aggregate (coarse index) of each unknown of this level, into the next level.
     parent: Vec<u32>,
-    /// Cell coordinate of each unknown of this level (for the next merge).
-    coord: Vec<[i32; 3]>,
 }
 
 /// The multigrid preconditioner. `set_geometry` gives it the level-1 cell of every unknown.
@@ -282,8 +280,7 @@ impl Preconditioner for MultigridPreconditioner {
             self.hierarchy.push(Level {
                 a: op,
                 inv_diag,
-                parent: parent.clone(),
-                coord: coords.clone(),
+                parent,
             });
             match next {
                 Some(m) => {
@@ -321,12 +318,7 @@ impl Preconditioner for MultigridPreconditioner {
     fn memory_bytes(&self) -> usize {
         self.hierarchy
             .iter()
-            .map(|l| {
-                l.a.memory_bytes()
-                    + l.inv_diag.capacity() * 8
-                    + l.parent.capacity() * 4
-                    + l.coord.capacity() * 12
-            })
+            .map(|l| l.a.memory_bytes() + l.inv_diag.capacity() * 8 + l.parent.capacity() * 4)
             .sum::<usize>()
             + self.inv_diag0.capacity() * 8
             + self.cell_coord_of_unknown.capacity() * 12
