@@ -8,6 +8,7 @@
 //! the case format), `crates/systems` the scheduled systems in pipeline order, `crates/gpu`
 //! the compute backends.
 
+pub mod charts;
 pub mod driver;
 
 pub use gpu;

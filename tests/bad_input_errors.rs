@@ -137,6 +137,44 @@ fn asymmetric_multigrid_smoothing_is_an_error() {
 }
 
 #[test]
+fn multigrid_levels_beyond_the_grid_and_bad_damping_are_errors() {
+    check_case(
+        "mglevels",
+        &GOOD.replace(
+            "time: (end_s: 0.01),",
+            "time: (end_s: 0.01),\n    solver: Mgcg(levels: 16),",
+        ),
+        &["solver.levels", "background cells", "got 16"],
+    );
+    check_case(
+        "mgzero",
+        &GOOD.replace(
+            "time: (end_s: 0.01),",
+            "time: (end_s: 0.01),\n    solver: Mgcg(levels: 0),",
+        ),
+        &["solver.levels"],
+    );
+    for bad in ["0.0", "1.5", "-0.3"] {
+        check_case(
+            "mgdamping",
+            &GOOD.replace(
+                "time: (end_s: 0.01),",
+                &format!("time: (end_s: 0.01),\n    solver: Mgcg(damping: {bad}),"),
+            ),
+            &["solver.damping", "(0, 1]"],
+        );
+    }
+    check_case(
+        "mgsmoothzero",
+        &GOOD.replace(
+            "time: (end_s: 0.01),",
+            "time: (end_s: 0.01),\n    solver: Mgcg(pre_smooth: 0, post_smooth: 0),",
+        ),
+        &["solver.pre_smooth"],
+    );
+}
+
+#[test]
 fn wrong_type_is_an_error() {
     check_case(
         "wrongtype",

@@ -4,13 +4,24 @@
 
 mod common;
 use isph::prelude::*;
-use isph::systems::solver::{ConjugateGradient, IdentityPreconditioner, MultigridPreconditioner};
+use isph::sim_core::case::{CellOperator, MgCycle};
+use isph::systems::pressure_solve::cell_geometry;
+use isph::systems::solver::{
+    CellGeometry, ConjugateGradient, IdentityPreconditioner, MultigridPreconditioner,
+};
 
 struct Frozen {
     a: CsrMatrix,
     b: Vec<f64>,
-    cells: Vec<[i32; 3]>,
+    cells: CellGeometry,
 }
+
+const VARIANTS: [(CellOperator, MgCycle); 4] = [
+    (CellOperator::Rediscretised, MgCycle::Additive),
+    (CellOperator::Rediscretised, MgCycle::Multiplicative),
+    (CellOperator::Galerkin, MgCycle::Additive),
+    (CellOperator::Galerkin, MgCycle::Multiplicative),
+];
 
 fn frozen<V: Vector>(case: &str, steps: usize) -> Frozen {
     let mut sim = Simulation::new(&common::load_case(case, &[]));
@@ -20,11 +31,7 @@ fn frozen<V: Vector>(case: &str, steps: usize) -> Frozen {
     let ppe = sim.world.resource::<PpeSystem>();
     let arrays = sim.arrays::<V>();
     let grid = &sim.world.resource::<GridIndex>().grid;
-    let cells = ppe
-        .particle_of_unknown
-        .iter()
-        .map(|&i| grid.coord_of_linear(arrays.cell[i as usize] as usize))
-        .collect();
+    let cells = cell_geometry(arrays, ppe, grid);
     Frozen {
         a: ppe.matrix.clone(),
         b: ppe.rhs.clone(),
@@ -48,9 +55,11 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-fn check_spd(f: &Frozen, levels: usize) {
-    let mut mg = MultigridPreconditioner::new(levels, 2, 2);
-    mg.set_cells(f.cells.clone());
+fn check_spd(f: &Frozen, levels: usize, (op, cycle): (CellOperator, MgCycle)) {
+    let mut mg = MultigridPreconditioner::new(levels, 2, 2)
+        .with_operator(op)
+        .with_cycle(cycle);
+    mg.set_geometry(f.cells.clone());
     mg.setup(&f.a);
     assert!(mg.built_levels() >= 1);
     let n = f.a.rows;
@@ -58,18 +67,18 @@ fn check_spd(f: &Frozen, levels: usize) {
         let x = random_vector(n, 2 * seed + 1);
         let y = random_vector(n, 2 * seed + 2);
         let (mut mx, mut my) = (vec![0.0; n], vec![0.0; n]);
-        mg.apply(&x, &mut mx, &CpuBackend);
-        mg.apply(&y, &mut my, &CpuBackend);
+        mg.apply(&f.a, &x, &mut mx, &CpuBackend);
+        mg.apply(&f.a, &y, &mut my, &CpuBackend);
         let (xmy, ymx) = (dot(&x, &my), dot(&y, &mx));
         assert!(
             (xmy - ymx).abs() <= 1e-10 * xmy.abs().max(ymx.abs()),
-            "x.My = {xmy}, y.Mx = {ymx}"
+            "{op:?} {cycle:?} {levels} levels: x.My = {xmy}, y.Mx = {ymx}"
         );
         assert!(dot(&x, &mx) > 0.0, "x.Mx must be positive");
     }
 }
 
-fn solve_both(f: &Frozen) -> (usize, usize) {
+fn solve_both(f: &Frozen, (op, cycle): (CellOperator, MgCycle)) -> (usize, usize) {
     let params = SolveParams {
         tol: 1e-8,
         max_iter: 5000,
@@ -79,8 +88,13 @@ fn solve_both(f: &Frozen) -> (usize, usize) {
     let cg = ConjugateGradient::new(params.clone(), IdentityPreconditioner)
         .solve(&f.a, &f.b, &mut x_cg, &CpuBackend)
         .expect("cg");
-    let mut mgcg = ConjugateGradient::new(params, MultigridPreconditioner::new(3, 2, 2));
-    mgcg.set_cells(f.cells.clone());
+    let mut mgcg = ConjugateGradient::new(
+        params,
+        MultigridPreconditioner::new(3, 2, 2)
+            .with_operator(op)
+            .with_cycle(cycle),
+    );
+    mgcg.set_geometry(f.cells.clone());
     let mut x_mg = vec![0.0; f.a.rows];
     let mg = mgcg
         .solve(&f.a, &f.b, &mut x_mg, &CpuBackend)
@@ -100,33 +114,180 @@ fn solve_both(f: &Frozen) -> (usize, usize) {
 #[test]
 fn mgcg_preconditioner_is_spd_2d() {
     let f = frozen::<DVec2>("dam_break_2d.ron", 5);
-    for levels in [1, 2, 3, 8] {
-        check_spd(&f, levels);
+    for v in VARIANTS {
+        for levels in [1, 2, 3, 6] {
+            check_spd(&f, levels, v);
+        }
     }
 }
 
 #[test]
 fn mgcg_preconditioner_is_spd_3d() {
     let f = frozen::<DVec3>("dam_break_3d.ron", 3);
-    for levels in [1, 3] {
-        check_spd(&f, levels);
+    for v in VARIANTS {
+        for levels in [1, 3] {
+            check_spd(&f, levels, v);
+        }
     }
 }
 
 #[test]
 fn mgcg_matches_cg_in_fewer_iterations() {
+    let f2 = frozen::<DVec2>("dam_break_2d.ron", 5);
+    let f3 = frozen::<DVec3>("dam_break_3d.ron", 3);
+    for v in VARIANTS {
+        let (cg, mg) = solve_both(&f2, v);
+        println!(
+            "dam break 2D PPE ({} unknowns): CG {cg} iterations, MGCG {v:?} (3 levels) {mg}",
+            f2.a.rows
+        );
+        assert!(mg * 4 <= cg, "{v:?}: MGCG {mg} vs CG {cg}");
+        let (cg, mg) = solve_both(&f3, v);
+        println!(
+            "dam break 3D PPE ({} unknowns): CG {cg} iterations, MGCG {v:?} (3 levels) {mg}",
+            f3.a.rows
+        );
+        assert!(mg * 2 <= cg, "{v:?}: MGCG {mg} vs CG {cg}");
+    }
+}
+
+/// A 2D tank corner on a synthetic cell grid (one particle per cell volume, so every fluid
+/// cell is full): fluid cells x 1..=4, y 1..=3; walls in column x = 0 and row y = 0;
+/// free-surface particles in the cells above x 1..=3; nothing to the right (x = 5) or above
+/// x = 4. Checks the class of every kind of neighbour and the re-discretised 5-point rows:
+/// wall faces carry nothing, fluid faces -c off the diagonal, Dirichlet faces c on it.
+#[test]
+fn cell_classification_at_walls_corners_and_free_surface() {
+    let h = 0.01;
+    let mut g = CellGeometry {
+        dimension: 2,
+        cell_size_m: h,
+        particle_volume_m3: h * h,
+        ..Default::default()
+    };
+    for y in 1..=3 {
+        for x in 1..=4 {
+            g.cell_of_unknown.push([x, y, 0]);
+        }
+    }
+    for k in 0..=6 {
+        g.wall_cells.push([0, k, 0]);
+        g.wall_cells.push([k, 0, 0]);
+    }
+    for x in 1..=3 {
+        g.free_surface_cells.push([x, 4, 0]);
+    }
+    let n = g.cell_of_unknown.len();
+    let identity = CsrMatrix {
+        rows: n,
+        row_start: (0..=n).collect(),
+        col: (0..n as u32).collect(),
+        val: vec![1.0; n],
+    };
+    let mut mg = MultigridPreconditioner::new(2, 1, 1);
+    mg.direct_solve_max = 0; // coarsen this small grid too
+    mg.set_geometry(g.clone());
+    mg.setup(&identity);
+    use isph::systems::solver::CellClass::*;
+    let class = |c: [i32; 3]| mg.level_class(0, c);
+    assert_eq!(class([2, 2, 0]), Fluid);
+    assert_eq!(class([0, 2, 0]), Wall);
+    assert_eq!(class([2, 0, 0]), Wall);
+    assert_eq!(class([2, 4, 0]), FreeSurface);
+    assert_eq!(class([5, 2, 0]), Empty);
+    assert_eq!(class([4, 4, 0]), Empty);
+    let a = mg.level_operator(0);
+    let cells = mg.level_cells(0);
+    let c = 1.0 / (h * h); // face coefficient h^(d-2) / V_p in 2D
+    let row = |cell: [i32; 3]| {
+        let r = cells.iter().position(|x| *x == cell).expect("fluid cell") as usize;
+        let mut diag = 0.0;
+        let mut off = vec![];
+        for k in a.row_start[r]..a.row_start[r + 1] {
+            if a.col[k] as usize == r {
+                diag = a.val[k];
+            } else {
+                off.push(a.val[k]);
+            }
+        }
+        (diag / c, off.iter().map(|v| v / c).collect::<Vec<_>>())
+    };
+    let close = |x: f64, y: f64| (x - y).abs() < 1e-9;
+    // Corner (1, 1): walls left and below, fluid right and above.
+    let (d, off) = row([1, 1, 0]);
+    assert!(
+        close(d, 2.0) && off.len() == 2 && off.iter().all(|v| close(*v, -1.0)),
+        "corner {d} {off:?}"
+    );
+    // Wall side (1, 2): wall left, fluid on three faces.
+    let (d, off) = row([1, 2, 0]);
+    assert!(close(d, 3.0) && off.len() == 3, "wall side {d} {off:?}");
+    // Under the free surface (2, 3): Dirichlet above, fluid on three faces.
+    let (d, off) = row([2, 3, 0]);
+    assert!(close(d, 4.0) && off.len() == 3, "free surface {d} {off:?}");
+    // Top right (4, 3): empty to the right and above (both Dirichlet), fluid left and below.
+    let (d, off) = row([4, 3, 0]);
+    assert!(close(d, 4.0) && off.len() == 2, "open corner {d} {off:?}");
+    // Level 2: the corner cell (0, 0) holds one fluid and three wall cells: full, so fluid.
+    assert_eq!(mg.level_class(1, [0, 0, 0]), Fluid);
+    // (0, 2) holds wall (0, 4) and free surface (1, 4): Dirichlet wins.
+    assert_eq!(mg.level_class(1, [0, 2, 0]), FreeSurface);
+    // (3, 1) lies right of the fluid with no particles: empty.
+    assert_eq!(mg.level_class(1, [3, 1, 0]), Empty);
+}
+
+/// A preconditioner that is negative definite: r.z < 0 from the first application.
+struct Negated;
+
+impl isph::systems::solver::Preconditioner for Negated {
+    fn name(&self) -> &'static str {
+        "negated"
+    }
+    fn setup(&mut self, _a: &CsrMatrix) {}
+    fn apply(&mut self, _a: &CsrMatrix, r: &[f64], z: &mut [f64], _b: &dyn ComputeBackend) {
+        for (z, r) in z.iter_mut().zip(r) {
+            *z = -r;
+        }
+    }
+}
+
+/// A preconditioner that loses positive definiteness is detected, the step finishes with
+/// Jacobi-PCG to the same solution, and the run counts it.
+#[test]
+fn indefinite_preconditioner_falls_back_to_jacobi_and_is_counted() {
     let f = frozen::<DVec2>("dam_break_2d.ron", 5);
-    let (cg, mg) = solve_both(&f);
-    println!(
-        "dam break 2D PPE ({} unknowns): CG {cg} iterations, MGCG(3 levels) {mg}",
-        f.a.rows
-    );
-    assert!(mg * 4 <= cg, "MGCG {mg} vs CG {cg}");
-    let f = frozen::<DVec3>("dam_break_3d.ron", 3);
-    let (cg, mg) = solve_both(&f);
-    println!(
-        "dam break 3D PPE ({} unknowns): CG {cg} iterations, MGCG(3 levels) {mg}",
-        f.a.rows
-    );
-    assert!(mg < cg, "MGCG {mg} vs CG {cg}");
+    let params = SolveParams {
+        tol: 1e-8,
+        max_iter: 5000,
+        record_history: false,
+    };
+    let mut x = vec![0.0; f.a.rows];
+    let info = ConjugateGradient::new(params.clone(), Negated)
+        .solve(&f.a, &f.b, &mut x, &CpuBackend)
+        .expect("falls back and converges");
+    assert!(info.fell_back_to_jacobi);
+    assert!(info.relative_residual <= 1e-8);
+    let mut y = vec![0.0; f.a.rows];
+    ConjugateGradient::new(params.clone(), IdentityPreconditioner)
+        .solve(&f.a, &f.b, &mut y, &CpuBackend)
+        .expect("cg");
+    let scale = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let diff = x
+        .iter()
+        .zip(&y)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    assert!(diff <= 1e-5 * scale, "fallback solution differs by {diff}");
+
+    // In a run: every step falls back, the run goes on, and the summary counts it.
+    let mut sim = Simulation::new(&common::load_case("dam_break_2d.ron", &[]));
+    sim.world
+        .insert_resource(isph::systems::pressure_solve::PressureSolverRes(Box::new(
+            ConjugateGradient::new(params, Negated),
+        )));
+    for _ in 0..3 {
+        sim.step().expect("step with fallback");
+    }
+    let stats = sim.world.resource::<SolverStats>();
+    assert_eq!(stats.preconditioner_fallbacks, 3);
+    assert_eq!(stats.failures, 0);
 }

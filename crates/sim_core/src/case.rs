@@ -157,7 +157,39 @@ pub enum SolverChoice {
         pre_smooth: usize,
         #[serde(default = "default_smooth")]
         post_smooth: usize,
+        /// Damped-Jacobi weight of the smoother, in (0, 1].
+        #[serde(default = "default_damping")]
+        damping: f64,
+        /// How the cell-level operators are built.
+        #[serde(default)]
+        cell_operator: CellOperator,
+        /// How the cell V-cycle enters the preconditioner.
+        #[serde(default)]
+        cycle: MgCycle,
     },
+}
+
+/// Cell-level operator of the background-cell multigrid.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum CellOperator {
+    /// Finite-difference Laplacian (5-point in 2D, 7-point in 3D) re-discretised on every
+    /// level from the cell classification (fluid unknown, Dirichlet free surface, Neumann wall),
+    /// scaled to the particle operator, as in the source research.
+    #[default]
+    Rediscretised,
+    /// Galerkin projection A_{k+1} = R A_k R^T with piecewise-constant R (for comparison).
+    Galerkin,
+}
+
+/// Where the cell V-cycle sits in the preconditioner.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum MgCycle {
+    /// M^-1 = D^-1 + P V R (the research's form): one diagonal scaling plus a cell V-cycle.
+    #[default]
+    Additive,
+    /// A V-cycle whose finest level is the particles: Jacobi on the particle matrix before
+    /// and after the cell correction.
+    Multiplicative,
 }
 
 impl Default for SolverChoice {
@@ -300,6 +332,11 @@ fn default_mg_levels() -> usize {
 }
 fn default_smooth() -> usize {
     2
+}
+fn default_damping() -> f64 {
+    // The classic weight for Jacobi on the 5-point Laplacian (smooths the upper half of the
+    // spectrum by a factor 1/3 or better; Briggs et al. 2000, sec. 2.5).
+    2.0 / 3.0
 }
 fn default_tol() -> f64 {
     1e-8
@@ -524,11 +561,30 @@ impl Case {
             levels,
             pre_smooth,
             post_smooth,
+            damping,
             ..
         } = &self.solver
         {
-            if *levels == 0 || *levels > 16 {
-                return bad("solver.levels", format!("must lie in 1..=16, got {levels}"));
+            let grid = self.cell_grid();
+            let most = grid.supported_levels();
+            if *levels == 0 || *levels > most {
+                return bad(
+                    "solver.levels",
+                    format!(
+                        "must lie in 1..={most} for this case's {} background cells (each level merges 2 cells per axis until one cell is left), got {levels}",
+                        grid.dims[..self.dimension]
+                            .iter()
+                            .map(|d| d.to_string())
+                            .collect::<Vec<_>>()
+                            .join(" x ")
+                    ),
+                );
+            }
+            if !(*damping > 0.0 && *damping <= 1.0) {
+                return bad(
+                    "solver.damping",
+                    format!("must lie in (0, 1] (damped Jacobi), got {damping}"),
+                );
             }
             if pre_smooth != post_smooth || *pre_smooth == 0 {
                 return bad(
@@ -596,6 +652,27 @@ impl Case {
 
     pub fn support_radius_m(&self) -> f64 {
         self.spacing_m * self.support_over_spacing
+    }
+
+    /// The background-cell grid: covers the tank and its walls, with head room above an open
+    /// tank (particles beyond the grid are clamped into its edge cells). Its cells are the
+    /// neighbour-search cells and level 1 of the multigrid.
+    pub fn cell_grid(&self) -> crate::grid::CellGrid {
+        let d = self.dimension;
+        let dx = self.spacing_m;
+        let pad = self.wall_layers() as f64 * dx;
+        let min: Vec<f64> = (0..d).map(|_| -pad).collect();
+        let max: Vec<f64> = (0..d)
+            .map(|k| {
+                let extra = if k == 1 && !self.tank.closed_top {
+                    self.tank.size_m[1] * 0.5
+                } else {
+                    0.0
+                };
+                self.tank.size_m[k] + pad + extra
+            })
+            .collect();
+        crate::grid::CellGrid::new(d, &min, &max, self.support_radius_m())
     }
 
     /// Boundary-particle layers: the case's value or enough to cover one support radius.

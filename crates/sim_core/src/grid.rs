@@ -29,6 +29,18 @@ impl CellGrid {
         }
     }
 
+    /// Multigrid levels this grid supports: level 1 is the grid itself and each further level
+    /// merges 2 cells per axis, down to a single cell along the longest axis.
+    pub fn supported_levels(&self) -> usize {
+        let longest = self.dims[..self.dim]
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        1 + (usize::BITS - (longest - 1).leading_zeros()) as usize
+    }
+
     pub fn cell_count(&self) -> usize {
         self.dims[0] * self.dims[1] * self.dims[2]
     }

@@ -223,6 +223,11 @@ pub struct SolverStats {
     /// Solves that stopped at max_iter above tolerance (continued under `Warn`).
     pub failures: u64,
     pub unknowns_last: usize,
+    /// Solves whose preconditioner lost positive definiteness and that finished with
+    /// Jacobi-PCG instead.
+    pub preconditioner_fallbacks: u64,
+    /// Wall time spent building preconditioners (the multigrid hierarchy, every step), s.
+    pub preconditioner_setup_s: f64,
 }
 
 /// The stages of a time step, in order; each owns a wall-time accumulator.

@@ -255,6 +255,42 @@ impl Simulation {
             self.world.resource_mut::<SimParams<DVec3>>().end_time_s = end_s;
         }
     }
+    /// Replace the case's fluid particles with the given state (before the first step): for
+    /// frozen systems at a chosen flow state, refined states, or a state from elsewhere.
+    /// Pressure starts at zero and density at rest; walls stay as the case built them.
+    pub fn replace_fluid<V: Vector>(&mut self, positions_m: &[V], velocities_m_s: &[V]) {
+        assert_eq!(
+            positions_m.len(),
+            velocities_m_s.len(),
+            "one velocity per position"
+        );
+        let fluid: Vec<Entity> = self
+            .world
+            .query::<(Entity, &ParticleKind)>()
+            .iter(&self.world)
+            .filter(|(_, k)| k.is_fluid())
+            .map(|(e, _)| e)
+            .collect();
+        for e in fluid {
+            self.world.despawn(e);
+        }
+        let params = self.world.resource::<SimParams<V>>();
+        let (volume, rho0) = (params.particle_volume_m, params.rest_density_kg_m3);
+        self.world
+            .spawn_batch(positions_m.iter().zip(velocities_m_s).map(move |(p, u)| {
+                (
+                    ParticleKind::Fluid,
+                    Position(*p),
+                    Velocity(*u),
+                    Pressure(0.0),
+                    Density(rho0),
+                    Volume(volume),
+                    FreeSurface(false),
+                )
+            }));
+        self.particle_counts.fluid = positions_m.len();
+    }
+
     pub fn arrays<V: Vector>(&self) -> &ParticleArrays<V> {
         self.world.resource::<ParticleArrays<V>>()
     }

@@ -1,7 +1,7 @@
 //! Pressure solve: the case's solver on the assembled PPE, warm-started from the pressure of
 //! the previous step (carried by each particle through the renumbering).
 
-use crate::solver::{PressureSolver, SolveError};
+use crate::solver::{CellGeometry, PressureSolver, SolveError};
 use bevy_ecs::prelude::*;
 use gpu::Backend;
 use sim_core::prelude::*;
@@ -34,19 +34,26 @@ pub fn solve_pressure<V: Vector>(
             .map(|&i| a.pressure[i as usize]),
     );
     if solver.0.wants_cells() {
-        let grid = &grid_index.grid;
-        let cells = ppe
-            .particle_of_unknown
-            .iter()
-            .map(|&i| grid.coord_of_linear(a.cell[i as usize] as usize))
-            .collect();
-        solver.0.set_cells(cells);
+        solver
+            .0
+            .set_geometry(cell_geometry(a, ppe, &grid_index.grid));
     }
     let result = solver
         .0
         .solve(&ppe.matrix, &ppe.rhs, &mut ppe.solution, &**backend);
     stats.solves += 1;
     stats.unknowns_last = ppe.matrix.rows;
+    if let Ok(info) | Err(SolveError::NoConvergence { info, .. }) = &result {
+        stats.preconditioner_setup_s += info.preconditioner_setup_s;
+        if info.fell_back_to_jacobi {
+            stats.preconditioner_fallbacks += 1;
+            eprintln!(
+                "warning: step {}: the {} preconditioner lost positive definiteness; this step finished with Jacobi-PCG",
+                clock.step + 1,
+                solver.0.name()
+            );
+        }
+    }
     let info = match result {
         Ok(info) => info,
         Err(SolveError::NoConvergence { info, tol }) => {
@@ -93,4 +100,37 @@ pub fn solve_pressure<V: Vector>(
         crate::fault::report(&mut fault, &clock, "pressure_solve", a, i, "pressure");
     }
     timers.add(Stage::PressureSolve, start);
+}
+
+/// The background cells of the unknowns, of the free-surface fluid and of the walls.
+pub fn cell_geometry<V: Vector>(
+    a: &ParticleArrays<V>,
+    ppe: &PpeSystem,
+    grid: &CellGrid,
+) -> CellGeometry {
+    let mut g = CellGeometry {
+        dimension: V::DIM,
+        cell_size_m: grid.cell_size_m,
+        ..Default::default()
+    };
+    g.cell_of_unknown.reserve(ppe.particle_of_unknown.len());
+    let mut volume = 0.0;
+    for &i in &ppe.particle_of_unknown {
+        g.cell_of_unknown
+            .push(grid.coord_of_linear(a.cell[i as usize] as usize));
+        volume += a.volume[i as usize];
+    }
+    g.particle_volume_m3 = volume / ppe.particle_of_unknown.len().max(1) as f64;
+    for i in 0..a.len() {
+        if ppe.unknown_of_particle[i] != crate::ppe_assembly::NOT_UNKNOWN {
+            continue;
+        }
+        let c = grid.coord_of_linear(a.cell[i] as usize);
+        if a.kind[i].is_fluid() {
+            g.free_surface_cells.push(c);
+        } else {
+            g.wall_cells.push(c);
+        }
+    }
+    g
 }

@@ -102,24 +102,9 @@ fn for_each_product(axes: &[Vec<f64>], mut f: impl FnMut(&[f64])) {
     }
 }
 
-/// The background-cell grid of a case: covers the tank and its walls, with head room above
-/// an open tank (particles beyond the grid are clamped into its edge cells).
+/// The background-cell grid of a case (see [`Case::cell_grid`]).
 pub fn cell_grid(case: &Case) -> CellGrid {
-    let d = case.dimension;
-    let dx = case.spacing_m;
-    let pad = case.wall_layers() as f64 * dx;
-    let min: Vec<f64> = (0..d).map(|_| -pad).collect();
-    let max: Vec<f64> = (0..d)
-        .map(|k| {
-            let extra = if k == 1 && !case.tank.closed_top {
-                case.tank.size_m[1] * 0.5
-            } else {
-                0.0
-            };
-            case.tank.size_m[k] + pad + extra
-        })
-        .collect();
-    CellGrid::new(d, &min, &max, case.support_radius_m())
+    case.cell_grid()
 }
 
 /// Spawn particles and cells and insert the resources. Returns (fluid, wall, dummy) counts.

@@ -24,6 +24,11 @@ pub struct Summary {
     pub solver_iterations_mean: f64,
     pub solver_iterations_max: u64,
     pub solver_failures: u64,
+    /// Solves whose preconditioner lost positive definiteness and finished with Jacobi-PCG.
+    pub preconditioner_fallbacks: u64,
+    /// Wall time of the preconditioner builds (multigrid hierarchy, every step), s; part of
+    /// the pressure_solve stage.
+    pub preconditioner_setup_s: f64,
     pub last_dt_s: f64,
     /// Largest fluid speed and fluid kinetic energy after the last step.
     pub final_max_speed_m_s: f64,
@@ -64,6 +69,8 @@ impl Summary {
             },
             solver_iterations_max: stats.iterations_max,
             solver_failures: stats.failures,
+            preconditioner_fallbacks: stats.preconditioner_fallbacks,
+            preconditioner_setup_s: stats.preconditioner_setup_s,
             last_dt_s: clock.dt_s,
             final_max_speed_m_s: w.resource::<StepDiagnostics>().max_speed_m_s,
             final_kinetic_energy_j: w.resource::<StepDiagnostics>().kinetic_energy_j,

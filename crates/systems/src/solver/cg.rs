@@ -1,6 +1,6 @@
 //! Preconditioned conjugate gradient (Hestenes & Stiefel 1952; Saad 2003, Algorithm 9.1).
 
-use super::{Preconditioner, PressureSolver, SolveError, SolveInfo, SolveParams};
+use super::{CellGeometry, Preconditioner, PressureSolver, SolveError, SolveInfo, SolveParams};
 use gpu::ComputeBackend;
 use sim_core::linalg::CsrMatrix;
 
@@ -13,7 +13,7 @@ impl Preconditioner for IdentityPreconditioner {
         "none"
     }
     fn setup(&mut self, _a: &CsrMatrix) {}
-    fn apply(&self, r: &[f64], z: &mut [f64], _backend: &dyn ComputeBackend) {
+    fn apply(&mut self, _a: &CsrMatrix, r: &[f64], z: &mut [f64], _backend: &dyn ComputeBackend) {
         z.copy_from_slice(r);
     }
 }
@@ -35,7 +35,7 @@ impl Preconditioner for JacobiPreconditioner {
             .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
             .collect();
     }
-    fn apply(&self, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend) {
+    fn apply(&mut self, _a: &CsrMatrix, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend) {
         backend.hadamard(&self.inverse_diagonal, r, z);
     }
     fn memory_bytes(&self) -> usize {
@@ -100,41 +100,17 @@ impl<P: Preconditioner> PressureSolver for ConjugateGradient<P> {
             x.iter_mut().for_each(|v| *v = 0.0);
             return Ok(info);
         }
+        let setup = std::time::Instant::now();
         self.preconditioner.setup(a);
-        // r = b - A x
-        backend.spmv(a, x, &mut self.r);
-        backend.xpby(b, -1.0, &mut self.r);
-        let mut rel = backend.dot(&self.r, &self.r).sqrt() / b_norm;
-        if self.params.record_history {
-            info.residual_history.push(rel);
-        }
-        if rel <= self.params.tol {
-            info.relative_residual = rel;
-            return Ok(info);
-        }
-        self.preconditioner.apply(&self.r, &mut self.z, backend);
-        self.p.copy_from_slice(&self.z);
-        let mut rz = backend.dot(&self.r, &self.z);
-        for it in 1..=self.params.max_iter {
-            backend.spmv(a, &self.p, &mut self.q);
-            let pq = backend.dot(&self.p, &self.q);
-            if !(pq > 0.0) {
-                return Err(if pq.is_finite() {
-                    SolveError::Breakdown {
-                        iteration: it,
-                        what: "p.Ap <= 0",
-                    }
-                } else {
-                    SolveError::NonFinite {
-                        what: "search direction",
-                    }
-                });
-            }
-            let alpha = rz / pq;
-            backend.axpy(alpha, &self.p, x);
-            backend.axpy(-alpha, &self.q, &mut self.r);
-            rel = backend.dot(&self.r, &self.r).sqrt() / b_norm;
-            info.iterations = it;
+        info.preconditioner_setup_s = setup.elapsed().as_secs_f64();
+        // Jacobi, used for the rest of the solve if the preconditioner turns out indefinite.
+        let mut fallback: Option<JacobiPreconditioner> = None;
+        let mut it = 0;
+        'restart: loop {
+            // r = b - A x
+            backend.spmv(a, x, &mut self.r);
+            backend.xpby(b, -1.0, &mut self.r);
+            let mut rel = backend.dot(&self.r, &self.r).sqrt() / b_norm;
             if self.params.record_history {
                 info.residual_history.push(rel);
             }
@@ -142,35 +118,100 @@ impl<P: Preconditioner> PressureSolver for ConjugateGradient<P> {
                 info.relative_residual = rel;
                 return Ok(info);
             }
-            self.preconditioner.apply(&self.r, &mut self.z, backend);
-            let rz_new = backend.dot(&self.r, &self.z);
-            if !(rz_new > 0.0) {
+            let precondition = |cg: &mut Self, fallback: &mut Option<JacobiPreconditioner>| {
+                match fallback {
+                    Some(j) => j.apply(a, &cg.r, &mut cg.z, backend),
+                    None => cg.preconditioner.apply(a, &cg.r, &mut cg.z, backend),
+                }
+                backend.dot(&cg.r, &cg.z)
+            };
+            let mut rz = precondition(self, &mut fallback);
+            if !(rz > 0.0) {
+                if fallback.is_none() && rz.is_finite() {
+                    fallback = Some(jacobi_for(a));
+                    info.fell_back_to_jacobi = true;
+                    continue 'restart;
+                }
                 return Err(SolveError::Breakdown {
                     iteration: it,
                     what: "r.z <= 0 (preconditioner not positive definite)",
                 });
             }
-            let beta = rz_new / rz;
-            rz = rz_new;
-            backend.xpby(&self.z, beta, &mut self.p);
+            self.p.copy_from_slice(&self.z);
+            while it < self.params.max_iter {
+                it += 1;
+                backend.spmv(a, &self.p, &mut self.q);
+                let pq = backend.dot(&self.p, &self.q);
+                if !(pq > 0.0) {
+                    return Err(if pq.is_finite() {
+                        SolveError::Breakdown {
+                            iteration: it,
+                            what: "p.Ap <= 0",
+                        }
+                    } else {
+                        SolveError::NonFinite {
+                            what: "search direction",
+                        }
+                    });
+                }
+                let alpha = rz / pq;
+                backend.axpy(alpha, &self.p, x);
+                backend.axpy(-alpha, &self.q, &mut self.r);
+                rel = backend.dot(&self.r, &self.r).sqrt() / b_norm;
+                info.iterations = it;
+                if self.params.record_history {
+                    info.residual_history.push(rel);
+                }
+                if rel <= self.params.tol {
+                    info.relative_residual = rel;
+                    return Ok(info);
+                }
+                let rz_new = precondition(self, &mut fallback);
+                if !(rz_new > 0.0) {
+                    if fallback.is_none() && rz_new.is_finite() {
+                        // Detected loss of positive definiteness: finish with Jacobi-PCG
+                        // from the current iterate (counted by the caller).
+                        fallback = Some(jacobi_for(a));
+                        info.fell_back_to_jacobi = true;
+                        continue 'restart;
+                    }
+                    return Err(SolveError::Breakdown {
+                        iteration: it,
+                        what: "r.z <= 0 (preconditioner not positive definite)",
+                    });
+                }
+                let beta = rz_new / rz;
+                rz = rz_new;
+                backend.xpby(&self.z, beta, &mut self.p);
+            }
+            info.relative_residual = rel;
+            return Err(SolveError::NoConvergence {
+                info,
+                tol: self.params.tol,
+            });
         }
-        info.relative_residual = rel;
-        Err(SolveError::NoConvergence {
-            info,
-            tol: self.params.tol,
-        })
     }
 
     fn wants_cells(&self) -> bool {
         self.preconditioner.wants_cells()
     }
 
-    fn set_cells(&mut self, cell_coord_of_unknown: Vec<[i32; 3]>) {
-        self.preconditioner.set_cells(cell_coord_of_unknown);
+    fn set_geometry(&mut self, geometry: CellGeometry) {
+        self.preconditioner.set_geometry(geometry);
     }
 
     fn memory_bytes(&self) -> usize {
         (self.r.capacity() + self.z.capacity() + self.p.capacity() + self.q.capacity()) * 8
             + self.preconditioner.memory_bytes()
     }
+
+    fn hierarchy_bytes(&self) -> usize {
+        self.preconditioner.hierarchy_bytes()
+    }
+}
+
+fn jacobi_for(a: &CsrMatrix) -> JacobiPreconditioner {
+    let mut j = JacobiPreconditioner::default();
+    j.setup(a);
+    j
 }

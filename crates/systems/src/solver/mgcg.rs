@@ -1,30 +1,78 @@
 //! Background-cell multigrid preconditioner (MGCG) after the Asai lab's GPU ISPH work:
 //! level 1 is the neighbour-search cells themselves, levels 2, 3, ... merge 2 cells per axis,
-//! and the preconditioner is the additive form M = D^-1 + P L1^-1 R, with L1^-1 one
-//! symmetric V-cycle (damped Jacobi, equal pre- and post-smoothing) over the cell levels.
+//! and one symmetric V-cycle (damped Jacobi, equal pre- and post-smoothing) over the cell
+//! levels enters conjugate gradient either additively, M^-1 = D^-1 + P V R (the research's
+//! form), or multiplicatively, as the coarse correction of a V-cycle whose finest level is
+//! the particles.
 //!
-//! This first version builds the cell operators by Galerkin projection (A_{k+1} = R A_k R^T,
-//! R summing the unknowns of a cell), which keeps every level symmetric positive definite and
-//! consistent with the particle operator without a scaling rule; the re-discretised 5/7-point
-//! cell Laplacian of the research is the next step (issue 3).
+//! Cell operators are either re-discretised on every level (5-point / 7-point Laplacian from
+//! the cell classification: a cell holding unknowns is an unknown, an empty or free-surface
+//! cell is Dirichlet p = 0, a wall cell is Neumann) or Galerkin products R A R^T. R sums the
+//! unknowns of a cell and P = R^T copies a cell value to its unknowns, so every level stays
+//! symmetric and the V-cycle is a symmetric positive definite operator.
+//!
+//! Scaling of the re-discretised operator: a row of the particle matrix approximates
+//! -lap p at its particle (ppe_assembly.rs), so R A p over a cell approximates
+//! (1 / V_p) * integral of -lap p over the cell, V_p the particle volume. The finite-volume
+//! form of that integral gives each cell face the coefficient h^(d-1) / h / V_p = h^(d-2) / V_p
+//! at cell size h, which is what the levels use (h doubles per level).
 
-use super::Preconditioner;
+use super::{CellGeometry, Preconditioner};
 use gpu::ComputeBackend;
+use rayon::prelude::*;
+use sim_core::case::{CellOperator, MgCycle};
 use sim_core::linalg::CsrMatrix;
+use std::collections::HashMap;
 
-/// Levels coarser than this many unknowns are not built; the coarsest is solved directly.
-const DIRECT_SOLVE_MAX: usize = 400;
+/// The coarsest level is solved by dense Cholesky when it has at most this many cells, and
+/// coarsening stops there.
+pub const DIRECT_SOLVE_MAX: usize = 400;
+/// Jacobi sweeps on a coarsest level too large for the direct solve (a level count that stops
+/// coarsening early): a fixed sweep count keeps the cycle a fixed symmetric operator.
+const COARSE_SWEEPS: usize = 50;
+/// Below this many rows the level kernels run on one thread (rayon overhead dominates).
+const PARALLEL_MIN_ROWS: usize = 8192;
+
+/// Class of a background cell on one level.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CellClass {
+    /// Holds pressure unknowns.
+    Fluid,
+    /// Holds only free-surface (Dirichlet) fluid particles: p = 0.
+    FreeSurface,
+    /// Holds boundary particles and no fluid: Neumann (no flux through its faces).
+    Wall,
+    /// Holds nothing: outside the fluid, p = 0 (Dirichlet).
+    Empty,
+}
+
+impl CellClass {
+    /// Whether a face towards a cell of this class carries a Dirichlet p = 0 condition.
+    pub fn is_dirichlet(self) -> bool {
+        matches!(self, CellClass::FreeSurface | CellClass::Empty)
+    }
+}
 
 #[derive(Clone, Debug, Default)]
 struct Level {
-    /// Operator of this level.
     a: CsrMatrix,
     inv_diag: Vec<f64>,
-    /// Aggregate (coarse index) of each unknown of this level, into the next level.
+    /// Cell coordinate of each unknown of this level (in this level's units).
+    coords: Vec<[i32; 3]>,
+    /// Non-fluid cells of this level that border the fluid, with their class.
+    boundary: HashMap<[i32; 3], CellClass>,
+    /// Aggregate of each row in the next coarser level (empty on the coarsest).
     parent: Vec<u32>,
+    /// Children (rows of this level) of each coarse row, CSR-style.
+    child_start: Vec<usize>,
+    child: Vec<u32>,
+    // Scratch, kept between applies.
+    b: Vec<f64>,
+    x: Vec<f64>,
+    tmp: Vec<f64>,
 }
 
-/// The multigrid preconditioner. `set_geometry` gives it the level-1 cell of every unknown.
+/// The multigrid preconditioner. [`Preconditioner::set_geometry`] gives it the cells.
 #[derive(Clone, Debug)]
 pub struct MultigridPreconditioner {
     pub levels: usize,
@@ -32,13 +80,23 @@ pub struct MultigridPreconditioner {
     pub post_smooth: usize,
     /// Jacobi damping.
     pub omega: f64,
+    pub operator: CellOperator,
+    pub cycle: MgCycle,
+    /// Least fill for a cell to be a fluid unknown of the re-discretised levels.
+    pub min_fill: f64,
+    /// Coarsening stops at a level of at most this many cells, solved by Cholesky.
+    pub direct_solve_max: usize,
+    geometry: CellGeometry,
     inv_diag0: Vec<f64>,
-    cell_coord_of_unknown: Vec<[i32; 3]>,
+    /// Level-1 cell of each particle unknown (restriction R from the particles).
+    parent0: Vec<u32>,
+    child_start0: Vec<usize>,
+    child0: Vec<u32>,
     hierarchy: Vec<Level>,
     /// Cholesky factor (row-major lower) of the coarsest operator when it is small.
     coarse_factor: Option<(usize, Vec<f64>)>,
-    /// Level-1 cell (aggregate) of each particle unknown: the restriction R.
-    hierarchy_parent0: Vec<u32>,
+    /// Particle-level scratch of the multiplicative cycle.
+    t0: Vec<f64>,
 }
 
 impl MultigridPreconditioner {
@@ -48,17 +106,94 @@ impl MultigridPreconditioner {
             pre_smooth,
             post_smooth,
             omega: 2.0 / 3.0,
+            operator: CellOperator::default(),
+            cycle: MgCycle::default(),
+            min_fill: 0.25,
+            direct_solve_max: DIRECT_SOLVE_MAX,
+            geometry: CellGeometry::default(),
             inv_diag0: vec![],
-            cell_coord_of_unknown: vec![],
+            parent0: vec![],
+            child_start0: vec![],
+            child0: vec![],
             hierarchy: vec![],
             coarse_factor: None,
-            hierarchy_parent0: vec![],
+            t0: vec![],
         }
+    }
+
+    pub fn with_operator(mut self, operator: CellOperator) -> Self {
+        self.operator = operator;
+        self
+    }
+
+    pub fn with_cycle(mut self, cycle: MgCycle) -> Self {
+        self.cycle = cycle;
+        self
+    }
+
+    pub fn with_damping(mut self, omega: f64) -> Self {
+        self.omega = omega;
+        self
     }
 
     /// Number of cell levels built at the last setup.
     pub fn built_levels(&self) -> usize {
         self.hierarchy.len()
+    }
+
+    /// Operator of cell level `k` (0 = the neighbour-search cells) from the last setup.
+    pub fn level_operator(&self, k: usize) -> &CsrMatrix {
+        &self.hierarchy[k].a
+    }
+
+    /// Cell coordinates of the unknowns of level `k`, in that level's cell units.
+    pub fn level_cells(&self, k: usize) -> &[[i32; 3]] {
+        &self.hierarchy[k].coords
+    }
+
+    /// Class of cell `c` (in level-`k` units) at the last setup: fluid, or the class of a face
+    /// neighbour of the fluid (cells away from the fluid read as Empty).
+    pub fn level_class(&self, k: usize, c: [i32; 3]) -> CellClass {
+        let lv = &self.hierarchy[k];
+        if lv.coords.contains(&c) {
+            return CellClass::Fluid;
+        }
+        lv.boundary.get(&c).copied().unwrap_or(CellClass::Empty)
+    }
+
+    /// (rows, nonzeros) of every level, finest first.
+    pub fn level_sizes(&self) -> Vec<(usize, usize)> {
+        self.hierarchy
+            .iter()
+            .map(|l| (l.a.rows, l.a.nnz()))
+            .collect()
+    }
+
+    /// Bytes one application moves through memory, by the streaming model of BENCHMARKS.md:
+    /// a CSR product streams 12 bytes per nonzero and 24 per row, a Jacobi update 40 per row,
+    /// restriction and prolongation 24 per fine row, a diagonal scaling 24 per row.
+    pub fn bytes_per_apply(&self, particle_matrix: &CsrMatrix) -> f64 {
+        let spmv = |a: &CsrMatrix| 12.0 * a.nnz() as f64 + 24.0 * a.rows as f64;
+        let sweep = |a: &CsrMatrix| spmv(a) + 40.0 * a.rows as f64;
+        let n0 = particle_matrix.rows as f64;
+        let mut bytes = 24.0 * n0 + 24.0 * n0 * 2.0; // D^-1 r, restrict, prolong
+        if self.cycle == MgCycle::Multiplicative {
+            bytes += (self.pre_smooth + self.post_smooth) as f64 * sweep(particle_matrix);
+        }
+        let last = self.hierarchy.len().saturating_sub(1);
+        for (k, lv) in self.hierarchy.iter().enumerate() {
+            if k == last {
+                bytes += match &self.coarse_factor {
+                    Some((n, _)) => 8.0 * (*n * *n) as f64,
+                    None => COARSE_SWEEPS as f64 * sweep(&lv.a),
+                };
+            } else {
+                bytes += (self.pre_smooth + self.post_smooth) as f64 * sweep(&lv.a)
+                    + spmv(&lv.a)
+                    + 48.0 * lv.a.rows as f64;
+            }
+        }
+        bytes
     }
 }
 
@@ -69,36 +204,82 @@ fn inverse_diagonal(a: &CsrMatrix) -> Vec<f64> {
         .collect()
 }
 
-/// Aggregate unknowns by key; returns (parent of each unknown, key of each aggregate), with
-/// aggregates numbered in order of first appearance (the Morton order of the unknowns).
-fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>) {
-    let mut map = std::collections::HashMap::new();
+/// Aggregate rows by key: (parent of each row, key of each aggregate, children CSR). The
+/// aggregates are numbered in order of first appearance, so Morton-ordered rows give
+/// Morton-ordered aggregates (the children of one cell are contiguous in Morton order).
+fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>, Vec<usize>, Vec<u32>) {
+    let mut map: HashMap<[i32; 3], u32> = HashMap::new();
     let mut parent = Vec::with_capacity(keys.len());
-    let mut coarse = Vec::new();
+    let mut coarse: Vec<[i32; 3]> = Vec::new();
+    let mut last: Option<([i32; 3], u32)> = None;
     for k in keys {
-        let id = *map.entry(*k).or_insert_with(|| {
-            coarse.push(*k);
-            coarse.len() as u32 - 1
-        });
+        let id = match last {
+            Some((key, id)) if key == *k => id,
+            _ => *map.entry(*k).or_insert_with(|| {
+                coarse.push(*k);
+                coarse.len() as u32 - 1
+            }),
+        };
+        last = Some((*k, id));
         parent.push(id);
     }
-    (parent, coarse)
+    let mut child_start = vec![0usize; coarse.len() + 1];
+    for &p in &parent {
+        child_start[p as usize + 1] += 1;
+    }
+    for i in 0..coarse.len() {
+        child_start[i + 1] += child_start[i];
+    }
+    let mut fill = child_start.clone();
+    let mut child = vec![0u32; parent.len()];
+    for (r, &p) in parent.iter().enumerate() {
+        child[fill[p as usize]] = r as u32;
+        fill[p as usize] += 1;
+    }
+    (parent, coarse, child_start, child)
 }
 
-/// Galerkin coarse operator R A R^T for piecewise-constant aggregation.
-fn galerkin(a: &CsrMatrix, parent: &[u32], n_coarse: usize) -> CsrMatrix {
-    let mut rows: Vec<std::collections::BTreeMap<u32, f64>> = vec![Default::default(); n_coarse];
-    for r in 0..a.rows {
-        let pr = parent[r] as usize;
-        for k in a.row_start[r]..a.row_start[r + 1] {
-            *rows[pr].entry(parent[a.col[k] as usize]).or_insert(0.0) += a.val[k];
-        }
-    }
+/// Galerkin coarse operator R A R^T for piecewise-constant aggregation (one coarse row per
+/// aggregate, built in parallel from its children's rows).
+fn galerkin(a: &CsrMatrix, parent: &[u32], child_start: &[usize], child: &[u32]) -> CsrMatrix {
+    let n_coarse = child_start.len() - 1;
+    let rows: Vec<Vec<(u32, f64)>> = (0..n_coarse)
+        .into_par_iter()
+        .map(|i| {
+            let mut e: Vec<(u32, f64)> = Vec::new();
+            for &r in &child[child_start[i]..child_start[i + 1]] {
+                let r = r as usize;
+                for k in a.row_start[r]..a.row_start[r + 1] {
+                    let p = parent[a.col[k] as usize];
+                    if p != NO_PARENT {
+                        e.push((p, a.val[k]));
+                    }
+                }
+            }
+            e.sort_by_key(|x| x.0);
+            let mut out: Vec<(u32, f64)> = Vec::with_capacity(e.len() / 2 + 1);
+            for (c, v) in e {
+                match out.last_mut() {
+                    Some(l) if l.0 == c => l.1 += v,
+                    _ => out.push((c, v)),
+                }
+            }
+            out
+        })
+        .collect();
+    csr_from_rows(rows)
+}
+
+fn csr_from_rows(rows: Vec<Vec<(u32, f64)>>) -> CsrMatrix {
     let mut m = CsrMatrix {
-        rows: n_coarse,
-        row_start: vec![0],
+        rows: rows.len(),
+        row_start: Vec::with_capacity(rows.len() + 1),
         ..Default::default()
     };
+    m.row_start.push(0);
+    let nnz = rows.iter().map(|r| r.len()).sum();
+    m.col.reserve(nnz);
+    m.val.reserve(nnz);
     for row in rows {
         for (c, v) in row {
             m.col.push(c);
@@ -109,32 +290,161 @@ fn galerkin(a: &CsrMatrix, parent: &[u32], n_coarse: usize) -> CsrMatrix {
     m
 }
 
+/// Faces of a cell: the 2d axis neighbours.
+fn face_neighbours(c: [i32; 3], dim: usize) -> impl Iterator<Item = [i32; 3]> {
+    (0..dim).flat_map(move |k| {
+        [-1, 1].into_iter().map(move |s| {
+            let mut n = c;
+            n[k] += s;
+            n
+        })
+    })
+}
+
+/// Classes of the non-fluid cells next to the fluid cells `fluid`, given the classes of the
+/// occupied non-fluid cells of this level (`occupied`); the rest are Empty.
+fn border_classes(
+    fluid: &HashMap<[i32; 3], u32>,
+    occupied: &HashMap<[i32; 3], CellClass>,
+    coords: &[[i32; 3]],
+    dim: usize,
+) -> HashMap<[i32; 3], CellClass> {
+    let mut boundary = HashMap::new();
+    for &c in coords {
+        for n in face_neighbours(c, dim) {
+            if !fluid.contains_key(&n) {
+                boundary.insert(n, occupied.get(&n).copied().unwrap_or(CellClass::Empty));
+            }
+        }
+    }
+    boundary
+}
+
+/// The re-discretised cell Laplacian of one level: face coefficient `coeff` towards fluid
+/// and Dirichlet neighbours (a Dirichlet face adds to the diagonal only), none towards walls.
+fn finite_difference(
+    coords: &[[i32; 3]],
+    index: &HashMap<[i32; 3], u32>,
+    boundary: &HashMap<[i32; 3], CellClass>,
+    dim: usize,
+    coeff: f64,
+) -> CsrMatrix {
+    let rows: Vec<Vec<(u32, f64)>> = coords
+        .par_iter()
+        .enumerate()
+        .map(|(i, &c)| {
+            let mut row = Vec::with_capacity(2 * dim + 1);
+            let mut diag = 0.0;
+            for n in face_neighbours(c, dim) {
+                if let Some(&j) = index.get(&n) {
+                    diag += coeff;
+                    row.push((j, -coeff));
+                } else if boundary
+                    .get(&n)
+                    .copied()
+                    .unwrap_or(CellClass::Empty)
+                    .is_dirichlet()
+                {
+                    diag += coeff;
+                }
+            }
+            row.push((i as u32, diag));
+            row.sort_by_key(|e| e.0);
+            row
+        })
+        .collect();
+    csr_from_rows(rows)
+}
+
+/// Class of a coarse non-fluid cell from its children: a free-surface child makes it
+/// Dirichlet, else a wall child makes it Neumann, else it is empty (Dirichlet).
+fn merge_class(a: CellClass, b: CellClass) -> CellClass {
+    use CellClass::*;
+    match (a, b) {
+        (Fluid, _) | (_, Fluid) => Fluid,
+        (FreeSurface, _) | (_, FreeSurface) => FreeSurface,
+        (Wall, _) | (_, Wall) => Wall,
+        _ => Empty,
+    }
+}
+
 fn spmv(a: &CsrMatrix, x: &[f64], y: &mut [f64]) {
-    for r in 0..a.rows {
+    let row = |r: usize| {
         let mut s = 0.0;
         for k in a.row_start[r]..a.row_start[r + 1] {
             s += a.val[k] * x[a.col[k] as usize];
         }
-        y[r] = s;
+        s
+    };
+    if a.rows >= PARALLEL_MIN_ROWS {
+        y.par_iter_mut().enumerate().for_each(|(r, v)| *v = row(r));
+    } else {
+        y.iter_mut().enumerate().for_each(|(r, v)| *v = row(r));
     }
 }
 
-/// `sweeps` damped-Jacobi sweeps on A x = b from the current x.
+/// x += omega D^-1 (b - t), row by row.
+fn jacobi_update(inv_diag: &[f64], b: &[f64], t: &[f64], x: &mut [f64], omega: f64) {
+    let f = |(i, v): (usize, &mut f64)| *v += omega * inv_diag[i] * (b[i] - t[i]);
+    if x.len() >= PARALLEL_MIN_ROWS {
+        x.par_iter_mut().enumerate().for_each(f);
+    } else {
+        x.iter_mut().enumerate().for_each(f);
+    }
+}
+
+/// `sweeps` damped-Jacobi sweeps on A x = b; `from_zero` skips the product of the first.
+#[allow(clippy::too_many_arguments)]
 fn jacobi(
     a: &CsrMatrix,
     inv_diag: &[f64],
     b: &[f64],
     x: &mut [f64],
+    tmp: &mut [f64],
     sweeps: usize,
     omega: f64,
-    tmp: &mut Vec<f64>,
+    from_zero: bool,
 ) {
-    tmp.resize(a.rows, 0.0);
-    for _ in 0..sweeps {
-        spmv(a, x, tmp);
-        for i in 0..a.rows {
-            x[i] += omega * inv_diag[i] * (b[i] - tmp[i]);
+    for s in 0..sweeps {
+        if s == 0 && from_zero {
+            for i in 0..x.len() {
+                x[i] = omega * inv_diag[i] * b[i];
+            }
+            continue;
         }
+        spmv(a, x, tmp);
+        jacobi_update(inv_diag, b, tmp, x, omega);
+    }
+}
+
+/// out[i] = sum over the children c of i of (b[c] - t[c]).
+fn restrict(child_start: &[usize], child: &[u32], b: &[f64], t: Option<&[f64]>, out: &mut [f64]) {
+    let f = |(i, v): (usize, &mut f64)| {
+        let mut s = 0.0;
+        for &c in &child[child_start[i]..child_start[i + 1]] {
+            let c = c as usize;
+            s += b[c] - t.map_or(0.0, |t| t[c]);
+        }
+        *v = s;
+    };
+    if child.len() >= PARALLEL_MIN_ROWS {
+        out.par_iter_mut().enumerate().for_each(f);
+    } else {
+        out.iter_mut().enumerate().for_each(f);
+    }
+}
+
+/// x[c] += xc[parent[c]].
+fn prolong_add(parent: &[u32], xc: &[f64], x: &mut [f64]) {
+    let f = |(c, v): (usize, &mut f64)| {
+        if let Some(e) = xc.get(parent[c] as usize) {
+            *v += e; // NO_PARENT indexes past the end: no coarse correction
+        }
+    };
+    if x.len() >= PARALLEL_MIN_ROWS {
+        x.par_iter_mut().enumerate().for_each(f);
+    } else {
+        x.iter_mut().enumerate().for_each(f);
     }
 }
 
@@ -188,143 +498,357 @@ fn cholesky_solve(n: usize, l: &[f64], b: &[f64], x: &mut [f64]) {
 }
 
 impl MultigridPreconditioner {
-    /// One symmetric V-cycle on level `k` for `A_k x = b` from x = 0.
-    fn v_cycle(&self, k: usize, b: &[f64], x: &mut [f64]) {
-        let lv = &self.hierarchy[k];
-        x.iter_mut().for_each(|v| *v = 0.0);
-        if k + 1 == self.hierarchy.len() {
+    /// One symmetric V-cycle over the cell levels for A_1 x = b, with b in
+    /// `hierarchy[0].b` on entry and x in `hierarchy[0].x` on exit.
+    fn v_cycle(&mut self) {
+        let nl = self.hierarchy.len();
+        let (omega, pre, post) = (self.omega, self.pre_smooth, self.post_smooth);
+        // Down: smooth from zero, restrict the residual.
+        for k in 0..nl - 1 {
+            let (fine, coarse) = self.hierarchy.split_at_mut(k + 1);
+            let lv = &mut fine[k];
+            jacobi(
+                &lv.a,
+                &lv.inv_diag,
+                &lv.b,
+                &mut lv.x,
+                &mut lv.tmp,
+                pre,
+                omega,
+                true,
+            );
+            spmv(&lv.a, &lv.x, &mut lv.tmp);
+            restrict(
+                &lv.child_start,
+                &lv.child,
+                &lv.b,
+                Some(&lv.tmp),
+                &mut coarse[0].b,
+            );
+        }
+        {
+            let lv = &mut self.hierarchy[nl - 1];
             match &self.coarse_factor {
-                Some((n, l)) => cholesky_solve(*n, l, b, x),
-                None => {
-                    let mut tmp = vec![];
-                    jacobi(&lv.a, &lv.inv_diag, b, x, 50, self.omega, &mut tmp);
+                Some((n, l)) => cholesky_solve(*n, l, &lv.b, &mut lv.x),
+                None => jacobi(
+                    &lv.a,
+                    &lv.inv_diag,
+                    &lv.b,
+                    &mut lv.x,
+                    &mut lv.tmp,
+                    COARSE_SWEEPS,
+                    omega,
+                    true,
+                ),
+            }
+        }
+        // Up: prolong the correction, smooth.
+        for k in (0..nl - 1).rev() {
+            let (fine, coarse) = self.hierarchy.split_at_mut(k + 1);
+            let lv = &mut fine[k];
+            prolong_add(&lv.parent, &coarse[0].x, &mut lv.x);
+            jacobi(
+                &lv.a,
+                &lv.inv_diag,
+                &lv.b,
+                &mut lv.x,
+                &mut lv.tmp,
+                post,
+                omega,
+                false,
+            );
+        }
+    }
+
+    /// Level-1 cells and classes from the geometry; then each coarser level.
+    ///
+    /// A cell is a fluid unknown of its level when its fill (unknown particles times particle
+    /// volume over cell volume) reaches `min_fill` (re-discretised operator only; Galerkin
+    /// keeps every occupied cell). A nearly empty cell at the free surface would otherwise
+    /// count as a full cell of water and put the coarse free surface up to a cell too far
+    /// out; left out, it is a Dirichlet neighbour and its particles get the smoother's
+    /// correction only (R and P = R^T skip them alike, so M stays symmetric).
+    fn build_hierarchy(&mut self, a: &CsrMatrix) {
+        let g = &self.geometry;
+        let dim = g.dimension.clamp(1, 3);
+        let theta = match self.operator {
+            CellOperator::Rediscretised => self.min_fill,
+            CellOperator::Galerkin => 0.0,
+        };
+        let volume = if g.particle_volume_m3 > 0.0 {
+            g.particle_volume_m3
+        } else {
+            g.cell_size_m.powi(dim as i32)
+        };
+        let mut cell_size = g.cell_size_m;
+        // Occupied non-fluid level-1 cells.
+        let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::new();
+        for &c in &g.wall_cells {
+            occupied.insert(c, CellClass::Wall);
+        }
+        for &c in &g.free_surface_cells {
+            occupied.insert(c, CellClass::FreeSurface); // fluid wins over wall
+        }
+        // Level 1: the cells holding unknowns, and the fill of every occupied cell (unknown
+        // and boundary particles: a corner cell that is mostly wall is still a full cell).
+        let (agg_parent, agg_coords, agg_start, _) = aggregate(&g.cell_of_unknown);
+        let full = cell_size.powi(dim as i32) / volume;
+        let mut fills: HashMap<[i32; 3], f64> = HashMap::new();
+        for (k, c) in agg_coords.iter().enumerate() {
+            fills.insert(*c, (agg_start[k + 1] - agg_start[k]) as f64 / full);
+        }
+        for c in &g.wall_cells {
+            *fills.entry(*c).or_insert(0.0) += 1.0 / full;
+        }
+        let (keep, mut coords) = keep_filled(&agg_coords, &fills, theta, &mut occupied);
+        let parent0: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
+        let (cs0, c0) = children_of(&parent0, coords.len());
+        let mut op_galerkin = if self.operator == CellOperator::Galerkin {
+            Some(galerkin(a, &parent0, &cs0, &c0))
+        } else {
+            None
+        };
+        for level in 1..=self.levels {
+            if coords.is_empty() {
+                break;
+            }
+            let index: HashMap<[i32; 3], u32> = coords
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (*c, i as u32))
+                .collect();
+            for c in &coords {
+                occupied.remove(c);
+            }
+            let boundary = border_classes(&index, &occupied, &coords, dim);
+            let op = match op_galerkin.take() {
+                Some(m) => m,
+                None => finite_difference(
+                    &coords,
+                    &index,
+                    &boundary,
+                    dim,
+                    cell_size.powi(dim as i32 - 2) / volume,
+                ),
+            };
+            let n = op.rows;
+            let last = level == self.levels || n <= self.direct_solve_max;
+            let inv_diag = inverse_diagonal(&op);
+            let mut lv = Level {
+                inv_diag,
+                coords: coords.clone(),
+                boundary,
+                b: vec![0.0; n],
+                x: vec![0.0; n],
+                tmp: vec![0.0; n],
+                ..Default::default()
+            };
+            if !last {
+                let up = |c: &[i32; 3]| [c[0] >> 1, c[1] >> 1, c[2] >> 1];
+                // Fill of the next level from every occupied cell of this one.
+                let mut next_fill: HashMap<[i32; 3], f64> = HashMap::new();
+                let children = (1usize << dim) as f64;
+                for (c, f) in &fills {
+                    *next_fill.entry(up(c)).or_insert(0.0) += f / children;
+                }
+                let merged: Vec<[i32; 3]> = coords.iter().map(up).collect();
+                let (agg_parent, agg_coords, _, _) = aggregate(&merged);
+                // Occupied non-fluid cells of the next level.
+                let mut next: HashMap<[i32; 3], CellClass> = HashMap::new();
+                for (c, class) in occupied.iter() {
+                    let e = next.entry(up(c)).or_insert(CellClass::Empty);
+                    *e = merge_class(*e, *class);
+                }
+                let (keep, coarse) = keep_filled(&agg_coords, &next_fill, theta, &mut next);
+                let parent: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
+                let (cs, ch) = children_of(&parent, coarse.len());
+                if self.operator == CellOperator::Galerkin {
+                    op_galerkin = Some(galerkin(&op, &parent, &cs, &ch));
+                }
+                occupied = next;
+                fills = next_fill;
+                lv.parent = parent;
+                lv.child_start = cs;
+                lv.child = ch;
+                coords = coarse;
+                if coords.is_empty() {
+                    lv.parent.clear();
+                    lv.child_start.clear();
+                    lv.child.clear();
+                    lv.a = op;
+                    self.hierarchy.push(lv);
+                    break;
                 }
             }
-            return;
+            lv.a = op;
+            self.hierarchy.push(lv);
+            cell_size *= 2.0;
+            if last {
+                break;
+            }
         }
-        let mut tmp = vec![];
-        jacobi(
-            &lv.a,
-            &lv.inv_diag,
-            b,
-            x,
-            self.pre_smooth,
-            self.omega,
-            &mut tmp,
-        );
-        // Residual, restricted (sum over each aggregate).
-        spmv(&lv.a, x, &mut tmp);
-        let nc = self.hierarchy[k + 1].a.rows;
-        let mut rc = vec![0.0; nc];
-        for i in 0..lv.a.rows {
-            rc[lv.parent[i] as usize] += b[i] - tmp[i];
-        }
-        let mut xc = vec![0.0; nc];
-        self.v_cycle(k + 1, &rc, &mut xc);
-        for i in 0..lv.a.rows {
-            x[i] += xc[lv.parent[i] as usize];
-        }
-        jacobi(
-            &lv.a,
-            &lv.inv_diag,
-            b,
-            x,
-            self.post_smooth,
-            self.omega,
-            &mut tmp,
-        );
+        self.parent0 = parent0;
+        self.child_start0 = cs0;
+        self.child0 = c0;
     }
+}
+
+/// Rows with no coarse cell (a cell left out for low fill).
+const NO_PARENT: u32 = u32::MAX;
+
+/// Keep the aggregates whose fill reaches `theta`: (new index or NO_PARENT of each aggregate,
+/// kept coordinates). Dropped cells become free-surface (Dirichlet) cells in `occupied`.
+fn keep_filled(
+    coords: &[[i32; 3]],
+    fill: &HashMap<[i32; 3], f64>,
+    theta: f64,
+    occupied: &mut HashMap<[i32; 3], CellClass>,
+) -> (Vec<u32>, Vec<[i32; 3]>) {
+    let mut keep = Vec::with_capacity(coords.len());
+    let mut kept = Vec::with_capacity(coords.len());
+    for c in coords {
+        if fill.get(c).copied().unwrap_or(0.0) >= theta {
+            keep.push(kept.len() as u32);
+            kept.push(*c);
+        } else {
+            keep.push(NO_PARENT);
+            occupied.insert(*c, CellClass::FreeSurface);
+        }
+    }
+    (keep, kept)
+}
+
+/// Children CSR of `n` coarse rows from the parent of each fine row (NO_PARENT skipped).
+fn children_of(parent: &[u32], n: usize) -> (Vec<usize>, Vec<u32>) {
+    let mut start = vec![0usize; n + 1];
+    for &p in parent {
+        if p != NO_PARENT {
+            start[p as usize + 1] += 1;
+        }
+    }
+    for i in 0..n {
+        start[i + 1] += start[i];
+    }
+    let mut fill = start.clone();
+    let mut child = vec![0u32; start[n]];
+    for (r, &p) in parent.iter().enumerate() {
+        if p != NO_PARENT {
+            child[fill[p as usize]] = r as u32;
+            fill[p as usize] += 1;
+        }
+    }
+    (start, child)
 }
 
 impl Preconditioner for MultigridPreconditioner {
     fn name(&self) -> &'static str {
-        "mgcg"
+        match (self.operator, self.cycle) {
+            (CellOperator::Rediscretised, MgCycle::Additive) => "mgcg(additive, re-discretised)",
+            (CellOperator::Rediscretised, MgCycle::Multiplicative) => {
+                "mgcg(multiplicative, re-discretised)"
+            }
+            (CellOperator::Galerkin, MgCycle::Additive) => "mgcg(additive, Galerkin)",
+            (CellOperator::Galerkin, MgCycle::Multiplicative) => "mgcg(multiplicative, Galerkin)",
+        }
     }
 
     fn wants_cells(&self) -> bool {
         true
     }
 
-    fn set_cells(&mut self, cell_coord_of_unknown: Vec<[i32; 3]>) {
-        self.cell_coord_of_unknown = cell_coord_of_unknown;
+    fn set_geometry(&mut self, geometry: CellGeometry) {
+        self.geometry = geometry;
     }
 
     fn setup(&mut self, a: &CsrMatrix) {
         self.inv_diag0 = inverse_diagonal(a);
         self.hierarchy.clear();
         self.coarse_factor = None;
-        if self.cell_coord_of_unknown.len() != a.rows {
+        if self.geometry.cell_of_unknown.len() != a.rows || a.rows == 0 {
             return; // no geometry: M = D^-1 (Jacobi)
         }
-        // Level 1: the neighbour-search cells.
-        let (parent0, mut coords) = aggregate(&self.cell_coord_of_unknown);
-        let mut op = galerkin(a, &parent0, coords.len());
-        for level in 1..=self.levels {
-            let n = op.rows;
-            let last = level == self.levels || n <= DIRECT_SOLVE_MAX;
-            let (parent, coarse) = if last {
-                (vec![], vec![])
-            } else {
-                let merged: Vec<[i32; 3]> = coords
-                    .iter()
-                    .map(|c| [c[0] >> 1, c[1] >> 1, c[2] >> 1])
-                    .collect();
-                aggregate(&merged)
-            };
-            let inv_diag = inverse_diagonal(&op);
-            let next = if last {
-                None
-            } else {
-                Some(galerkin(&op, &parent, coarse.len()))
-            };
-            self.hierarchy.push(Level {
-                a: op,
-                inv_diag,
-                parent,
-            });
-            match next {
-                Some(m) => {
-                    op = m;
-                    coords = coarse;
-                }
-                None => break,
-            }
+        self.build_hierarchy(a);
+        let Some(coarsest) = self.hierarchy.last() else {
+            return; // no cell is full enough: M = D^-1
+        };
+        if coarsest.a.rows <= self.direct_solve_max.max(1) {
+            self.coarse_factor = cholesky(&coarsest.a);
         }
-        let coarsest = &self.hierarchy.last().expect("one level").a;
-        if coarsest.rows <= DIRECT_SOLVE_MAX {
-            self.coarse_factor = cholesky(coarsest);
+        if self.cycle == MgCycle::Multiplicative {
+            self.t0.resize(a.rows, 0.0);
         }
-        // Restriction from particles to level 1 is parents[0].
-        self.hierarchy_parent0 = parent0;
     }
 
-    fn apply(&self, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend) {
-        backend.hadamard(&self.inv_diag0, r, z);
+    fn apply(&mut self, a: &CsrMatrix, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend) {
         if self.hierarchy.is_empty() {
+            backend.hadamard(&self.inv_diag0, r, z);
             return;
         }
-        let n1 = self.hierarchy[0].a.rows;
-        let mut r1 = vec![0.0; n1];
-        for (i, ri) in r.iter().enumerate() {
-            r1[self.hierarchy_parent0[i] as usize] += ri;
-        }
-        let mut e1 = vec![0.0; n1];
-        self.v_cycle(0, &r1, &mut e1);
-        for (i, zi) in z.iter_mut().enumerate() {
-            *zi += e1[self.hierarchy_parent0[i] as usize];
+        match self.cycle {
+            MgCycle::Additive => {
+                // z = D^-1 r + P V R r (Asai lab's M = D^-1 + P L1^-1 R).
+                backend.hadamard(&self.inv_diag0, r, z);
+                restrict(
+                    &self.child_start0,
+                    &self.child0,
+                    r,
+                    None,
+                    &mut self.hierarchy[0].b,
+                );
+                self.v_cycle();
+                prolong_add(&self.parent0, &self.hierarchy[0].x, z);
+            }
+            MgCycle::Multiplicative => {
+                let omega = self.omega;
+                // Pre-smooth on the particles from z = 0.
+                backend.hadamard(&self.inv_diag0, r, z);
+                z.iter_mut().for_each(|v| *v *= omega);
+                for _ in 1..self.pre_smooth {
+                    backend.spmv(a, z, &mut self.t0);
+                    jacobi_update(&self.inv_diag0, r, &self.t0, z, omega);
+                }
+                backend.spmv(a, z, &mut self.t0);
+                restrict(
+                    &self.child_start0,
+                    &self.child0,
+                    r,
+                    Some(&self.t0),
+                    &mut self.hierarchy[0].b,
+                );
+                self.v_cycle();
+                prolong_add(&self.parent0, &self.hierarchy[0].x, z);
+                for _ in 0..self.post_smooth {
+                    backend.spmv(a, z, &mut self.t0);
+                    jacobi_update(&self.inv_diag0, r, &self.t0, z, omega);
+                }
+            }
         }
     }
 
     fn memory_bytes(&self) -> usize {
         self.hierarchy
             .iter()
-            .map(|l| l.a.memory_bytes() + l.inv_diag.capacity() * 8 + l.parent.capacity() * 4)
+            .map(|l| {
+                l.a.memory_bytes()
+                    + (l.inv_diag.capacity() + l.b.capacity() + l.x.capacity() + l.tmp.capacity())
+                        * 8
+                    + (l.parent.capacity() + l.child.capacity()) * 4
+                    + l.child_start.capacity() * 8
+                    + l.coords.capacity() * 12
+                    + l.boundary.capacity() * 16
+            })
             .sum::<usize>()
-            + self.inv_diag0.capacity() * 8
-            + self.cell_coord_of_unknown.capacity() * 12
+            + (self.inv_diag0.capacity() + self.t0.capacity()) * 8
+            + (self.parent0.capacity() + self.child0.capacity()) * 4
+            + self.child_start0.capacity() * 8
+            + self.geometry.memory_bytes()
             + self
                 .coarse_factor
                 .as_ref()
                 .map_or(0, |f| f.1.capacity() * 8)
+    }
+
+    fn hierarchy_bytes(&self) -> usize {
+        self.memory_bytes() - self.inv_diag0.capacity() * 8
     }
 }

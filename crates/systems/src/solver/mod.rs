@@ -7,7 +7,7 @@ pub mod cg;
 pub mod mgcg;
 
 pub use cg::{ConjugateGradient, IdentityPreconditioner, JacobiPreconditioner};
-pub use mgcg::MultigridPreconditioner;
+pub use mgcg::{CellClass, MultigridPreconditioner};
 
 use gpu::ComputeBackend;
 use sim_core::case::SolverChoice;
@@ -41,6 +41,36 @@ pub struct SolveInfo {
     /// Final ||b - A x|| / ||b|| (0 for b = 0).
     pub relative_residual: f64,
     pub residual_history: Vec<f64>,
+    /// Wall time of the preconditioner setup (the multigrid hierarchy build), s.
+    pub preconditioner_setup_s: f64,
+    /// The preconditioner lost positive definiteness (r.z <= 0) and the solve finished with
+    /// Jacobi-PCG from the last iterate.
+    pub fell_back_to_jacobi: bool,
+}
+
+/// What the background-cell multigrid needs to know of the particles: the level-1
+/// (neighbour-search) cell of every unknown, and which other cells hold free-surface fluid
+/// (Dirichlet) or boundary particles (Neumann).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CellGeometry {
+    pub dimension: usize,
+    pub cell_size_m: f64,
+    /// Mean volume of the unknown particles, m^d (scales the re-discretised operator).
+    pub particle_volume_m3: f64,
+    pub cell_of_unknown: Vec<[i32; 3]>,
+    /// Cells holding fluid particles on the free surface (p = 0); may repeat.
+    pub free_surface_cells: Vec<[i32; 3]>,
+    /// Cells holding wall or dummy particles; may repeat.
+    pub wall_cells: Vec<[i32; 3]>,
+}
+
+impl CellGeometry {
+    pub fn memory_bytes(&self) -> usize {
+        (self.cell_of_unknown.capacity()
+            + self.free_surface_cells.capacity()
+            + self.wall_cells.capacity())
+            * 12
+    }
 }
 
 #[derive(Clone, Debug, Error, PartialEq)]
@@ -70,12 +100,16 @@ pub trait PressureSolver: Send + Sync {
     ) -> Result<SolveInfo, SolveError>;
     /// Bytes of scratch memory the solver holds.
     fn memory_bytes(&self) -> usize;
-    /// Whether the solver uses the background cell of each unknown (geometric multigrid).
+    /// Bytes of that held by a multigrid hierarchy (0 without one).
+    fn hierarchy_bytes(&self) -> usize {
+        0
+    }
+    /// Whether the solver uses the background cells (geometric multigrid).
     fn wants_cells(&self) -> bool {
         false
     }
-    /// The level-1 (neighbour-search) cell coordinate of each unknown, before `solve`.
-    fn set_cells(&mut self, _cell_coord_of_unknown: Vec<[i32; 3]>) {}
+    /// The cell geometry of the unknowns, before `solve`.
+    fn set_geometry(&mut self, _geometry: CellGeometry) {}
 }
 
 /// M^-1 applied as `z = M^-1 r`; must be symmetric positive definite for CG.
@@ -83,15 +117,20 @@ pub trait Preconditioner: Send + Sync {
     fn name(&self) -> &'static str;
     /// Called once per matrix, before the iterations.
     fn setup(&mut self, a: &CsrMatrix);
-    fn apply(&self, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend);
+    /// z = M^-1 r for the matrix `a` given to the last `setup`.
+    fn apply(&mut self, a: &CsrMatrix, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend);
     fn memory_bytes(&self) -> usize {
+        0
+    }
+    /// See [`PressureSolver::hierarchy_bytes`].
+    fn hierarchy_bytes(&self) -> usize {
         0
     }
     /// See [`PressureSolver::wants_cells`].
     fn wants_cells(&self) -> bool {
         false
     }
-    fn set_cells(&mut self, _cell_coord_of_unknown: Vec<[i32; 3]>) {}
+    fn set_geometry(&mut self, _geometry: CellGeometry) {}
 }
 
 /// The solver a case asks for.
@@ -119,13 +158,19 @@ pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
             levels,
             pre_smooth,
             post_smooth,
+            damping,
+            cell_operator,
+            cycle,
         } => Box::new(ConjugateGradient::new(
             SolveParams {
                 tol: *tol,
                 max_iter: *max_iter,
                 record_history: false,
             },
-            MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth),
+            MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth)
+                .with_damping(*damping)
+                .with_operator(*cell_operator)
+                .with_cycle(*cycle),
         )),
     }
 }
