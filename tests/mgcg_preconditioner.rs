@@ -4,7 +4,7 @@
 
 mod common;
 use isph::prelude::*;
-use isph::sim_core::case::{CellOperator, MgCycle};
+use isph::sim_core::case::{CellOperator, MgCycle, MgShape};
 use isph::systems::pressure_solve::cell_geometry;
 use isph::systems::solver::{
     CellGeometry, ConjugateGradient, IdentityPreconditioner, MultigridPreconditioner,
@@ -16,11 +16,16 @@ struct Frozen {
     cells: CellGeometry,
 }
 
-const VARIANTS: [(CellOperator, MgCycle); 4] = [
-    (CellOperator::Rediscretised, MgCycle::Additive),
-    (CellOperator::Rediscretised, MgCycle::Multiplicative),
-    (CellOperator::Galerkin, MgCycle::Additive),
-    (CellOperator::Galerkin, MgCycle::Multiplicative),
+const VARIANTS: [(CellOperator, MgCycle, MgShape); 5] = [
+    (CellOperator::Galerkin, MgCycle::Additive, MgShape::W),
+    (CellOperator::Galerkin, MgCycle::Additive, MgShape::V),
+    (CellOperator::Galerkin, MgCycle::Multiplicative, MgShape::W),
+    (CellOperator::Rediscretised, MgCycle::Additive, MgShape::V),
+    (
+        CellOperator::Rediscretised,
+        MgCycle::Multiplicative,
+        MgShape::V,
+    ),
 ];
 
 fn frozen<V: Vector>(case: &str, steps: usize) -> Frozen {
@@ -55,10 +60,11 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-fn check_spd(f: &Frozen, levels: usize, (op, cycle): (CellOperator, MgCycle)) {
+fn check_spd(f: &Frozen, levels: usize, (op, cycle, shape): (CellOperator, MgCycle, MgShape)) {
     let mut mg = MultigridPreconditioner::new(levels, 2, 2)
         .with_operator(op)
-        .with_cycle(cycle);
+        .with_cycle(cycle)
+        .with_shape(shape);
     mg.set_geometry(f.cells.clone());
     mg.setup(&f.a);
     assert!(mg.built_levels() >= 1);
@@ -72,13 +78,13 @@ fn check_spd(f: &Frozen, levels: usize, (op, cycle): (CellOperator, MgCycle)) {
         let (xmy, ymx) = (dot(&x, &my), dot(&y, &mx));
         assert!(
             (xmy - ymx).abs() <= 1e-10 * xmy.abs().max(ymx.abs()),
-            "{op:?} {cycle:?} {levels} levels: x.My = {xmy}, y.Mx = {ymx}"
+            "{op:?} {cycle:?} {shape:?} {levels} levels: x.My = {xmy}, y.Mx = {ymx}"
         );
         assert!(dot(&x, &mx) > 0.0, "x.Mx must be positive");
     }
 }
 
-fn solve_both(f: &Frozen, (op, cycle): (CellOperator, MgCycle)) -> (usize, usize) {
+fn solve_both(f: &Frozen, (op, cycle, shape): (CellOperator, MgCycle, MgShape)) -> (usize, usize) {
     let params = SolveParams {
         tol: 1e-8,
         max_iter: 5000,
@@ -92,7 +98,8 @@ fn solve_both(f: &Frozen, (op, cycle): (CellOperator, MgCycle)) -> (usize, usize
         params,
         MultigridPreconditioner::new(3, 2, 2)
             .with_operator(op)
-            .with_cycle(cycle),
+            .with_cycle(cycle)
+            .with_shape(shape),
     );
     mgcg.set_geometry(f.cells.clone());
     let mut x_mg = vec![0.0; f.a.rows];
@@ -184,7 +191,7 @@ fn cell_classification_at_walls_corners_and_free_surface() {
         col: (0..n as u32).collect(),
         val: vec![1.0; n],
     };
-    let mut mg = MultigridPreconditioner::new(2, 1, 1);
+    let mut mg = MultigridPreconditioner::new(2, 1, 1).with_operator(CellOperator::Rediscretised);
     mg.direct_solve_max = 0; // coarsen this small grid too
     mg.set_geometry(g.clone());
     mg.setup(&identity);

@@ -1,14 +1,16 @@
 //! The level study of the source research on this machine (a report, not a pass/fail test):
 //! PPE systems frozen from the 2D dam break at an early time and at a late, fragmented time,
 //! and from the 3D dam break, at growing particle counts, solved from zero to the same
-//! relative tolerance by CG, Jacobi-PCG and MGCG with 1, 2, 3 and the most levels (plus the
-//! multiplicative and Galerkin variants at the most levels). It prints iterations, solve
+//! relative tolerance by CG, Jacobi-PCG and MGCG (the default: Galerkin cell operators,
+//! additive, W-cycle) with 1, 2, 3 and the most levels, plus at the most levels the V-cycle,
+//! the multiplicative form and the research's form (re-discretised cell Laplacian, additive,
+//! V-cycle). It prints iterations, solve
 //! time, hierarchy build time, per-iteration time beside the memory-bandwidth floor (a stream
 //! triad measured in the same run) and solver memory, and writes `DIR/level_study.csv` and
 //! `DIR/level_study.svg`.
 //!
 //! `cargo run --release --bin level_study -- [--quick] [--max-fluid N] [--late-time S] [--out DIR]`
-//! (experiments: `--scenes 2d_early,2d_late,3d_early`, `--only-mgcg`, `--smooth N`,
+//! (experiments: `--scenes 2d_early,2d_late,3d_early`, `--only-mgcg`, `--smooth N`, `--gamma 1` (V-cycle; default 2, the W-cycle),
 //! `--min-fill F`, `--fresh` to rerun the cached late-time base state)
 //!
 //! The late-time systems come from one dam break run at a / 45 (4,050 fluid particles) to
@@ -227,7 +229,8 @@ fn stream_triad_gb_s() -> f64 {
 enum Method {
     Cg,
     JacobiCg,
-    Mg(usize, CellOperator, MgCycle),
+    /// Levels, cell operator, cycle form, cycle index (0: the study's `--gamma`).
+    Mg(usize, CellOperator, MgCycle, usize),
 }
 
 impl Method {
@@ -235,18 +238,24 @@ impl Method {
         match self {
             Method::Cg => "CG".into(),
             Method::JacobiCg => "Jacobi-PCG".into(),
-            Method::Mg(l, op, cy) => {
+            Method::Mg(l, op, cy, gamma) => {
                 let levels = if *l >= supported {
                     "max".to_string()
                 } else {
                     l.to_string()
                 };
-                let variant = match (op, cy) {
-                    (CellOperator::Rediscretised, MgCycle::Additive) => "",
-                    (CellOperator::Rediscretised, MgCycle::Multiplicative) => " mult.",
-                    (CellOperator::Galerkin, MgCycle::Additive) => " Galerkin",
-                    (CellOperator::Galerkin, MgCycle::Multiplicative) => " Galerkin mult.",
-                };
+                let mut variant = String::new();
+                if *op == CellOperator::Rediscretised {
+                    variant += " re-disc.";
+                }
+                if *cy == MgCycle::Multiplicative {
+                    variant += " mult.";
+                }
+                match gamma {
+                    1 => variant += " V",
+                    2 => variant += " W",
+                    _ => {}
+                }
                 format!("MGCG {levels}{variant}")
             }
         }
@@ -256,6 +265,7 @@ impl Method {
 /// Multigrid settings of the study (`--smooth N`, `--min-fill F`).
 struct Options {
     smooth: usize,
+    gamma: usize,
     min_fill: f64,
 }
 
@@ -301,7 +311,7 @@ fn run(f: &Frozen, m: Method, bandwidth_b_s: f64, opts: &Options) -> Row {
             let info = s.solve(&f.a, &f.b, &mut x, &CpuBackend);
             (info, 24.0 * f.a.rows as f64, s.memory_bytes(), 0, 0)
         }
-        Method::Mg(levels, op, cycle) => {
+        Method::Mg(levels, op, cycle, gamma) => {
             let mut s = ConjugateGradient::new(
                 params,
                 MultigridPreconditioner::new(levels, opts.smooth, opts.smooth)
@@ -309,6 +319,7 @@ fn run(f: &Frozen, m: Method, bandwidth_b_s: f64, opts: &Options) -> Row {
                     .with_cycle(cycle),
             );
             s.preconditioner.min_fill = opts.min_fill;
+            s.preconditioner.cycle_index = if gamma == 0 { opts.gamma } else { gamma };
             s.set_geometry(f.geometry.clone());
             let info = s.solve(&f.a, &f.b, &mut x, &CpuBackend);
             let pb = s.preconditioner.bytes_per_apply(&f.a);
@@ -358,6 +369,7 @@ fn main() {
         .unwrap_or(0.25);
     let opts = Options {
         smooth: value("--smooth").and_then(|s| s.parse().ok()).unwrap_or(2),
+        gamma: value("--gamma").and_then(|s| s.parse().ok()).unwrap_or(2),
         min_fill,
     };
     let only_mg = args.iter().any(|a| a == "--only-mgcg");
@@ -386,21 +398,30 @@ fn main() {
         } else {
             vec![Method::Cg, Method::JacobiCg]
         };
-        for l in [1, 2, 3] {
-            v.push(Method::Mg(
-                l,
-                CellOperator::Rediscretised,
-                MgCycle::Additive,
-            ));
+        // The default (Galerkin, additive, W-cycle unless --gamma) at 1, 2, 3 and most levels.
+        for l in [1, 2, 3, supported] {
+            v.push(Method::Mg(l, CellOperator::Galerkin, MgCycle::Additive, 0));
         }
-        for (op, cy) in [
-            (CellOperator::Rediscretised, MgCycle::Additive),
-            (CellOperator::Rediscretised, MgCycle::Multiplicative),
-            (CellOperator::Galerkin, MgCycle::Additive),
-            (CellOperator::Galerkin, MgCycle::Multiplicative),
-        ] {
-            v.push(Method::Mg(supported, op, cy));
-        }
+        // Variants at the most levels: V-cycle, multiplicative, and the research's form
+        // (re-discretised cell Laplacian, additive, V-cycle).
+        v.push(Method::Mg(
+            supported,
+            CellOperator::Galerkin,
+            MgCycle::Additive,
+            1,
+        ));
+        v.push(Method::Mg(
+            supported,
+            CellOperator::Galerkin,
+            MgCycle::Multiplicative,
+            0,
+        ));
+        v.push(Method::Mg(
+            supported,
+            CellOperator::Rediscretised,
+            MgCycle::Additive,
+            1,
+        ));
         v
     };
     let mut rows: Vec<Row> = vec![];

@@ -163,9 +163,12 @@ pub enum SolverChoice {
         /// How the cell-level operators are built.
         #[serde(default)]
         cell_operator: CellOperator,
-        /// How the cell V-cycle enters the preconditioner.
+        /// How the cell cycle enters the preconditioner.
         #[serde(default)]
         cycle: MgCycle,
+        /// V- or W-cycle over the cell levels.
+        #[serde(default)]
+        shape: MgShape,
     },
 }
 
@@ -175,13 +178,36 @@ pub enum CellOperator {
     /// Finite-difference Laplacian (5-point in 2D, 7-point in 3D) re-discretised on every
     /// level from the cell classification (fluid unknown, Dirichlet free surface, Neumann wall),
     /// scaled to the particle operator, as in the source research.
-    #[default]
     Rediscretised,
-    /// Galerkin projection A_{k+1} = R A_k R^T with piecewise-constant R (for comparison).
+    /// Galerkin projection A_{k+1} = R A_k R^T with piecewise-constant R. The default: with
+    /// the W-cycle its iteration count stays nearly flat from 16k to 1M particles, where the
+    /// re-discretised levels over-correct (BENCHMARKS.md, level study).
+    #[default]
     Galerkin,
 }
 
-/// Where the cell V-cycle sits in the preconditioner.
+/// Cycle shape over the cell levels: how often each level corrects from the next coarser.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum MgShape {
+    /// One coarse correction per level.
+    V,
+    /// Two coarse corrections per level (cheap here: the cell levels are small next to the
+    /// particle matrix).
+    #[default]
+    W,
+}
+
+impl MgShape {
+    /// Coarse corrections per level and cycle (the cycle index gamma).
+    pub fn cycle_index(self) -> usize {
+        match self {
+            MgShape::V => 1,
+            MgShape::W => 2,
+        }
+    }
+}
+
+/// Where the cell cycle sits in the preconditioner.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum MgCycle {
     /// M^-1 = D^-1 + P V R (the research's form): one diagonal scaling plus a cell V-cycle.

@@ -20,13 +20,41 @@
 use super::{CellGeometry, Preconditioner};
 use gpu::ComputeBackend;
 use rayon::prelude::*;
-use sim_core::case::{CellOperator, MgCycle};
+use sim_core::case::{CellOperator, MgCycle, MgShape};
 use sim_core::linalg::CsrMatrix;
-use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// Cell maps are rebuilt every step: a multiply-rotate hash (the Fx hash of rustc) on the
+/// integer cell coordinates is several times faster than the default SipHash here, and the
+/// keys are not attacker-controlled.
+#[derive(Default, Clone, Copy)]
+struct CellHasher(u64);
+
+impl Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.write_u64(*b as u64);
+        }
+    }
+    fn write_i32(&mut self, v: i32) {
+        self.write_u64(v as u32 as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_usize(&mut self, v: usize) {
+        self.write_u64(v as u64);
+    }
+}
+
+type HashMap<K, V> = std::collections::HashMap<K, V, BuildHasherDefault<CellHasher>>;
 
 /// The coarsest level is solved by dense Cholesky when it has at most this many cells, and
 /// coarsening stops there.
-pub const DIRECT_SOLVE_MAX: usize = 400;
+pub const DIRECT_SOLVE_MAX: usize = 64;
 /// Jacobi sweeps on a coarsest level too large for the direct solve (a level count that stops
 /// coarsening early): a fixed sweep count keeps the cycle a fixed symmetric operator.
 const COARSE_SWEEPS: usize = 50;
@@ -86,6 +114,8 @@ pub struct MultigridPreconditioner {
     pub min_fill: f64,
     /// Coarsening stops at a level of at most this many cells, solved by Cholesky.
     pub direct_solve_max: usize,
+    /// Coarse corrections per level and cycle: 1 is the V-cycle, 2 the W-cycle.
+    pub cycle_index: usize,
     geometry: CellGeometry,
     inv_diag0: Vec<f64>,
     /// Level-1 cell of each particle unknown (restriction R from the particles).
@@ -110,6 +140,7 @@ impl MultigridPreconditioner {
             cycle: MgCycle::default(),
             min_fill: 0.25,
             direct_solve_max: DIRECT_SOLVE_MAX,
+            cycle_index: MgShape::default().cycle_index(),
             geometry: CellGeometry::default(),
             inv_diag0: vec![],
             parent0: vec![],
@@ -128,6 +159,11 @@ impl MultigridPreconditioner {
 
     pub fn with_cycle(mut self, cycle: MgCycle) -> Self {
         self.cycle = cycle;
+        self
+    }
+
+    pub fn with_shape(mut self, shape: MgShape) -> Self {
+        self.cycle_index = shape.cycle_index();
         self
     }
 
@@ -208,7 +244,7 @@ fn inverse_diagonal(a: &CsrMatrix) -> Vec<f64> {
 /// aggregates are numbered in order of first appearance, so Morton-ordered rows give
 /// Morton-ordered aggregates (the children of one cell are contiguous in Morton order).
 fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>, Vec<usize>, Vec<u32>) {
-    let mut map: HashMap<[i32; 3], u32> = HashMap::new();
+    let mut map: HashMap<[i32; 3], u32> = HashMap::default();
     let mut parent = Vec::with_capacity(keys.len());
     let mut coarse: Vec<[i32; 3]> = Vec::new();
     let mut last: Option<([i32; 3], u32)> = None;
@@ -239,33 +275,40 @@ fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>, Vec<usize>, Vec<u32
     (parent, coarse, child_start, child)
 }
 
-/// Galerkin coarse operator R A R^T for piecewise-constant aggregation (one coarse row per
-/// aggregate, built in parallel from its children's rows).
+/// Galerkin coarse operator R A R^T for piecewise-constant aggregation: one coarse row per
+/// aggregate, built in parallel from its children's rows with a sparse accumulator (a marker
+/// per coarse column, so each fine nonzero costs O(1); a coarse row has at most 3^d entries).
 fn galerkin(a: &CsrMatrix, parent: &[u32], child_start: &[usize], child: &[u32]) -> CsrMatrix {
     let n_coarse = child_start.len() - 1;
     let rows: Vec<Vec<(u32, f64)>> = (0..n_coarse)
         .into_par_iter()
-        .map(|i| {
-            let mut e: Vec<(u32, f64)> = Vec::new();
-            for &r in &child[child_start[i]..child_start[i + 1]] {
-                let r = r as usize;
-                for k in a.row_start[r]..a.row_start[r + 1] {
-                    let p = parent[a.col[k] as usize];
-                    if p != NO_PARENT {
-                        e.push((p, a.val[k]));
+        .map_init(
+            || vec![u32::MAX; n_coarse],
+            |slot, i| {
+                // slot[c] = position of coarse column c in this row's output, valid when the
+                // entry there has column c (stale slots from other rows are detected).
+                let mut out: Vec<(u32, f64)> = Vec::with_capacity(32);
+                for &r in &child[child_start[i]..child_start[i + 1]] {
+                    let r = r as usize;
+                    for k in a.row_start[r]..a.row_start[r + 1] {
+                        let p = parent[a.col[k] as usize];
+                        if p == NO_PARENT {
+                            continue;
+                        }
+                        let s = slot[p as usize] as usize;
+                        match out.get_mut(s) {
+                            Some(e) if e.0 == p => e.1 += a.val[k],
+                            _ => {
+                                slot[p as usize] = out.len() as u32;
+                                out.push((p, a.val[k]));
+                            }
+                        }
                     }
                 }
-            }
-            e.sort_by_key(|x| x.0);
-            let mut out: Vec<(u32, f64)> = Vec::with_capacity(e.len() / 2 + 1);
-            for (c, v) in e {
-                match out.last_mut() {
-                    Some(l) if l.0 == c => l.1 += v,
-                    _ => out.push((c, v)),
-                }
-            }
-            out
-        })
+                out.sort_by_key(|e| e.0);
+                out
+            },
+        )
         .collect();
     csr_from_rows(rows)
 }
@@ -309,7 +352,7 @@ fn border_classes(
     coords: &[[i32; 3]],
     dim: usize,
 ) -> HashMap<[i32; 3], CellClass> {
-    let mut boundary = HashMap::new();
+    let mut boundary = HashMap::default();
     for &c in coords {
         for n in face_neighbours(c, dim) {
             if !fluid.contains_key(&n) {
@@ -498,66 +541,17 @@ fn cholesky_solve(n: usize, l: &[f64], b: &[f64], x: &mut [f64]) {
 }
 
 impl MultigridPreconditioner {
-    /// One symmetric V-cycle over the cell levels for A_1 x = b, with b in
-    /// `hierarchy[0].b` on entry and x in `hierarchy[0].x` on exit.
+    /// One symmetric cycle over the cell levels for A_1 x = b, with b in `hierarchy[0].b` on
+    /// entry and x in `hierarchy[0].x` on exit: a V-cycle for `cycle_index` 1, a W-cycle for 2.
     fn v_cycle(&mut self) {
-        let nl = self.hierarchy.len();
-        let (omega, pre, post) = (self.omega, self.pre_smooth, self.post_smooth);
-        // Down: smooth from zero, restrict the residual.
-        for k in 0..nl - 1 {
-            let (fine, coarse) = self.hierarchy.split_at_mut(k + 1);
-            let lv = &mut fine[k];
-            jacobi(
-                &lv.a,
-                &lv.inv_diag,
-                &lv.b,
-                &mut lv.x,
-                &mut lv.tmp,
-                pre,
-                omega,
-                true,
-            );
-            spmv(&lv.a, &lv.x, &mut lv.tmp);
-            restrict(
-                &lv.child_start,
-                &lv.child,
-                &lv.b,
-                Some(&lv.tmp),
-                &mut coarse[0].b,
-            );
-        }
-        {
-            let lv = &mut self.hierarchy[nl - 1];
-            match &self.coarse_factor {
-                Some((n, l)) => cholesky_solve(*n, l, &lv.b, &mut lv.x),
-                None => jacobi(
-                    &lv.a,
-                    &lv.inv_diag,
-                    &lv.b,
-                    &mut lv.x,
-                    &mut lv.tmp,
-                    COARSE_SWEEPS,
-                    omega,
-                    true,
-                ),
-            }
-        }
-        // Up: prolong the correction, smooth.
-        for k in (0..nl - 1).rev() {
-            let (fine, coarse) = self.hierarchy.split_at_mut(k + 1);
-            let lv = &mut fine[k];
-            prolong_add(&lv.parent, &coarse[0].x, &mut lv.x);
-            jacobi(
-                &lv.a,
-                &lv.inv_diag,
-                &lv.b,
-                &mut lv.x,
-                &mut lv.tmp,
-                post,
-                omega,
-                false,
-            );
-        }
+        let coarse = self.coarse_factor.as_ref();
+        let (omega, pre, post, gamma) = (
+            self.omega,
+            self.pre_smooth,
+            self.post_smooth,
+            self.cycle_index.max(1),
+        );
+        cycle(&mut self.hierarchy, coarse, omega, pre, post, gamma);
     }
 
     /// Level-1 cells and classes from the geometry; then each coarser level.
@@ -582,7 +576,7 @@ impl MultigridPreconditioner {
         };
         let mut cell_size = g.cell_size_m;
         // Occupied non-fluid level-1 cells.
-        let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::new();
+        let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::default();
         for &c in &g.wall_cells {
             occupied.insert(c, CellClass::Wall);
         }
@@ -593,7 +587,7 @@ impl MultigridPreconditioner {
         // and boundary particles: a corner cell that is mostly wall is still a full cell).
         let (agg_parent, agg_coords, agg_start, _) = aggregate(&g.cell_of_unknown);
         let full = cell_size.powi(dim as i32) / volume;
-        let mut fills: HashMap<[i32; 3], f64> = HashMap::new();
+        let mut fills: HashMap<[i32; 3], f64> = HashMap::default();
         for (k, c) in agg_coords.iter().enumerate() {
             fills.insert(*c, (agg_start[k + 1] - agg_start[k]) as f64 / full);
         }
@@ -646,7 +640,7 @@ impl MultigridPreconditioner {
             if !last {
                 let up = |c: &[i32; 3]| [c[0] >> 1, c[1] >> 1, c[2] >> 1];
                 // Fill of the next level from every occupied cell of this one.
-                let mut next_fill: HashMap<[i32; 3], f64> = HashMap::new();
+                let mut next_fill: HashMap<[i32; 3], f64> = HashMap::default();
                 let children = (1usize << dim) as f64;
                 for (c, f) in &fills {
                     *next_fill.entry(up(c)).or_insert(0.0) += f / children;
@@ -654,7 +648,7 @@ impl MultigridPreconditioner {
                 let merged: Vec<[i32; 3]> = coords.iter().map(up).collect();
                 let (agg_parent, agg_coords, _, _) = aggregate(&merged);
                 // Occupied non-fluid cells of the next level.
-                let mut next: HashMap<[i32; 3], CellClass> = HashMap::new();
+                let mut next: HashMap<[i32; 3], CellClass> = HashMap::default();
                 for (c, class) in occupied.iter() {
                     let e = next.entry(up(c)).or_insert(CellClass::Empty);
                     *e = merge_class(*e, *class);
@@ -691,6 +685,68 @@ impl MultigridPreconditioner {
         self.child_start0 = cs0;
         self.child0 = c0;
     }
+}
+
+/// The cycle on `levels[0]` (the rest are coarser): smooth from zero, `gamma` coarse
+/// corrections (each restricts the current residual, cycles the next level and prolongs),
+/// smooth again. S C^gamma S^T with A-self-adjoint C stays symmetric for any gamma.
+fn cycle(
+    levels: &mut [Level],
+    coarse_factor: Option<&(usize, Vec<f64>)>,
+    omega: f64,
+    pre: usize,
+    post: usize,
+    gamma: usize,
+) {
+    let (lv, rest) = levels.split_first_mut().expect("a level");
+    if rest.is_empty() {
+        match coarse_factor {
+            Some((n, l)) => cholesky_solve(*n, l, &lv.b, &mut lv.x),
+            None => jacobi(
+                &lv.a,
+                &lv.inv_diag,
+                &lv.b,
+                &mut lv.x,
+                &mut lv.tmp,
+                COARSE_SWEEPS,
+                omega,
+                true,
+            ),
+        }
+        return;
+    }
+    jacobi(
+        &lv.a,
+        &lv.inv_diag,
+        &lv.b,
+        &mut lv.x,
+        &mut lv.tmp,
+        pre,
+        omega,
+        true,
+    );
+    for _ in 0..gamma {
+        spmv(&lv.a, &lv.x, &mut lv.tmp);
+        restrict(
+            &lv.child_start,
+            &lv.child,
+            &lv.b,
+            Some(&lv.tmp),
+            &mut rest[0].b,
+        );
+        cycle(rest, coarse_factor, omega, pre, post, gamma);
+        prolong_add(&lv.parent, &rest[0].x, &mut lv.x);
+    }
+    jacobi(
+        &lv.a,
+        &lv.inv_diag,
+        &lv.b,
+        &mut lv.x,
+        &mut lv.tmp,
+        post,
+        omega,
+        false,
+    );
 }
 
 /// Rows with no coarse cell (a cell left out for low fill).

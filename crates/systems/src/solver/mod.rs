@@ -161,6 +161,7 @@ pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
             damping,
             cell_operator,
             cycle,
+            shape,
         } => Box::new(ConjugateGradient::new(
             SolveParams {
                 tol: *tol,
@@ -170,7 +171,8 @@ pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
             MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth)
                 .with_damping(*damping)
                 .with_operator(*cell_operator)
-                .with_cycle(*cycle),
+                .with_cycle(*cycle)
+                .with_shape(*shape),
         )),
     }
 }
