@@ -298,3 +298,47 @@ fn indefinite_preconditioner_falls_back_to_jacobi_and_is_counted() {
     assert_eq!(stats.preconditioner_fallbacks, 3);
     assert_eq!(stats.failures, 0);
 }
+
+/// The level kernels go parallel above 8,192 rows; on a 64k-particle system one application
+/// of every variant is bit-identical on 1 and 2 threads (row-wise work, no reductions).
+#[test]
+fn mgcg_apply_is_identical_on_one_and_two_threads() {
+    let big = {
+        let case = common::load_case("dam_break_2d.ron", &["spacing_m=0.000811"]);
+        let mut sim = Simulation::new(&case);
+        sim.step().expect("step");
+        let ppe = sim.world.resource::<PpeSystem>();
+        let grid = &sim.world.resource::<GridIndex>().grid;
+        Frozen {
+            a: ppe.matrix.clone(),
+            b: ppe.rhs.clone(),
+            cells: cell_geometry(sim.arrays::<DVec2>(), ppe, grid),
+        }
+    };
+    assert!(big.a.rows > 60_000, "{} unknowns", big.a.rows);
+    let r = random_vector(big.a.rows, 7);
+    for v in VARIANTS {
+        let apply = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            pool.install(|| {
+                let mut mg = MultigridPreconditioner::new(6, 2, 2)
+                    .with_operator(v.0)
+                    .with_cycle(v.1)
+                    .with_shape(v.2);
+                mg.set_geometry(big.cells.clone());
+                mg.setup(&big.a);
+                let mut z = vec![0.0; big.a.rows];
+                mg.apply(&big.a, &r, &mut z, &CpuBackend);
+                z
+            })
+        };
+        let (z1, z2) = (apply(1), apply(2));
+        assert!(
+            z1.iter().zip(&z2).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{v:?}: 1 and 2 threads differ"
+        );
+    }
+}
