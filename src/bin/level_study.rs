@@ -10,7 +10,7 @@
 //! `DIR/level_study.svg`.
 //!
 //! `cargo run --release --bin level_study -- [--quick] [--max-fluid N] [--late-time S] [--out DIR]`
-//! (experiments: `--scenes 2d_early,2d_late,3d_early`, `--only-mgcg`, `--smooth N`, `--gamma 1` (V-cycle; default 2, the W-cycle),
+//! (experiments: `--scenes 2d_early,2d_late,3d_early`, `--only-mgcg`, `--smooth N`, `--gamma 1` (V-cycle; default 2, the W-cycle), `--operator rediscretised`,
 //! `--min-fill F`, `--fresh` to rerun the cached late-time base state)
 //!
 //! The late-time systems come from one dam break run at a / 45 (4,050 fluid particles) to
@@ -264,6 +264,8 @@ impl Method {
 
 /// Multigrid settings of the study (`--smooth N`, `--min-fill F`).
 struct Options {
+    /// Cell operator of the default rows (`--operator rediscretised`).
+    operator: CellOperator,
     smooth: usize,
     gamma: usize,
     min_fill: f64,
@@ -368,6 +370,10 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(0.25);
     let opts = Options {
+        operator: match value("--operator").as_deref() {
+            Some("rediscretised") => CellOperator::Rediscretised,
+            _ => CellOperator::Galerkin,
+        },
         smooth: value("--smooth").and_then(|s| s.parse().ok()).unwrap_or(2),
         gamma: value("--gamma").and_then(|s| s.parse().ok()).unwrap_or(2),
         min_fill,
@@ -400,7 +406,7 @@ fn main() {
         };
         // The default (Galerkin, additive, W-cycle unless --gamma) at 1, 2, 3 and most levels.
         for l in [1, 2, 3, supported] {
-            v.push(Method::Mg(l, CellOperator::Galerkin, MgCycle::Additive, 0));
+            v.push(Method::Mg(l, opts.operator, MgCycle::Additive, 0));
         }
         // Variants at the most levels: V-cycle, multiplicative, and the research's form
         // (re-discretised cell Laplacian, additive, V-cycle).
