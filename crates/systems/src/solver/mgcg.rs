@@ -240,10 +240,10 @@ fn inverse_diagonal(a: &CsrMatrix) -> Vec<f64> {
         .collect()
 }
 
-/// Aggregate rows by key: (parent of each row, key of each aggregate, children CSR). The
+/// Aggregate rows by key: (parent of each row, key of each aggregate). The
 /// aggregates are numbered in order of first appearance, so Morton-ordered rows give
 /// Morton-ordered aggregates (the children of one cell are contiguous in Morton order).
-fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>, Vec<usize>, Vec<u32>) {
+fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>) {
     let mut map: HashMap<[i32; 3], u32> = HashMap::default();
     let mut parent = Vec::with_capacity(keys.len());
     let mut coarse: Vec<[i32; 3]> = Vec::new();
@@ -259,20 +259,7 @@ fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>, Vec<usize>, Vec<u32
         last = Some((*k, id));
         parent.push(id);
     }
-    let mut child_start = vec![0usize; coarse.len() + 1];
-    for &p in &parent {
-        child_start[p as usize + 1] += 1;
-    }
-    for i in 0..coarse.len() {
-        child_start[i + 1] += child_start[i];
-    }
-    let mut fill = child_start.clone();
-    let mut child = vec![0u32; parent.len()];
-    for (r, &p) in parent.iter().enumerate() {
-        child[fill[p as usize]] = r as u32;
-        fill[p as usize] += 1;
-    }
-    (parent, coarse, child_start, child)
+    (parent, coarse)
 }
 
 /// Galerkin coarse operator R A R^T for piecewise-constant aggregation: one coarse row per
@@ -585,7 +572,8 @@ impl MultigridPreconditioner {
         }
         // Level 1: the cells holding unknowns, and the fill of every occupied cell (unknown
         // and boundary particles: a corner cell that is mostly wall is still a full cell).
-        let (agg_parent, agg_coords, agg_start, _) = aggregate(&g.cell_of_unknown);
+        let (agg_parent, agg_coords) = aggregate(&g.cell_of_unknown);
+        let (agg_start, _) = children_of(&agg_parent, agg_coords.len());
         let full = cell_size.powi(dim as i32) / volume;
         let mut fills: HashMap<[i32; 3], f64> = HashMap::default();
         for (k, c) in agg_coords.iter().enumerate() {
@@ -646,7 +634,7 @@ impl MultigridPreconditioner {
                     *next_fill.entry(up(c)).or_insert(0.0) += f / children;
                 }
                 let merged: Vec<[i32; 3]> = coords.iter().map(up).collect();
-                let (agg_parent, agg_coords, _, _) = aggregate(&merged);
+                let (agg_parent, agg_coords) = aggregate(&merged);
                 // Occupied non-fluid cells of the next level.
                 let mut next: HashMap<[i32; 3], CellClass> = HashMap::default();
                 for (c, class) in occupied.iter() {
