@@ -29,7 +29,12 @@ const VARIANTS: [(CellOperator, MgCycle, MgShape); 5] = [
 ];
 
 fn frozen<V: Vector>(case: &str, steps: usize) -> Frozen {
-    let mut sim = Simulation::new(&common::load_case(case, &[]));
+    frozen_with::<V>(case, &[], steps)
+}
+
+/// The PPE system of `case` (with `overrides`) after `steps` steps.
+fn frozen_with<V: Vector>(case: &str, overrides: &[&str], steps: usize) -> Frozen {
+    let mut sim = Simulation::new(&common::load_case(case, overrides));
     for _ in 0..steps {
         sim.step().expect("step");
     }
@@ -41,6 +46,15 @@ fn frozen<V: Vector>(case: &str, steps: usize) -> Frozen {
         a: ppe.matrix.clone(),
         b: ppe.rhs.clone(),
         cells,
+    }
+}
+
+/// Relative tolerance 1e-8, the cases' default.
+fn params() -> SolveParams {
+    SolveParams {
+        tol: 1e-8,
+        max_iter: 5000,
+        record_history: false,
     }
 }
 
@@ -85,11 +99,7 @@ fn check_spd(f: &Frozen, levels: usize, (op, cycle, shape): (CellOperator, MgCyc
 }
 
 fn solve_both(f: &Frozen, (op, cycle, shape): (CellOperator, MgCycle, MgShape)) -> (usize, usize) {
-    let params = SolveParams {
-        tol: 1e-8,
-        max_iter: 5000,
-        record_history: false,
-    };
+    let params = params();
     let mut x_cg = vec![0.0; f.a.rows];
     let cg = ConjugateGradient::new(params.clone(), IdentityPreconditioner)
         .solve(&f.a, &f.b, &mut x_cg, &CpuBackend)
@@ -263,11 +273,7 @@ impl isph::systems::solver::Preconditioner for Negated {
 #[test]
 fn indefinite_preconditioner_falls_back_to_jacobi_and_is_counted() {
     let f = frozen::<DVec2>("dam_break_2d.ron", 5);
-    let params = SolveParams {
-        tol: 1e-8,
-        max_iter: 5000,
-        record_history: false,
-    };
+    let params = params();
     let mut x = vec![0.0; f.a.rows];
     let info = ConjugateGradient::new(params.clone(), Negated)
         .solve(&f.a, &f.b, &mut x, &CpuBackend)
@@ -303,18 +309,7 @@ fn indefinite_preconditioner_falls_back_to_jacobi_and_is_counted() {
 /// of every variant is bit-identical on 1 and 2 threads (row-wise work, no reductions).
 #[test]
 fn mgcg_apply_is_identical_on_one_and_two_threads() {
-    let big = {
-        let case = common::load_case("dam_break_2d.ron", &["spacing_m=0.000811"]);
-        let mut sim = Simulation::new(&case);
-        sim.step().expect("step");
-        let ppe = sim.world.resource::<PpeSystem>();
-        let grid = &sim.world.resource::<GridIndex>().grid;
-        Frozen {
-            a: ppe.matrix.clone(),
-            b: ppe.rhs.clone(),
-            cells: cell_geometry(sim.arrays::<DVec2>(), ppe, grid),
-        }
-    };
+    let big = frozen_with::<DVec2>("dam_break_2d.ron", &["spacing_m=0.000811"], 1);
     assert!(big.a.rows > 60_000, "{} unknowns", big.a.rows);
     let r = random_vector(big.a.rows, 7);
     for v in VARIANTS {

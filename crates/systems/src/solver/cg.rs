@@ -118,25 +118,35 @@ impl<P: Preconditioner> PressureSolver for ConjugateGradient<P> {
                 info.relative_residual = rel;
                 return Ok(info);
             }
-            let precondition = |cg: &mut Self, fallback: &mut Option<JacobiPreconditioner>| {
+            // z = M^-1 r and r.z; a non-positive r.z means M lost positive definiteness:
+            // the first time, switch to Jacobi and restart from the current iterate (None);
+            // with Jacobi too, a breakdown.
+            let precondition = |cg: &mut Self,
+                                fallback: &mut Option<JacobiPreconditioner>,
+                                info: &mut SolveInfo,
+                                iteration: usize|
+             -> Result<Option<f64>, SolveError> {
                 match fallback {
                     Some(j) => j.apply(a, &cg.r, &mut cg.z, backend),
                     None => cg.preconditioner.apply(a, &cg.r, &mut cg.z, backend),
                 }
-                backend.dot(&cg.r, &cg.z)
-            };
-            let mut rz = precondition(self, &mut fallback);
-            if !(rz > 0.0) {
-                if fallback.is_none() && rz.is_finite() {
-                    fallback = Some(jacobi_for(a));
+                let rz = backend.dot(&cg.r, &cg.z);
+                if rz > 0.0 {
+                    Ok(Some(rz))
+                } else if fallback.is_none() && rz.is_finite() {
+                    *fallback = Some(jacobi_for(a));
                     info.fell_back_to_jacobi = true;
-                    continue 'restart;
+                    Ok(None)
+                } else {
+                    Err(SolveError::Breakdown {
+                        iteration,
+                        what: "r.z <= 0 (preconditioner not positive definite)",
+                    })
                 }
-                return Err(SolveError::Breakdown {
-                    iteration: it,
-                    what: "r.z <= 0 (preconditioner not positive definite)",
-                });
-            }
+            };
+            let Some(mut rz) = precondition(self, &mut fallback, &mut info, it)? else {
+                continue 'restart;
+            };
             self.p.copy_from_slice(&self.z);
             while it < self.params.max_iter {
                 it += 1;
@@ -166,20 +176,9 @@ impl<P: Preconditioner> PressureSolver for ConjugateGradient<P> {
                     info.relative_residual = rel;
                     return Ok(info);
                 }
-                let rz_new = precondition(self, &mut fallback);
-                if !(rz_new > 0.0) {
-                    if fallback.is_none() && rz_new.is_finite() {
-                        // Detected loss of positive definiteness: finish with Jacobi-PCG
-                        // from the current iterate (counted by the caller).
-                        fallback = Some(jacobi_for(a));
-                        info.fell_back_to_jacobi = true;
-                        continue 'restart;
-                    }
-                    return Err(SolveError::Breakdown {
-                        iteration: it,
-                        what: "r.z <= 0 (preconditioner not positive definite)",
-                    });
-                }
+                let Some(rz_new) = precondition(self, &mut fallback, &mut info, it)? else {
+                    continue 'restart;
+                };
                 let beta = rz_new / rz;
                 rz = rz_new;
                 backend.xpby(&self.z, beta, &mut self.p);

@@ -216,17 +216,22 @@ impl MultigridPreconditioner {
         if self.cycle == MgCycle::Multiplicative {
             bytes += (self.pre_smooth + self.post_smooth) as f64 * sweep(particle_matrix);
         }
+        // Level k (0 = level 1) is visited gamma^k times per cycle; each visit smooths
+        // pre + post times and makes gamma coarse corrections (residual, restrict, prolong).
+        let gamma = self.cycle_index.max(1) as f64;
         let last = self.hierarchy.len().saturating_sub(1);
         for (k, lv) in self.hierarchy.iter().enumerate() {
+            let visits = gamma.powi(k as i32);
             if k == last {
-                bytes += match &self.coarse_factor {
-                    Some((n, _)) => 8.0 * (*n * *n) as f64,
-                    None => COARSE_SWEEPS as f64 * sweep(&lv.a),
-                };
+                bytes += visits
+                    * match &self.coarse_factor {
+                        Some((n, _)) => 8.0 * (*n * *n) as f64,
+                        None => COARSE_SWEEPS as f64 * sweep(&lv.a),
+                    };
             } else {
-                bytes += (self.pre_smooth + self.post_smooth) as f64 * sweep(&lv.a)
-                    + spmv(&lv.a)
-                    + 48.0 * lv.a.rows as f64;
+                bytes += visits
+                    * ((self.pre_smooth + self.post_smooth) as f64 * sweep(&lv.a)
+                        + gamma * (spmv(&lv.a) + 48.0 * lv.a.rows as f64));
             }
         }
         bytes
@@ -618,7 +623,6 @@ impl MultigridPreconditioner {
             let inv_diag = inverse_diagonal(&op);
             let mut lv = Level {
                 inv_diag,
-                coords: coords.clone(),
                 boundary,
                 b: vec![0.0; n],
                 x: vec![0.0; n],
@@ -652,7 +656,7 @@ impl MultigridPreconditioner {
                 lv.parent = parent;
                 lv.child_start = cs;
                 lv.child = ch;
-                coords = coarse;
+                lv.coords = std::mem::replace(&mut coords, coarse);
                 if coords.is_empty() {
                     lv.parent.clear();
                     lv.child_start.clear();
@@ -661,6 +665,9 @@ impl MultigridPreconditioner {
                     self.hierarchy.push(lv);
                     break;
                 }
+            }
+            if last {
+                lv.coords = std::mem::take(&mut coords);
             }
             lv.a = op;
             self.hierarchy.push(lv);
