@@ -51,6 +51,8 @@ pub fn write_loglog_svg(
     columns: usize,
     panel_size: (u32, u32),
 ) -> Result<(), String> {
+    // Text is measured with the embedded font (plotters' ab_glyph backend).
+    crate::output::pictures::ensure_font();
     let columns = columns.max(1);
     let rows = panels.len().div_ceil(columns).max(1);
     let size = (panel_size.0 * columns as u32, panel_size.1 * rows as u32);

@@ -1,15 +1,28 @@
 //! Running a case to disk: `probes.csv` (appended and flushed as the run goes, so a run that
-//! fails keeps every sample up to its last good step), `case.ron` (the resolved case), and
-//! `summary.json` (written at the end, whatever the outcome).
+//! fails keeps every sample up to its last good step), `case.ron` (the resolved case),
+//! `summary.json` (written at the end, whatever the outcome), and the outputs of
+//! [`crate::output`]: the Rerun recording, the VTK series, checkpoints and pictures.
 
+use crate::output::checkpoint::{Checkpoint, CHECKPOINT_FILE};
+use crate::output::{self, OutputPlan, Outputs};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use sim_core::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 use systems::ppe_assembly::{PpeDumpRequest, PpeSnapshot};
 use systems::prelude::*;
+
+/// Where the Rerun recording goes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum RrdChoice {
+    /// `recording.rrd` in the output folder (`recording_resumed_step<N>.rrd` on resume),
+    /// unless the case sets `output.rerun: false`.
+    #[default]
+    Default,
+    Path(PathBuf),
+    Off,
+}
 
 #[derive(Clone, Debug, Default)]
 pub struct RunOptions {
@@ -26,21 +39,62 @@ pub struct RunOptions {
     pub progress: bool,
     /// Write the PPE system of this step (1-based) in Matrix Market format.
     pub dump_ppe_step: Option<u64>,
+    pub rrd: RrdChoice,
+    /// Override the case's `output.color_by`.
+    pub color_by: Option<ColorField>,
+    /// Write `checkpoint.isph` every this many simulated seconds (and at the end).
+    pub checkpoint_every_s: Option<f64>,
+    /// Skip the VTK files and the pictures whatever the case says (quick runs, tests).
+    pub no_vtk: bool,
+    pub no_pictures: bool,
+}
+
+/// `isph resume DIR`: continue the run whose outputs are in `dir` from its checkpoint.
+#[derive(Clone, Debug, Default)]
+pub struct ResumeOptions {
+    pub dir: PathBuf,
+    pub threads: Option<usize>,
+    /// Stop at this simulated time instead of the case's end time.
+    pub until_s: Option<f64>,
+    pub progress: bool,
+    pub rrd: RrdChoice,
+    pub no_vtk: bool,
+    pub no_pictures: bool,
 }
 
 /// Load, validate and build a case; returns the case and its simulation.
 pub fn load(options: &RunOptions) -> Result<(Case, Simulation)> {
+    load_with(options, |_| {})
+}
+
+/// As [`load`], with `customise` called on the simulation before its schedule is built (to
+/// register systems of one's own).
+pub fn load_with(
+    options: &RunOptions,
+    customise: impl FnOnce(&mut Simulation),
+) -> Result<(Case, Simulation)> {
     let mut case = Case::load_with_overrides(&options.case_path, &options.overrides)?;
     if let Some(t) = options.until_s {
-        if !(t.is_finite() && t > 0.0) {
-            bail!("--until: must be a positive time in s, got {t}");
-        }
-        case.time.end_s = t;
+        set_end_time(&mut case, t)?;
     }
-    let mut sim = Simulation::new(&case);
+    let sim = build(&case, customise)?;
+    Ok((case, sim))
+}
+
+fn set_end_time(case: &mut Case, t: f64) -> Result<()> {
+    if !(t.is_finite() && t > 0.0) {
+        bail!("--until: must be a positive time in s, got {t}");
+    }
+    case.time.end_s = t;
+    Ok(())
+}
+
+fn build(case: &Case, customise: impl FnOnce(&mut Simulation)) -> Result<Simulation> {
+    let mut sim = Simulation::new(case);
+    customise(&mut sim);
     sim.initialize()
         .map_err(|e| anyhow::anyhow!("schedule: {e}"))?;
-    Ok((case, sim))
+    Ok(sim)
 }
 
 pub fn default_out_dir(case_path: &Path) -> PathBuf {
@@ -50,44 +104,199 @@ pub fn default_out_dir(case_path: &Path) -> PathBuf {
     PathBuf::from("out").join(stem)
 }
 
-/// Run a case to its end time (or `until_s`), writing outputs. Returns the summary; a run
-/// stopped by a fault is an error after its summary has been written.
-pub fn run_case(options: &RunOptions) -> Result<Summary> {
-    match options.threads {
-        Some(n) => {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .build()
-                .context("building the thread pool")?;
-            pool.install(|| run_inner(options))
-        }
-        None => run_inner(options),
+fn in_pool<T: Send>(threads: Option<usize>, f: impl FnOnce() -> Result<T> + Send) -> Result<T> {
+    match threads {
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .context("building the thread pool")?
+            .install(f),
+        None => f(),
     }
 }
 
-fn run_inner(options: &RunOptions) -> Result<Summary> {
-    let (case, mut sim) = load(options)?;
-    let out_dir = options
-        .out_dir
-        .clone()
-        .unwrap_or_else(|| default_out_dir(&options.case_path));
-    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+/// Run a case to its end time (or `until_s`), writing outputs. Returns the summary; a run
+/// stopped by a fault is an error after its summary has been written.
+pub fn run_case(options: &RunOptions) -> Result<Summary> {
+    run_case_with(options, |_| {})
+}
+
+/// As [`run_case`], with `customise` called on the simulation before its schedule is built:
+/// a program that adds its own systems runs them with every output of the `isph` command.
+pub fn run_case_with(
+    options: &RunOptions,
+    customise: impl FnOnce(&mut Simulation) + Send,
+) -> Result<Summary> {
+    in_pool(options.threads, || {
+        let (case, sim) = load_with(options, customise)?;
+        let out_dir = options
+            .out_dir
+            .clone()
+            .unwrap_or_else(|| default_out_dir(&options.case_path));
+        std::fs::create_dir_all(&out_dir)
+            .with_context(|| format!("creating {}", out_dir.display()))?;
+        if let Some(t) = options.checkpoint_every_s {
+            if !(t.is_finite() && t > 0.0) {
+                bail!("--checkpoint-every: must be a positive time in s, got {t}");
+            }
+        }
+        let plan = plan_for(
+            &case,
+            &out_dir,
+            options.rrd.clone(),
+            options.color_by,
+            options.checkpoint_every_s,
+            options.no_vtk,
+            options.no_pictures,
+            "recording.rrd",
+        );
+        execute(
+            case,
+            sim,
+            &out_dir,
+            plan,
+            None,
+            options.progress,
+            options.dump_ppe_step,
+        )
+    })
+}
+
+/// Continue a run from `DIR/checkpoint.isph`: the same case, state and output series; the run
+/// goes on exactly as if it had not been stopped.
+pub fn resume_case(options: &ResumeOptions) -> Result<Summary> {
+    in_pool(options.threads, || {
+        let dir = &options.dir;
+        let path = dir.join(CHECKPOINT_FILE);
+        if !path.exists() {
+            bail!(
+                "{}: no checkpoint to resume from (runs write one with --checkpoint-every T)",
+                path.display()
+            );
+        }
+        let checkpoint = Checkpoint::read(&path)?;
+        let file = format!("{} (the case inside it)", path.display());
+        let mut case = Case::parse(&checkpoint.case_ron, &file)?;
+        case.validate()
+            .map_err(|(key, message)| CaseError::Invalid {
+                file: file.clone(),
+                key,
+                message,
+            })?;
+        if let Some(t) = options.until_s {
+            set_end_time(&mut case, t)?;
+        }
+        let mut sim = build(&case, |_| {})?;
+        checkpoint
+            .restore(&mut sim)
+            .with_context(|| format!("restoring {}", path.display()))?;
+        let names = sim.world.resource::<ProbeLog>().names.clone();
+        output::rewrite_probes_csv(&dir.join("probes.csv"), &names, &checkpoint.probe_rows)?;
+        let every = checkpoint.outputs.checkpoint_every_s;
+        let rrd_name = format!("recording_resumed_step{}.rrd", checkpoint.step);
+        let plan = plan_for(
+            &case,
+            dir,
+            options.rrd.clone(),
+            None,
+            every.is_finite().then_some(every),
+            options.no_vtk,
+            options.no_pictures,
+            &rrd_name,
+        );
+        execute(
+            case,
+            sim,
+            dir,
+            plan,
+            Some(checkpoint),
+            options.progress,
+            None,
+        )
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn plan_for(
+    case: &Case,
+    dir: &Path,
+    rrd: RrdChoice,
+    color_by: Option<ColorField>,
+    checkpoint_every_s: Option<f64>,
+    no_vtk: bool,
+    no_pictures: bool,
+    rrd_name: &str,
+) -> OutputPlan {
+    let o = &case.output;
+    OutputPlan {
+        rrd: match rrd {
+            RrdChoice::Default if o.rerun => Some(dir.join(rrd_name)),
+            RrdChoice::Default | RrdChoice::Off => None,
+            RrdChoice::Path(p) => Some(p),
+        },
+        vtk: o.vtk && !no_vtk,
+        pictures: o.pictures && !no_pictures,
+        color_by: color_by.unwrap_or(o.color_by),
+        frame_interval_s: o.frame_interval_s,
+        checkpoint_every_s,
+        probe_references: o.probe_references.clone(),
+        probe_units: case
+            .probes
+            .iter()
+            .map(|p| {
+                let unit = match p {
+                    Probe::Pressure { .. } => "Pa",
+                    Probe::WaterHeight { .. } | Probe::Front { .. } => "m",
+                };
+                (p.name().to_string(), unit)
+            })
+            .collect(),
+    }
+}
+
+fn execute(
+    case: Case,
+    mut sim: Simulation,
+    out_dir: &Path,
+    plan: OutputPlan,
+    resumed: Option<Checkpoint>,
+    progress: bool,
+    dump_ppe_step: Option<u64>,
+) -> Result<Summary> {
     let resolved = ron::ser::to_string_pretty(&case, ron::ser::PrettyConfig::default())
         .context("serialising the resolved case")?;
-    std::fs::write(out_dir.join("case.ron"), resolved).context("writing case.ron")?;
+    std::fs::write(out_dir.join("case.ron"), &resolved).context("writing case.ron")?;
     let probes_path = out_dir.join("probes.csv");
-    let mut probes = std::io::BufWriter::new(
-        std::fs::File::create(&probes_path)
-            .with_context(|| format!("creating {}", probes_path.display()))?,
-    );
     let names = sim.world.resource::<ProbeLog>().names.clone();
-    writeln!(probes, "t,{}", names.join(",")).context("writing probes.csv")?;
-    probes.flush()?;
+    let mut written_rows = 0usize;
+    let mut probes = if let Some(c) = &resumed {
+        written_rows = c.probe_rows.len();
+        std::io::BufWriter::new(
+            std::fs::OpenOptions::new()
+                .append(true)
+                .open(&probes_path)
+                .with_context(|| format!("opening {}", probes_path.display()))?,
+        )
+    } else {
+        let mut f = std::io::BufWriter::new(
+            std::fs::File::create(&probes_path)
+                .with_context(|| format!("creating {}", probes_path.display()))?,
+        );
+        writeln!(f, "t,{}", names.join(",")).context("writing probes.csv")?;
+        f.flush()?;
+        f
+    };
+    let mut outputs = Outputs::start(
+        out_dir,
+        plan,
+        &resolved,
+        &mut sim,
+        resumed.as_ref().map(|c| &c.outputs),
+    )?;
 
-    sim.world
-        .insert_resource(PpeDumpRequest(options.dump_ppe_step));
+    sim.world.insert_resource(PpeDumpRequest(dump_ppe_step));
     let end_s = case.time.end_s;
-    let bar = if options.progress {
+    let bar = if progress {
         let bar = ProgressBar::new(1000);
         bar.set_style(
             ProgressStyle::with_template(
@@ -99,28 +308,34 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
     } else {
         ProgressBar::hidden()
     };
-    let wall = Instant::now();
-    let mut written_rows = 0usize;
-    let mut failures_reported = 0u64;
-    let mut io_error: Option<std::io::Error> = None;
+    let mut failures_reported = sim.world.resource::<SolverStats>().failures;
+    let mut io_error: Option<anyhow::Error> = None;
     let result = sim.run_until(end_s, |sim| {
+        if sim.world.resource::<RunFault>().0.is_some() {
+            return; // keep the last good outputs
+        }
         let log = sim.world.resource::<ProbeLog>();
         for row in &log.rows[written_rows..] {
             let line: Vec<String> = row.iter().map(|v| format!("{v:.9e}")).collect();
             if let Err(e) = writeln!(probes, "{}", line.join(",")) {
-                io_error.get_or_insert(e);
+                io_error.get_or_insert(e.into());
             }
         }
         if log.rows.len() > written_rows {
             written_rows = log.rows.len();
             if let Err(e) = probes.flush() {
-                io_error.get_or_insert(e);
+                io_error.get_or_insert(e.into());
+            }
+        }
+        if io_error.is_none() {
+            if let Err(e) = outputs.after_step(sim) {
+                io_error = Some(e);
             }
         }
         let clock = sim.world.resource::<SimClock>();
-        if options.dump_ppe_step == Some(clock.step) {
-            if let Err(e) = write_ppe_dump(sim.world.resource::<PpeSnapshot>(), &out_dir) {
-                io_error.get_or_insert(e);
+        if dump_ppe_step == Some(clock.step) {
+            if let Err(e) = write_ppe_dump(sim.world.resource::<PpeSnapshot>(), out_dir) {
+                io_error.get_or_insert(e.into());
             }
         }
         let stats = sim.world.resource::<SolverStats>();
@@ -135,7 +350,6 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
             });
         }
         if clock.step % 10 == 0 {
-            let stats = sim.world.resource::<SolverStats>();
             bar.set_position(((clock.time_s / end_s) * 1000.0) as u64);
             bar.set_message(format!(
                 "t={:.4}s step={} dt={:.2e}s ({}) solver it={}",
@@ -144,15 +358,17 @@ fn run_inner(options: &RunOptions) -> Result<Summary> {
         }
     });
     bar.finish_and_clear();
-    let wall_s = wall.elapsed().as_secs_f64();
     if let Some(e) = io_error {
-        bail!("writing {}: {e}", probes_path.display());
+        return Err(e.context(format!("writing the outputs in {}", out_dir.display())));
     }
+    outputs.finish(&mut sim, result.is_ok())?;
+    let wall_s = outputs.wall_time_s();
     let status = match &result {
         Ok(()) => "completed".to_string(),
         Err(f) => format!("failed at step {} in {}: {}", f.step, f.stage, f.message),
     };
-    let summary = Summary::collect(&sim, &case.name, status, wall_s);
+    let mut summary = Summary::collect(&sim, &case.name, status, wall_s);
+    summary.output_wall_time_s = outputs.output_wall_s;
     let json = serde_json::to_string_pretty(&summary).context("serialising the summary")?;
     std::fs::write(out_dir.join("summary.json"), json + "\n").context("writing summary.json")?;
     if let Err(f) = result {

@@ -10,13 +10,14 @@
 
 pub mod charts;
 pub mod driver;
+pub mod output;
 
 pub use gpu;
 pub use sim_core;
 pub use systems;
 
 pub mod prelude {
-    pub use crate::driver::{run_case, RunOptions};
+    pub use crate::driver::{resume_case, run_case, ResumeOptions, RrdChoice, RunOptions};
     pub use bevy_ecs::prelude::*;
     pub use sim_core::prelude::*;
     pub use systems::prelude::*;

@@ -2,7 +2,8 @@
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use isph::driver::{self, RunOptions};
+use isph::driver::{self, ResumeOptions, RrdChoice, RunOptions};
+use isph::sim_core::case::ColorField;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -16,9 +17,37 @@ struct Cli {
     command: Command,
 }
 
+/// Output flags shared by `run` and `resume`.
+#[derive(clap::Args, Clone, Debug, Default)]
+struct OutputFlags {
+    /// Write the Rerun recording here (default DIR/recording.rrd).
+    #[arg(long, value_name = "PATH", conflicts_with = "no_rrd")]
+    rrd: Option<PathBuf>,
+    /// Write no Rerun recording.
+    #[arg(long)]
+    no_rrd: bool,
+    /// Write no VTK files.
+    #[arg(long)]
+    no_vtk: bool,
+    /// Write no end-of-run pictures.
+    #[arg(long)]
+    no_pictures: bool,
+}
+
+impl OutputFlags {
+    fn rrd(&self) -> RrdChoice {
+        match (&self.rrd, self.no_rrd) {
+            (_, true) => RrdChoice::Off,
+            (Some(p), _) => RrdChoice::Path(p.clone()),
+            _ => RrdChoice::Default,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
-    /// Run a case and write probes.csv, case.ron and summary.json.
+    /// Run a case: probes.csv, case.ron, summary.json, recording.rrd (Rerun), particles.pvd and
+    /// frames/ (ParaView), snapshot.png and probe_<name>.png, and checkpoints on request.
     Run {
         /// Case file (RON).
         case: PathBuf,
@@ -37,6 +66,28 @@ enum Command {
         /// Write step N's PPE system (Matrix Market) and particles into the output folder.
         #[arg(long = "dump-ppe", value_name = "STEP")]
         dump_ppe: Option<u64>,
+        /// Colour the particles by: pressure_pa, speed_m_s, kind, free_surface, neighbours.
+        #[arg(long = "color-by", value_name = "FIELD", value_parser = parse_color_field)]
+        color_by: Option<ColorField>,
+        /// Write DIR/checkpoint.isph every T simulated seconds and at the end (resume with
+        /// `isph resume DIR`).
+        #[arg(long = "checkpoint-every", value_name = "T")]
+        checkpoint_every: Option<f64>,
+        #[command(flatten)]
+        outputs: OutputFlags,
+    },
+    /// Continue a run from DIR/checkpoint.isph, bit for bit as if it had not stopped.
+    Resume {
+        /// The run's output folder.
+        dir: PathBuf,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Stop at this simulated time in s (default: the case's end time).
+        #[arg(long)]
+        until: Option<f64>,
+        #[command(flatten)]
+        outputs: OutputFlags,
     },
     /// Parse and validate a case; print the resolved parameters and particle counts.
     Check {
@@ -44,6 +95,21 @@ enum Command {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
     },
+}
+
+fn parse_color_field(name: &str) -> Result<ColorField, String> {
+    ColorField::from_name(name).ok_or_else(|| {
+        let names: Vec<&str> = ColorField::ALL.iter().map(|f| f.name()).collect();
+        format!("unknown field {name:?}; one of {}", names.join(", "))
+    })
+}
+
+fn print_summary(s: &isph::systems::summary::Summary, out_dir: &std::path::Path) {
+    println!(
+        "{}: {} after {} steps, t = {:.4} s, {:.1} s wall, {:.2} us/particle-step, {:.1} solver iterations/step (max {}), outputs in {}",
+        s.case, s.status, s.steps, s.sim_time_s, s.wall_time_s, s.us_per_particle_step,
+        s.solver_iterations_mean, s.solver_iterations_max, out_dir.display()
+    );
 }
 
 fn main() {
@@ -62,6 +128,9 @@ fn run() -> Result<()> {
             threads,
             until,
             dump_ppe,
+            color_by,
+            checkpoint_every,
+            outputs,
         } => {
             if threads == Some(0) {
                 anyhow::bail!("--threads: must be at least 1");
@@ -74,17 +143,40 @@ fn run() -> Result<()> {
                 until_s: until,
                 progress: true,
                 dump_ppe_step: dump_ppe,
+                rrd: outputs.rrd(),
+                color_by,
+                checkpoint_every_s: checkpoint_every,
+                no_vtk: outputs.no_vtk,
+                no_pictures: outputs.no_pictures,
             };
             let out_dir = options
                 .out_dir
                 .clone()
                 .unwrap_or_else(|| driver::default_out_dir(&options.case_path));
             let s = driver::run_case(&options)?;
-            println!(
-                "{}: {} after {} steps, t = {:.4} s, {:.1} s wall, {:.2} us/particle-step, {:.1} solver iterations/step (max {}), outputs in {}",
-                s.case, s.status, s.steps, s.sim_time_s, s.wall_time_s, s.us_per_particle_step,
-                s.solver_iterations_mean, s.solver_iterations_max, out_dir.display()
-            );
+            print_summary(&s, &out_dir);
+            Ok(())
+        }
+        Command::Resume {
+            dir,
+            threads,
+            until,
+            outputs,
+        } => {
+            if threads == Some(0) {
+                anyhow::bail!("--threads: must be at least 1");
+            }
+            let options = ResumeOptions {
+                dir: dir.clone(),
+                threads,
+                until_s: until,
+                progress: true,
+                rrd: outputs.rrd(),
+                no_vtk: outputs.no_vtk,
+                no_pictures: outputs.no_pictures,
+            };
+            let s = driver::resume_case(&options)?;
+            print_summary(&s, &dir);
             Ok(())
         }
         Command::Check { case, overrides } => {

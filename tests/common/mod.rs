@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+pub mod rrd;
+
 use isph::prelude::*;
 use std::path::{Path, PathBuf};
 

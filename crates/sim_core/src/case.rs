@@ -275,14 +275,104 @@ pub struct OutputParams {
     /// Probe sampling interval in s; 0 samples every step.
     #[serde(default = "default_probe_interval")]
     pub probe_interval_s: f64,
+    /// Interval in s between particle frames (Rerun recording and VTK files); the initial
+    /// and the final state are always written.
+    #[serde(default = "default_frame_interval")]
+    pub frame_interval_s: f64,
+    /// The field that colours the particles in the Rerun recording and the PNG snapshot.
+    #[serde(default)]
+    pub color_by: ColorField,
+    /// Write `recording.rrd` (Rerun).
+    #[serde(default = "default_true")]
+    pub rerun: bool,
+    /// Write VTK files (`frames/*.vtu` and `particles.pvd`) for ParaView.
+    #[serde(default = "default_true")]
+    pub vtk: bool,
+    /// Write `snapshot.png` and one `probe_<name>.png` per probe at the end of the run.
+    #[serde(default = "default_true")]
+    pub pictures: bool,
+    /// Measured or analytic data drawn beside a probe in its chart.
+    #[serde(default)]
+    pub probe_references: Vec<ProbeReference>,
 }
 
 impl Default for OutputParams {
     fn default() -> Self {
         Self {
             probe_interval_s: default_probe_interval(),
+            frame_interval_s: default_frame_interval(),
+            color_by: ColorField::default(),
+            rerun: true,
+            vtk: true,
+            pictures: true,
+            probe_references: Vec::new(),
         }
     }
+}
+
+/// A per-particle field that can colour the particles.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum ColorField {
+    /// Pressure in Pa.
+    #[default]
+    Pressure,
+    /// Speed |u| in m/s.
+    Speed,
+    /// Particle kind: fluid, wall or dummy.
+    Kind,
+    /// Free-surface flag of the last step.
+    FreeSurface,
+    /// Number of neighbours within the support radius.
+    Neighbours,
+}
+
+impl ColorField {
+    pub const ALL: [ColorField; 5] = [
+        ColorField::Pressure,
+        ColorField::Speed,
+        ColorField::Kind,
+        ColorField::FreeSurface,
+        ColorField::Neighbours,
+    ];
+    /// The field's name in the outputs (Rerun components, VTK arrays, `--color-by`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ColorField::Pressure => "pressure_pa",
+            ColorField::Speed => "speed_m_s",
+            ColorField::Kind => "kind",
+            ColorField::FreeSurface => "free_surface",
+            ColorField::Neighbours => "neighbours",
+        }
+    }
+    pub fn from_name(name: &str) -> Option<ColorField> {
+        Self::ALL
+            .into_iter()
+            .find(|f| f.name() == name || format!("{f:?}").eq_ignore_ascii_case(name))
+    }
+}
+
+/// Reference data for one probe, read from a CSV file: `time_column` times `time_unit_s` is
+/// the time in s, `value_column` times `value_unit` the probe's value in SI units. Rows whose
+/// `filter_column` does not equal `filter_value` are skipped (when a filter is given).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeReference {
+    /// The probe's name.
+    pub probe: String,
+    /// CSV file; a relative path is relative to the case file.
+    pub file: String,
+    pub time_column: String,
+    pub value_column: String,
+    #[serde(default = "default_one")]
+    pub time_unit_s: f64,
+    #[serde(default = "default_one")]
+    pub value_unit: f64,
+    #[serde(default)]
+    pub filter_column: Option<String>,
+    #[serde(default)]
+    pub filter_value: Option<String>,
+    /// Legend label.
+    pub label: String,
 }
 
 /// A measurement written to `probes.csv` as one column.
@@ -395,6 +485,14 @@ impl Case {
             message: e.to_string(),
         })?;
         let mut case = Self::parse(&text, &file)?;
+        // Reference files are named relative to the case file; keep them absolute so the
+        // resolved case (case.ron, checkpoints) still finds them from anywhere.
+        let case_dir = path.parent().unwrap_or(Path::new("."));
+        for reference in &mut case.output.probe_references {
+            let joined = case_dir.join(&reference.file);
+            let absolute = std::path::absolute(&joined).unwrap_or(joined);
+            reference.file = absolute.display().to_string();
+        }
         for item in overrides {
             case = crate::overrides::apply(&case, item).map_err(|message| CaseError::Override {
                 file: file.clone(),
@@ -640,6 +738,27 @@ impl Case {
         if !(self.output.probe_interval_s >= 0.0 && self.output.probe_interval_s.is_finite()) {
             return bad("output.probe_interval_s", "must be zero or positive".into());
         }
+        if !(self.output.frame_interval_s > 0.0 && self.output.frame_interval_s.is_finite()) {
+            return bad(
+                "output.frame_interval_s",
+                "must be a positive time in s".into(),
+            );
+        }
+        for (r, reference) in self.output.probe_references.iter().enumerate() {
+            let key = format!("output.probe_references[{r}]");
+            if !self.probes.iter().any(|p| p.name() == reference.probe) {
+                return bad(
+                    &format!("{key}.probe"),
+                    format!("names no probe of this case: {:?}", reference.probe),
+                );
+            }
+            if !(reference.time_unit_s.is_finite() && reference.value_unit.is_finite()) {
+                return bad(&key, "time_unit_s and value_unit must be finite".into());
+            }
+            if reference.filter_column.is_some() != reference.filter_value.is_some() {
+                return bad(&key, "filter_column and filter_value go together".into());
+            }
+        }
         let mut names = std::collections::HashSet::new();
         for (p, probe) in self.probes.iter().enumerate() {
             let key = format!("probes[{p}]");
@@ -707,6 +826,14 @@ impl Case {
             .wall_layers
             .unwrap_or_else(|| (self.support_over_spacing - 1e-9).ceil() as usize)
     }
+}
+
+fn default_frame_interval() -> f64 {
+    0.01
+}
+
+fn default_one() -> f64 {
+    1.0
 }
 
 fn check_len(key: &str, v: &[f64], d: usize) -> Result<(), (String, String)> {

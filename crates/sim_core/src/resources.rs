@@ -111,6 +111,9 @@ pub struct SimClock {
     pub dt_s: f64,
     /// Which limit chose dt: "cfl", "viscous", "force" or "max".
     pub dt_limit: &'static str,
+    /// The dt the step rule chose before it was shortened to land on the end time (equal to
+    /// `dt_s` on every other step): the time scale of the PPE's density relaxation.
+    pub dt_rule_s: f64,
 }
 
 /// Packed, cell-sorted particle data: the hot loops' view of the particle components.
@@ -315,4 +318,39 @@ pub struct StepDiagnostics {
     pub max_speed_m_s: f64,
     pub kinetic_energy_j: f64,
     pub free_surface_particles: usize,
+}
+
+/// Per-particle fields and scalars that systems add to the outputs (Rerun recording, VTK
+/// files). A system logs its own field with one call:
+///
+/// ```ignore
+/// fields.set("vorticity_1_s", values); // one value per particle, in ParticleArrays order
+/// ```
+///
+/// Values are indexed like [`ParticleArrays`] of the current step (every particle, fluid and
+/// boundary). A field stays until it is set again; a field whose length no longer matches the
+/// particle count is skipped by the writers with a warning.
+#[derive(Resource, Clone, Debug, Default)]
+pub struct ParticleFields {
+    pub fields: Vec<(String, Vec<f64>)>,
+    pub scalars: Vec<(String, f64)>,
+}
+
+impl ParticleFields {
+    /// Set (or replace) the per-particle field `name`.
+    pub fn set(&mut self, name: impl Into<String>, values: Vec<f64>) {
+        let name = name.into();
+        match self.fields.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, v)) => *v = values,
+            None => self.fields.push((name, values)),
+        }
+    }
+    /// Set (or replace) the scalar `name`, logged as a time series once per step.
+    pub fn set_scalar(&mut self, name: impl Into<String>, value: f64) {
+        let name = name.into();
+        match self.scalars.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, v)) => *v = value,
+            None => self.scalars.push((name, value)),
+        }
+    }
 }

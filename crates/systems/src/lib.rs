@@ -32,6 +32,9 @@ use sim_core::prelude::*;
 /// The stages of one time step, chained in this order.
 #[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum SimSet {
+    /// Prescribed motion of boundary particles (gates, pistons, paddles): systems here set
+    /// the `Position` and `Velocity` components of the walls they move, before the gather.
+    Kinematics,
     /// Gather components into cell-sorted arrays, update cells, build the neighbour list.
     NeighbourSearch,
     /// Non-pressure accelerations (gravity, viscosity, user forces), in registration order.
@@ -53,6 +56,19 @@ pub enum SimSet {
 #[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct ForceSlot(pub u32);
 
+/// Kinematic systems run one after another in the order they were added.
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct KinematicSlot(pub u32);
+
+/// User output systems run after the built-in output chain, one after another.
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct OutputSlot(pub u32);
+
+impl OutputSlot {
+    /// The built-in output chain (clock, diagnostics, probes, scatter).
+    pub const SCATTER: OutputSlot = OutputSlot(u32::MAX);
+}
+
 /// A world and its time-step schedule.
 pub struct Simulation {
     pub world: World,
@@ -60,6 +76,8 @@ pub struct Simulation {
     pub dimension: usize,
     pub particle_counts: ParticleCounts,
     force_slots: u32,
+    kinematic_systems: u32,
+    output_systems: u32,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
@@ -102,6 +120,7 @@ impl Simulation {
         });
         schedule.configure_sets(
             (
+                SimSet::Kinematics,
                 SimSet::NeighbourSearch,
                 SimSet::Forces,
                 SimSet::Predictor,
@@ -172,6 +191,7 @@ impl Simulation {
             )
                 .chain()
                 .distributive_run_if(no_fault)
+                .in_set(OutputSlot::SCATTER)
                 .in_set(SimSet::Output),
         );
         let mut sim = Simulation {
@@ -180,6 +200,8 @@ impl Simulation {
             dimension: V::DIM,
             particle_counts: ParticleCounts { fluid, wall, dummy },
             force_slots: 0,
+            kinematic_systems: 0,
+            output_systems: 0,
         };
         // Built-in forces: one line each.
         sim.add_force_system(forces::gravity::apply_gravity::<V>);
@@ -201,6 +223,75 @@ impl Simulation {
                 .configure_sets(slot.after(ForceSlot(self.force_slots - 1)));
         }
         self.force_slots += 1;
+    }
+
+    /// Register a kinematic system: it runs in [`SimSet::Kinematics`] at the start of every
+    /// step (after every kinematic system added before it) and moves boundary particles by
+    /// writing their `Position` and `Velocity` components (the wall velocity enters the
+    /// pressure boundary condition).
+    pub fn add_kinematic_system<M>(&mut self, system: impl IntoScheduleConfigs<ScheduleSystem, M>) {
+        let slot = KinematicSlot(self.kinematic_systems);
+        let configs = system.in_set(slot).run_if(fault::no_fault);
+        self.schedule.add_systems(configs);
+        self.schedule
+            .configure_sets(slot.in_set(SimSet::Kinematics));
+        if self.kinematic_systems > 0 {
+            self.schedule
+                .configure_sets(slot.after(KinematicSlot(self.kinematic_systems - 1)));
+        }
+        self.kinematic_systems += 1;
+    }
+
+    /// Register an output system: it runs at the end of every step, after the scatter back
+    /// to the components (in registration order), and sees the final state of the step in
+    /// `ParticleArrays`. Systems that log their own fields to the outputs go here
+    /// ([`sim_core::resources::ParticleFields`]).
+    pub fn add_output_system<M>(&mut self, system: impl IntoScheduleConfigs<ScheduleSystem, M>) {
+        let slot = OutputSlot(self.output_systems);
+        let configs = system.in_set(slot).run_if(fault::no_fault);
+        self.schedule.add_systems(configs);
+        self.schedule.configure_sets(slot.in_set(SimSet::Output));
+        self.schedule
+            .configure_sets(slot.after(OutputSlot::SCATTER));
+        if self.output_systems > 0 {
+            self.schedule
+                .configure_sets(slot.after(OutputSlot(self.output_systems - 1)));
+        }
+        self.output_systems += 1;
+    }
+
+    /// Add boundary particles (a gate, an obstacle): one entity each with the given kind
+    /// (`Wall` for the layer the fluid touches, `Dummy` behind it) and unit normal into the
+    /// fluid, at rest, with the case's particle volume. Returns the entities, for the
+    /// kinematic system that moves them.
+    pub fn add_boundary_particles<V: Vector>(
+        &mut self,
+        particles: &[(V, ParticleKind, V)],
+    ) -> Vec<Entity> {
+        let params = self.world.resource::<SimParams<V>>();
+        let (volume, rho0) = (params.particle_volume_m, params.rest_density_kg_m3);
+        let entities: Vec<Entity> = self
+            .world
+            .spawn_batch(particles.iter().map(move |&(p, kind, n)| {
+                (
+                    kind,
+                    Position(p),
+                    Velocity(V::zero()),
+                    Pressure(0.0),
+                    Density(rho0),
+                    Volume(volume),
+                    WallNormal(n),
+                )
+            }))
+            .collect();
+        for (_, kind, _) in particles {
+            match kind {
+                ParticleKind::Wall => self.particle_counts.wall += 1,
+                ParticleKind::Dummy => self.particle_counts.dummy += 1,
+                ParticleKind::Fluid => self.particle_counts.fluid += 1,
+            }
+        }
+        entities
     }
 
     /// Build the schedule now; an ambiguity or cycle is an error with the systems named.
@@ -320,8 +411,10 @@ impl Simulation {
 }
 
 pub mod prelude {
-    pub use crate::solver::{Preconditioner, PressureSolver, SolveError, SolveInfo, SolveParams};
+    pub use crate::solver::{
+        CellLevelView, Preconditioner, PressureSolver, SolveError, SolveInfo, SolveParams,
+    };
     pub use crate::summary::Summary;
-    pub use crate::{ForceSlot, ParticleCounts, SimSet, Simulation};
+    pub use crate::{ForceSlot, KinematicSlot, OutputSlot, ParticleCounts, SimSet, Simulation};
     pub use gpu::{Backend, ComputeBackend, CpuBackend};
 }

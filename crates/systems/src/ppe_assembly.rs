@@ -57,7 +57,16 @@ pub fn assemble_ppe<V: Vector>(
     let dt = clock.dt_s;
     let rho0 = params.rest_density_kg_m3;
     let rho0_over_dt = rho0 / dt;
-    let relax = params.relaxation * rho0 / (params.lattice_density_kg_m3 * dt * dt);
+    // Asai et al. 2012: alpha (rho - rho0) / dt^2. One dt is the step's, the other the step
+    // rule's (`dt_rule_s`): they differ only on the steps shortened to land on the end time,
+    // where dt^2 would make the pressure O(1/dt^2) and kick the particles (the correction
+    // then moves particles by the same fraction of the density error per unit time).
+    let dt_rule = if clock.dt_rule_s > 0.0 {
+        clock.dt_rule_s
+    } else {
+        dt
+    };
+    let relax = params.relaxation * rho0 / (params.lattice_density_kg_m3 * dt * dt_rule);
     let rho_ref = params.lattice_density_kg_m3;
     let kernel = params.kernel;
     let eta2 = 0.01 * params.spacing_m * params.spacing_m;

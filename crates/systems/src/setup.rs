@@ -171,6 +171,7 @@ pub fn populate_world<V: Vector>(world: &mut World, case: &Case) -> (usize, usiz
     world.insert_resource(RunFault::default());
     world.insert_resource(WallGuard::default());
     world.insert_resource(StepDiagnostics::default());
+    world.insert_resource(ParticleFields::default());
     world.insert_resource(ProbeLog {
         names: case.probes.iter().map(|p| p.name().to_string()).collect(),
         rows: Vec::new(),

@@ -36,6 +36,8 @@ pub struct Summary {
     pub wall_guard_events: u64,
     pub peak_rss_bytes: u64,
     pub bytes_per_particle: f64,
+    /// Wall time spent writing frames, time series and checkpoints (outside the stages), s.
+    pub output_wall_time_s: f64,
 }
 
 impl Summary {
@@ -77,6 +79,7 @@ impl Summary {
             wall_guard_events: w.resource::<WallGuard>().events,
             peak_rss_bytes: peak_rss_bytes(),
             bytes_per_particle: sim.memory_bytes() as f64 / counts.total().max(1) as f64,
+            output_wall_time_s: 0.0,
         }
     }
 }

@@ -52,10 +52,21 @@ pub fn choose_time_step<V: Vector>(
             "force",
         );
     }
-    // Land exactly on the end time rather than overshooting it.
+    // Land exactly on the end time rather than overshooting it, in equal steps: with
+    // remaining = n dt' and n = ceil(remaining / dt), dt' lies in [dt / 2, dt] (and dt' = dt
+    // when the end falls on a step). Cutting the last step to whatever is left could make it
+    // arbitrarily short, and the relaxation source (rho - rho0) / dt^2 of the PPE then gives a
+    // pressure of order 1/dt^2 and a velocity kick of order 1/dt (measured: a 4.8e-5 s last
+    // step after 2.9e-4 s steps gave -48 kPa in a 0.29 m column). The relaxation also takes
+    // its time scale from the rule's dt (`dt_rule_s`, see ppe_assembly).
+    clock.dt_rule_s = dt;
     let remaining = params.end_time_s - clock.time_s;
-    if remaining > 0.0 && remaining < dt * 1.000001 {
-        dt = remaining;
+    if remaining > 0.0 && remaining < 2.0 * dt * 1.000001 {
+        let steps = (remaining / dt * (1.0 - 1e-9)).ceil().max(1.0);
+        dt = remaining / steps;
+        if steps == 1.0 {
+            dt = remaining;
+        }
     }
     clock.dt_s = dt;
     clock.dt_limit = limit;

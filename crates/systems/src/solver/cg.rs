@@ -207,6 +207,10 @@ impl<P: Preconditioner> PressureSolver for ConjugateGradient<P> {
     fn hierarchy_bytes(&self) -> usize {
         self.preconditioner.hierarchy_bytes()
     }
+
+    fn cell_levels(&self) -> Vec<super::CellLevelView> {
+        self.preconditioner.cell_levels()
+    }
 }
 
 fn jacobi_for(a: &CsrMatrix) -> JacobiPreconditioner {

@@ -899,6 +899,26 @@ impl Preconditioner for MultigridPreconditioner {
                 .map_or(0, |f| f.1.capacity() * 8)
     }
 
+    fn cell_levels(&self) -> Vec<super::CellLevelView> {
+        let mut size = self.geometry.cell_size_m;
+        self.hierarchy
+            .iter()
+            .map(|lv| {
+                let mut cells: Vec<([i32; 3], CellClass)> =
+                    lv.coords.iter().map(|c| (*c, CellClass::Fluid)).collect();
+                cells.extend(lv.boundary.iter().map(|(c, k)| (*c, *k)));
+                // HashMap order is arbitrary: sort so the output is reproducible.
+                cells.sort_unstable_by_key(|(c, _)| *c);
+                let view = super::CellLevelView {
+                    cell_size_m: size,
+                    cells,
+                };
+                size *= 2.0;
+                view
+            })
+            .collect()
+    }
+
     fn hierarchy_bytes(&self) -> usize {
         self.memory_bytes() - self.inv_diag0.capacity() * 8
     }

@@ -110,6 +110,18 @@ pub trait PressureSolver: Send + Sync {
     }
     /// The cell geometry of the unknowns, before `solve`.
     fn set_geometry(&mut self, _geometry: CellGeometry) {}
+    /// The multigrid levels of the last solve, finest first (empty without a multigrid).
+    fn cell_levels(&self) -> Vec<CellLevelView> {
+        Vec::new()
+    }
+}
+
+/// The cells of one multigrid level and their classes, for visual debugging: coordinates in
+/// this level's cell units (a level-k cell spans 2^(k-1) neighbour-search cells per axis).
+#[derive(Clone, Debug, Default)]
+pub struct CellLevelView {
+    pub cell_size_m: f64,
+    pub cells: Vec<([i32; 3], mgcg::CellClass)>,
 }
 
 /// M^-1 applied as `z = M^-1 r`; must be symmetric positive definite for CG.
@@ -131,6 +143,10 @@ pub trait Preconditioner: Send + Sync {
         false
     }
     fn set_geometry(&mut self, _geometry: CellGeometry) {}
+    /// See [`PressureSolver::cell_levels`].
+    fn cell_levels(&self) -> Vec<CellLevelView> {
+        Vec::new()
+    }
 }
 
 /// The solver a case asks for.

@@ -1,0 +1,168 @@
+//! A dam break whose gate is lifted at a given speed, as in the experiments (Martin & Moyce
+//! lifted a gate; the default case removes it instantly). The gate is boundary particles added
+//! to the case, moved by a kinematic system: one file, one registration line.
+//!
+//! Run: `cargo run --release --example moving_gate -- 1.0` (lift speed in m/s; outputs in
+//! `out/moving_gate`).
+
+use isph::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Marks a gate particle; `rest_y_m` is its height before the lift.
+#[derive(Component)]
+struct Gate {
+    rest_y_m: f64,
+}
+
+#[derive(Resource)]
+struct GateLift {
+    speed_m_s: f64,
+}
+
+/// The kinematic system: the gate rises at a constant speed from t = 0. Its velocity enters
+/// the pressure boundary condition of the wall particles.
+fn lift_gate(
+    clock: Res<SimClock>,
+    lift: Res<GateLift>,
+    mut gate: Query<(&Gate, &mut Position<DVec2>, &mut Velocity<DVec2>)>,
+) {
+    for (g, mut x, mut u) in &mut gate {
+        x.0.y = g.rest_y_m + lift.speed_m_s * clock.time_s;
+        u.0 = DVec2::new(0.0, lift.speed_m_s);
+    }
+}
+
+/// Gate particles just right of the water column: `layers` columns (the first, touching the
+/// water, of wall particles, the rest dummy particles completing the kernel support), from the
+/// floor to the top of the tank, on the case's lattice.
+fn gate_particles(case: &Case) -> Vec<(DVec2, ParticleKind, DVec2)> {
+    let dx = case.spacing_m;
+    let column_right_m = case.fluid_blocks[0].max_m[0];
+    let rows = (case.tank.size_m[1] / dx).round() as usize;
+    let mut out = Vec::new();
+    for layer in 0..case.wall_layers() {
+        let kind = if layer == 0 {
+            ParticleKind::Wall
+        } else {
+            ParticleKind::Dummy
+        };
+        for row in 0..rows {
+            let p = DVec2::new(
+                column_right_m + (layer as f64 + 0.5) * dx,
+                (row as f64 + 0.5) * dx,
+            );
+            out.push((p, kind, DVec2::new(-1.0, 0.0)));
+        }
+    }
+    out
+}
+
+/// Run the dam break with the gate lifted at `speed_m_s` (None: no gate, the default case).
+fn run(out: &Path, speed_m_s: Option<f64>, until_s: f64, overrides: &[&str]) -> Summary {
+    run_with(out, speed_m_s, until_s, overrides, None)
+}
+
+fn run_with(
+    out: &Path,
+    speed_m_s: Option<f64>,
+    until_s: f64,
+    overrides: &[&str],
+    checkpoint_every_s: Option<f64>,
+) -> Summary {
+    let options = RunOptions {
+        case_path: Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron"),
+        out_dir: Some(out.to_path_buf()),
+        overrides: overrides.iter().map(|s| s.to_string()).collect(),
+        until_s: Some(until_s),
+        checkpoint_every_s,
+        ..Default::default()
+    };
+    let case = Case::load_with_overrides(&options.case_path, &options.overrides).expect("case");
+    isph::driver::run_case_with(&options, |sim| {
+        if let Some(speed_m_s) = speed_m_s {
+            let gate = sim.add_boundary_particles(&gate_particles(&case));
+            for (e, (p, _, _)) in gate.iter().zip(gate_particles(&case)) {
+                sim.world.entity_mut(*e).insert(Gate { rest_y_m: p.y });
+            }
+            sim.world.insert_resource(GateLift { speed_m_s });
+            sim.add_kinematic_system(lift_gate); // <- the one registration line
+        }
+    })
+    .expect("run")
+}
+
+/// As [`run`], writing a checkpoint at the end (the final particle state).
+#[cfg(test)]
+fn run_checkpointed(out: &Path, speed_m_s: Option<f64>, until_s: f64, overrides: &[&str]) {
+    run_with(out, speed_m_s, until_s, overrides, Some(until_s));
+}
+
+fn main() {
+    let speed: f64 = std::env::args()
+        .nth(1)
+        .map(|s| s.parse().expect("lift speed in m/s"))
+        .unwrap_or(1.0);
+    let out = PathBuf::from("out/moving_gate");
+    let s = run(&out, Some(speed), 0.30196, &[]);
+    println!(
+        "gate lifted at {speed} m/s: {} after {} steps; outputs in {}",
+        s.status,
+        s.steps,
+        out.display()
+    );
+}
+
+#[cfg(test)]
+fn front_at_end(dir: &Path) -> f64 {
+    let text = std::fs::read_to_string(dir.join("probes.csv")).expect("probes.csv");
+    let last = text.lines().last().expect("a sample");
+    last.split(',')
+        .nth(1)
+        .expect("front")
+        .parse()
+        .expect("number")
+}
+
+/// Fluid particles past x at the end of the run in `dir` (from its final checkpoint).
+#[cfg(test)]
+fn fluid_past(dir: &Path, x_m: f64) -> usize {
+    use isph::output::checkpoint::{Checkpoint, CHECKPOINT_FILE};
+    let c = Checkpoint::read(&dir.join(CHECKPOINT_FILE)).expect("final checkpoint");
+    c.fluid.position_m.chunks(2).filter(|p| p[0] > x_m).count()
+}
+
+#[test]
+fn gate_holds_the_water_until_it_is_lifted_and_the_opening_limits_the_outflow() {
+    let tmp = std::env::temp_dir().join(format!("isph-example-gate-{}", std::process::id()));
+    let dx = 0.00584;
+    let coarse = [
+        "spacing_m=0.00584",
+        "output.rerun=false",
+        "output.vtk=false",
+        "output.pictures=false",
+    ];
+    let a = 0.146;
+    // A gate that does not move holds the column: the front stays at the gate.
+    let held = run(&tmp.join("held"), Some(0.0), 0.05, &coarse);
+    assert_eq!(held.status, "completed");
+    let front_held = front_at_end(&tmp.join("held"));
+    assert!(
+        front_held < a + 0.5 * dx + 1e-9,
+        "held front {front_held} m"
+    );
+    // Lifted at 1 m/s: by t = 0.08 s the opening is 8 cm, and less water has passed the gate
+    // than after an instant release (the opening limits the discharge), but some has.
+    let t = 0.08;
+    run_checkpointed(&tmp.join("lifted"), Some(1.0), t, &coarse);
+    run_checkpointed(&tmp.join("instant"), None, t, &coarse);
+    let lifted = fluid_past(&tmp.join("lifted"), a + dx);
+    let instant = fluid_past(&tmp.join("instant"), a + dx);
+    assert!(
+        lifted > 10,
+        "{lifted} particles have passed the lifted gate"
+    );
+    assert!(
+        (lifted as f64) < 0.8 * instant as f64,
+        "{lifted} particles passed the lifted gate, {instant} after the instant release"
+    );
+}
