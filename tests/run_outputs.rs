@@ -228,3 +228,23 @@ fn pictures_show_the_particles_and_the_reference() {
         assert!(r.dir.join(format!("probe_{probe}.png")).exists());
     }
 }
+
+#[test]
+fn recording_of_a_3d_run_has_3d_points_and_cell_boxes() {
+    let dir = temp_dir("outputs-3d");
+    let s = run_case(&RunOptions {
+        case_path: case_path("dam_break_3d.ron"),
+        out_dir: Some(dir.clone()),
+        until_s: Some(0.004),
+        no_vtk: true,
+        no_pictures: true,
+        ..Default::default()
+    })
+    .expect("3D run");
+    let (rec, _) = read_recording(&dir.join("recording.rrd"));
+    let points = &rec["particles/fluid"]["Points3D:positions"];
+    assert_eq!(points.rows.len(), 2, "frames at t = 0 and at the end");
+    assert!(points.rows.iter().all(|r| r.1 == s.particles.fluid));
+    assert!(rec["cells/level_1"].contains_key("Boxes3D:half_sizes"));
+    assert!(rec["cells/occupancy"].contains_key("Boxes3D:centers"));
+}

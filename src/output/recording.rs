@@ -82,13 +82,7 @@ pub fn colours_for(field: &str, values: &[f64]) -> (Vec<[u8; 3]>, (f64, f64)) {
             (0.0, 1.0),
         ),
         _ => {
-            let (lo, hi) = values
-                .iter()
-                .filter(|v| v.is_finite())
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
-                    (a.min(v), b.max(v))
-                });
-            let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 0.0) };
+            let (lo, hi) = robust_range(values);
             let span = if hi > lo { hi - lo } else { 1.0 };
             (
                 values.iter().map(|&v| colormap((v - lo) / span)).collect(),
@@ -96,6 +90,21 @@ pub fn colours_for(field: &str, values: &[f64]) -> (Vec<[u8; 3]>, (f64, f64)) {
             )
         }
     }
+}
+
+/// The 1st to 99th percentile of the finite values (the whole range below 100 values), so
+/// that a few splash particles do not wash out the colours of the rest.
+pub fn robust_range(values: &[f64]) -> (f64, f64) {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return (0.0, 0.0);
+    }
+    v.sort_unstable_by(f64::total_cmp);
+    if v.len() < 100 {
+        return (v[0], v[v.len() - 1]);
+    }
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    (at(0.01), at(0.99))
 }
 
 fn rgb(c: [u8; 3]) -> rerun::Color {
