@@ -47,9 +47,20 @@ impl Frame {
     /// Warnings (a user field of the wrong length) go to `warn`.
     pub fn capture(sim: &mut Simulation, warn: &mut dyn FnMut(String)) -> Frame {
         if sim.dimension == 2 {
-            capture::<DVec2>(sim, warn)
+            capture::<DVec2>(sim, warn, false)
         } else {
-            capture::<DVec3>(sim, warn)
+            capture::<DVec3>(sim, warn, false)
+        }
+    }
+
+    /// The state of the last good step after a fault: read from the components (the packed
+    /// arrays hold the faulted step); no neighbour counts or fields of one's own.
+    pub fn capture_last_good(sim: &mut Simulation) -> Frame {
+        let mut ignore = |_| {};
+        if sim.dimension == 2 {
+            capture::<DVec2>(sim, &mut ignore, true)
+        } else {
+            capture::<DVec3>(sim, &mut ignore, true)
         }
     }
 }
@@ -62,7 +73,11 @@ fn xyz<V: Vector>(v: V) -> [f64; 3] {
     out
 }
 
-fn capture<V: Vector>(sim: &mut Simulation, warn: &mut dyn FnMut(String)) -> Frame {
+fn capture<V: Vector>(
+    sim: &mut Simulation,
+    warn: &mut dyn FnMut(String),
+    from_components: bool,
+) -> Frame {
     let total = sim.particle_counts.total();
     let clock = sim.world.resource::<SimClock>().clone();
     let spacing_m = sim.world.resource::<SimParams<V>>().spacing_m;
@@ -75,7 +90,7 @@ fn capture<V: Vector>(sim: &mut Simulation, warn: &mut dyn FnMut(String)) -> Fra
     };
     let arrays = sim.world.resource::<ParticleArrays<V>>();
     let (pressure, density, free_surface, neighbours);
-    if arrays.len() == total && total > 0 {
+    if arrays.len() == total && total > 0 && !from_components {
         // After a step: the packed arrays hold every particle, and user fields index them.
         frame.kind = arrays.kind.clone();
         frame.position_m = arrays.position.iter().map(|&x| xyz(x)).collect();
@@ -137,6 +152,9 @@ fn capture<V: Vector>(sim: &mut Simulation, warn: &mut dyn FnMut(String)) -> Fra
     }
     frame.fields.push(("density_kg_m3".to_string(), density));
     let n = frame.len();
+    if from_components {
+        return frame;
+    }
     for (name, values) in &sim.world.resource::<ParticleFields>().fields {
         if values.len() == n {
             frame.fields.push((name.clone(), values.clone()));

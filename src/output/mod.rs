@@ -3,7 +3,8 @@
 //! calls [`Outputs::after_step`] after every step and [`Outputs::finish`] once at the end.
 //!
 //! A failed run keeps its last good outputs: after a fault nothing is written from the
-//! faulted step (the frame, checkpoint and pictures of the last good state stay as they were).
+//! faulted step (the frames and checkpoint of the last good state stay as they were), and the
+//! pictures show the last good step.
 
 pub mod checkpoint;
 pub mod frame;
@@ -119,9 +120,7 @@ impl Outputs {
 
     fn write_frame(&mut self, sim: &mut Simulation) -> Result<()> {
         if self.recorder.is_some() || self.vtk.is_some() {
-            let mut warnings = Vec::new();
-            let frame = Frame::capture(sim, &mut |w| warnings.push(w));
-            warnings.into_iter().for_each(|w| self.warn(w));
+            let frame = self.capture(sim);
             if let Some(r) = &mut self.recorder {
                 r.log_frame(&frame, sim)?;
             }
@@ -183,8 +182,13 @@ impl Outputs {
                 self.write_checkpoint(sim)?;
             }
             if self.plan.pictures {
-                self.write_pictures(sim)?;
+                let frame = self.capture(sim);
+                self.write_pictures(sim, &frame, "")?;
             }
+        } else if self.plan.pictures {
+            // The pictures of the last good step, from the components (for the post-mortem).
+            let frame = Frame::capture_last_good(sim);
+            self.write_pictures(sim, &frame, " (last good step before the fault)")?;
         }
         if let Some(r) = &self.recorder {
             r.flush()?;
@@ -192,16 +196,20 @@ impl Outputs {
         Ok(())
     }
 
-    fn write_pictures(&mut self, sim: &mut Simulation) -> Result<()> {
+    fn capture(&mut self, sim: &mut Simulation) -> Frame {
         let mut warnings = Vec::new();
         let frame = Frame::capture(sim, &mut |w| warnings.push(w));
         warnings.into_iter().for_each(|w| self.warn(w));
+        frame
+    }
+
+    fn write_pictures(&mut self, sim: &mut Simulation, frame: &Frame, note: &str) -> Result<()> {
         let field = self.plan.color_by.name();
         let title = format!(
-            "t = {:.4} s, step {}, coloured by {field}",
+            "t = {:.4} s, step {}, coloured by {field}{note}",
             frame.time_s, frame.step
         );
-        pictures::write_snapshot(&frame, field, &title, &self.dir.join("snapshot.png"))?;
+        pictures::write_snapshot(frame, field, &title, &self.dir.join("snapshot.png"))?;
         let log = sim.world.resource::<ProbeLog>().clone();
         for (k, name) in log.names.iter().enumerate() {
             let samples: Vec<(f64, f64)> = log.rows.iter().map(|r| (r[0], r[k + 1])).collect();
