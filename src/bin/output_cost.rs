@@ -1,7 +1,7 @@
 //! Benchmark report (not a pass/fail test): what writing the outputs costs a run. Runs
 //! dam_break_2d (the default case, 5,000 fluid particles; or `--set` overrides) to `--until`
-//! with no outputs, with the Rerun recording only, with the VTK series only, and with
-//! everything, alternating the configurations `--repeats` times, and prints the median wall
+//! with no outputs, with the Rerun recording only, with the VTK series only, with a checkpoint
+//! every frame interval, and with recording, VTK and pictures, alternating the configurations `--repeats` times, and prints the median wall
 //! time of each, its ratio to the run without outputs, and the size of what was written.
 //!
 //! `cargo run --release --bin output_cost [-- --until 0.1 --repeats 3 --set spacing_m=0.00146]`
@@ -42,20 +42,25 @@ fn main() {
         .map(|w| w[1].clone())
         .collect();
     let case_path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron");
+    let frame_interval_s = Case::load_with_overrides(&case_path, &overrides)
+        .expect("case")
+        .output
+        .frame_interval_s;
     let root = std::env::temp_dir().join(format!("isph-output-cost-{}", std::process::id()));
-    // (label, rrd, vtk, pictures)
+    // (label, rrd, vtk, pictures, checkpoint every frame interval)
     let configs = [
-        ("none", false, false, false),
-        ("rerun", true, false, false),
-        ("vtk", false, true, false),
-        ("all", true, true, true),
+        ("none", false, false, false, false),
+        ("rerun", true, false, false, false),
+        ("vtk", false, true, false, false),
+        ("ckpt", false, false, false, true),
+        ("all", true, true, true, false),
     ];
     let mut walls: Vec<Vec<f64>> = vec![Vec::new(); configs.len()];
     let mut sizes = vec![0u64; configs.len()];
     let mut steps = 0;
     let mut fluid = 0;
     for _ in 0..repeats {
-        for (k, (label, rrd, vtk, pictures)) in configs.iter().enumerate() {
+        for (k, (label, rrd, vtk, pictures, ckpt)) in configs.iter().enumerate() {
             let out = root.join(label);
             let _ = std::fs::remove_dir_all(&out);
             let options = RunOptions {
@@ -70,6 +75,7 @@ fn main() {
                 },
                 no_vtk: !vtk,
                 no_pictures: !pictures,
+                checkpoint_every_s: ckpt.then_some(frame_interval_s),
                 ..Default::default()
             };
             let s = run_case(&options).expect("run");
@@ -86,7 +92,7 @@ fn main() {
     let base = median(&mut walls[0].clone());
     println!(
         "dam_break_2d {fluid} fluid particles to t = {until} s ({steps} steps), frames every {} s, {} threads, median of {repeats}:",
-        Case::load_with_overrides(&case_path, &overrides).expect("case").output.frame_interval_s,
+        frame_interval_s,
         rayon::current_num_threads()
     );
     for (k, (label, ..)) in configs.iter().enumerate() {
