@@ -214,14 +214,13 @@ impl Simulation {
     /// Register a force system: it runs in [`SimSet::Forces`] after every force added before
     /// it, and adds to `ParticleArrays::acceleration`.
     pub fn add_force_system<M>(&mut self, system: impl IntoScheduleConfigs<ScheduleSystem, M>) {
-        let slot = ForceSlot(self.force_slots);
-        let configs = system.in_set(slot).run_if(fault::no_fault);
-        self.schedule.add_systems(configs);
-        self.schedule.configure_sets(slot.in_set(SimSet::Forces));
-        if self.force_slots > 0 {
-            self.schedule
-                .configure_sets(slot.after(ForceSlot(self.force_slots - 1)));
-        }
+        let n = self.force_slots;
+        self.add_in_slot(
+            system,
+            ForceSlot(n),
+            SimSet::Forces,
+            n.checked_sub(1).map(ForceSlot),
+        );
         self.force_slots += 1;
     }
 
@@ -230,15 +229,9 @@ impl Simulation {
     /// writing their `Position` and `Velocity` components (the wall velocity enters the
     /// pressure boundary condition).
     pub fn add_kinematic_system<M>(&mut self, system: impl IntoScheduleConfigs<ScheduleSystem, M>) {
-        let slot = KinematicSlot(self.kinematic_systems);
-        let configs = system.in_set(slot).run_if(fault::no_fault);
-        self.schedule.add_systems(configs);
-        self.schedule
-            .configure_sets(slot.in_set(SimSet::Kinematics));
-        if self.kinematic_systems > 0 {
-            self.schedule
-                .configure_sets(slot.after(KinematicSlot(self.kinematic_systems - 1)));
-        }
+        let n = self.kinematic_systems;
+        let previous = n.checked_sub(1).map(KinematicSlot);
+        self.add_in_slot(system, KinematicSlot(n), SimSet::Kinematics, previous);
         self.kinematic_systems += 1;
     }
 
@@ -247,17 +240,27 @@ impl Simulation {
     /// `ParticleArrays`. Systems that log their own fields to the outputs go here
     /// ([`sim_core::resources::ParticleFields`]).
     pub fn add_output_system<M>(&mut self, system: impl IntoScheduleConfigs<ScheduleSystem, M>) {
-        let slot = OutputSlot(self.output_systems);
-        let configs = system.in_set(slot).run_if(fault::no_fault);
-        self.schedule.add_systems(configs);
-        self.schedule.configure_sets(slot.in_set(SimSet::Output));
-        self.schedule
-            .configure_sets(slot.after(OutputSlot::SCATTER));
-        if self.output_systems > 0 {
-            self.schedule
-                .configure_sets(slot.after(OutputSlot(self.output_systems - 1)));
-        }
+        let n = self.output_systems;
+        let previous = n.checked_sub(1).map_or(OutputSlot::SCATTER, OutputSlot);
+        self.add_in_slot(system, OutputSlot(n), SimSet::Output, Some(previous));
         self.output_systems += 1;
+    }
+
+    /// Put `system` in its own `slot` inside `stage`, after the slot registered before it:
+    /// systems added by users run in registration order, so the schedule has no ambiguities.
+    fn add_in_slot<M, S: SystemSet + Copy>(
+        &mut self,
+        system: impl IntoScheduleConfigs<ScheduleSystem, M>,
+        slot: S,
+        stage: SimSet,
+        previous: Option<S>,
+    ) {
+        self.schedule
+            .add_systems(system.in_set(slot).run_if(fault::no_fault));
+        self.schedule.configure_sets(slot.in_set(stage));
+        if let Some(previous) = previous {
+            self.schedule.configure_sets(slot.after(previous));
+        }
     }
 
     /// Add boundary particles (a gate, an obstacle): one entity each with the given kind
@@ -272,17 +275,11 @@ impl Simulation {
         let (volume, rho0) = (params.particle_volume_m, params.rest_density_kg_m3);
         let entities: Vec<Entity> = self
             .world
-            .spawn_batch(particles.iter().map(move |&(p, kind, n)| {
-                (
-                    kind,
-                    Position(p),
-                    Velocity(V::zero()),
-                    Pressure(0.0),
-                    Density(rho0),
-                    Volume(volume),
-                    WallNormal(n),
-                )
-            }))
+            .spawn_batch(
+                particles
+                    .iter()
+                    .map(move |&(p, kind, n)| setup::boundary_bundle(p, kind, n, volume, rho0)),
+            )
             .collect();
         for (_, kind, _) in particles {
             match kind {

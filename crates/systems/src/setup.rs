@@ -107,6 +107,36 @@ pub fn cell_grid(case: &Case) -> CellGrid {
     case.cell_grid()
 }
 
+/// The components of a boundary particle (wall or dummy).
+pub type BoundaryBundle<V> = (
+    ParticleKind,
+    Position<V>,
+    Velocity<V>,
+    Pressure,
+    Density,
+    Volume,
+    WallNormal<V>,
+);
+
+/// The components of one boundary particle at rest.
+pub fn boundary_bundle<V: Vector>(
+    p: V,
+    kind: ParticleKind,
+    normal: V,
+    volume: f64,
+    rho0: f64,
+) -> BoundaryBundle<V> {
+    (
+        kind,
+        Position(p),
+        Velocity(V::zero()),
+        Pressure(0.0),
+        Density(rho0),
+        Volume(volume),
+        WallNormal(normal),
+    )
+}
+
 /// Spawn particles and cells and insert the resources. Returns (fluid, wall, dummy) counts.
 pub fn populate_world<V: Vector>(world: &mut World, case: &Case) -> (usize, usize, usize) {
     let params = SimParams::<V>::from_case(case);
@@ -131,17 +161,11 @@ pub fn populate_world<V: Vector>(world: &mut World, case: &Case) -> (usize, usiz
         .filter(|b| b.1 == ParticleKind::Wall)
         .count();
     let n_dummy = boundary.len() - n_wall;
-    world.spawn_batch(boundary.into_iter().map(move |(p, kind, n)| {
-        (
-            kind,
-            Position(p),
-            Velocity(V::zero()),
-            Pressure(0.0),
-            Density(rho0),
-            Volume(volume),
-            WallNormal(n),
-        )
-    }));
+    world.spawn_batch(
+        boundary
+            .into_iter()
+            .map(move |(p, kind, n)| boundary_bundle(p, kind, n, volume, rho0)),
+    );
     let grid = cell_grid(case);
     let cells: Vec<_> = (0..grid.cell_count())
         .map(|c| {
