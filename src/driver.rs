@@ -176,13 +176,7 @@ pub fn resume_case(options: &ResumeOptions) -> Result<Summary> {
         }
         let checkpoint = Checkpoint::read(&path)?;
         let file = format!("{} (the case inside it)", path.display());
-        let mut case = Case::parse(&checkpoint.case_ron, &file)?;
-        case.validate()
-            .map_err(|(key, message)| CaseError::Invalid {
-                file: file.clone(),
-                key,
-                message,
-            })?;
+        let mut case = Case::from_text(&checkpoint.case_ron, &file)?;
         if let Some(t) = options.until_s {
             set_end_time(&mut case, t)?;
         }

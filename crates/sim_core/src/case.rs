@@ -500,13 +500,23 @@ impl Case {
                 message,
             })?;
         }
-        case.validate()
+        case.validated(&file)
+    }
+
+    /// Parse and validate RON text; errors name `file` (a case file, or where the text came
+    /// from, such as a checkpoint).
+    pub fn from_text(text: &str, file: &str) -> Result<Case, CaseError> {
+        Self::parse(text, file)?.validated(file)
+    }
+
+    fn validated(self, file: &str) -> Result<Case, CaseError> {
+        self.validate()
             .map_err(|(key, message)| CaseError::Invalid {
-                file: file.clone(),
+                file: file.to_string(),
                 key,
                 message,
             })?;
-        Ok(case)
+        Ok(self)
     }
 
     /// Parse RON text (not yet validated).
