@@ -8,6 +8,8 @@ use std::path::Path;
 pub struct Series {
     pub label: String,
     pub points: Vec<(f64, f64)>,
+    /// Draw the points only, without a connecting line (figures measured separately).
+    pub markers_only: bool,
 }
 
 /// One panel: title, axis labels and its lines.
@@ -99,6 +101,17 @@ pub fn write_loglog_svg(
                 .copied()
                 .filter(|p| p.0 > 0.0 && p.1 > 0.0 && p.0.is_finite() && p.1.is_finite())
                 .collect();
+            if s.markers_only {
+                chart
+                    .draw_series(
+                        pts.iter()
+                            .map(|p| TriangleMarker::new(*p, 6, color.filled())),
+                    )
+                    .map_err(|e| err(&e))?
+                    .label(&s.label)
+                    .legend(move |(x, y)| TriangleMarker::new((x + 9, y), 6, color.filled()));
+                continue;
+            }
             chart
                 .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
                 .map_err(|e| err(&e))?

@@ -241,6 +241,7 @@ fn plan_for(
                 let unit = match p {
                     Probe::Pressure { .. } => "Pa",
                     Probe::WaterHeight { .. } | Probe::Front { .. } => "m",
+                    Probe::Velocity { .. } => "m/s",
                 };
                 (p.name().to_string(), unit)
             })

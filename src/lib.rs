@@ -11,6 +11,7 @@
 pub mod charts;
 pub mod driver;
 pub mod output;
+pub mod study;
 
 pub use gpu;
 pub use sim_core;

@@ -89,6 +89,17 @@ enum Command {
         #[command(flatten)]
         outputs: OutputFlags,
     },
+    /// Run a study (assets/studies/*.ron): a case over resolutions and solver settings;
+    /// writes study.csv and study.svg (error against wall time, log-log).
+    Study {
+        study: PathBuf,
+        /// Output folder (default out/study_<file stem>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// Parse and validate a case; print the resolved parameters and particle counts.
     Check {
         case: PathBuf,
@@ -177,6 +188,32 @@ fn run() -> Result<()> {
             };
             let s = driver::resume_case(&options)?;
             print_summary(&s, &dir);
+            Ok(())
+        }
+        Command::Study {
+            study,
+            out,
+            threads,
+        } => {
+            let out_dir = out.unwrap_or_else(|| isph::study::default_out_dir(&study));
+            let rows = isph::study::run_study(&study, &out_dir, threads)?;
+            println!(
+                "series,point,fluid_particles,wall_s,error,error_vs_finest,observed_order,status"
+            );
+            for r in &rows {
+                println!(
+                    "{},{},{},{:.1},{:.4e},{:.4e},{:.2},{}",
+                    r.series,
+                    r.point,
+                    r.fluid_particles,
+                    r.wall_s,
+                    r.error,
+                    r.error_vs_finest,
+                    r.observed_order,
+                    r.status
+                );
+            }
+            println!("wrote {}/study.csv and study.svg", out_dir.display());
             Ok(())
         }
         Command::Check { case, overrides } => {

@@ -86,3 +86,39 @@ fn hydrostatic_tank_2d_after_2_seconds() {
         );
     }
 }
+
+/// Long-run stability: 20 s simulated (40 000 steps of the wave-CFL rule would be the
+/// default resolution; here dx = 10 mm, 1,200 fluid particles, about 20,000 steps): the
+/// largest speed stays below 1% of sqrt(g H) over the last 5 s, and the free surface does not
+/// drift (the water height at mid-tank stays within a third of a spacing of its start).
+#[test]
+fn hydrostatic_tank_2d_stays_still_for_20_seconds() {
+    let case = common::load_case("hydrostatic_2d.ron", &["spacing_m=0.01", "time.end_s=20.0"]);
+    let depth_m = case.fluid_blocks[0].max_m[1];
+    let limit = 0.01 * (9.81 * depth_m).sqrt();
+    let mut sim = Simulation::new(&case);
+    let fluid_start = sim.particle_counts.fluid;
+    let mut late_vmax: f64 = 0.0;
+    sim.run_until(case.time.end_s, |s| {
+        if s.time_s() >= 15.0 {
+            late_vmax = late_vmax.max(s.world.resource::<StepDiagnostics>().max_speed_m_s);
+        }
+    })
+    .expect("20 s of still water complete");
+    println!(
+        "{} steps; largest speed over the last 5 s {late_vmax:.2e} m/s (limit {limit:.2e})",
+        sim.steps()
+    );
+    assert!(late_vmax < limit, "still water moves at {late_vmax} m/s");
+    let log = sim.world.resource::<ProbeLog>();
+    let col = 1 + log.names.iter().position(|n| n == "h_mid").expect("probe");
+    let (first, last) = (log.rows[0][col], log.rows.last().expect("rows")[col]);
+    let drift = (last - first).abs();
+    println!("free surface at mid-tank: {first:.4} m -> {last:.4} m");
+    assert!(
+        drift < case.spacing_m / 3.0,
+        "the free surface drifted by {drift} m"
+    );
+    assert_eq!(sim.particle_counts.fluid, fluid_start);
+    assert_eq!(sim.world.resource::<WallGuard>().events, 0);
+}

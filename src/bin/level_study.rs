@@ -593,6 +593,7 @@ fn write_chart(rows: &[ChartPoint], out: &std::path::Path) {
                     .filter(|r| r.scene == scene && &r.label == l)
                     .map(|r| (r.fluid, f(r)))
                     .collect(),
+                markers_only: false,
             })
             .filter(|s| !s.points.is_empty())
             .collect(),

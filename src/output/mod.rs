@@ -285,7 +285,8 @@ pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
     let w = &sim.world;
     let a = w.resource::<ParticleArrays<V>>();
     let list = w.resource::<NeighbourList>();
-    let kernel = w.resource::<SimParams<V>>().kernel;
+    let params = w.resource::<SimParams<V>>();
+    let kernel = params.kernel;
     if list.start.len() != a.len() + 1 {
         return 0.0;
     }
@@ -296,7 +297,7 @@ pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
             let mut div = 0.0;
             for &j in list.of(i) {
                 let j = j as usize;
-                let r = a.position[i] - a.position[j];
+                let r = params.separation(a.position[i], a.position[j]);
                 let grad = r * kernel.dw_dr_over_r(r.norm());
                 div += a.volume[j] * (a.velocity[j] - a.velocity[i]).dot(grad);
             }

@@ -108,6 +108,7 @@ impl ComputeBackend for CpuBackend {
     ) -> NeighbourList {
         let n = wants.len();
         let r2 = radius_m * radius_m;
+        let periodic = grid.periodic;
         let chunk = 1024;
         let parts: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(chunk))
             .into_par_iter()
@@ -131,7 +132,11 @@ impl ComputeBackend for CpuBackend {
                                 let pj = &positions[j * dim..j * dim + dim];
                                 let mut d2 = 0.0;
                                 for k in 0..dim {
-                                    let d = pi[k] - pj[k];
+                                    let mut d = pi[k] - pj[k];
+                                    if periodic.axes[k] {
+                                        let l = periodic.period_m[k];
+                                        d -= l * (d / l).round();
+                                    }
                                     d2 += d * d;
                                 }
                                 if d2 < r2 {

@@ -30,6 +30,13 @@ pub struct Case {
     /// Boxes filled with fluid particles on a lattice of `spacing_m`.
     pub fluid_blocks: Vec<FluidBlock>,
     pub time: TimeControl,
+    /// The time-integration scheme: `Isph` (projection method, the `ppe` and `solver` keys)
+    /// or `Wcsph(..)` (weakly compressible, explicit).
+    #[serde(default)]
+    pub scheme: Scheme,
+    /// Initial velocity of the fluid; default at rest.
+    #[serde(default)]
+    pub initial_velocity: Option<InitialVelocity>,
     #[serde(default)]
     pub ppe: PpeParams,
     #[serde(default)]
@@ -76,6 +83,89 @@ pub struct Tank {
     /// Put a lid on the tank (a wall at the top); default open.
     #[serde(default)]
     pub closed_top: bool,
+    /// Periodic axes, `dimension` entries (default none): no walls on such an axis, and a
+    /// particle leaving at `size_m` re-enters at 0.
+    #[serde(default)]
+    pub periodic: Vec<bool>,
+}
+
+/// The time-integration scheme. Both share the neighbour search, forces, predictor,
+/// corrector, shifting, probes and outputs; they differ in where the pressure comes from.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub enum Scheme {
+    /// Incompressible SPH by the projection method: the pressure solves the PPE (`ppe` and
+    /// `solver` keys).
+    #[default]
+    Isph,
+    /// Weakly compressible SPH: density by the continuity equation with delta-SPH density
+    /// diffusion (Molteni & Colagrossi 2009; hydrostatic part removed as in Fourtakas et al.
+    /// 2019), pressure by the Tait equation of state (Monaghan 1994), and the acoustic
+    /// time-step limit.
+    Wcsph {
+        /// Numerical speed of sound c0 in m/s; default `speed_factor` times the reference
+        /// speed max(sqrt(2 g H), largest initial speed).
+        #[serde(default)]
+        sound_speed_m_s: Option<f64>,
+        #[serde(default = "default_speed_factor")]
+        speed_factor: f64,
+        /// Tait exponent gamma.
+        #[serde(default = "default_tait_gamma")]
+        gamma: f64,
+        /// Density-diffusion coefficient delta (0 disables it).
+        #[serde(default = "default_density_diffusion")]
+        density_diffusion: f64,
+        /// Acoustic limit: dt <= acoustic_cfl * spacing / (c0 + u_max).
+        #[serde(default = "default_acoustic_cfl")]
+        acoustic_cfl: f64,
+    },
+}
+
+impl Scheme {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Scheme::Isph => "isph",
+            Scheme::Wcsph { .. } => "wcsph",
+        }
+    }
+}
+
+/// A prescribed initial velocity field of the fluid.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub enum InitialVelocity {
+    /// The same velocity everywhere, `dimension` entries in m/s.
+    Uniform(Vec<f64>),
+    /// The 2D Taylor-Green vortex (Taylor & Green 1937): u = -U cos(2 pi x / L) sin(2 pi y / L),
+    /// v = U sin(2 pi x / L) cos(2 pi y / L), with its pressure
+    /// p = -rho U^2 (cos(4 pi x / L) + cos(4 pi y / L)) / 4.
+    TaylorGreen { speed_m_s: f64, wavelength_m: f64 },
+}
+
+impl InitialVelocity {
+    /// Velocity and pressure (over density) at `x`.
+    pub fn at(&self, x: &[f64]) -> (Vec<f64>, f64) {
+        match self {
+            InitialVelocity::Uniform(u) => (u.clone(), 0.0),
+            InitialVelocity::TaylorGreen {
+                speed_m_s: u,
+                wavelength_m: l,
+            } => {
+                let k = 2.0 * std::f64::consts::PI / l;
+                let (sx, cx) = (k * x[0]).sin_cos();
+                let (sy, cy) = (k * x[1]).sin_cos();
+                let p = -u * u * ((2.0 * k * x[0]).cos() + (2.0 * k * x[1]).cos()) / 4.0;
+                (vec![-u * cx * sy, u * sx * cy], p)
+            }
+        }
+    }
+    /// Largest initial speed in m/s.
+    pub fn max_speed_m_s(&self) -> f64 {
+        match self {
+            InitialVelocity::Uniform(u) => u.iter().map(|x| x * x).sum::<f64>().sqrt(),
+            InitialVelocity::TaylorGreen { speed_m_s, .. } => speed_m_s.abs(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -266,7 +356,24 @@ pub enum Shifting {
         /// Largest shift per step, as a fraction of the spacing.
         #[serde(default = "default_shift_max")]
         max_fraction_of_spacing: f64,
+        /// Correct the velocity of a shifted particle to its new position by the Taylor
+        /// expansion u' = u + (dr . grad) u (Lind et al. 2012, eq. 14; Xu et al. 2009).
+        #[serde(default)]
+        correct_velocity: bool,
+        /// The speed in D = coefficient h |u| dt: the particle's own (Skillen et al. 2013) or
+        /// the largest fluid speed of the step, which keeps shifting active at stagnation
+        /// points, where the strain of a vortex flow disorders the particles most.
+        #[serde(default)]
+        speed: ShiftSpeed,
     },
+}
+
+/// Which speed scales the shifting coefficient.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum ShiftSpeed {
+    #[default]
+    Particle,
+    Largest,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -395,6 +502,13 @@ pub enum Probe {
     /// Surge front in m from the back wall (x = 0): the largest x of fluid particle centres
     /// less than two spacings above the floor, plus half a spacing.
     Front { name: String },
+    /// One velocity component (`axis`: 0 = x, 1 = y, 2 = z) in m/s at a point: the
+    /// Shepard-normalised SPH interpolation of the fluid velocity.
+    Velocity {
+        name: String,
+        at_m: Vec<f64>,
+        axis: usize,
+    },
 }
 
 impl Probe {
@@ -402,13 +516,30 @@ impl Probe {
         match self {
             Probe::Pressure { name, .. }
             | Probe::WaterHeight { name, .. }
-            | Probe::Front { name } => name,
+            | Probe::Front { name }
+            | Probe::Velocity { name, .. } => name,
         }
     }
 }
 
 fn default_true() -> bool {
     true
+}
+fn default_speed_factor() -> f64 {
+    // Density fluctuations scale as (u / c)^2: c = 10 u keeps them near 1 % (Monaghan 1994).
+    10.0
+}
+fn default_tait_gamma() -> f64 {
+    7.0
+}
+fn default_density_diffusion() -> f64 {
+    // The usual delta-SPH value (Antuono et al. 2010; Marrone et al. 2011).
+    0.1
+}
+fn default_acoustic_cfl() -> f64 {
+    // Monaghan 1992 and most WCSPH codes use about 0.25 h / c; with h = 1.3 dx here that is
+    // about 0.3 dx / c.
+    0.3
 }
 fn default_artificial_viscosity() -> f64 {
     // Measured: still water 0.4 m deep at dx = 5 mm develops a growing mode at the wall
@@ -727,9 +858,125 @@ impl Case {
                 );
             }
         }
+        if !self.tank.periodic.is_empty() && self.tank.periodic.len() != d {
+            return bad(
+                "tank.periodic",
+                format!(
+                    "needs {d} entries (dimension {d}), got {}",
+                    self.tank.periodic.len()
+                ),
+            );
+        }
+        let axes = self.periodic_axes();
+        for k in (0..d).filter(|&k| axes[k]) {
+            let length = self.tank.size_m[k];
+            let per_spacing = length / self.spacing_m;
+            if (per_spacing - per_spacing.round()).abs() > 1e-6 * per_spacing.max(1.0) {
+                return bad(
+                    "tank.periodic",
+                    format!(
+                        "periodic axis {k}: the length {length} m must be a whole number of spacings ({per_spacing:.4} spacings of {} m), so the lattice tiles the period",
+                        self.spacing_m
+                    ),
+                );
+            }
+            if length / support < 3.0 {
+                return bad(
+                    "tank.periodic",
+                    format!(
+                        "periodic axis {k}: the length {length} m must hold at least three support radii ({} m)",
+                        3.0 * support
+                    ),
+                );
+            }
+        }
+        if axes.iter().any(|a| *a) {
+            let grid = self.cell_grid();
+            for k in (0..d).filter(|&k| axes[k]) {
+                let cells = self.tank.size_m[k] / grid.cell_size_m;
+                if (cells - cells.round()).abs() > 1e-6 * cells {
+                    return bad(
+                        "tank.periodic",
+                        format!(
+                            "periodic lengths must be whole multiples of one cell size: axis {k} holds {cells:.4} cells of {} m",
+                            grid.cell_size_m
+                        ),
+                    );
+                }
+            }
+            if let SolverChoice::Mgcg {
+                cell_operator: CellOperator::Rediscretised,
+                ..
+            } = &self.solver
+            {
+                return bad(
+                    "solver.cell_operator",
+                    "Rediscretised cell levels do not wrap around periodic axes; use Galerkin"
+                        .into(),
+                );
+            }
+        }
+        if let Scheme::Wcsph {
+            sound_speed_m_s,
+            speed_factor,
+            gamma,
+            density_diffusion,
+            acoustic_cfl,
+        } = &self.scheme
+        {
+            if let Some(c) = sound_speed_m_s {
+                if !(c.is_finite() && *c > 0.0) {
+                    return bad(
+                        "scheme.sound_speed_m_s",
+                        format!("must be a positive speed in m/s, got {c}"),
+                    );
+                }
+            }
+            for (key, v) in [
+                ("scheme.speed_factor", *speed_factor),
+                ("scheme.gamma", *gamma),
+                ("scheme.acoustic_cfl", *acoustic_cfl),
+            ] {
+                if !(v.is_finite() && v > 0.0) {
+                    return bad(key, format!("must be positive, got {v}"));
+                }
+            }
+            if !(density_diffusion.is_finite() && *density_diffusion >= 0.0) {
+                return bad(
+                    "scheme.density_diffusion",
+                    format!("must be zero or positive, got {density_diffusion}"),
+                );
+            }
+            if self.wcsph_sound_speed_m_s() <= 0.0 {
+                return bad(
+                    "scheme.sound_speed_m_s",
+                    "no reference speed (no gravity and no initial velocity): give sound_speed_m_s"
+                        .into(),
+                );
+            }
+        }
+        match &self.initial_velocity {
+            Some(InitialVelocity::Uniform(u)) => check_len("initial_velocity", u, d)?,
+            Some(InitialVelocity::TaylorGreen {
+                speed_m_s,
+                wavelength_m,
+            }) => {
+                if d != 2 {
+                    return bad("initial_velocity", "TaylorGreen is a 2D field".into());
+                }
+                if !(speed_m_s.is_finite() && wavelength_m.is_finite() && *wavelength_m > 0.0) {
+                    return bad(
+                        "initial_velocity",
+                        "TaylorGreen needs a finite speed_m_s and a positive wavelength_m".into(),
+                    );
+                }
+            }
+            None => {}
+        }
         if let Some(Shifting::Lind {
             coefficient,
             max_fraction_of_spacing,
+            ..
         }) = &self.shifting
         {
             if !(*coefficient >= 0.0 && coefficient.is_finite()) {
@@ -787,6 +1034,15 @@ impl Case {
             if let Probe::Pressure { at_m, .. } = probe {
                 check_len(&format!("{key}.at_m"), at_m, d)?;
             }
+            if let Probe::Velocity { at_m, axis, .. } = probe {
+                check_len(&format!("{key}.at_m"), at_m, d)?;
+                if *axis >= d {
+                    return bad(
+                        &format!("{key}.axis"),
+                        format!("must be below the dimension {d}, got {axis}"),
+                    );
+                }
+            }
         }
         Ok(())
     }
@@ -805,6 +1061,63 @@ impl Case {
             + self.artificial_viscosity_alpha * h * c_ref / (2.0 * (self.dimension as f64 + 2.0))
     }
 
+    /// Which axes are periodic (`tank.periodic`, false where not given).
+    pub fn periodic_axes(&self) -> [bool; 3] {
+        let mut axes = [false; 3];
+        for (k, p) in self.tank.periodic.iter().enumerate().take(3) {
+            axes[k] = *p;
+        }
+        axes
+    }
+
+    /// The fluid fills a closed domain (every axis periodic or walled on both sides, and the
+    /// blocks cover the whole tank): there is no free surface, so none is detected even where
+    /// particle disorder thins the kernel sum (a periodic vortex's stagnation points).
+    pub fn fills_closed_domain(&self) -> bool {
+        let d = self.dimension;
+        let axes = self.periodic_axes();
+        let closed = (0..d).all(|k| axes[k] || k != 1 || self.tank.closed_top);
+        let tank: f64 = self.tank.size_m.iter().product();
+        let fluid: f64 = self
+            .fluid_blocks
+            .iter()
+            .map(|b| (0..d).map(|k| b.max_m[k] - b.min_m[k]).product::<f64>())
+            .sum();
+        closed && fluid >= tank * (1.0 - 1e-9)
+    }
+
+    /// Reference speed of the scene: max(sqrt(2 g H), largest initial speed), in m/s.
+    pub fn reference_speed_m_s(&self) -> f64 {
+        let g = self.gravity_m_s2.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let height = self
+            .fluid_blocks
+            .iter()
+            .map(|b| b.max_m.get(1).copied().unwrap_or(0.0))
+            .fold(0.0, f64::max);
+        let free_fall = if self.periodic_axes()[1] {
+            0.0
+        } else {
+            (2.0 * g * height).sqrt()
+        };
+        free_fall.max(
+            self.initial_velocity
+                .as_ref()
+                .map_or(0.0, |v| v.max_speed_m_s()),
+        )
+    }
+
+    /// The WCSPH speed of sound c0 in m/s (0 for ISPH).
+    pub fn wcsph_sound_speed_m_s(&self) -> f64 {
+        match &self.scheme {
+            Scheme::Isph => 0.0,
+            Scheme::Wcsph {
+                sound_speed_m_s,
+                speed_factor,
+                ..
+            } => sound_speed_m_s.unwrap_or(speed_factor * self.reference_speed_m_s()),
+        }
+    }
+
     pub fn support_radius_m(&self) -> f64 {
         self.spacing_m * self.support_over_spacing
     }
@@ -816,9 +1129,23 @@ impl Case {
         let d = self.dimension;
         let dx = self.spacing_m;
         let pad = self.wall_layers() as f64 * dx;
-        let min: Vec<f64> = (0..d).map(|_| -pad).collect();
+        let axes = self.periodic_axes();
+        let support = self.support_radius_m();
+        // On a periodic axis the grid spans exactly one period, in whole cells no smaller
+        // than the support radius.
+        let cell_size = match (0..d).find(|&k| axes[k]) {
+            Some(k) => {
+                let length = self.tank.size_m[k];
+                length / (length / support).floor().max(1.0)
+            }
+            None => support,
+        };
+        let min: Vec<f64> = (0..d).map(|k| if axes[k] { 0.0 } else { -pad }).collect();
         let max: Vec<f64> = (0..d)
             .map(|k| {
+                if axes[k] {
+                    return self.tank.size_m[k];
+                }
                 let extra = if k == 1 && !self.tank.closed_top {
                     self.tank.size_m[1] * 0.5
                 } else {
@@ -827,7 +1154,14 @@ impl Case {
                 self.tank.size_m[k] + pad + extra
             })
             .collect();
-        crate::grid::CellGrid::new(d, &min, &max, self.support_radius_m())
+        let mut grid = crate::grid::CellGrid::new(d, &min, &max, cell_size);
+        for k in (0..d).filter(|&k| axes[k]) {
+            grid.dims[k] = ((self.tank.size_m[k] / cell_size).round() as usize).max(1);
+        }
+        if axes.iter().any(|a| *a) && (0..d).all(|k| !axes[k] || grid.dims[k] >= 3) {
+            grid = grid.with_periodic(axes);
+        }
+        grid
     }
 
     /// Boundary-particle layers: the case's value or enough to cover one support radius.

@@ -11,6 +11,59 @@ pub struct CellGrid {
     pub cell_size_m: f64,
     /// Cells per axis (1 on unused axes).
     pub dims: [usize; 3],
+    /// Periodic axes and their periods (the grid spans exactly one period on them).
+    pub periodic: Periodic,
+}
+
+/// Periodic boundaries: on a periodic axis a particle leaving at `period_m` re-enters at 0,
+/// and pairs interact across the boundary through the nearest image (the minimum-image
+/// convention, Allen & Tildesley 1987, sec. 1.5.2). Every pair loop takes its separation
+/// r_i - r_j from [`Periodic::separation`], so a system written once works in periodic and
+/// walled domains alike.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Periodic {
+    pub axes: [bool; 3],
+    pub period_m: [f64; 3],
+}
+
+impl Periodic {
+    pub fn none() -> Self {
+        Self::default()
+    }
+    #[inline]
+    pub fn any(&self) -> bool {
+        self.axes[0] || self.axes[1] || self.axes[2]
+    }
+    /// r_i - r_j through the nearest periodic image.
+    #[inline]
+    pub fn separation<V: Vector>(&self, ri: V, rj: V) -> V {
+        let mut d = ri - rj;
+        if self.any() {
+            for k in 0..V::DIM {
+                if self.axes[k] {
+                    let l = self.period_m[k];
+                    let x = d.axis(k);
+                    d.set_axis(k, x - l * (x / l).round());
+                }
+            }
+        }
+        d
+    }
+    /// The position moved into [0, period) on every periodic axis.
+    #[inline]
+    pub fn wrap<V: Vector>(&self, mut x: V) -> V {
+        for k in 0..V::DIM {
+            if self.axes[k] {
+                let l = self.period_m[k];
+                let mut v = x.axis(k).rem_euclid(l);
+                if v >= l {
+                    v = 0.0; // rem_euclid of a tiny negative number can round up to l
+                }
+                x.set_axis(k, v);
+            }
+        }
+        x
+    }
 }
 
 impl CellGrid {
@@ -26,7 +79,21 @@ impl CellGrid {
             origin_m,
             cell_size_m,
             dims,
+            periodic: Periodic::none(),
         }
+    }
+
+    /// Make `axes` periodic. On those axes the grid must start at 0 and hold at least 3
+    /// cells (so the 3 neighbour cells of a cell are distinct); the period is the grid's extent.
+    pub fn with_periodic(mut self, axes: [bool; 3]) -> Self {
+        for k in 0..3 {
+            if axes[k] {
+                debug_assert!(self.dims[k] >= 3 && self.origin_m[k] == 0.0);
+                self.periodic.axes[k] = true;
+                self.periodic.period_m[k] = self.dims[k] as f64 * self.cell_size_m;
+            }
+        }
+        self
     }
 
     /// Multigrid levels this grid supports: level 1 is the grid itself and each further level
@@ -55,6 +122,8 @@ impl CellGrid {
             let max = self.dims[k] as f64 - 1.0;
             *ck = if f.is_nan() {
                 0
+            } else if self.periodic.axes[k] {
+                f.rem_euclid(self.dims[k] as f64).clamp(0.0, max) as i32
             } else {
                 f.clamp(0.0, max) as i32
             };
@@ -86,9 +155,31 @@ impl CellGrid {
         }
     }
 
-    /// Linear indices of the cells adjacent to `c` (itself included), within the grid.
+    /// Linear indices of the cells adjacent to `c` (itself included), within the grid; on a
+    /// periodic axis the neighbours wrap around.
     #[inline]
     pub fn for_each_neighbour_cell(&self, c: [i32; 3], mut f: impl FnMut(usize)) {
+        if self.periodic.any() {
+            let d = |k: usize| self.dims[k] as i32;
+            let range = |k: usize| -> std::ops::RangeInclusive<i32> {
+                if k >= self.dim {
+                    0..=0
+                } else if self.periodic.axes[k] {
+                    c[k] - 1..=c[k] + 1
+                } else {
+                    (c[k] - 1).max(0)..=(c[k] + 1).min(d(k) - 1)
+                }
+            };
+            for z in range(2) {
+                for y in range(1) {
+                    for x in range(0) {
+                        let w = [x.rem_euclid(d(0)), y.rem_euclid(d(1)), z.rem_euclid(d(2))];
+                        f(self.linear(w));
+                    }
+                }
+            }
+            return;
+        }
         let r = |k: usize| -> (i32, i32) {
             if k < self.dim {
                 ((c[k] - 1).max(0), (c[k] + 1).min(self.dims[k] as i32 - 1))

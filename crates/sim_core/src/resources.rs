@@ -1,9 +1,9 @@
 //! ECS resources: parameters, time, the packed particle arrays of the hot loops, the grid
 //! index, the PPE system, solver statistics, timers, faults and probe records.
 
-use crate::case::{Case, FailurePolicy, Probe, Shifting, SolverChoice};
+use crate::case::{Case, FailurePolicy, Probe, Scheme, Shifting, SolverChoice};
 use crate::components::ParticleKind;
-use crate::grid::CellGrid;
+use crate::grid::{CellGrid, Periodic};
 use crate::kernel::WendlandC2;
 use crate::linalg::CsrMatrix;
 use crate::vector::Vector;
@@ -42,6 +42,13 @@ pub struct SimParams<V: Vector> {
     pub probes: Vec<Probe>,
     pub probe_interval_s: f64,
     pub end_time_s: f64,
+    /// Periodic axes; pair loops take r_i - r_j from `periodic.separation`.
+    pub periodic: Periodic,
+    pub scheme: Scheme,
+    /// WCSPH speed of sound c0 in m/s (0 under ISPH).
+    pub sound_speed_m_s: f64,
+    /// The fluid fills a closed domain: no free surface is detected.
+    pub fills_closed_domain: bool,
 }
 
 impl<V: Vector> SimParams<V> {
@@ -78,7 +85,17 @@ impl<V: Vector> SimParams<V> {
             probes: case.probes.clone(),
             probe_interval_s: case.output.probe_interval_s,
             end_time_s: case.time.end_s,
+            periodic: case.cell_grid().periodic,
+            scheme: case.scheme.clone(),
+            sound_speed_m_s: case.wcsph_sound_speed_m_s(),
+            fills_closed_domain: case.fills_closed_domain(),
         }
+    }
+
+    /// r_i - r_j, through the nearest periodic image where an axis is periodic.
+    #[inline]
+    pub fn separation(&self, ri: V, rj: V) -> V {
+        self.periodic.separation(ri, rj)
     }
 
     pub fn particle_mass_kg(&self) -> f64 {
@@ -205,6 +222,10 @@ pub struct PpeSystem {
     /// Unknown index of each sorted particle, `u32::MAX` if not an unknown.
     pub unknown_of_particle: Vec<u32>,
     pub solution: Vec<f64>,
+    /// No Dirichlet (free-surface) unknown: the pressure is fixed only up to a constant
+    /// (periodic box, filled tank). The right-hand side is then made consistent and the
+    /// solved pressure given zero mean.
+    pub closed_domain: bool,
 }
 
 impl PpeSystem {

@@ -11,6 +11,7 @@ use crate::fault::{first_non_finite_vector, report};
 use crate::ppe_assembly::wall_ghost_jump;
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
+use sim_core::grid::Periodic;
 use sim_core::prelude::*;
 use std::time::Instant;
 
@@ -30,6 +31,7 @@ fn min_renormalisation_det(dim: usize) -> f64 {
 fn renormalised_gradient<V: Vector>(
     a: &ParticleArrays<V>,
     kernel: &WendlandC2,
+    periodic: &Periodic,
     neighbours: &[u32],
     i: usize,
     use_j: impl Fn(usize) -> bool,
@@ -42,7 +44,7 @@ fn renormalised_gradient<V: Vector>(
         if !use_j(j) {
             continue;
         }
-        let rij = a.position[i] - a.position[j];
+        let rij = periodic.separation(a.position[i], a.position[j]);
         let grad_w = rij * (a.volume[j] * kernel.dw_dr_over_r(rij.norm()));
         // M = sum_j V_j grad_i W_ij (x) (r_j - r_i); M grad p = sum_j V_j (p_j - p_i) grad_i W_ij.
         grad_w.add_outer(-rij, 1.0, &mut m);
@@ -64,6 +66,14 @@ pub fn correct_velocity_and_position<V: Vector>(
     let rho0 = params.rest_density_kg_m3;
     let rho0_over_dt = rho0 / dt;
     let kernel = params.kernel;
+    let periodic = params.periodic;
+    // WCSPH pairs the continuity equation's difference-form divergence with the symmetric
+    // pressure gradient sum_j V_j (p_i + p_j) grad_i W_ij, its negative adjoint, so that the
+    // explicit acoustic exchange conserves energy (Monaghan 1992, eq. 3.3; Price 2012, J.
+    // Comput. Phys. 231, sec. 3.2.1). The renormalised difference form of ISPH is not
+    // adjoint to that divergence and lets acoustic modes grow (measured: still water blew
+    // up within 0.1 s).
+    let symmetric = matches!(params.scheme, Scheme::Wcsph { .. });
     let a = &mut *arrays;
     let new_velocity: Vec<V> = (0..a.len())
         .into_par_iter()
@@ -75,10 +85,45 @@ pub fn correct_velocity_and_position<V: Vector>(
             let nbrs = list.of(i);
             let near_wall = nbrs.iter().any(|&j| !a.kind[j as usize].is_fluid());
             let fluid_jump = |j: usize, _r: V| a.pressure[j] - pi;
-            let grad = if near_wall {
+            let grad = if symmetric {
+                let fluid_only = if near_wall {
+                    renormalised_gradient(
+                        a,
+                        &kernel,
+                        &periodic,
+                        nbrs,
+                        i,
+                        |j| a.kind[j].is_fluid(),
+                        fluid_jump,
+                    )
+                } else {
+                    V::zero()
+                };
+                let mut sum = V::zero();
+                for &j in nbrs {
+                    let j = j as usize;
+                    let rij = periodic.separation(a.position[i], a.position[j]);
+                    let pj = if a.kind[j].is_fluid() {
+                        a.pressure[j]
+                    } else {
+                        // The wall sees the same ghost pressure as under ISPH: the fluid
+                        // pressure extended by the normal gradient that stops the normal
+                        // velocity relative to the wall (its non-pressure acceleration, the
+                        // hydrostatic part, included). Measured on still water: the wall
+                        // pressure of Adami et al. (2012, eq. 27) without the velocity term
+                        // let the floor currents grow faster (0.078 against 0.053 m/s at 0.3 s).
+                        let (n, d) = (a.normal[j], -rij);
+                        let tangential = fluid_only.dot(d.tangential_to(n));
+                        pi + wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], n, d) + tangential
+                    };
+                    sum += rij * (a.volume[j] * (pi + pj) * kernel.dw_dr_over_r(rij.norm()));
+                }
+                sum
+            } else if near_wall {
                 let fluid_only = renormalised_gradient(
                     a,
                     &kernel,
+                    &periodic,
                     nbrs,
                     i,
                     |j| a.kind[j].is_fluid(),
@@ -87,6 +132,7 @@ pub fn correct_velocity_and_position<V: Vector>(
                 renormalised_gradient(
                     a,
                     &kernel,
+                    &periodic,
                     nbrs,
                     i,
                     |_| true,
@@ -100,7 +146,7 @@ pub fn correct_velocity_and_position<V: Vector>(
                     },
                 )
             } else {
-                renormalised_gradient(a, &kernel, nbrs, i, |_| true, fluid_jump)
+                renormalised_gradient(a, &kernel, &periodic, nbrs, i, |_| true, fluid_jump)
             };
             usi - grad * (dt / rho0)
         })
@@ -128,7 +174,8 @@ pub fn correct_velocity_and_position<V: Vector>(
 }
 
 /// Wall-penetration guard: a fluid particle whose centre ends a step beyond a tank face is put
-/// back on the face and loses its outward velocity. It is a safety net, counted in
+/// back on the face and loses its outward velocity. On a periodic axis there is no face: the
+/// particle is moved into [0, period) instead. It is a safety net, counted in
 /// [`WallGuard`] and reported in the summary; the tests require it never to fire.
 pub fn guard_walls<V: Vector>(
     mut arrays: ResMut<ParticleArrays<V>>,
@@ -139,6 +186,7 @@ pub fn guard_walls<V: Vector>(
     let start = Instant::now();
     let size = params.tank_size_m;
     let closed_top = params.closed_top;
+    let periodic = params.periodic;
     let a = &mut *arrays;
     let mut events = 0u64;
     for i in 0..a.len() {
@@ -146,7 +194,13 @@ pub fn guard_walls<V: Vector>(
             continue;
         }
         let mut hit = false;
+        if periodic.any() {
+            a.position[i] = periodic.wrap(a.position[i]);
+        }
         for k in 0..V::DIM {
+            if periodic.axes[k] {
+                continue;
+            }
             let x = a.position[i].axis(k);
             if x < 0.0 {
                 a.position[i].set_axis(k, 0.0);

@@ -18,9 +18,26 @@ pub fn detect_free_surface<V: Vector>(
     let a = &mut *arrays;
     let kernel = params.kernel;
     let rho0 = params.rest_density_kg_m3;
-    let threshold = params.free_surface_threshold * params.lattice_density_kg_m3;
+    let threshold = if params.fills_closed_domain {
+        f64::NEG_INFINITY
+    } else {
+        params.free_surface_threshold * params.lattice_density_kg_m3
+    };
     let (pos, kind) = (&a.position, &a.kind);
-    a.density
+    // Under WCSPH the density is the continuity equation's state: the kernel sum only
+    // flags the surface (for shifting and diagnostics) and is not kept.
+    let keep_kernel_density = matches!(params.scheme, Scheme::Isph);
+    let mut scratch = if keep_kernel_density {
+        Vec::new()
+    } else {
+        vec![0.0; a.len()]
+    };
+    let density_out = if keep_kernel_density {
+        &mut a.density
+    } else {
+        &mut scratch
+    };
+    density_out
         .par_iter_mut()
         .zip(a.free_surface.par_iter_mut())
         .enumerate()
@@ -32,7 +49,7 @@ pub fn detect_free_surface<V: Vector>(
             }
             let mut sum = kernel.w(0.0);
             for &j in list.of(i) {
-                sum += kernel.w((pos[i] - pos[j as usize]).norm());
+                sum += kernel.w(params.separation(pos[i], pos[j as usize]).norm());
             }
             // Uniform mass: rho = m sum_j W_ij.
             *rho = rho0 * params.particle_volume_m * sum;
@@ -51,6 +68,11 @@ pub fn anchor_detached_groups<V: Vector>(a: &mut ParticleArrays<V>, list: &Neigh
         .map(|i| a.kind[i].is_fluid() && a.free_surface[i])
         .collect();
     let mut queue: std::collections::VecDeque<usize> = (0..n).filter(|&i| reached[i]).collect();
+    if queue.is_empty() {
+        // No free surface anywhere: a closed domain (periodic box, filled tank). The PPE
+        // then has no Dirichlet condition and is solved up to a constant (see ppe_assembly).
+        return 0;
+    }
     while let Some(i) = queue.pop_front() {
         for &j in list.of(i) {
             let j = j as usize;

@@ -8,6 +8,7 @@
 //! Each physics system is one file; it is registered by one line in [`Simulation::new`]
 //! (or, for a user's force, one call of [`Simulation::add_force_system`]).
 
+pub mod analytic;
 pub mod corrector;
 pub mod fault;
 pub mod forces;
@@ -20,8 +21,10 @@ pub mod predictor;
 pub mod pressure_solve;
 pub mod setup;
 pub mod solver;
+pub mod stability;
 pub mod summary;
 pub mod time_step;
+pub mod wcsph;
 
 use bevy_ecs::prelude::*;
 use bevy_ecs::schedule::{LogLevel, ScheduleBuildSettings};
@@ -49,6 +52,10 @@ pub enum SimSet {
     Corrector,
     /// Clock, diagnostics, probes, and the scatter back to the components.
     Output,
+}
+
+fn world_speed_limit(world: &mut World, case: &Case) {
+    world.insert_resource(stability::SpeedLimit::from_case(case));
 }
 
 /// Force systems run one after another in the order they were added, so that results do not
@@ -156,32 +163,69 @@ impl Simulation {
                 .distributive_run_if(no_fault)
                 .in_set(SimSet::Predictor),
         );
-        schedule.add_systems(
-            (
-                free_surface::detect_free_surface::<V>,
-                ppe_assembly::assemble_ppe::<V>,
-                ppe_assembly::snapshot_ppe::<V>,
-            )
-                .chain()
-                .distributive_run_if(no_fault)
-                .in_set(SimSet::PpeAssembly),
-        );
-        schedule.add_systems(
-            pressure_solve::solve_pressure::<V>
-                .run_if(no_fault)
-                .in_set(SimSet::PressureSolve),
-        );
         let shifting_on = case.shifting.is_some();
-        schedule.add_systems(
-            (
-                corrector::correct_velocity_and_position::<V>,
-                lind2012_shifting::shift_particles::<V>.run_if(move || shifting_on),
-                corrector::guard_walls::<V>,
-            )
-                .chain()
-                .distributive_run_if(no_fault)
-                .in_set(SimSet::Corrector),
-        );
+        world_speed_limit(&mut world, case);
+        match case.scheme {
+            // The projection method: free surface, PPE, pressure solve, corrector.
+            Scheme::Isph => {
+                schedule.add_systems(
+                    (
+                        free_surface::detect_free_surface::<V>,
+                        ppe_assembly::assemble_ppe::<V>,
+                        ppe_assembly::snapshot_ppe::<V>,
+                    )
+                        .chain()
+                        .distributive_run_if(no_fault)
+                        .in_set(SimSet::PpeAssembly),
+                );
+                schedule.add_systems(
+                    pressure_solve::solve_pressure::<V>
+                        .run_if(no_fault)
+                        .in_set(SimSet::PressureSolve),
+                );
+                schedule.add_systems(
+                    (
+                        corrector::correct_velocity_and_position::<V>,
+                        lind2012_shifting::shift_particles::<V>.run_if(move || shifting_on),
+                        corrector::guard_walls::<V>,
+                        stability::check_speed::<V>,
+                    )
+                        .chain()
+                        .distributive_run_if(no_fault)
+                        .in_set(SimSet::Corrector),
+                );
+            }
+            // Weakly compressible: the equation of state replaces the PPE and its solve, and
+            // the continuity equation follows the shared corrector (see `wcsph`). The
+            // free-surface flags are needed only by shifting.
+            Scheme::Wcsph { .. } => {
+                if shifting_on {
+                    schedule.add_systems(
+                        free_surface::detect_free_surface::<V>
+                            .before(wcsph::equation_of_state::<V>)
+                            .run_if(no_fault)
+                            .in_set(SimSet::PpeAssembly),
+                    );
+                }
+                schedule.add_systems(
+                    wcsph::equation_of_state::<V>
+                        .run_if(no_fault)
+                        .in_set(SimSet::PpeAssembly),
+                );
+                schedule.add_systems(
+                    (
+                        corrector::correct_velocity_and_position::<V>,
+                        wcsph::continuity::<V>,
+                        lind2012_shifting::shift_particles::<V>.run_if(move || shifting_on),
+                        corrector::guard_walls::<V>,
+                        stability::check_speed::<V>,
+                    )
+                        .chain()
+                        .distributive_run_if(no_fault)
+                        .in_set(SimSet::Corrector),
+                );
+            }
+        }
         schedule.add_systems(
             (
                 output::advance_clock,
@@ -203,10 +247,17 @@ impl Simulation {
             kinematic_systems: 0,
             output_systems: 0,
         };
-        // Built-in forces: one line each.
-        sim.add_force_system(forces::gravity::apply_gravity::<V>);
+        // Built-in forces: one line each, and only those the case uses.
+        if case.gravity_m_s2.iter().any(|g| *g != 0.0) {
+            sim.add_force_system(forces::gravity::apply_gravity::<V>);
+        }
         if case.viscosity && case.effective_viscosity_m2_s() > 0.0 {
             sim.add_force_system(forces::morris1997_viscosity::apply_viscosity::<V>);
+        }
+        // Errors against closed forms, where the case has one.
+        if let Some(reference) = analytic::TaylorGreenReference::from_case(case) {
+            sim.world.insert_resource(reference);
+            sim.add_output_system(analytic::taylor_green_error);
         }
         sim
     }

@@ -16,6 +16,7 @@ type ParticleQuery<'w, 's, V> = Query<
         &'static Position<V>,
         &'static Velocity<V>,
         &'static Pressure,
+        &'static Density,
         &'static Volume,
         Option<&'static WallNormal<V>>,
     ),
@@ -36,7 +37,7 @@ pub fn gather_particles<V: Vector>(
     // number of threads.
     let mut records = Vec::with_capacity(n);
     let mut keys: Vec<(u64, u64, u32)> = Vec::with_capacity(n);
-    for (k, (entity, kind, pos, vel, p, vol, normal)) in particles.iter().enumerate() {
+    for (k, (entity, kind, pos, vel, p, rho, vol, normal)) in particles.iter().enumerate() {
         let c = grid.cell_of(pos.0);
         keys.push((grid.morton(c), entity.to_bits(), k as u32));
         records.push((
@@ -48,6 +49,7 @@ pub fn gather_particles<V: Vector>(
             vol.0,
             normal.map_or(V::zero(), |n| n.0),
             grid.linear(c) as u32,
+            rho.0,
         ));
     }
     keys.par_sort_unstable();
@@ -67,11 +69,12 @@ pub fn gather_particles<V: Vector>(
     fill!(volume, 5);
     fill!(normal, 6);
     fill!(cell, 7);
+    // The density is state under WCSPH (continuity equation); ISPH recomputes it every step.
+    fill!(density, 8);
     a.velocity_star.clear();
     a.velocity_star.extend_from_slice(&a.velocity);
     a.acceleration.clear();
     a.acceleration.resize(n, V::zero());
-    a.density.resize(n, 0.0);
     a.free_surface.resize(n, false);
     // Cell ranges: particles of a cell are one contiguous run.
     let ranges = &mut grid_index.cell_range;

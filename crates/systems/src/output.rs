@@ -65,11 +65,12 @@ pub fn evaluate_probe<V: Vector>(
                     if !arrays.kind[j].is_fluid() {
                         continue;
                     }
-                    let w = arrays.volume[j] * kernel.w((x - arrays.position[j]).norm());
+                    let w = arrays.volume[j]
+                        * kernel.w(params.separation(x, arrays.position[j]).norm());
                     let mut p = arrays.pressure[j];
                     if *on_wall {
                         // Adami et al. 2012, eq. 27: hydrostatic part between fluid and wall point.
-                        p += rho0 * g.dot(x - arrays.position[j]);
+                        p += rho0 * g.dot(params.separation(x, arrays.position[j]));
                     }
                     num += w * p;
                     den += w;
@@ -79,6 +80,27 @@ pub fn evaluate_probe<V: Vector>(
                 num / den
             } else {
                 0.0
+            }
+        }
+        Probe::Velocity { at_m, axis, .. } => {
+            let x = V::from_slice(at_m);
+            let grid = &grid_index.grid;
+            let (mut num, mut den) = (0.0, 0.0);
+            grid.for_each_neighbour_cell(grid.cell_of(x), |cell| {
+                let (first, end) = grid_index.cell_range[cell];
+                for j in first as usize..end as usize {
+                    if arrays.kind[j].is_fluid() {
+                        let r = params.separation(x, arrays.position[j]).norm();
+                        let w = arrays.volume[j] * params.kernel.w(r);
+                        num += w * arrays.velocity[j].axis(*axis);
+                        den += w;
+                    }
+                }
+            });
+            if den > 0.0 {
+                num / den
+            } else {
+                f64::NAN
             }
         }
     }

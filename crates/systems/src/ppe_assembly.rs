@@ -92,7 +92,7 @@ pub fn assemble_ppe<V: Vector>(
                 row.clear();
                 for &j in list.of(i) {
                     let j = j as usize;
-                    let rij = ri - a.position[j];
+                    let rij = params.separation(ri, a.position[j]);
                     let r2 = rij.norm_squared();
                     let dwr = kernel.dw_dr_over_r(r2.sqrt());
                     let coeff = -(vi + a.volume[j]) * dwr * r2 / (r2 + eta2);
@@ -139,7 +139,41 @@ pub fn assemble_ppe<V: Vector>(
         mat.val.extend_from_slice(&vals);
         ppe.rhs.extend_from_slice(&rhs);
     }
+    ppe.closed_domain = m > 0 && m == (0..n).filter(|&i| a.kind[i].is_fluid()).count();
+    if ppe.closed_domain {
+        make_closed_system_solvable(ppe);
+    }
     timers.add(Stage::PpeAssembly, start);
+}
+
+/// A closed domain's A is singular: its rows sum to zero (A 1 = 0), and A is symmetric, so
+/// A p = b has a solution only when b sums to zero. The discrete divergence does not sum to
+/// zero exactly, so its mean is removed (the projection of b onto the range of A). A shift of
+/// 1e-9 times the mean diagonal then makes A positive definite for every solver (the dense
+/// coarse solve of the multigrid included) while changing the smoothest pressure mode by
+/// about 1e-9 / 1e-4 relative (the smallest nonzero eigenvalue of the particle Laplacian
+/// over its diagonal is of order (dx / L)^2 or more).
+fn make_closed_system_solvable(ppe: &mut PpeSystem) {
+    let m = ppe.rhs.len();
+    let mean = ppe.rhs.iter().sum::<f64>() / m as f64;
+    ppe.rhs.iter_mut().for_each(|b| *b -= mean);
+    let mat = &mut ppe.matrix;
+    let mut diag_sum = 0.0;
+    for r in 0..m {
+        for k in mat.row_start[r]..mat.row_start[r + 1] {
+            if mat.col[k] as usize == r {
+                diag_sum += mat.val[k];
+            }
+        }
+    }
+    let shift = 1e-9 * diag_sum / m as f64;
+    for r in 0..m {
+        for k in mat.row_start[r]..mat.row_start[r + 1] {
+            if mat.col[k] as usize == r {
+                mat.val[k] += shift;
+            }
+        }
+    }
 }
 
 /// Which step's PPE system to keep for `--dump-ppe` (1-based step number), if any.

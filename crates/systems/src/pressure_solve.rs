@@ -93,8 +93,14 @@ pub fn solve_pressure<V: Vector>(
             *p = 0.0; // free surface: Dirichlet p = 0
         }
     }
+    let offset = if ppe.closed_domain {
+        // Pressure up to a constant: report the zero-mean one.
+        ppe.solution.iter().sum::<f64>() / ppe.solution.len().max(1) as f64
+    } else {
+        0.0
+    };
     for (u, &i) in ppe.particle_of_unknown.iter().enumerate() {
-        a.pressure[i as usize] = ppe.solution[u];
+        a.pressure[i as usize] = ppe.solution[u] - offset;
     }
     if let Some(i) = crate::fault::first_non_finite(&a.pressure) {
         crate::fault::report(&mut fault, &clock, "pressure_solve", a, i, "pressure");

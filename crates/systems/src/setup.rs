@@ -37,8 +37,14 @@ pub fn boundary_particles<V: Vector>(case: &Case) -> Vec<(V, ParticleKind, V)> {
     let dx = case.spacing_m;
     let layers = case.wall_layers();
     let size = &case.tank.size_m;
+    let periodic = case.periodic_axes();
     let mut axes = Vec::new();
     for (k, &length) in size.iter().enumerate().take(d) {
+        if periodic[k] {
+            // No walls across a periodic axis: the boundary layers run along it.
+            axes.push(interior_coords(length, dx));
+            continue;
+        }
         let mut c: Vec<f64> = (0..layers).rev().map(|j| -(j as f64 + 0.5) * dx).collect();
         c.extend(interior_coords(length, dx));
         let open_top = k == 1 && !case.tank.closed_top;
@@ -145,13 +151,39 @@ pub fn populate_world<V: Vector>(world: &mut World, case: &Case) -> (usize, usiz
     let fluid = fluid_positions::<V>(case);
     let boundary = boundary_particles::<V>(case);
     let n_fluid = fluid.len();
+    // A prescribed initial field sets velocity and pressure; under WCSPH the density follows
+    // the pressure through the inverse equation of state.
+    let initial = case.initial_velocity.clone();
+    let eos = crate::wcsph::TaitEos::from_params(&params);
+    // WCSPH starts from the hydrostatic density of its still column (otherwise the whole
+    // column first falls by the compression under gravity and rings acoustically); ISPH's
+    // pressure comes from the first solve and starts at zero.
+    let g = params.gravity_m_s2;
+    let height = params.initial_fluid_height_m;
+    let periodic_vertical = case.periodic_axes()[1];
+    let hydrostatic = move |p: V| -> f64 {
+        let vertical = g.axis(1) < 0.0 && (g.norm() + g.axis(1)).abs() < 1e-12 * g.norm();
+        if eos.is_none() || !vertical || periodic_vertical {
+            return 0.0;
+        }
+        rho0 * -g.axis(1) * (height - p.axis(1)).max(0.0)
+    };
     world.spawn_batch(fluid.into_iter().map(move |p| {
+        let (u, p_over_rho) = match &initial {
+            Some(field) => {
+                let (u, q) = field.at(&p.to_vec());
+                (V::from_slice(&u), q)
+            }
+            None => (V::zero(), 0.0),
+        };
+        let pressure = rho0 * p_over_rho + hydrostatic(p);
+        let density = eos.map_or(rho0, |eos| eos.density_kg_m3(pressure));
         (
             ParticleKind::Fluid,
             Position(p),
-            Velocity(V::zero()),
-            Pressure(0.0),
-            Density(rho0),
+            Velocity(u),
+            Pressure(pressure),
+            Density(density),
             Volume(volume),
             FreeSurface(false),
         )

@@ -11,6 +11,8 @@ pub struct Summary {
     /// "completed", or what stopped the run.
     pub status: String,
     pub case: String,
+    /// "isph" or "wcsph".
+    pub scheme: String,
     pub dimension: usize,
     pub particles: ParticleCounts,
     pub steps: u64,
@@ -34,10 +36,16 @@ pub struct Summary {
     pub final_max_speed_m_s: f64,
     pub final_kinetic_energy_j: f64,
     pub wall_guard_events: u64,
+    /// Smallest distance between two fluid neighbours after the last step, over the initial
+    /// spacing: particle clumping (the pairing of tensile instability) shows as a small value.
+    pub min_pair_distance_over_spacing: f64,
     pub peak_rss_bytes: u64,
     pub bytes_per_particle: f64,
     /// Wall time spent writing frames, time series and checkpoints (outside the stages), s.
     pub output_wall_time_s: f64,
+    /// Scalars that systems logged (`ParticleFields::set_scalar`), after the last step: the
+    /// errors against closed forms among them.
+    pub scalars: BTreeMap<String, f64>,
 }
 
 impl Summary {
@@ -55,6 +63,12 @@ impl Summary {
         Summary {
             status,
             case: case_name.to_string(),
+            scheme: if sim.dimension == 2 {
+                w.resource::<SimParams<DVec2>>().scheme.name()
+            } else {
+                w.resource::<SimParams<DVec3>>().scheme.name()
+            }
+            .to_string(),
             dimension: sim.dimension,
             particles: counts,
             steps: clock.step,
@@ -77,11 +91,44 @@ impl Summary {
             final_max_speed_m_s: w.resource::<StepDiagnostics>().max_speed_m_s,
             final_kinetic_energy_j: w.resource::<StepDiagnostics>().kinetic_energy_j,
             wall_guard_events: w.resource::<WallGuard>().events,
+            min_pair_distance_over_spacing: if sim.dimension == 2 {
+                min_pair_distance::<DVec2>(sim)
+            } else {
+                min_pair_distance::<DVec3>(sim)
+            },
             peak_rss_bytes: peak_rss_bytes(),
             bytes_per_particle: sim.memory_bytes() as f64 / counts.total().max(1) as f64,
             output_wall_time_s: 0.0,
+            scalars: w
+                .resource::<ParticleFields>()
+                .scalars
+                .iter()
+                .cloned()
+                .collect(),
         }
     }
+}
+
+fn min_pair_distance<V: Vector>(sim: &Simulation) -> f64 {
+    let w = &sim.world;
+    let a = w.resource::<ParticleArrays<V>>();
+    let list = w.resource::<NeighbourList>();
+    let params = w.resource::<SimParams<V>>();
+    if list.start.len() != a.len() + 1 {
+        return f64::NAN;
+    }
+    let mut smallest = f64::INFINITY;
+    for i in (0..a.len()).filter(|&i| a.kind[i].is_fluid()) {
+        for &j in list.of(i) {
+            if a.kind[j as usize].is_fluid() {
+                let d = params
+                    .separation(a.position[i], a.position[j as usize])
+                    .norm();
+                smallest = smallest.min(d);
+            }
+        }
+    }
+    smallest / params.spacing_m
 }
 
 /// Peak resident set size of this process (Linux VmHWM), 0 where unavailable.

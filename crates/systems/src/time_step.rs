@@ -46,6 +46,16 @@ pub fn choose_time_step<V: Vector>(
             "viscous",
         );
     }
+    if params.sound_speed_m_s > 0.0 {
+        // WCSPH only: sound must not cross more than a fraction of a spacing per step
+        // (Monaghan 1992, Annu. Rev. Astron. Astrophys. 30, sec. 10.3).
+        if let Scheme::Wcsph { acoustic_cfl, .. } = params.scheme {
+            consider(
+                acoustic_cfl * dx / (params.sound_speed_m_s + u2_max.sqrt()),
+                "acoustic",
+            );
+        }
+    }
     if a2_max > 0.0 {
         consider(
             params.force_coefficient * (dx / a2_max.sqrt()).sqrt(),

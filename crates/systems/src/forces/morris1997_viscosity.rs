@@ -32,7 +32,7 @@ pub fn apply_viscosity<V: Vector>(
             let mut sum = V::zero();
             for &j in list.of(i) {
                 let j = j as usize;
-                let r = pos[i] - pos[j];
+                let r = params.separation(pos[i], pos[j]);
                 let r2 = r.norm_squared();
                 // r_ij . grad_i W_ij = r^2 (dW/dr / r)
                 let f = kernel.dw_dr_over_r(r2.sqrt()) * r2 / (r2 + eta2);

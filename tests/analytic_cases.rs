@@ -1,0 +1,217 @@
+//! The analytic cases against their closed forms: the periodic Taylor-Green vortex (decay and
+//! L2 velocity error) and Poiseuille start-up between plates (centreline velocity against the
+//! series solution of Morris et al. 1997), both read from `../shared/validation`; and the
+//! periodic neighbour search against brute force through the nearest image.
+
+mod common;
+use isph::prelude::*;
+
+/// The `value` column of the rows of `analytical_reference_values.csv` for `case` and
+/// `quantity` whose parameters contain `filter`, with the `t=` of the parameters.
+fn reference_rows(case: &str, quantity: &str, filter: &str) -> Vec<(f64, f64)> {
+    let text = std::fs::read_to_string(common::validation_file("analytical_reference_values.csv"))
+        .expect("analytical_reference_values.csv beside the project");
+    let mut out = Vec::new();
+    for line in text.lines().skip(1) {
+        // "case","quantity","parameters","value","source": split on the quoted commas.
+        let fields: Vec<&str> = line.split("\",\"").map(|f| f.trim_matches('"')).collect();
+        if fields.len() < 4 || fields[0] != case || fields[1] != quantity {
+            continue;
+        }
+        if !fields[2].contains(filter) {
+            continue;
+        }
+        let t: f64 = fields[2]
+            .rsplit("t=")
+            .next()
+            .and_then(|s| s.trim_end_matches(" s").parse().ok())
+            .expect("t= in parameters");
+        out.push((t, fields[3].parse().expect("value")));
+    }
+    out
+}
+
+#[test]
+fn taylor_green_vortex_decays_as_the_closed_form() {
+    let case = common::load_case("taylor_green_2d.ron", &[]);
+    let mut sim = Simulation::new(&case);
+    assert_eq!(sim.particle_counts.fluid, 2500);
+    assert_eq!(sim.particle_counts.wall + sim.particle_counts.dummy, 0);
+    let refs = reference_rows("TaylorGreen2D", "KE/KE0(t)", "Re=100,");
+    assert!(refs.len() >= 2, "Re = 100 rows in the validation file");
+    let ke0 = 0.25 * case.fluid.density_kg_m3; // U^2/4 per unit area, times rho, area 1
+    let mut checked = 0;
+    for (t, ke_ratio) in refs.into_iter().filter(|(t, _)| *t <= 1.0) {
+        sim.run_until(t, |_| {}).expect("Taylor-Green runs");
+        let ke = sim.world.resource::<StepDiagnostics>().kinetic_energy_j;
+        let fields = sim.world.resource::<ParticleFields>();
+        let l2 = fields
+            .scalars
+            .iter()
+            .find(|(n, _)| n == "taylor_green_l2_error")
+            .expect("the error system is registered for a Taylor-Green case")
+            .1;
+        println!(
+            "t = {t}: KE/KE0 {:.5} (closed form {ke_ratio}), velocity L2 error {:.4}",
+            ke / ke0,
+            l2
+        );
+        // 50^2 particles: measured 3.2 % L2 error at t = 1 (BENCHMARKS.md); the kinetic
+        // energy within 8 % of the closed form (the amplitude decays 3 % too slowly).
+        assert!(
+            (ke / ke0 / ke_ratio - 1.0).abs() < 0.08,
+            "KE/KE0 at t = {t}"
+        );
+        assert!(l2 < 0.05, "L2 velocity error {l2} at t = {t}");
+        checked += 1;
+    }
+    assert!(checked >= 2);
+    // Periodic: every particle still inside the unit square, none lost.
+    let a = sim.arrays::<DVec2>();
+    assert_eq!(a.len(), 2500);
+    assert!(a
+        .position
+        .iter()
+        .all(|x| (0.0..1.0).contains(&x.x) && (0.0..1.0).contains(&x.y)));
+}
+
+/// Morris et al. (1997), eq. 21: u(y, t) = F/(2 nu) y (L - y)
+///   - sum_{n >= 0} 4 F L^2 / (nu pi^3 (2n+1)^3) sin(pi y (2n+1) / L) exp(-(2n+1)^2 pi^2 nu t / L^2).
+fn poiseuille_series(y: f64, t: f64, l: f64, nu: f64, f: f64) -> f64 {
+    let pi = std::f64::consts::PI;
+    let mut u = f / (2.0 * nu) * y * (l - y);
+    for n in 0..200 {
+        let k = (2 * n + 1) as f64;
+        u -= 4.0 * f * l * l / (nu * pi.powi(3) * k.powi(3))
+            * (pi * y * k / l).sin()
+            * (-(k * k) * pi * pi * nu * t / (l * l)).exp();
+    }
+    u
+}
+
+#[test]
+fn poiseuille_start_up_follows_the_series_solution() {
+    let case = common::load_case("poiseuille_2d.ron", &[]);
+    let (l, nu, f) = (
+        1e-3,
+        case.fluid.kinematic_viscosity_m2_s,
+        case.gravity_m_s2[0],
+    );
+    let v0 = f * l * l / (8.0 * nu);
+    let refs = reference_rows("Poiseuille_startup", "u_centre/v0", "Morris1997");
+    assert!(refs.len() >= 4);
+    // The series reproduces the tabulated values (so the file and the formula agree).
+    for &(t, ratio) in &refs {
+        let u = poiseuille_series(0.5 * l, t, l, nu, f);
+        assert!(
+            (u / v0 - ratio).abs() < 2e-4,
+            "series {} vs table {ratio} at t = {t}",
+            u / v0
+        );
+    }
+    let mut sim = Simulation::new(&case);
+    let mut worst: f64 = 0.0;
+    for (t, ratio) in refs
+        .into_iter()
+        .filter(|(t, _)| *t <= case.time.end_s + 1e-12)
+    {
+        sim.run_until(t, |_| {}).expect("Poiseuille runs");
+        let log = sim.world.resource::<ProbeLog>();
+        let col = 1 + log
+            .names
+            .iter()
+            .position(|n| n == "u_centre")
+            .expect("probe");
+        let u = log.rows.last().expect("rows")[col];
+        let err = (u / v0 - ratio).abs() / ratio;
+        println!(
+            "t = {t}: u_centre/v0 {:.5} (series {ratio}), {:.2} %",
+            u / v0,
+            100.0 * err
+        );
+        worst = worst.max(err);
+    }
+    // Measured 3-6 %: the no-slip plane of zero-velocity wall particles lies near the first
+    // wall layer, half a spacing outside the plates, which widens the channel by dx = L / 40
+    // (v0 scales with L^2: +5 %). Morris's wall-velocity extrapolation would remove it.
+    assert!(worst < 0.08, "worst centreline error {worst}");
+    assert_eq!(sim.world.resource::<WallGuard>().events, 0);
+}
+
+#[test]
+fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
+    let case = common::load_case("taylor_green_2d.ron", &[]);
+    let grid = case.cell_grid();
+    assert!(grid.periodic.axes[0] && grid.periodic.axes[1]);
+    assert!((grid.periodic.period_m[0] - 1.0).abs() < 1e-12);
+    // Pseudo-random points in the unit square (a fixed LCG), sorted by cell as the gather does.
+    let mut state = 12345u64;
+    let mut next = || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut points: Vec<(u32, DVec2)> = (0..3000)
+        .map(|_| {
+            let p = DVec2::new(next(), next());
+            (grid.linear(grid.cell_of(p)) as u32, p)
+        })
+        .collect();
+    points.sort_by_key(|p| p.0);
+    let cells: Vec<u32> = points.iter().map(|p| p.0).collect();
+    let positions: Vec<DVec2> = points.iter().map(|p| p.1).collect();
+    let mut ranges = vec![(0u32, 0u32); grid.cell_count()];
+    for (i, &c) in cells.iter().enumerate() {
+        let r = &mut ranges[c as usize];
+        if r.1 == 0 {
+            r.0 = i as u32;
+        }
+        r.1 = i as u32 + 1;
+    }
+    let radius = case.support_radius_m();
+    let list = CpuBackend.neighbour_list(
+        DVec2::flatten(&positions),
+        2,
+        &cells,
+        &vec![true; positions.len()],
+        &grid,
+        &ranges,
+        radius,
+    );
+    let image = |d: f64| d - d.round();
+    let mut across = 0;
+    for i in 0..positions.len() {
+        let mut expected: Vec<u32> = (0..positions.len())
+            .filter(|&j| j != i)
+            .filter(|&j| {
+                let d = positions[i] - positions[j];
+                DVec2::new(image(d.x), image(d.y)).length() < radius
+            })
+            .map(|j| j as u32)
+            .collect();
+        let mut got = list.of(i).to_vec();
+        expected.sort_unstable();
+        got.sort_unstable();
+        assert_eq!(
+            got, expected,
+            "neighbours of point {i} at {:?}",
+            positions[i]
+        );
+        across += got
+            .iter()
+            .filter(|&&j| (positions[i] - positions[j as usize]).length() >= radius)
+            .count();
+        // The separation every pair loop uses is the nearest image.
+        for &j in &got {
+            let d = grid
+                .periodic
+                .separation(positions[i], positions[j as usize]);
+            assert!(d.length() < radius);
+        }
+    }
+    assert!(
+        across > 100,
+        "pairs interact across the periodic boundaries ({across})"
+    );
+}
