@@ -99,6 +99,9 @@ enum Command {
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// Score the runs already in the output folder instead of running them.
+        #[arg(long)]
+        rescore: bool,
     },
     /// Parse and validate a case; print the resolved parameters and particle counts.
     Check {
@@ -194,9 +197,14 @@ fn run() -> Result<()> {
             study,
             out,
             threads,
+            rescore,
         } => {
             let out_dir = out.unwrap_or_else(|| isph::study::default_out_dir(&study));
-            let rows = isph::study::run_study(&study, &out_dir, threads)?;
+            let rows = if rescore {
+                isph::study::rescore_study(&study, &out_dir)?
+            } else {
+                isph::study::run_study(&study, &out_dir, threads)?
+            };
             println!(
                 "series,point,fluid_particles,wall_s,error,error_vs_finest,observed_order,status"
             );

@@ -89,9 +89,10 @@ pub const STABILITY_CLASSES: [&str; 7] = [
 ];
 
 /// Classify a finished run from its summary.json: stable, or the first reason it is not.
-/// Clumping: two fluid neighbours closer than 0.3 spacings after the last step (the pairing
-/// of the tensile instability; a stable run keeps them above about 0.5, measured on the
-/// Taylor-Green vortex at its stagnation points and on the dam break).
+/// Clumping: two fluid neighbours closer than 0.1 spacings after the last step (the pairing
+/// of the tensile instability). Measured: completed dam-break runs end with their closest
+/// pair at 0.16-0.30 spacings (splash and corners), the ISPH run that blew up at CFL 0.05
+/// had 0.06 (BENCHMARKS.md, stability maps).
 pub fn classify(summary: &serde_json::Value, case: &Case, still_water: bool) -> &'static str {
     let status = summary["status"].as_str().unwrap_or("");
     if status != "completed" {
@@ -124,7 +125,7 @@ pub fn classify(summary: &serde_json::Value, case: &Case, still_water: bool) -> 
     if summary["min_pair_distance_over_spacing"]
         .as_f64()
         .unwrap_or(1.0)
-        < 0.3
+        < 0.1
     {
         return "particle clumping";
     }
@@ -185,6 +186,22 @@ impl Study {
 /// return the rows. A run that fails is a row with its status (and no error figure); the
 /// study goes on.
 pub fn run_study(path: &Path, out_dir: &Path, threads: Option<usize>) -> Result<Vec<StudyRow>> {
+    study_rows(path, out_dir, threads, false)
+}
+
+/// As [`run_study`], but score the runs already in `out_dir/runs/` (of an earlier
+/// `run_study` on the same file) without running anything: redraw a table and chart after
+/// a change of metric or classification. A missing run is a row with status "not run".
+pub fn rescore_study(path: &Path, out_dir: &Path) -> Result<Vec<StudyRow>> {
+    study_rows(path, out_dir, None, true)
+}
+
+fn study_rows(
+    path: &Path,
+    out_dir: &Path,
+    threads: Option<usize>,
+    rescore: bool,
+) -> Result<Vec<StudyRow>> {
     let study = Study::load(path)?;
     let base = path.parent().unwrap_or(Path::new("."));
     let case_path = base.join(&study.case);
@@ -212,7 +229,11 @@ pub fn run_study(path: &Path, out_dir: &Path, threads: Option<usize>) -> Result<
                 no_pictures: true,
                 ..Default::default()
             };
-            let result = run_case(&options);
+            let result = if rescore {
+                Err(anyhow::anyhow!("not run"))
+            } else {
+                run_case(&options)
+            };
             // A run that faulted still wrote its summary.json with the status.
             let summary: Option<serde_json::Value> =
                 std::fs::read_to_string(run_dir.join("summary.json"))
@@ -221,6 +242,7 @@ pub fn run_study(path: &Path, out_dir: &Path, threads: Option<usize>) -> Result<
             let status = match (&result, &summary) {
                 (Ok(s), _) => s.status.clone(),
                 (Err(_), Some(v)) => v["status"].as_str().unwrap_or("failed").to_string(),
+                (Err(_), None) if rescore => "not run".to_string(),
                 (Err(e), None) => format!("failed: {e:#}"),
             };
             let get = |k: &str| {
@@ -297,6 +319,8 @@ pub fn run_study(path: &Path, out_dir: &Path, threads: Option<usize>) -> Result<
                 stability,
                 probe_series,
             });
+            // The table so far, after every run: a study stopped part-way keeps its rows.
+            write_csv(&out_dir.join("study.csv"), &rows)?;
             let r = rows.last().expect("just pushed");
             eprintln!(
                 "  {}: error {:.4e}, {:.1} s wall, {} steps {}",

@@ -6,7 +6,11 @@
 //! ```
 //!
 //! Each physics system is one file; it is registered by one line in [`Simulation::new`]
-//! (or, for a user's force, one call of [`Simulation::add_force_system`]).
+//! (or, for a user's force, one call of [`Simulation::add_force_system`]). The schedule holds
+//! only what the case uses: `scheme: Wcsph(..)` puts the equation of state and the
+//! continuity equation ([`wcsph`]) where the PPE assembly and the pressure solve are, and
+//! gravity, viscosity, shifting and the closed-form error systems ([`analytic`]) are left
+//! out of a case that does not need them.
 
 pub mod analytic;
 pub mod corrector;
@@ -52,10 +56,6 @@ pub enum SimSet {
     Corrector,
     /// Clock, diagnostics, probes, and the scatter back to the components.
     Output,
-}
-
-fn world_speed_limit(world: &mut World, case: &Case) {
-    world.insert_resource(stability::SpeedLimit::from_case(case));
 }
 
 /// Force systems run one after another in the order they were added, so that results do not
@@ -164,7 +164,7 @@ impl Simulation {
                 .in_set(SimSet::Predictor),
         );
         let shifting_on = case.shifting.is_some();
-        world_speed_limit(&mut world, case);
+        world.insert_resource(stability::SpeedLimit::from_case(case));
         match case.scheme {
             // The projection method: free surface, PPE, pressure solve, corrector.
             Scheme::Isph => {

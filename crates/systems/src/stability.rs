@@ -1,8 +1,9 @@
-//! Stability monitor: a run whose largest fluid speed exceeds `speed_limit_factor` times the
-//! scene's reference speed (max(sqrt(2 g H), largest initial speed); `Case::reference_speed_m_s`) has gone unstable: no physical flow of the scene gets there. The step is
-//! stopped as a fault in the same step, before the scatter, so no output holds its state
-//! (the non-finite checks of every stage catch the rest). Peers on the dam break reported
-//! speeds above 200 m/s when they blew up, 100x the scene's speeds.
+//! Stability monitor: a run whose largest fluid speed exceeds 10 times the scene's reference
+//! speed (`Case::reference_speed_m_s`: max(sqrt(2 g H), largest initial speed)) has gone
+//! unstable: no physical flow of the scene gets there. The step is stopped as a fault in the
+//! same step, at the end of the corrector and before the scatter, so no output holds its
+//! state (the non-finite checks of every stage catch the rest). Peers on the dam break
+//! reported speeds above 200 m/s when they blew up, about 100x the scene's speeds.
 
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
