@@ -186,7 +186,6 @@ impl Simulation {
                 schedule.add_systems(
                     (
                         corrector::correct_velocity_and_position::<V>,
-                        lind2012_shifting::shift_particles::<V>.run_if(move || shifting_on),
                         corrector::guard_walls::<V>,
                         stability::check_speed::<V>,
                     )
@@ -216,7 +215,6 @@ impl Simulation {
                     (
                         corrector::correct_velocity_and_position::<V>,
                         wcsph::continuity::<V>,
-                        lind2012_shifting::shift_particles::<V>.run_if(move || shifting_on),
                         corrector::guard_walls::<V>,
                         stability::check_speed::<V>,
                     )
@@ -225,6 +223,18 @@ impl Simulation {
                         .in_set(SimSet::Corrector),
                 );
             }
+        }
+        // Shifting, only where the case asks for it: after the position update (and the
+        // density update under WCSPH), before the wall guard.
+        if shifting_on {
+            schedule.add_systems(
+                lind2012_shifting::shift_particles::<V>
+                    .after(corrector::correct_velocity_and_position::<V>)
+                    .after(wcsph::continuity::<V>)
+                    .before(corrector::guard_walls::<V>)
+                    .run_if(no_fault)
+                    .in_set(SimSet::Corrector),
+            );
         }
         schedule.add_systems(
             (
