@@ -108,12 +108,7 @@ pub fn classify(summary: &serde_json::Value, case: &Case, still_water: bool) -> 
         return "particles through a wall";
     }
     if still_water {
-        let g = case.gravity_m_s2.iter().map(|x| x * x).sum::<f64>().sqrt();
-        let h = case
-            .fluid_blocks
-            .iter()
-            .map(|b| b.max_m[1])
-            .fold(0.0, f64::max);
+        let (g, h) = (case.gravity_norm_m_s2(), case.initial_fluid_height_m());
         if summary["final_max_speed_m_s"]
             .as_f64()
             .unwrap_or(f64::INFINITY)
@@ -543,15 +538,9 @@ pub fn default_out_dir(path: &Path) -> PathBuf {
 fn write_stability_map(path: &Path, title: &str, study: &Study, rows: &[StudyRow]) -> Result<()> {
     use plotters::prelude::*;
     crate::output::pictures::ensure_font();
-    let colors = [
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(255, 127, 14),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-        RGBColor(23, 190, 207),
-        RGBColor(227, 119, 194),
-    ];
+    // Stable green, then the failure classes in the chart palette's order.
+    use crate::charts::PALETTE as P;
+    let colors = [P[2], P[3], P[1], P[4], P[5], P[9], P[6]];
     let (ns, np) = (study.series.len(), study.points.len());
     let (w, h) = (
         220 + 110 * np as u32,

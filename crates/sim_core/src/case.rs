@@ -1050,15 +1050,23 @@ impl Case {
     /// Kinematic viscosity of the viscosity system: physical plus artificial, in m^2/s.
     pub fn effective_viscosity_m2_s(&self) -> f64 {
         let h = 0.5 * self.support_radius_m();
-        let g = self.gravity_m_s2.iter().map(|x| x * x).sum::<f64>().sqrt();
-        let height = self
-            .fluid_blocks
-            .iter()
-            .map(|b| b.max_m.get(1).copied().unwrap_or(0.0))
-            .fold(0.0, f64::max);
+        let (g, height) = (self.gravity_norm_m_s2(), self.initial_fluid_height_m());
         let c_ref = 10.0 * (g * height).sqrt();
         self.fluid.kinematic_viscosity_m2_s
             + self.artificial_viscosity_alpha * h * c_ref / (2.0 * (self.dimension as f64 + 2.0))
+    }
+
+    /// |g| in m/s^2.
+    pub fn gravity_norm_m_s2(&self) -> f64 {
+        self.gravity_m_s2.iter().map(|x| x * x).sum::<f64>().sqrt()
+    }
+
+    /// Height of the initial fluid above the floor (top of the highest block), in m.
+    pub fn initial_fluid_height_m(&self) -> f64 {
+        self.fluid_blocks
+            .iter()
+            .map(|b| b.max_m.get(1).copied().unwrap_or(0.0))
+            .fold(0.0, f64::max)
     }
 
     /// Which axes are periodic (`tank.periodic`, false where not given).
@@ -1088,12 +1096,7 @@ impl Case {
 
     /// Reference speed of the scene: max(sqrt(2 g H), largest initial speed), in m/s.
     pub fn reference_speed_m_s(&self) -> f64 {
-        let g = self.gravity_m_s2.iter().map(|x| x * x).sum::<f64>().sqrt();
-        let height = self
-            .fluid_blocks
-            .iter()
-            .map(|b| b.max_m.get(1).copied().unwrap_or(0.0))
-            .fold(0.0, f64::max);
+        let (g, height) = (self.gravity_norm_m_s2(), self.initial_fluid_height_m());
         let free_fall = if self.periodic_axes()[1] {
             0.0
         } else {

@@ -67,11 +67,7 @@ impl<V: Vector> SimParams<V> {
             particle_volume_m: volume,
             lattice_density_kg_m3: rho0 * lattice_kernel_sum(&kernel, spacing, d) * volume,
             tank_size_m: V::from_slice(&case.tank.size_m),
-            initial_fluid_height_m: case
-                .fluid_blocks
-                .iter()
-                .map(|b| b.max_m[1])
-                .fold(0.0, f64::max),
+            initial_fluid_height_m: case.initial_fluid_height_m(),
             closed_top: case.tank.closed_top,
             dt_max_s: case.time.dt_max_s,
             cfl: case.time.cfl,

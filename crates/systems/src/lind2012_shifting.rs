@@ -61,7 +61,7 @@ pub fn shift_particles<V: Vector>(
             }
             let d = coefficient * h * a.velocity[i].norm().max(largest_speed) * dt;
             let mut dr = grad_c * (-d);
-            if (a.free_surface[i] && !params.fills_closed_domain) || a.density[i] < near_surface {
+            if a.free_surface[i] || a.density[i] < near_surface {
                 let g = grad_c.norm();
                 if g > 0.0 {
                     dr = dr.tangential_to(grad_c * (1.0 / g));
