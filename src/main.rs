@@ -57,6 +57,10 @@ enum Command {
         /// Override a case key: --set time.end_s=0.1 --set 'solver=Cg(tol: 1e-6)'
         #[arg(long = "set", value_name = "KEY=VALUE")]
         overrides: Vec<String>,
+        /// Where the heavy kernels run: cpu, gpu (wgpu; an error without an adapter) or
+        /// auto (the GPU if found). Overrides the case's `backend` key.
+        #[arg(long, value_enum)]
+        backend: Option<BackendArg>,
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -111,6 +115,24 @@ enum Command {
     },
 }
 
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum BackendArg {
+    Cpu,
+    Gpu,
+    Auto,
+}
+
+impl BackendArg {
+    /// The case key's value (`backend: Gpu`).
+    fn case_value(self) -> &'static str {
+        match self {
+            BackendArg::Cpu => "Cpu",
+            BackendArg::Gpu => "Gpu",
+            BackendArg::Auto => "Auto",
+        }
+    }
+}
+
 fn parse_color_field(name: &str) -> Result<ColorField, String> {
     ColorField::from_name(name).ok_or_else(|| {
         let names: Vec<&str> = ColorField::ALL.iter().map(|f| f.name()).collect();
@@ -138,7 +160,8 @@ fn run() -> Result<()> {
         Command::Run {
             case,
             out,
-            overrides,
+            mut overrides,
+            backend,
             threads,
             until,
             dump_ppe,
@@ -148,6 +171,9 @@ fn run() -> Result<()> {
         } => {
             if threads == Some(0) {
                 anyhow::bail!("--threads: must be at least 1");
+            }
+            if let Some(b) = backend {
+                overrides.push(format!("backend={}", b.case_value()));
             }
             let options = RunOptions {
                 case_path: case,

@@ -1,12 +1,17 @@
 //! Compute backends. The scheduled systems call the heavy kernels (sparse matrix-vector
 //! product, dot products and vector updates, the neighbour-list build) through the
 //! [`Backend`] resource, so a device implementation plugs in without touching the physics.
-//! This crate holds the CPU implementation ([`CpuBackend`], rayon); the wgpu device backend
-//! is the next step and implements the same trait.
+//! Two implementations: [`CpuBackend`] (rayon, f64) and [`WgpuBackend`] (WGSL compute
+//! kernels through wgpu, f32 on the device: Vulkan, Metal or DX12). The device backend also
+//! carries the resident pressure solver ([`device::pcg::DevicePcg`]): CG with the
+//! background-cell multigrid whose every iteration stays on the device.
 
 pub mod cpu;
+pub mod device;
 
 pub use cpu::CpuBackend;
+pub use device::backend::WgpuBackend;
+pub use device::{GpuContext, GpuError};
 
 use bevy_ecs::prelude::*;
 use sim_core::grid::CellGrid;
@@ -39,11 +44,36 @@ pub trait ComputeBackend: Send + Sync {
         cell_range: &[(u32, u32)],
         radius_m: f64,
     ) -> NeighbourList;
+    /// The device this backend runs on, if it is a GPU backend: the pressure solve uses it
+    /// to keep its vectors resident.
+    fn device(&self) -> Option<std::sync::Arc<GpuContext>> {
+        None
+    }
 }
 
 /// The backend the systems use, as an ECS resource.
 #[derive(Resource)]
 pub struct Backend(pub Box<dyn ComputeBackend>);
+
+impl Backend {
+    /// The backend a case or the command line asks for. `Gpu` with no adapter is an error
+    /// naming the cause; `Auto` falls back to the CPU with a message on stderr.
+    pub fn choose(choice: BackendChoice) -> Result<Self, GpuError> {
+        match choice {
+            BackendChoice::Cpu => Ok(Backend(Box::new(CpuBackend))),
+            BackendChoice::Gpu => Ok(Backend(Box::new(WgpuBackend::shared()?))),
+            BackendChoice::Auto => match WgpuBackend::shared() {
+                Ok(b) => Ok(Backend(Box::new(b))),
+                Err(e) => {
+                    eprintln!("note: no GPU backend ({e}); running on the CPU");
+                    Ok(Backend(Box::new(CpuBackend)))
+                }
+            },
+        }
+    }
+}
+
+pub use sim_core::case::BackendChoice;
 
 impl Default for Backend {
     fn default() -> Self {

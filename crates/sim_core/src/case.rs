@@ -41,6 +41,11 @@ pub struct Case {
     pub ppe: PpeParams,
     #[serde(default)]
     pub solver: SolverChoice,
+    /// Where the heavy kernels run: `Cpu` (default), `Gpu` (wgpu; an error without an
+    /// adapter) or `Auto` (the GPU when one is found, else the CPU with a message).
+    /// `--backend` on the command line overrides it.
+    #[serde(default)]
+    pub backend: BackendChoice,
     /// What a non-converged pressure solve does.
     #[serde(default)]
     pub on_solver_failure: FailurePolicy,
@@ -295,6 +300,18 @@ impl MgShape {
             MgShape::W => 2,
         }
     }
+}
+
+/// Where the compute kernels run (the `backend` key).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum BackendChoice {
+    /// rayon on the host, f64.
+    #[default]
+    Cpu,
+    /// wgpu compute shaders, f32 on the device (the pressure solve refines in f64).
+    Gpu,
+    /// The GPU if an adapter is found, else the CPU.
+    Auto,
 }
 
 /// Where the cell cycle sits in the preconditioner.

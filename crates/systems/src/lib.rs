@@ -103,23 +103,41 @@ impl ParticleCounts {
 impl Simulation {
     /// Build the world and schedule of a validated case. Systems that the case does not use
     /// (viscosity off, no shifting) are not in the schedule at all.
+    ///
+    /// Panics when the case asks for `backend: Gpu` and no GPU adapter exists; the command
+    /// line uses [`Simulation::try_new`], which returns that as an error.
     pub fn new(case: &Case) -> Self {
+        Self::try_new(case).unwrap_or_else(|e| panic!("backend: {e}"))
+    }
+
+    /// As [`Simulation::new`], with the compute backend of the case's `backend` key: an
+    /// error when `Gpu` was asked for and no adapter exists.
+    pub fn try_new(case: &Case) -> Result<Self, gpu::GpuError> {
+        let backend = Backend::choose(case.backend)?;
+        Ok(Self::with_backend(case, backend))
+    }
+
+    /// As [`Simulation::new`] on a given backend. With a GPU backend the pressure solve runs
+    /// on its device ([`solver::device::DeviceSolver`]).
+    pub fn with_backend(case: &Case, backend: Backend) -> Self {
         match case.dimension {
-            2 => Self::build::<DVec2>(case),
-            _ => Self::build::<DVec3>(case),
+            2 => Self::build::<DVec2>(case, backend),
+            _ => Self::build::<DVec3>(case, backend),
         }
     }
 
-    fn build<V: Vector>(case: &Case) -> Self {
+    fn build<V: Vector>(case: &Case, backend: Backend) -> Self {
         use fault::no_fault;
         let mut world = World::new();
         let (fluid, wall, dummy) = setup::populate_world::<V>(&mut world, case);
-        world.insert_resource(Backend::default());
+        let pressure_solver: Box<dyn solver::PressureSolver> = match backend.device() {
+            Some(ctx) => Box::new(solver::device::DeviceSolver::from_choice(ctx, &case.solver)),
+            None => solver::solver_from_choice(&case.solver),
+        };
+        world.insert_resource(backend);
         world.insert_resource(ppe_assembly::PpeDumpRequest::default());
         world.insert_resource(ppe_assembly::PpeSnapshot::default());
-        world.insert_resource(pressure_solve::PressureSolverRes(
-            solver::solver_from_choice(&case.solver),
-        ));
+        world.insert_resource(pressure_solve::PressureSolverRes(pressure_solver));
         let mut schedule = Schedule::default();
         schedule.set_build_settings(ScheduleBuildSettings {
             ambiguity_detection: LogLevel::Error,

@@ -197,6 +197,41 @@ impl MultigridPreconditioner {
         lv.boundary.get(&c).copied().unwrap_or(CellClass::Empty)
     }
 
+    /// The hierarchy of the last setup for the device solver (`gpu::device::pcg`): the level
+    /// operators, their inverse diagonals and the cell maps. None when no level was built
+    /// (M = D^-1).
+    pub fn export_device(&self) -> Option<gpu::device::pcg::DeviceMultigrid> {
+        if self.hierarchy.is_empty() {
+            return None;
+        }
+        Some(gpu::device::pcg::DeviceMultigrid {
+            levels: self
+                .hierarchy
+                .iter()
+                .map(|l| gpu::device::pcg::DeviceLevel {
+                    a: l.a.clone(),
+                    inv_diag: l.inv_diag.clone(),
+                    parent: l.parent.clone(),
+                    child_start: l.child_start.clone(),
+                    child: l.child.clone(),
+                })
+                .collect(),
+            parent0: self.parent0.clone(),
+            child_start0: self.child_start0.clone(),
+            child0: self.child0.clone(),
+            omega: self.omega,
+            pre_smooth: self.pre_smooth,
+            post_smooth: self.post_smooth,
+            cycle_index: self.cycle_index,
+            multiplicative: self.cycle == MgCycle::Multiplicative,
+            direct_solve_max: if self.coarse_factor.is_some() {
+                self.direct_solve_max.max(1)
+            } else {
+                0
+            },
+        })
+    }
+
     /// (rows, nonzeros) of every level, finest first.
     pub fn level_sizes(&self) -> Vec<(usize, usize)> {
         self.hierarchy

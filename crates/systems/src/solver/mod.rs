@@ -4,6 +4,7 @@
 //! another [`Preconditioner`].
 
 pub mod cg;
+pub mod device;
 pub mod mgcg;
 
 pub use cg::{ConjugateGradient, IdentityPreconditioner, JacobiPreconditioner};
@@ -84,6 +85,8 @@ pub enum SolveError {
     },
     #[error("non-finite value in the {what}")]
     NonFinite { what: &'static str },
+    #[error("GPU device: {0}")]
+    Device(String),
 }
 
 /// A solver for A x = b with A symmetric positive definite. `x` holds the initial guess on
@@ -100,6 +103,10 @@ pub trait PressureSolver: Send + Sync {
     ) -> Result<SolveInfo, SolveError>;
     /// Bytes of scratch memory the solver holds.
     fn memory_bytes(&self) -> usize;
+    /// Bytes the solver holds on a GPU device (0 for host solvers).
+    fn device_bytes(&self) -> usize {
+        0
+    }
     /// Bytes of that held by a multigrid hierarchy (0 without one).
     fn hierarchy_bytes(&self) -> usize {
         0

@@ -1,0 +1,240 @@
+//! [`WgpuBackend`]: the [`ComputeBackend`] kernels on the device. Each call uploads its
+//! inputs and reads its result back, so it serves the neighbour-list build (one call per
+//! step) and tests; the pressure solve keeps its vectors resident instead ([`super::pcg`]).
+//! The counting sort by cell ([`WgpuBackend::sort_by_cell`]) is the binning step of a
+//! device-resident neighbour search.
+
+use super::{GpuContext, GpuError, Launch, Params, View};
+use crate::ComputeBackend;
+use sim_core::grid::CellGrid;
+use sim_core::linalg::CsrMatrix;
+use sim_core::resources::NeighbourList;
+use std::num::NonZeroU64;
+use std::sync::Arc;
+use wgpu::util::DeviceExt;
+
+pub struct WgpuBackend {
+    ctx: Arc<GpuContext>,
+}
+
+/// A buffer made for one call.
+struct Temp {
+    buffer: wgpu::Buffer,
+    words: usize,
+}
+
+impl Temp {
+    fn view(&self) -> View<'_> {
+        View {
+            buffer: &self.buffer,
+            size: NonZeroU64::new((self.words.max(1) * 4) as u64).expect("non-zero"),
+        }
+    }
+}
+
+impl WgpuBackend {
+    pub fn new(ctx: Arc<GpuContext>) -> Self {
+        Self { ctx }
+    }
+
+    /// The process's shared device (see [`GpuContext::shared`]).
+    pub fn shared() -> Result<Self, GpuError> {
+        Ok(Self::new(GpuContext::shared()?))
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    fn temp<T: bytemuck::Pod>(&self, what: &'static str, data: &[T]) -> Temp {
+        let words = data.len();
+        let limit = self.ctx.max_binding_bytes();
+        assert!(
+            (words * 4) as u64 <= limit,
+            "{what}: {} bytes exceed the device's binding limit of {limit}",
+            words * 4
+        );
+        let buffer = if words == 0 {
+            self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(what),
+                size: 4,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        } else {
+            self.ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(what),
+                contents: bytemuck::cast_slice(data),
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            })
+        };
+        Temp { buffer, words }
+    }
+
+    fn f32s(&self, what: &'static str, x: &[f64]) -> Temp {
+        let v: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+        self.temp(what, &v)
+    }
+
+    fn run(&self, launches: &[Launch]) {
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            super::encode(&self.ctx, &mut pass, launches);
+        }
+        self.ctx.queue.submit([enc.finish()]);
+    }
+
+    fn read_f64(&self, t: &Temp, out: &mut [f64]) {
+        let v: Vec<f32> = self.ctx.read_words(&t.buffer, out.len()).expect("device readback");
+        for (o, x) in out.iter_mut().zip(v) {
+            *o = x as f64;
+        }
+    }
+
+    /// Counting sort of particles by a cell key (`key[i]` < `cells`): the permutation that
+    /// lists particles cell by cell, and each cell's (first, end) range. Counts come from
+    /// atomics, the offsets from a prefix sum, the scatter from atomics again; each cell's run
+    /// is then ordered by particle index on the host, so the result is deterministic.
+    /// Callers that want Morton order pass the Morton rank of each cell as the key.
+    pub fn sort_by_cell(&self, key: &[u32], cells: usize) -> Result<(Vec<u32>, Vec<(u32, u32)>), GpuError> {
+        let n = key.len();
+        let ctx = &*self.ctx;
+        let k = self.temp("cell keys", key);
+        let counts = self.temp("cell counts", &vec![0u32; cells]);
+        let order = self.temp("sorted order", &vec![0u32; n]);
+        let (c1, _u1) = Launch::over(ctx, "cell_count", Params::n(n), &[k.view(), counts.view()], n);
+        let (c2, _u2) = Launch::groups(ctx, "scan", Params::n(cells), &[counts.view()], 1);
+        self.run(&[c1, c2]);
+        let starts: Vec<u32> = ctx.read_words(&counts.buffer, cells)?;
+        let (c3, _u3) = Launch::over(ctx, "cell_scatter", Params::n(n), &[k.view(), counts.view(), order.view()], n);
+        self.run(&[c3]);
+        let mut order: Vec<u32> = ctx.read_words(&order.buffer, n)?;
+        let mut ranges = Vec::with_capacity(cells);
+        for c in 0..cells {
+            let first = starts[c];
+            let end = if c + 1 < cells { starts[c + 1] } else { n as u32 };
+            order[first as usize..end as usize].sort_unstable();
+            ranges.push((first, end));
+        }
+        Ok((order, ranges))
+    }
+}
+
+impl ComputeBackend for WgpuBackend {
+    fn name(&self) -> &'static str {
+        "gpu"
+    }
+
+    fn device(&self) -> Option<Arc<GpuContext>> {
+        Some(self.ctx.clone())
+    }
+
+    fn dot(&self, a: &[f64], b: &[f64]) -> f64 {
+        let ctx = &*self.ctx;
+        let (ta, tb) = (self.f32s("dot a", a), self.f32s("dot b", b));
+        let parts = self.temp("partials", &[0f32; 256]);
+        let sc = self.temp("scalars", &[0f32; 8]);
+        let (l1, _u1) = Launch::groups(ctx, "dot_partial", Params::n(a.len()).with_a(256 * 256), &[ta.view(), tb.view(), parts.view()], 256);
+        let (l2, _u2) = Launch::groups(ctx, "dot_final", Params::n(256), &[parts.view(), sc.view()], 1);
+        self.run(&[l1, l2]);
+        let v: Vec<f32> = ctx.read_words(&sc.buffer, 1).expect("device readback");
+        v[0] as f64
+    }
+
+    fn axpy(&self, alpha: f64, x: &[f64], y: &mut [f64]) {
+        let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));
+        let (l, _u) = Launch::over(&self.ctx, "axpy", Params::n(y.len()).with_f0(alpha as f32), &[tx.view(), ty.view()], y.len());
+        self.run(&[l]);
+        self.read_f64(&ty, y);
+    }
+
+    fn xpby(&self, x: &[f64], beta: f64, y: &mut [f64]) {
+        let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));
+        let (l, _u) = Launch::over(&self.ctx, "axpy", Params::n(y.len()).with_a(1).with_f0(beta as f32), &[tx.view(), ty.view()], y.len());
+        self.run(&[l]);
+        self.read_f64(&ty, y);
+    }
+
+    fn hadamard(&self, d: &[f64], x: &[f64], y: &mut [f64]) {
+        let (td, tx, ty) = (self.f32s("d", d), self.f32s("x", x), self.f32s("y", y));
+        let (l, _u) = Launch::over(&self.ctx, "scale", Params::n(y.len()).with_f0(1.0), &[td.view(), tx.view(), ty.view()], y.len());
+        self.run(&[l]);
+        self.read_f64(&ty, y);
+    }
+
+    fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]) {
+        let rs: Vec<u32> = a.row_start.iter().map(|&v| v as u32).collect();
+        let trs = self.temp("row starts", &rs);
+        let tc = self.temp("columns", &a.col);
+        let tv = self.f32s("values", &a.val);
+        let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));
+        let (l, _u) = Launch::over(&self.ctx, "spmv", Params::n(a.rows), &[trs.view(), tc.view(), tv.view(), tx.view(), ty.view()], a.rows);
+        self.run(&[l]);
+        self.read_f64(&ty, y);
+    }
+
+    fn neighbour_list(
+        &self,
+        positions: &[f64],
+        dim: usize,
+        cell_of: &[u32],
+        wants: &[bool],
+        grid: &CellGrid,
+        cell_range: &[(u32, u32)],
+        radius_m: f64,
+    ) -> NeighbourList {
+        let ctx = &*self.ctx;
+        let n = wants.len();
+        // Coordinates relative to the grid origin keep f32's relative precision for the
+        // pair distances (a tank far from the origin would lose digits otherwise).
+        let rel: Vec<f32> = positions
+            .chunks(dim)
+            .flat_map(|p| (0..dim).map(move |k| (p[k] - grid.origin_m[k]) as f32))
+            .collect();
+        let tp = self.temp("positions", &rel);
+        let tcell = self.temp("cells", cell_of);
+        let w: Vec<u32> = wants.iter().map(|&b| b as u32).collect();
+        let tw = self.temp("wants", &w);
+        let ranges: Vec<u32> = cell_range.iter().flat_map(|&(a, b)| [a, b]).collect();
+        let tr = self.temp("cell ranges", &ranges);
+        let per = grid.periodic;
+        let g: Vec<u32> = vec![
+            grid.dims[0] as u32,
+            grid.dims[1] as u32,
+            grid.dims[2] as u32,
+            per.axes[0] as u32,
+            per.axes[1] as u32,
+            per.axes[2] as u32,
+            (per.period_m[0] as f32).to_bits(),
+            (per.period_m[1] as f32).to_bits(),
+            (per.period_m[2] as f32).to_bits(),
+        ];
+        let tg = self.temp("grid", &g);
+        let counts = self.temp("neighbour counts", &vec![0u32; n]);
+        let r2 = (radius_m * radius_m) as f32;
+        let prm = Params::n(n).with_b(dim as u32).with_f0(r2);
+        // Count pass: the start buffer is unused, a one-word stand-in is bound.
+        let dummy = self.temp("unused", &[0u32]);
+        let (l, _u) = Launch::over(ctx, "neighbours", prm, &[tp.view(), tcell.view(), tw.view(), tr.view(), tg.view(), dummy.view(), counts.view()], n);
+        self.run(&[l]);
+        let c: Vec<u32> = ctx.read_words(&counts.buffer, n).expect("device readback");
+        let mut start = Vec::with_capacity(n + 1);
+        start.push(0u32);
+        for v in &c {
+            let last = *start.last().expect("non-empty");
+            start.push(last + v);
+        }
+        let total = *start.last().expect("non-empty") as usize;
+        let ts = self.temp("neighbour starts", &start);
+        let out = self.temp("neighbour index", &vec![0u32; total.max(1)]);
+        let (l, _u) = Launch::over(ctx, "neighbours", prm.with_a(1), &[tp.view(), tcell.view(), tw.view(), tr.view(), tg.view(), ts.view(), out.view()], n);
+        self.run(&[l]);
+        let index: Vec<u32> = if total == 0 {
+            Vec::new()
+        } else {
+            ctx.read_words(&out.buffer, total).expect("device readback")
+        };
+        NeighbourList { start, index }
+    }
+}

@@ -1,0 +1,394 @@
+//! The wgpu device: one adapter, one queue, the compute pipelines compiled once, and the
+//! helpers the solver and the backend use to move data and launch kernels.
+//!
+//! Precision: the device computes in f32 (WGSL's portable float; Metal has no f64). The host
+//! keeps f64 where f32 is not enough: the pressure accumulates in f64 across the refinement
+//! passes of the solve, and each pass's residual is taken in f64 (`pcg.rs`). Reductions on
+//! the device are pairwise (workgroup trees), so their rounding error grows with log2(n),
+//! not n.
+
+pub mod backend;
+pub mod pcg;
+pub mod shaders;
+
+use shaders::{KernelSource, MAX_GROUPS_X, WORKGROUP};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+use thiserror::Error;
+
+#[derive(Clone, Debug, Error, PartialEq)]
+pub enum GpuError {
+    #[error("no GPU adapter found (wgpu saw no Vulkan, Metal or DX12 device; on Linux install a driver, or Mesa's software driver: `apt-get install mesa-vulkan-drivers libvulkan1`)")]
+    NoAdapter,
+    #[error("the GPU adapter {adapter} refused a device: {reason}")]
+    NoDevice { adapter: String, reason: String },
+    #[error("the {what} needs {bytes} bytes in one buffer, more than this device's storage-buffer limit of {limit} bytes")]
+    TooLarge {
+        what: &'static str,
+        bytes: u64,
+        limit: u64,
+    },
+    #[error("the device ran out of memory allocating the {what}: {reason}")]
+    OutOfMemory { what: &'static str, reason: String },
+    #[error("device error: {0}")]
+    Device(String),
+}
+
+/// Launch parameters of a kernel (the `Params` uniform of `shaders.rs`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Params {
+    pub n: u32,
+    pub a: u32,
+    pub b: u32,
+    pub c: u32,
+    pub f: [f32; 4],
+}
+
+impl Params {
+    pub fn n(n: usize) -> Self {
+        Self {
+            n: n as u32,
+            ..Default::default()
+        }
+    }
+    pub fn with_a(mut self, a: u32) -> Self {
+        self.a = a;
+        self
+    }
+    pub fn with_b(mut self, b: u32) -> Self {
+        self.b = b;
+        self
+    }
+    pub fn with_f0(mut self, f: f32) -> Self {
+        self.f[0] = f;
+        self
+    }
+}
+
+/// A device, its queue and the compiled kernels.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pipelines: HashMap<&'static str, wgpu::ComputePipeline>,
+}
+
+/// One device per process: adapters are slow to open (lavapipe compiles every pipeline with
+/// LLVM), and tests and systems share it.
+static SHARED: OnceLock<Mutex<Option<Result<Arc<GpuContext>, GpuError>>>> = OnceLock::new();
+
+impl GpuContext {
+    /// The process's device, opened on first use.
+    pub fn shared() -> Result<Arc<GpuContext>, GpuError> {
+        let cell = SHARED.get_or_init(|| Mutex::new(None));
+        let mut guard = cell.lock().unwrap_or_else(|e| e.into_inner());
+        if guard.is_none() {
+            *guard = Some(Self::open().map(Arc::new));
+        }
+        guard.as_ref().expect("set above").clone()
+    }
+
+    /// Open the highest-performance adapter (a discrete GPU before an integrated one, before
+    /// a software rasteriser) and compile the kernels.
+    pub fn open() -> Result<Self, GpuError> {
+        let instance = wgpu::Instance::new(
+            wgpu::InstanceDescriptor::new_without_display_handle_from_env(),
+        );
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+        }))
+        .map_err(|_| GpuError::NoAdapter)?;
+        let adapter_info = adapter.get_info();
+        // Ask for everything the adapter allows: buffer sizes are the limit on particle count.
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("isph"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError::NoDevice {
+            adapter: adapter_info.name.clone(),
+            reason: e.to_string(),
+        })?;
+        let mut pipelines = HashMap::new();
+        for k in shaders::ALL {
+            pipelines.insert(k.name, compile(&device, k));
+        }
+        Ok(Self {
+            device,
+            queue,
+            adapter_info,
+            limits,
+            pipelines,
+        })
+    }
+
+    /// "name (driver, backend)" of the adapter, for logs and benchmark records.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} ({} {}, {:?}, {:?})",
+            self.adapter_info.name,
+            self.adapter_info.driver,
+            self.adapter_info.driver_info,
+            self.adapter_info.backend,
+            self.adapter_info.device_type
+        )
+    }
+
+    /// Whether the adapter is a software rasteriser (lavapipe/llvmpipe): its timings prove
+    /// correctness only.
+    pub fn is_software(&self) -> bool {
+        self.adapter_info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    pub fn pipeline(&self, name: &str) -> &wgpu::ComputePipeline {
+        &self.pipelines[name]
+    }
+
+    /// Largest storage buffer one binding may hold, bytes.
+    pub fn max_binding_bytes(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+
+    pub fn uniform(&self, p: Params) -> wgpu::Buffer {
+        use wgpu::util::DeviceExt;
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("params"),
+                contents: bytemuck::bytes_of(&p),
+                usage: wgpu::BufferUsages::UNIFORM,
+            })
+    }
+
+    /// Bind group of `kernel`: binding 0 the parameters, then `buffers` in order.
+    pub fn bind(&self, kernel: &str, params: &wgpu::Buffer, buffers: &[View<'_>]) -> wgpu::BindGroup {
+        let layout = self.pipeline(kernel).get_bind_group_layout(0);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: params.as_entire_binding(),
+        }];
+        for (k, v) in buffers.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: k as u32 + 1,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: v.buffer,
+                    offset: 0,
+                    size: Some(v.size),
+                }),
+            });
+        }
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(kernel),
+            layout: &layout,
+            entries: &entries,
+        })
+    }
+
+    /// Copy `len` 32-bit words of `src` back to the host.
+    pub fn read_words<T: bytemuck::Pod>(&self, src: &wgpu::Buffer, len: usize) -> Result<Vec<T>, GpuError> {
+        let bytes = (len.max(1) * 4) as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(src, 0, &staging, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: None,
+            })
+            .map_err(|e| GpuError::Device(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| GpuError::Device(e.to_string()))?
+            .map_err(|e| GpuError::Device(e.to_string()))?;
+        let out = bytemuck::cast_slice::<u8, T>(&slice.get_mapped_range())[..len].to_vec();
+        staging.unmap();
+        Ok(out)
+    }
+}
+
+fn compile(device: &wgpu::Device, k: &KernelSource) -> wgpu::ComputePipeline {
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(k.name),
+        source: wgpu::ShaderSource::Wgsl(shaders::source(k).into()),
+    });
+    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(k.name),
+        layout: None,
+        module: &module,
+        entry_point: Some("main"),
+        compilation_options: Default::default(),
+        cache: None,
+    })
+}
+
+/// A buffer bound with its logical size (`arrayLength` in the kernel sees this length).
+#[derive(Clone, Copy)]
+pub struct View<'a> {
+    pub buffer: &'a wgpu::Buffer,
+    pub size: std::num::NonZeroU64,
+}
+
+/// A device array that grows and is reused: buffers are created once and kept between steps
+/// while the problem fits them.
+pub struct DeviceArray {
+    pub what: &'static str,
+    pub buffer: Option<wgpu::Buffer>,
+    pub capacity_words: usize,
+    pub len_words: usize,
+}
+
+impl DeviceArray {
+    pub fn new(what: &'static str) -> Self {
+        Self {
+            what,
+            buffer: None,
+            capacity_words: 0,
+            len_words: 0,
+        }
+    }
+
+    /// Make room for `len` words (at least one, a binding may not be empty), growing by
+    /// half again so a slowly growing system does not reallocate every step.
+    pub fn reserve(&mut self, ctx: &GpuContext, len: usize) -> Result<(), GpuError> {
+        let len = len.max(1);
+        self.len_words = len;
+        if self.buffer.is_some() && len <= self.capacity_words {
+            return Ok(());
+        }
+        let words = if self.buffer.is_some() { len + len / 2 } else { len };
+        let limit = ctx.max_binding_bytes();
+        let bytes = (len * 4) as u64;
+        if bytes > limit {
+            return Err(GpuError::TooLarge {
+                what: self.what,
+                bytes,
+                limit,
+            });
+        }
+        let words = words.min((limit / 4) as usize);
+        let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(self.what),
+            size: (words * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(GpuError::OutOfMemory {
+                what: self.what,
+                reason: e.to_string(),
+            });
+        }
+        self.buffer = Some(buffer);
+        self.capacity_words = words;
+        Ok(())
+    }
+
+    /// Reserve and write `data` (32-bit words).
+    pub fn upload<T: bytemuck::Pod>(&mut self, ctx: &GpuContext, data: &[T]) -> Result<(), GpuError> {
+        self.reserve(ctx, data.len())?;
+        if !data.is_empty() {
+            ctx.queue
+                .write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
+        }
+        Ok(())
+    }
+
+    pub fn upload_f64(&mut self, ctx: &GpuContext, data: &[f64]) -> Result<(), GpuError> {
+        let v: Vec<f32> = data.iter().map(|&x| x as f32).collect();
+        self.upload(ctx, &v)
+    }
+
+    pub fn upload_usize(&mut self, ctx: &GpuContext, data: &[usize]) -> Result<(), GpuError> {
+        let v: Vec<u32> = data.iter().map(|&x| x as u32).collect();
+        self.upload(ctx, &v)
+    }
+
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.buffer.as_ref().expect("reserved before use")
+    }
+
+    pub fn view(&self) -> View<'_> {
+        View {
+            buffer: self.buffer(),
+            size: std::num::NonZeroU64::new((self.len_words.max(1) * 4) as u64).expect("non-zero"),
+        }
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.capacity_words * 4
+    }
+}
+
+/// One recorded kernel launch: replayed every iteration without re-creating anything.
+pub struct Launch {
+    pub kernel: &'static str,
+    pub bind_group: wgpu::BindGroup,
+    pub groups: (u32, u32),
+}
+
+impl Launch {
+    /// A launch over `threads` threads (one per row or element).
+    pub fn over(ctx: &GpuContext, kernel: &'static str, params: Params, buffers: &[View<'_>], threads: usize) -> (Self, wgpu::Buffer) {
+        let u = ctx.uniform(params);
+        let bind_group = ctx.bind(kernel, &u, buffers);
+        (
+            Self {
+                kernel,
+                bind_group,
+                groups: groups_for(threads),
+            },
+            u,
+        )
+    }
+
+    /// A launch of exactly `groups` workgroups (reductions, one-thread kernels).
+    pub fn groups(ctx: &GpuContext, kernel: &'static str, params: Params, buffers: &[View<'_>], groups: u32) -> (Self, wgpu::Buffer) {
+        let u = ctx.uniform(params);
+        let bind_group = ctx.bind(kernel, &u, buffers);
+        (
+            Self {
+                kernel,
+                bind_group,
+                groups: (groups, 1),
+            },
+            u,
+        )
+    }
+}
+
+/// Workgroups for one thread per item, folded into two axes (see `shaders.rs`).
+pub fn groups_for(threads: usize) -> (u32, u32) {
+    let g = (threads.max(1) as u64).div_ceil(WORKGROUP as u64);
+    if g <= MAX_GROUPS_X as u64 {
+        (g as u32, 1)
+    } else {
+        (MAX_GROUPS_X, g.div_ceil(MAX_GROUPS_X as u64) as u32)
+    }
+}
+
+/// Record launches into one compute pass.
+pub fn encode(ctx: &GpuContext, pass: &mut wgpu::ComputePass<'_>, launches: &[Launch]) {
+    for l in launches {
+        pass.set_pipeline(ctx.pipeline(l.kernel));
+        pass.set_bind_group(0, &l.bind_group, &[]);
+        pass.dispatch_workgroups(l.groups.0, l.groups.1, 1);
+    }
+}

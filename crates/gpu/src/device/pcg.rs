@@ -1,0 +1,635 @@
+//! Preconditioned conjugate gradient on the device, with the background-cell multigrid
+//! V-cycle (or Jacobi) as the preconditioner: every iteration (SpMV, dot products, vector
+//! updates, the smoother, restriction, prolongation and the coarse solve of every level)
+//! runs as recorded kernel launches; the host reads back only CG's scalars, once per batch
+//! of iterations.
+//!
+//! Precision (f32 on the device). f32 CG alone stalls near a relative residual of 1e-6 and
+//! its f32 copy of the matrix differs from the f64 one by about 1e-7 per entry, so a tighter
+//! tolerance (the cases use 1e-8) is reached by iterative refinement (mixed-precision
+//! defect correction, e.g. Higham 2002, ch. 12): the host holds x in f64, takes the residual
+//! r = b - A x in f64 with the f64 matrix, the device solves A e = r / |r| in f32 to a
+//! relative 1e-4 (or less where that is enough), and the host adds |r| e to x. Each pass
+//! costs one host SpMV and one upload and download of a vector; a solve to 1e-8 takes two
+//! or three passes.
+
+use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW};
+use super::{encode, DeviceArray, GpuContext, GpuError, Launch, Params, View};
+use crate::cpu::CpuBackend;
+use crate::ComputeBackend;
+use sim_core::linalg::CsrMatrix;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Relative residual each f32 pass aims for: two decades above where f32 CG stalls.
+pub const INNER_TOL: f64 = 1e-4;
+/// CG iterations recorded per submission before the host reads the residual back: fewer
+/// round trips, at most this many minus one iterations beyond convergence.
+pub const DEFAULT_SYNC_EVERY: usize = 4;
+/// Jacobi sweeps on a coarsest level without a dense inverse (as the CPU multigrid).
+pub const COARSE_SWEEPS: usize = 50;
+/// Refinement passes that may fail to reduce the residual tenfold before the solve stops.
+const STALLED_PASSES: usize = 2;
+
+/// One cell level of the multigrid, as the CPU hierarchy built it.
+#[derive(Clone, Debug, Default)]
+pub struct DeviceLevel {
+    pub a: CsrMatrix,
+    pub inv_diag: Vec<f64>,
+    /// Coarse row of each row (u32::MAX: none); empty on the coarsest level.
+    pub parent: Vec<u32>,
+    pub child_start: Vec<usize>,
+    pub child: Vec<u32>,
+}
+
+/// The multigrid preconditioner's data for the device.
+#[derive(Clone, Debug, Default)]
+pub struct DeviceMultigrid {
+    pub levels: Vec<DeviceLevel>,
+    /// Level-1 cell of each particle unknown, and the cells' particle lists.
+    pub parent0: Vec<u32>,
+    pub child_start0: Vec<usize>,
+    pub child0: Vec<u32>,
+    pub omega: f64,
+    pub pre_smooth: usize,
+    pub post_smooth: usize,
+    /// 1: V-cycle, 2: W-cycle.
+    pub cycle_index: usize,
+    /// Additive M = D^-1 + P V R (false), or a particle-level V-cycle (true).
+    pub multiplicative: bool,
+    /// Solve the coarsest level with its dense inverse when it has at most this many rows.
+    pub direct_solve_max: usize,
+}
+
+#[derive(Clone, Debug)]
+pub enum DevicePreconditioner {
+    Identity,
+    Jacobi,
+    Multigrid(DeviceMultigrid),
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DeviceSolveInfo {
+    /// CG iterations run on the device, over all passes.
+    pub iterations: usize,
+    pub relative_residual: f64,
+    pub refinement_passes: usize,
+    /// Estimated ||r|| / ||b|| after every device iteration.
+    pub residual_history: Vec<f64>,
+    /// Host-side time: f64 residuals and conversions, s.
+    pub host_s: f64,
+    /// Uploads of the matrix and the hierarchy, s.
+    pub upload_s: f64,
+    /// Device iterations including the scalar readbacks, s.
+    pub device_s: f64,
+    /// The multigrid lost positive definiteness (r.z <= 0) and Jacobi finished the solve.
+    pub fell_back_to_jacobi: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum DeviceSolveError {
+    #[error("no convergence on the device: relative residual {} after {} iterations (tolerance {tol})", .info.relative_residual, .info.iterations)]
+    NoConvergence { info: DeviceSolveInfo, tol: f64 },
+    #[error("breakdown on the device at iteration {iteration}: p.Ap <= 0 (the matrix is not symmetric positive definite)")]
+    Breakdown { iteration: usize },
+    #[error("non-finite value on the device ({what})")]
+    NonFinite { what: &'static str },
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+}
+
+struct LevelBuffers {
+    rs: DeviceArray,
+    col: DeviceArray,
+    val: DeviceArray,
+    d: DeviceArray,
+    parent: DeviceArray,
+    cs: DeviceArray,
+    ch: DeviceArray,
+    b: DeviceArray,
+    x: DeviceArray,
+    tmp: DeviceArray,
+    rows: usize,
+}
+
+impl LevelBuffers {
+    fn new() -> Self {
+        Self {
+            rs: DeviceArray::new("level row starts"),
+            col: DeviceArray::new("level columns"),
+            val: DeviceArray::new("level values"),
+            d: DeviceArray::new("level inverse diagonal"),
+            parent: DeviceArray::new("level parents"),
+            cs: DeviceArray::new("level child starts"),
+            ch: DeviceArray::new("level children"),
+            b: DeviceArray::new("level right-hand side"),
+            x: DeviceArray::new("level solution"),
+            tmp: DeviceArray::new("level scratch"),
+            rows: 0,
+        }
+    }
+    fn bytes(&self) -> usize {
+        [&self.rs, &self.col, &self.val, &self.d, &self.parent, &self.cs, &self.ch, &self.b, &self.x, &self.tmp]
+            .iter()
+            .map(|a| a.bytes())
+            .sum()
+    }
+}
+
+/// Device CG; buffers are kept and reused between solves.
+pub struct DevicePcg {
+    ctx: Arc<GpuContext>,
+    pub sync_every: usize,
+    rs: DeviceArray,
+    col: DeviceArray,
+    val: DeviceArray,
+    d0: DeviceArray,
+    parent0: DeviceArray,
+    cs0: DeviceArray,
+    ch0: DeviceArray,
+    x: DeviceArray,
+    r: DeviceArray,
+    z: DeviceArray,
+    p: DeviceArray,
+    q: DeviceArray,
+    t0: DeviceArray,
+    parts: DeviceArray,
+    sc: DeviceArray,
+    hist: DeviceArray,
+    coarse_inverse: DeviceArray,
+    levels: Vec<LevelBuffers>,
+}
+
+impl DevicePcg {
+    pub fn new(ctx: Arc<GpuContext>) -> Self {
+        Self {
+            ctx,
+            sync_every: DEFAULT_SYNC_EVERY,
+            rs: DeviceArray::new("matrix row starts"),
+            col: DeviceArray::new("matrix columns"),
+            val: DeviceArray::new("matrix values"),
+            d0: DeviceArray::new("inverse diagonal"),
+            parent0: DeviceArray::new("particle cells"),
+            cs0: DeviceArray::new("cell particle starts"),
+            ch0: DeviceArray::new("cell particles"),
+            x: DeviceArray::new("correction"),
+            r: DeviceArray::new("residual"),
+            z: DeviceArray::new("preconditioned residual"),
+            p: DeviceArray::new("search direction"),
+            q: DeviceArray::new("A p"),
+            t0: DeviceArray::new("particle scratch"),
+            parts: DeviceArray::new("dot partial sums"),
+            sc: DeviceArray::new("CG scalars"),
+            hist: DeviceArray::new("residual history"),
+            coarse_inverse: DeviceArray::new("coarse inverse"),
+            levels: Vec::new(),
+        }
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Device memory held, bytes.
+    pub fn device_bytes(&self) -> usize {
+        [&self.rs, &self.col, &self.val, &self.d0, &self.parent0, &self.cs0, &self.ch0, &self.x, &self.r, &self.z, &self.p, &self.q, &self.t0, &self.parts, &self.sc, &self.hist, &self.coarse_inverse]
+            .iter()
+            .map(|a| a.bytes())
+            .sum::<usize>()
+            + self.levels.iter().map(|l| l.bytes()).sum::<usize>()
+    }
+
+    /// Solve A x = b to ||b - A x|| <= tol ||b|| (residual in f64); `x` holds the initial
+    /// guess and receives the solution.
+    pub fn solve(
+        &mut self,
+        a: &CsrMatrix,
+        b: &[f64],
+        x: &mut [f64],
+        pre: &DevicePreconditioner,
+        tol: f64,
+        max_iter: usize,
+    ) -> Result<DeviceSolveInfo, DeviceSolveError> {
+        let n = a.rows;
+        assert_eq!(b.len(), n, "rhs length");
+        assert_eq!(x.len(), n, "solution length");
+        let mut info = DeviceSolveInfo::default();
+        let cpu = CpuBackend;
+        let b_norm = cpu.dot(b, b).sqrt();
+        if !b_norm.is_finite() {
+            return Err(DeviceSolveError::NonFinite {
+                what: "right-hand side",
+            });
+        }
+        if b_norm == 0.0 || n == 0 {
+            x.iter_mut().for_each(|v| *v = 0.0);
+            return Ok(info);
+        }
+        let t = Instant::now();
+        self.upload(a, pre, max_iter)?;
+        info.upload_s = t.elapsed().as_secs_f64();
+        let mut use_jacobi = matches!(pre, DevicePreconditioner::Jacobi);
+        let mut launches = self.record(n, pre, use_jacobi);
+        let mut r = vec![0.0; n];
+        let mut stalled = 0;
+        let mut last_rel = f64::INFINITY;
+        loop {
+            let th = Instant::now();
+            cpu.spmv(a, x, &mut r);
+            cpu.xpby(b, -1.0, &mut r);
+            let r_norm = cpu.dot(&r, &r).sqrt();
+            let rel = r_norm / b_norm;
+            info.relative_residual = rel;
+            info.host_s += th.elapsed().as_secs_f64();
+            if !rel.is_finite() {
+                return Err(DeviceSolveError::NonFinite { what: "residual" });
+            }
+            if rel <= tol {
+                return Ok(info);
+            }
+            if rel > 0.1 * last_rel {
+                stalled += 1;
+            }
+            if info.iterations >= max_iter || stalled > STALLED_PASSES {
+                return Err(DeviceSolveError::NoConvergence { info, tol });
+            }
+            last_rel = rel;
+            // The pass solves A e = r / |r| (unit right-hand side: no f32 range problems).
+            let inner_tol = (tol / rel).max(INNER_TOL).min(0.5);
+            let scaled: Vec<f32> = r.iter().map(|v| (v / r_norm) as f32).collect();
+            let td = Instant::now();
+            let outcome = self.run_pass(&launches, &scaled, inner_tol, max_iter - info.iterations, rel, &mut info)?;
+            info.device_s += td.elapsed().as_secs_f64();
+            info.refinement_passes += 1;
+            match outcome {
+                PassOutcome::Done => {}
+                PassOutcome::Breakdown { pq_failed, iteration } => {
+                    if pq_failed || use_jacobi {
+                        return Err(DeviceSolveError::Breakdown { iteration });
+                    }
+                    // r.z <= 0: the multigrid is not positive definite here; as the CPU
+                    // solver, finish with Jacobi from the current iterate.
+                    use_jacobi = true;
+                    info.fell_back_to_jacobi = true;
+                    launches = self.record(n, pre, true);
+                    continue;
+                }
+            }
+            let th = Instant::now();
+            let e: Vec<f32> = self.ctx.read_words(self.x.buffer(), n)?;
+            for (xi, ei) in x.iter_mut().zip(&e) {
+                *xi += r_norm * *ei as f64;
+            }
+            info.host_s += th.elapsed().as_secs_f64();
+        }
+    }
+
+    /// z = M^-1 r once, on the device (for tests against the CPU preconditioner).
+    pub fn apply_preconditioner(
+        &mut self,
+        a: &CsrMatrix,
+        pre: &DevicePreconditioner,
+        r: &[f64],
+    ) -> Result<Vec<f64>, GpuError> {
+        let n = a.rows;
+        self.upload(a, pre, 1)?;
+        let rec = self.record(n, pre, false);
+        let r32: Vec<f32> = r.iter().map(|&v| v as f32).collect();
+        let ctx = self.ctx.clone();
+        ctx.queue.write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(&r32));
+        ctx.queue.write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            encode(&ctx, &mut pass, &rec.start);
+        }
+        ctx.queue.submit([enc.finish()]);
+        let z: Vec<f32> = ctx.read_words(self.z.buffer(), n)?;
+        Ok(z.into_iter().map(|v| v as f64).collect())
+    }
+
+    fn upload(&mut self, a: &CsrMatrix, pre: &DevicePreconditioner, max_iter: usize) -> Result<(), GpuError> {
+        let ctx = self.ctx.clone();
+        let n = a.rows;
+        self.rs.upload_usize(&ctx, &a.row_start)?;
+        self.col.upload(&ctx, &a.col)?;
+        self.val.upload_f64(&ctx, &a.val)?;
+        let inv: Vec<f64> = a
+            .diagonal()
+            .iter()
+            .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
+            .collect();
+        self.d0.upload_f64(&ctx, &inv)?;
+        for v in [&mut self.x, &mut self.r, &mut self.z, &mut self.p, &mut self.q, &mut self.t0] {
+            v.reserve(&ctx, n)?;
+        }
+        self.parts.reserve(&ctx, 256)?;
+        self.sc.reserve(&ctx, SC_LEN)?;
+        self.hist.reserve(&ctx, max_iter + 1)?;
+        if let DevicePreconditioner::Multigrid(mg) = pre {
+            // The CPU multigrid's D0^-1 leaves zero rows at 0 (the CG's Jacobi uses 1).
+            let inv0: Vec<f64> = a
+                .diagonal()
+                .iter()
+                .map(|d| if *d > 0.0 { 1.0 / d } else { 0.0 })
+                .collect();
+            self.t0.upload_f64(&ctx, &vec![0.0; n])?;
+            self.d0.upload_f64(&ctx, &inv0)?;
+            self.parent0.upload(&ctx, &mg.parent0)?;
+            self.cs0.upload_usize(&ctx, &mg.child_start0)?;
+            self.ch0.upload(&ctx, &mg.child0)?;
+            while self.levels.len() < mg.levels.len() {
+                self.levels.push(LevelBuffers::new());
+            }
+            for (lv, buf) in mg.levels.iter().zip(self.levels.iter_mut()) {
+                buf.rows = lv.a.rows;
+                buf.rs.upload_usize(&ctx, &lv.a.row_start)?;
+                buf.col.upload(&ctx, &lv.a.col)?;
+                buf.val.upload_f64(&ctx, &lv.a.val)?;
+                buf.d.upload_f64(&ctx, &lv.inv_diag)?;
+                buf.parent.upload(&ctx, &lv.parent)?;
+                buf.cs.upload_usize(&ctx, &lv.child_start)?;
+                buf.ch.upload(&ctx, &lv.child)?;
+                for v in [&mut buf.b, &mut buf.x, &mut buf.tmp] {
+                    v.reserve(&ctx, lv.a.rows)?;
+                }
+            }
+            if let Some(last) = mg.levels.last() {
+                if last.a.rows <= mg.direct_solve_max.max(1) {
+                    if let Some(inv) = dense_inverse(&last.a) {
+                        self.coarse_inverse.upload_f64(&ctx, &inv)?;
+                    } else {
+                        self.coarse_inverse.len_words = 0;
+                    }
+                } else {
+                    self.coarse_inverse.len_words = 0;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The launches of one solve: [start..., iteration...] split at `start_len`.
+    fn record(&self, n: usize, pre: &DevicePreconditioner, jacobi: bool) -> Recorded {
+        let ctx = &*self.ctx;
+        let mut start = Vec::new();
+        let mut iteration = Vec::new();
+        let mut uniforms = Vec::new();
+        let mut push = |list: &mut Vec<Launch>, (l, u): (Launch, wgpu::Buffer)| {
+            list.push(l);
+            uniforms.push(u);
+        };
+        fn v(a: &DeviceArray) -> View<'_> {
+            a.view()
+        }
+        // z = M r
+        let precondition = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+            match (pre, jacobi) {
+                (DevicePreconditioner::Identity, false) => push(
+                    list,
+                    Launch::over(ctx, "axpy", Params::n(n).with_a(1), &[v(&self.r), v(&self.z)], n),
+                ),
+                (DevicePreconditioner::Multigrid(mg), false) if !mg.levels.is_empty() => {
+                    self.record_multigrid(mg, n, list, push)
+                }
+                _ => push(
+                    list,
+                    Launch::over(ctx, "scale", Params::n(n).with_f0(1.0), &[v(&self.d0), v(&self.r), v(&self.z)], n),
+                ),
+            }
+        };
+        let dot = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)), a: &DeviceArray, b: &DeviceArray, slot: u32| {
+            push(
+                list,
+                Launch::groups(ctx, "dot_partial", Params::n(n).with_a(256 * 256), &[a.view(), b.view(), self.parts.view()], 256),
+            );
+            push(
+                list,
+                Launch::groups(ctx, "dot_final", Params::n(256).with_b(slot), &[self.parts.view(), self.sc.view()], 1),
+            );
+        };
+        // Start: z = M r, rz = r.z, p = z.
+        precondition(&mut start, &mut push);
+        dot(&mut start, &mut push, &self.r, &self.z, SC_RZ);
+        push(&mut start, Launch::over(ctx, "cg_direction", Params::n(n).with_a(1), &[v(&self.sc), v(&self.z), v(&self.p)], n));
+        push(&mut start, Launch::groups(ctx, "cg_scalars", Params::n(1).with_a(1), &[v(&self.sc), v(&self.hist)], 1));
+        // One iteration.
+        push(&mut iteration, Launch::over(ctx, "spmv", Params::n(n), &[v(&self.rs), v(&self.col), v(&self.val), v(&self.p), v(&self.q)], n));
+        dot(&mut iteration, &mut push, &self.p, &self.q, SC_PQ);
+        push(&mut iteration, Launch::over(ctx, "cg_update", Params::n(n), &[v(&self.sc), v(&self.p), v(&self.q), v(&self.x), v(&self.r)], n));
+        dot(&mut iteration, &mut push, &self.r, &self.r, SC_RR);
+        precondition(&mut iteration, &mut push);
+        dot(&mut iteration, &mut push, &self.r, &self.z, SC_RZ_NEW);
+        push(&mut iteration, Launch::over(ctx, "cg_direction", Params::n(n), &[v(&self.sc), v(&self.z), v(&self.p)], n));
+        push(&mut iteration, Launch::groups(ctx, "cg_scalars", Params::n(1), &[v(&self.sc), v(&self.hist)], 1));
+        Recorded {
+            start,
+            iteration,
+            _uniforms: uniforms,
+        }
+    }
+
+    fn record_multigrid(
+        &self,
+        mg: &DeviceMultigrid,
+        n: usize,
+        list: &mut Vec<Launch>,
+        push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+    ) {
+        let ctx = &*self.ctx;
+        let omega = mg.omega as f32;
+        let l0 = &self.levels[0];
+        let spmv0 = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+            push(list, Launch::over(ctx, "spmv", Params::n(n), &[self.rs.view(), self.col.view(), self.val.view(), self.z.view(), self.t0.view()], n));
+        };
+        let update0 = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+            push(list, Launch::over(ctx, "jacobi_update", Params::n(n).with_f0(omega), &[self.d0.view(), self.r.view(), self.t0.view(), self.z.view()], n));
+        };
+        let cells = mg.levels[0].a.rows;
+        if mg.multiplicative {
+            push(list, Launch::over(ctx, "scale", Params::n(n).with_f0(omega), &[self.d0.view(), self.r.view(), self.z.view()], n));
+            for _ in 1..mg.pre_smooth {
+                spmv0(list, push);
+                update0(list, push);
+            }
+            spmv0(list, push);
+            push(list, Launch::over(ctx, "restrict", Params::n(cells).with_a(1), &[self.cs0.view(), self.ch0.view(), self.r.view(), self.t0.view(), l0.b.view()], cells));
+        } else {
+            push(list, Launch::over(ctx, "scale", Params::n(n).with_f0(1.0), &[self.d0.view(), self.r.view(), self.z.view()], n));
+            push(list, Launch::over(ctx, "restrict", Params::n(cells), &[self.cs0.view(), self.ch0.view(), self.r.view(), self.r.view(), l0.b.view()], cells));
+        }
+        self.record_cycle(mg, 0, list, push);
+        push(list, Launch::over(ctx, "prolong_add", Params::n(n), &[self.parent0.view(), l0.x.view(), self.z.view()], n));
+        if mg.multiplicative {
+            for _ in 0..mg.post_smooth {
+                spmv0(list, push);
+                update0(list, push);
+            }
+        }
+    }
+
+    /// The cycle on level k (mgcg.rs `cycle`).
+    fn record_cycle(
+        &self,
+        mg: &DeviceMultigrid,
+        k: usize,
+        list: &mut Vec<Launch>,
+        push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+    ) {
+        let ctx = &*self.ctx;
+        let omega = mg.omega as f32;
+        let lv = &self.levels[k];
+        let m = lv.rows;
+        let spmv = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+            push(list, Launch::over(ctx, "spmv", Params::n(m), &[lv.rs.view(), lv.col.view(), lv.val.view(), lv.x.view(), lv.tmp.view()], m));
+        };
+        let sweep = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+            spmv(list, push);
+            push(list, Launch::over(ctx, "jacobi_update", Params::n(m).with_f0(omega), &[lv.d.view(), lv.b.view(), lv.tmp.view(), lv.x.view()], m));
+        };
+        let from_zero = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)), sweeps: usize| {
+            // x = omega D^-1 b is the first sweep from x = 0 (no sweeps: x = 0).
+            let w = if sweeps == 0 { 0.0 } else { omega };
+            push(list, Launch::over(ctx, "scale", Params::n(m).with_f0(w), &[lv.d.view(), lv.b.view(), lv.x.view()], m));
+            for _ in 1..sweeps {
+                sweep(list, push);
+            }
+        };
+        if k + 1 == mg.levels.len() {
+            if self.coarse_inverse.len_words == m * m && m > 0 {
+                push(list, Launch::over(ctx, "dense_matvec", Params::n(m), &[self.coarse_inverse.view(), lv.b.view(), lv.x.view()], m));
+            } else {
+                from_zero(list, push, COARSE_SWEEPS);
+            }
+            return;
+        }
+        let next = &self.levels[k + 1];
+        let mc = next.rows;
+        from_zero(list, push, mg.pre_smooth);
+        for _ in 0..mg.cycle_index.max(1) {
+            spmv(list, push);
+            push(list, Launch::over(ctx, "restrict", Params::n(mc).with_a(1), &[lv.cs.view(), lv.ch.view(), lv.b.view(), lv.tmp.view(), next.b.view()], mc));
+            self.record_cycle(mg, k + 1, list, push);
+            push(list, Launch::over(ctx, "prolong_add", Params::n(m), &[lv.parent.view(), next.x.view(), lv.x.view()], m));
+        }
+        for _ in 0..mg.post_smooth {
+            sweep(list, push);
+        }
+    }
+
+    /// One f32 CG solve of A e = r_hat from e = 0, in batches of `sync_every` iterations.
+    fn run_pass(
+        &mut self,
+        rec: &Recorded,
+        r_hat: &[f32],
+        inner_tol: f64,
+        budget: usize,
+        scale: f64,
+        info: &mut DeviceSolveInfo,
+    ) -> Result<PassOutcome, DeviceSolveError> {
+        let ctx = self.ctx.clone();
+        let n = r_hat.len();
+        ctx.queue.write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(r_hat));
+        ctx.queue.write_buffer(self.x.buffer(), 0, bytemuck::cast_slice(&vec![0f32; n]));
+        ctx.queue.write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            encode(&ctx, &mut pass, &rec.start);
+        }
+        ctx.queue.submit([enc.finish()]);
+        let mut done = 0usize;
+        let batch = self.sync_every.max(1);
+        while done < budget {
+            let k = batch.min(budget - done);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                for _ in 0..k {
+                    encode(&ctx, &mut pass, &rec.iteration);
+                }
+            }
+            ctx.queue.submit([enc.finish()]);
+            let sc: Vec<f32> = ctx.read_words(self.sc.buffer(), SC_LEN)?;
+            let hist: Vec<f32> = ctx.read_words(self.hist.buffer(), done + k)?;
+            let first_breakdown = sc[shaders::SC_BREAKDOWN as usize] != 0.0;
+            for (j, rr) in hist[done..done + k].iter().enumerate() {
+                let rel = (*rr as f64).max(0.0).sqrt();
+                if !rel.is_finite() {
+                    return Err(DeviceSolveError::NonFinite {
+                        what: "residual",
+                    });
+                }
+                info.residual_history.push(rel * scale);
+                let _ = j;
+            }
+            done += k;
+            info.iterations += k;
+            if first_breakdown {
+                return Ok(PassOutcome::Breakdown {
+                    pq_failed: !(sc[SC_PQ as usize] > 0.0),
+                    iteration: info.iterations,
+                });
+            }
+            let last = (hist[done - 1] as f64).max(0.0).sqrt();
+            if last <= inner_tol {
+                break;
+            }
+        }
+        let _ = SC_RR;
+        Ok(PassOutcome::Done)
+    }
+}
+
+struct Recorded {
+    start: Vec<Launch>,
+    iteration: Vec<Launch>,
+    _uniforms: Vec<wgpu::Buffer>,
+}
+
+enum PassOutcome {
+    Done,
+    Breakdown { pq_failed: bool, iteration: usize },
+}
+
+/// Dense inverse of a small SPD matrix (Gauss-Jordan in f64, row-major), None if singular.
+pub fn dense_inverse(a: &CsrMatrix) -> Option<Vec<f64>> {
+    let n = a.rows;
+    let mut m = vec![0.0; n * n];
+    for r in 0..n {
+        for k in a.row_start[r]..a.row_start[r + 1] {
+            m[r * n + a.col[k] as usize] = a.val[k];
+        }
+    }
+    let mut inv = vec![0.0; n * n];
+    for i in 0..n {
+        inv[i * n + i] = 1.0;
+    }
+    for c in 0..n {
+        let piv = (c..n).max_by(|&i, &j| m[i * n + c].abs().total_cmp(&m[j * n + c].abs()))?;
+        if !(m[piv * n + c].abs() > 0.0) {
+            return None;
+        }
+        for k in 0..n {
+            m.swap(c * n + k, piv * n + k);
+            inv.swap(c * n + k, piv * n + k);
+        }
+        let d = m[c * n + c];
+        for k in 0..n {
+            m[c * n + k] /= d;
+            inv[c * n + k] /= d;
+        }
+        for i in 0..n {
+            if i != c {
+                let f = m[i * n + c];
+                if f != 0.0 {
+                    for k in 0..n {
+                        m[i * n + k] -= f * m[c * n + k];
+                        inv[i * n + k] -= f * inv[c * n + k];
+                    }
+                }
+            }
+        }
+    }
+    Some(inv)
+}

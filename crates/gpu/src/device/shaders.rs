@@ -1,0 +1,422 @@
+//! WGSL compute kernels of the device backend, one module per kernel (each entry point gets
+//! its own bind-group layout from its bindings). All arithmetic is f32 (the portable WGSL
+//! type: Metal has no f64); where f32 is not enough the host takes over (see `pcg.rs`).
+//!
+//! Every kernel is launched over a 2D grid of 256-thread workgroups, because one dispatch
+//! axis holds at most 65,535 workgroups (16.7 M threads) and a 30 M-particle system needs
+//! more: `index()` folds the two axes back into one thread index.
+
+/// Threads per workgroup of every kernel.
+pub const WORKGROUP: u32 = 256;
+/// Workgroups along the first dispatch axis (the WebGPU limit is 65,535).
+pub const MAX_GROUPS_X: u32 = 32768;
+
+/// Common header: the launch parameters and the folded thread index.
+const HEADER: &str = r#"
+struct Params { n: u32, a: u32, b: u32, c: u32, f0: f32, f1: f32, f2: f32, f3: f32 };
+@group(0) @binding(0) var<uniform> prm: Params;
+fn index(g: vec3<u32>, nw: vec3<u32>) -> u32 { return g.x + g.y * nw.x * 256u; }
+"#;
+
+/// Scalar slots of the CG state buffer `sc` (f32).
+pub const SC_RZ: u32 = 0;
+pub const SC_PQ: u32 = 1;
+pub const SC_RR: u32 = 2;
+pub const SC_RZ_NEW: u32 = 3;
+/// Slot counting the iterations recorded in the history buffer (stored as f32 bits of u32).
+pub const SC_COUNT: u32 = 4;
+/// Set to 1 when p.Ap <= 0 or r.z <= 0 was met (a breakdown the host must handle).
+pub const SC_BREAKDOWN: u32 = 5;
+pub const SC_LEN: usize = 8;
+
+pub struct KernelSource {
+    pub name: &'static str,
+    pub body: &'static str,
+}
+
+/// y = A x for a CSR matrix, one thread per row.
+pub const SPMV: KernelSource = KernelSource {
+    name: "spmv",
+    body: r#"
+@group(0) @binding(1) var<storage, read> row_start: array<u32>;
+@group(0) @binding(2) var<storage, read> col: array<u32>;
+@group(0) @binding(3) var<storage, read> vals: array<f32>;
+@group(0) @binding(4) var<storage, read> x: array<f32>;
+@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let r = index(g, nw);
+    if (r >= prm.n) { return; }
+    var s = 0.0;
+    for (var k = row_start[r]; k < row_start[r + 1u]; k = k + 1u) {
+        s = s + vals[k] * x[col[k]];
+    }
+    y[r] = s;
+}
+"#,
+};
+
+/// First stage of a dot product: each workgroup sums a grid-stride share of a . b and writes
+/// one partial sum (a tree reduction in workgroup memory). `prm.a` = number of threads.
+pub const DOT_PARTIAL: KernelSource = KernelSource {
+    name: "dot_partial",
+    body: r#"
+@group(0) @binding(1) var<storage, read> a: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read_write> parts: array<f32>;
+var<workgroup> acc: array<f32, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(local_invocation_index) l: u32,
+        @builtin(workgroup_id) w: vec3<u32>) {
+    var s = 0.0;
+    for (var i = g.x; i < prm.n; i = i + prm.a) { s = s + a[i] * b[i]; }
+    acc[l] = s;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (l < h) { acc[l] = acc[l] + acc[l + h]; }
+        workgroupBarrier();
+    }
+    if (l == 0u) { parts[w.x] = acc[0]; }
+}
+"#,
+};
+
+/// Second stage: one workgroup sums `prm.n` partials into `sc[prm.b]`.
+pub const DOT_FINAL: KernelSource = KernelSource {
+    name: "dot_final",
+    body: r#"
+@group(0) @binding(1) var<storage, read> parts: array<f32>;
+@group(0) @binding(2) var<storage, read_write> sc: array<f32>;
+var<workgroup> acc: array<f32, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(local_invocation_index) l: u32) {
+    var s = 0.0;
+    for (var i = l; i < prm.n; i = i + 256u) { s = s + parts[i]; }
+    acc[l] = s;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (l < h) { acc[l] = acc[l] + acc[l + h]; }
+        workgroupBarrier();
+    }
+    if (l == 0u) { sc[prm.b] = acc[0]; }
+}
+"#,
+};
+
+/// CG step: alpha = rz / pq; x += alpha p; r -= alpha q. A non-positive p.Ap (breakdown)
+/// gives alpha = 0, and the scalar kernel flags it.
+pub const CG_UPDATE: KernelSource = KernelSource {
+    name: "cg_update",
+    body: r#"
+@group(0) @binding(1) var<storage, read> sc: array<f32>;
+@group(0) @binding(2) var<storage, read> p: array<f32>;
+@group(0) @binding(3) var<storage, read> q: array<f32>;
+@group(0) @binding(4) var<storage, read_write> x: array<f32>;
+@group(0) @binding(5) var<storage, read_write> r: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    var alpha = 0.0;
+    if (sc[1] > 0.0) { alpha = sc[0] / sc[1]; }
+    x[i] = x[i] + alpha * p[i];
+    r[i] = r[i] - alpha * q[i];
+}
+"#,
+};
+
+/// CG direction: p = z + beta p with beta = rz_new / rz (prm.a = 1: p = z, the first step).
+pub const CG_DIRECTION: KernelSource = KernelSource {
+    name: "cg_direction",
+    body: r#"
+@group(0) @binding(1) var<storage, read> sc: array<f32>;
+@group(0) @binding(2) var<storage, read> z: array<f32>;
+@group(0) @binding(3) var<storage, read_write> p: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    if (prm.a == 1u) { p[i] = z[i]; return; }
+    var beta = 0.0;
+    if (sc[0] > 0.0) { beta = sc[3] / sc[0]; }
+    p[i] = z[i] + beta * p[i];
+}
+"#,
+};
+
+/// One thread: record r.r of this iteration in the history, move rz_new to rz, flag a
+/// breakdown (p.Ap <= 0 or r.z <= 0). prm.a = 1 at the start (rz only, no record).
+pub const CG_SCALARS: KernelSource = KernelSource {
+    name: "cg_scalars",
+    body: r#"
+@group(0) @binding(1) var<storage, read_write> sc: array<f32>;
+@group(0) @binding(2) var<storage, read_write> hist: array<f32>;
+@compute @workgroup_size(1)
+fn main() {
+    if (prm.a == 1u) {
+        if (!(sc[0] > 0.0)) { sc[5] = 1.0; }
+        return;
+    }
+    let k = bitcast<u32>(sc[4]);
+    if (k < arrayLength(&hist)) { hist[k] = sc[2]; }
+    sc[4] = bitcast<f32>(k + 1u);
+    if (!(sc[1] > 0.0) || !(sc[3] > 0.0)) { sc[5] = 1.0; }
+    sc[0] = sc[3];
+}
+"#,
+};
+
+/// y = d . x (elementwise), scaled by prm.f0.
+pub const SCALE: KernelSource = KernelSource {
+    name: "scale",
+    body: r#"
+@group(0) @binding(1) var<storage, read> d: array<f32>;
+@group(0) @binding(2) var<storage, read> x: array<f32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    y[i] = prm.f0 * d[i] * x[i];
+}
+"#,
+};
+
+/// Damped Jacobi update: x += omega d (b - t), omega = prm.f0.
+pub const JACOBI_UPDATE: KernelSource = KernelSource {
+    name: "jacobi_update",
+    body: r#"
+@group(0) @binding(1) var<storage, read> d: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read> t: array<f32>;
+@group(0) @binding(4) var<storage, read_write> x: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    x[i] = x[i] + prm.f0 * d[i] * (b[i] - t[i]);
+}
+"#,
+};
+
+/// Restriction R (sum over a cell's children): out[i] = sum (b[c] - t[c]); prm.a = 0 leaves
+/// t out (out = R b).
+pub const RESTRICT: KernelSource = KernelSource {
+    name: "restrict",
+    body: r#"
+@group(0) @binding(1) var<storage, read> child_start: array<u32>;
+@group(0) @binding(2) var<storage, read> child: array<u32>;
+@group(0) @binding(3) var<storage, read> b: array<f32>;
+@group(0) @binding(4) var<storage, read> t: array<f32>;
+@group(0) @binding(5) var<storage, read_write> dst: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    var s = 0.0;
+    for (var k = child_start[i]; k < child_start[i + 1u]; k = k + 1u) {
+        let c = child[k];
+        if (prm.a == 1u) { s = s + b[c] - t[c]; } else { s = s + b[c]; }
+    }
+    dst[i] = s;
+}
+"#,
+};
+
+/// Prolongation P = R^T, added: x[i] += xc[parent[i]] (no parent: no correction).
+pub const PROLONG_ADD: KernelSource = KernelSource {
+    name: "prolong_add",
+    body: r#"
+@group(0) @binding(1) var<storage, read> parent: array<u32>;
+@group(0) @binding(2) var<storage, read> xc: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    let p = parent[i];
+    if (p < arrayLength(&xc)) { x[i] = x[i] + xc[p]; }
+}
+"#,
+};
+
+/// Coarsest level: x = A^-1 b with the dense inverse (at most a few hundred cells).
+pub const DENSE_MATVEC: KernelSource = KernelSource {
+    name: "dense_matvec",
+    body: r#"
+@group(0) @binding(1) var<storage, read> m: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    var s = 0.0;
+    for (var k = 0u; k < prm.n; k = k + 1u) { s = s + m[i * prm.n + k] * b[k]; }
+    x[i] = s;
+}
+"#,
+};
+
+/// y += alpha x (alpha = prm.f0), or y = x + beta y with prm.a = 1 (beta = prm.f0).
+pub const AXPY: KernelSource = KernelSource {
+    name: "axpy",
+    body: r#"
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    if (prm.a == 1u) { y[i] = x[i] + prm.f0 * y[i]; } else { y[i] = y[i] + prm.f0 * x[i]; }
+}
+"#,
+};
+
+/// Neighbour count or fill (prm.a = 0: count, 1: fill at `start`). Positions are relative to
+/// the grid origin; cell ranges are (first, end) pairs of the cell-sorted particles.
+/// prm.b = dimension, prm.f0 = radius^2; `grid` holds dims[3], periodic flags[3] and, as f32
+/// bits, the periods[3].
+pub const NEIGHBOURS: KernelSource = KernelSource {
+    name: "neighbours",
+    body: r#"
+@group(0) @binding(1) var<storage, read> pos: array<f32>;
+@group(0) @binding(2) var<storage, read> cell: array<u32>;
+@group(0) @binding(3) var<storage, read> wants: array<u32>;
+@group(0) @binding(4) var<storage, read> ranges: array<vec2<u32>>;
+@group(0) @binding(5) var<storage, read> grid: array<u32>;
+@group(0) @binding(6) var<storage, read> start: array<u32>;
+@group(0) @binding(7) var<storage, read_write> dst: array<u32>;
+fn comp(i: u32, k: u32) -> f32 { return pos[i * prm.b + k]; }
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    var count = 0u;
+    var w = 0u;
+    if (prm.a == 1u) { w = start[i]; }
+    if (wants[i] != 0u) {
+        let dims = vec3<i32>(i32(grid[0]), i32(grid[1]), i32(grid[2]));
+        let per = vec3<bool>(grid[3] != 0u, grid[4] != 0u, grid[5] != 0u);
+        let len = vec3<f32>(bitcast<f32>(grid[6]), bitcast<f32>(grid[7]), bitcast<f32>(grid[8]));
+        let ci = i32(cell[i]);
+        let c = vec3<i32>(ci % dims.x, (ci / dims.x) % dims.y, ci / (dims.x * dims.y));
+        var lo = vec3<i32>(0, 0, 0);
+        var hi = vec3<i32>(0, 0, 0);
+        for (var k = 0u; k < prm.b; k = k + 1u) {
+            if (per[k]) { lo[k] = c[k] - 1; hi[k] = c[k] + 1; }
+            else { lo[k] = max(c[k] - 1, 0); hi[k] = min(c[k] + 1, dims[k] - 1); }
+        }
+        for (var z = lo.z; z <= hi.z; z = z + 1) {
+            for (var y = lo.y; y <= hi.y; y = y + 1) {
+                for (var x = lo.x; x <= hi.x; x = x + 1) {
+                    let wc = vec3<i32>((x + dims.x) % dims.x, (y + dims.y) % dims.y, (z + dims.z) % dims.z);
+                    let lin = u32(wc.x + dims.x * (wc.y + dims.y * wc.z));
+                    let rg = ranges[lin];
+                    for (var j = rg.x; j < rg.y; j = j + 1u) {
+                        if (j == i) { continue; }
+                        var d2 = 0.0;
+                        for (var k = 0u; k < prm.b; k = k + 1u) {
+                            var d = comp(i, k) - comp(j, k);
+                            if (per[k]) { d = d - len[k] * round(d / len[k]); }
+                            d2 = d2 + d * d;
+                        }
+                        if (d2 < prm.f0) {
+                            if (prm.a == 1u) { dst[w + count] = j; }
+                            count = count + 1u;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if (prm.a == 0u) { dst[i] = count; }
+}
+"#,
+};
+
+/// Counting sort by cell, pass 1: count the particles of every cell (atomics).
+pub const CELL_COUNT: KernelSource = KernelSource {
+    name: "cell_count",
+    body: r#"
+@group(0) @binding(1) var<storage, read> key: array<u32>;
+@group(0) @binding(2) var<storage, read_write> count: array<atomic<u32>>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    atomicAdd(&count[key[i]], 1u);
+}
+"#,
+};
+
+/// Counting sort, pass 3: scatter each particle to its cell's next free slot (`offset` holds
+/// the exclusive prefix sum of the counts on entry). The order within a cell is the order
+/// the atomics were won; the host sorts each cell's run by particle index afterwards to make
+/// it deterministic (`backend.rs`).
+pub const CELL_SCATTER: KernelSource = KernelSource {
+    name: "cell_scatter",
+    body: r#"
+@group(0) @binding(1) var<storage, read> key: array<u32>;
+@group(0) @binding(2) var<storage, read_write> next_slot: array<atomic<u32>>;
+@group(0) @binding(3) var<storage, read_write> order: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    let slot = atomicAdd(&next_slot[key[i]], 1u);
+    order[slot] = i;
+}
+"#,
+};
+
+/// Exclusive prefix sum of `prm.n` counts in one workgroup (each thread scans a contiguous
+/// block, then the block totals are scanned in workgroup memory). Cell counts are at most a
+/// few million, so one workgroup is enough for a step that runs once per time step.
+pub const SCAN: KernelSource = KernelSource {
+    name: "scan",
+    body: r#"
+@group(0) @binding(1) var<storage, read_write> data: array<u32>;
+var<workgroup> tot: array<u32, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(local_invocation_index) l: u32) {
+    let per = (prm.n + 255u) / 256u;
+    let lo = min(l * per, prm.n);
+    let hi = min(lo + per, prm.n);
+    var s = 0u;
+    for (var i = lo; i < hi; i = i + 1u) { s = s + data[i]; }
+    tot[l] = s;
+    workgroupBarrier();
+    if (l == 0u) {
+        var run = 0u;
+        for (var k = 0u; k < 256u; k = k + 1u) { let t = tot[k]; tot[k] = run; run = run + t; }
+    }
+    workgroupBarrier();
+    var run = tot[l];
+    for (var i = lo; i < hi; i = i + 1u) { let v = data[i]; data[i] = run; run = run + v; }
+}
+"#,
+};
+
+pub const ALL: [&KernelSource; 16] = [
+    &SPMV,
+    &DOT_PARTIAL,
+    &DOT_FINAL,
+    &CG_UPDATE,
+    &CG_DIRECTION,
+    &CG_SCALARS,
+    &SCALE,
+    &JACOBI_UPDATE,
+    &RESTRICT,
+    &PROLONG_ADD,
+    &DENSE_MATVEC,
+    &AXPY,
+    &NEIGHBOURS,
+    &CELL_COUNT,
+    &CELL_SCATTER,
+    &SCAN,
+];
+
+pub fn source(k: &KernelSource) -> String {
+    format!("{HEADER}\n{}", k.body)
+}

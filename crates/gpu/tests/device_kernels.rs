@@ -1,0 +1,273 @@
+//! Each device kernel against the CPU backend on random data. f32 on the device: the stated
+//! tolerances are relative to the sum of absolute terms (what f32 rounding scales with).
+//! Without an adapter the tests print SKIPPED and pass, unless ISPH_REQUIRE_GPU is set (the
+//! test command sets it after installing Mesa's software Vulkan driver), where they fail.
+
+use gpu::device::pcg::{DevicePcg, DevicePreconditioner};
+use gpu::{ComputeBackend, CpuBackend, WgpuBackend};
+use sim_core::grid::CellGrid;
+use sim_core::linalg::CsrMatrix;
+
+fn device() -> Option<WgpuBackend> {
+    match WgpuBackend::shared() {
+        Ok(b) => {
+            eprintln!("device: {}", b.context().describe());
+            Some(b)
+        }
+        Err(e) => {
+            if std::env::var_os("ISPH_REQUIRE_GPU").is_some() {
+                panic!("ISPH_REQUIRE_GPU is set, but there is no GPU backend: {e}");
+            }
+            eprintln!("SKIPPED: no GPU adapter ({e})");
+            None
+        }
+    }
+}
+
+/// xorshift64*: reproducible random numbers without a dependency.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn vec(&mut self, n: usize) -> Vec<f64> {
+        (0..n).map(|_| 2.0 * self.next() - 1.0).collect()
+    }
+}
+
+#[test]
+fn reductions_and_vector_updates_match_the_cpu() {
+    let Some(gpu) = device() else { return };
+    let cpu = CpuBackend;
+    let mut rng = Rng(7);
+    // Over one dispatch axis of threads (the folded 2D launch) and an odd length.
+    for n in [1, 255, 257, 100_003, 5_000_001] {
+        let (a, b) = (rng.vec(n), rng.vec(n));
+        let scale: f64 = a.iter().zip(&b).map(|(x, y)| (x * y).abs()).sum();
+        let (d_gpu, d_cpu) = (gpu.dot(&a, &b), cpu.dot(&a, &b));
+        assert!(
+            (d_gpu - d_cpu).abs() <= 1e-5 * scale,
+            "n = {n}: dot {d_gpu} against {d_cpu} (scale {scale})"
+        );
+        if n > 200_000 {
+            continue; // the elementwise kernels are checked on the smaller lengths
+        }
+        let mut y_gpu = b.clone();
+        let mut y_cpu = b.clone();
+        gpu.axpy(0.37, &a, &mut y_gpu);
+        cpu.axpy(0.37, &a, &mut y_cpu);
+        close(&y_gpu, &y_cpu, 1e-6, "axpy");
+        gpu.xpby(&a, -1.25, &mut y_gpu);
+        cpu.xpby(&a, -1.25, &mut y_cpu);
+        close(&y_gpu, &y_cpu, 1e-6, "xpby");
+        gpu.hadamard(&a, &b, &mut y_gpu);
+        cpu.hadamard(&a, &b, &mut y_cpu);
+        close(&y_gpu, &y_cpu, 1e-6, "hadamard");
+    }
+}
+
+fn close(x: &[f64], y: &[f64], tol: f64, what: &str) {
+    for (i, (a, b)) in x.iter().zip(y).enumerate() {
+        assert!(
+            (a - b).abs() <= tol * (1.0 + b.abs()),
+            "{what}[{i}]: {a} against {b}"
+        );
+    }
+}
+
+/// A random sparse matrix with `per_row` entries per row (and a dominant diagonal).
+fn random_matrix(rng: &mut Rng, rows: usize, per_row: usize) -> CsrMatrix {
+    let mut m = CsrMatrix {
+        rows,
+        row_start: vec![0],
+        ..Default::default()
+    };
+    for r in 0..rows {
+        let mut cols: Vec<u32> = (0..per_row)
+            .map(|_| (rng.next() * rows as f64) as u32 % rows as u32)
+            .collect();
+        cols.push(r as u32);
+        cols.sort_unstable();
+        cols.dedup();
+        for c in cols {
+            m.col.push(c);
+            m.val.push(if c as usize == r { per_row as f64 + 1.0 } else { rng.next() - 1.0 });
+        }
+        m.row_start.push(m.col.len());
+    }
+    m
+}
+
+#[test]
+fn sparse_products_match_the_cpu() {
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(11);
+    for (rows, per_row) in [(1, 1), (1000, 20), (60_000, 60)] {
+        let a = random_matrix(&mut rng, rows, per_row);
+        let x = rng.vec(rows);
+        let (mut y_gpu, mut y_cpu) = (vec![0.0; rows], vec![0.0; rows]);
+        gpu.spmv(&a, &x, &mut y_gpu);
+        CpuBackend.spmv(&a, &x, &mut y_cpu);
+        for r in 0..rows {
+            let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
+                .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
+                .sum();
+            assert!(
+                (y_gpu[r] - y_cpu[r]).abs() <= 1e-6 * scale,
+                "row {r} of {rows}: {} against {}",
+                y_gpu[r],
+                y_cpu[r]
+            );
+        }
+    }
+}
+
+/// Random particles, cell-sorted as the neighbour search sorts them.
+fn sorted_particles(rng: &mut Rng, grid: &CellGrid, n: usize, size: [f64; 3]) -> (Vec<f64>, Vec<u32>, Vec<(u32, u32)>) {
+    let dim = grid.dim;
+    let mut pts: Vec<(u32, Vec<f64>)> = (0..n)
+        .map(|_| {
+            let p: Vec<f64> = (0..dim).map(|k| grid.origin_m[k] + rng.next() * size[k]).collect();
+            let c = match dim {
+                2 => grid.cell_of(glam::DVec2::new(p[0], p[1])),
+                _ => grid.cell_of(glam::DVec3::new(p[0], p[1], p[2])),
+            };
+            (grid.linear(c) as u32, p)
+        })
+        .collect();
+    pts.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut ranges = vec![(0u32, 0u32); grid.cell_count()];
+    let mut i = 0;
+    while i < n {
+        let mut j = i;
+        while j < n && pts[j].0 == pts[i].0 {
+            j += 1;
+        }
+        ranges[pts[i].0 as usize] = (i as u32, j as u32);
+        i = j;
+    }
+    let cells = pts.iter().map(|p| p.0).collect();
+    let pos = pts.into_iter().flat_map(|p| p.1).collect();
+    (pos, cells, ranges)
+}
+
+#[test]
+fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(3);
+    let h = 0.1;
+    // 2D periodic in x (with an origin away from zero), and 3D with walls.
+    let cases = [
+        (CellGrid::new(2, &[0.0, 5.0], &[1.0, 6.0], h).with_periodic([true, false, false]), 4000, [1.0, 1.0, 0.0]),
+        (CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.4], h), 6000, [0.6, 0.5, 0.4]),
+    ];
+    for (grid, n, size) in cases {
+        let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
+        let wants: Vec<bool> = (0..n).map(|i| i % 5 != 0).collect();
+        let dim = grid.dim;
+        let cpu = CpuBackend.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
+        let dev = gpu.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
+        assert_eq!(dev.start.len(), n + 1);
+        let mut pairs = 0;
+        let mut borderline = 0;
+        for i in 0..n {
+            let (a, b) = (cpu.of(i), dev.of(i));
+            pairs += a.len();
+            if a == b {
+                continue;
+            }
+            // Only pairs within f32 rounding of the radius may differ.
+            let sym: Vec<u32> = a.iter().filter(|j| !b.contains(j)).chain(b.iter().filter(|j| !a.contains(j))).copied().collect();
+            for j in sym {
+                let mut d2 = 0.0;
+                for k in 0..dim {
+                    let mut d = pos[i * dim + k] - pos[j as usize * dim + k];
+                    if grid.periodic.axes[k] {
+                        let l = grid.periodic.period_m[k];
+                        d -= l * (d / l).round();
+                    }
+                    d2 += d * d;
+                }
+                assert!(
+                    (d2.sqrt() - h).abs() < 1e-5 * h,
+                    "particle {i}: neighbour {j} at {} differs (radius {h})",
+                    d2.sqrt()
+                );
+                borderline += 1;
+            }
+        }
+        assert!(pairs > 10 * n, "{pairs} pairs: the test should have many neighbours");
+        assert!(borderline < 5, "{borderline} borderline pairs");
+    }
+}
+
+#[test]
+fn counting_sort_by_cell_matches_a_stable_sort() {
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(5);
+    let cells = 1500;
+    let n = 200_000;
+    let key: Vec<u32> = (0..n).map(|_| (rng.next() * cells as f64) as u32 % cells as u32).collect();
+    let (order, ranges) = gpu.sort_by_cell(&key, cells as usize).expect("sort");
+    let mut expect: Vec<u32> = (0..n as u32).collect();
+    expect.sort_by_key(|&i| key[i as usize]); // stable: by index within a cell
+    assert_eq!(order, expect);
+    for (c, (first, end)) in ranges.iter().enumerate() {
+        let count = key.iter().filter(|&&k| k as usize == c).count() as u32;
+        assert_eq!(end - first, count, "cell {c}");
+        assert!(order[*first as usize..*end as usize].iter().all(|&i| key[i as usize] as usize == c));
+    }
+}
+
+/// 5-point Laplacian on an m x m grid with Dirichlet borders (SPD, condition ~ m^2).
+fn laplacian(m: usize) -> CsrMatrix {
+    let mut a = CsrMatrix {
+        rows: m * m,
+        row_start: vec![0],
+        ..Default::default()
+    };
+    for y in 0..m {
+        for x in 0..m {
+            let mut row = vec![((y * m + x) as u32, 4.0)];
+            if x > 0 { row.push(((y * m + x - 1) as u32, -1.0)); }
+            if x + 1 < m { row.push(((y * m + x + 1) as u32, -1.0)); }
+            if y > 0 { row.push((((y - 1) * m + x) as u32, -1.0)); }
+            if y + 1 < m { row.push((((y + 1) * m + x) as u32, -1.0)); }
+            row.sort_by_key(|e| e.0);
+            for (c, v) in row {
+                a.col.push(c);
+                a.val.push(v);
+            }
+            a.row_start.push(a.col.len());
+        }
+    }
+    a
+}
+
+#[test]
+fn device_cg_reaches_an_f64_tolerance_by_refinement() {
+    let Some(gpu) = device() else { return };
+    let a = laplacian(64);
+    let mut rng = Rng(9);
+    let b: Vec<f64> = rng.vec(a.rows).iter().map(|v| 1e4 * v).collect();
+    let mut pcg = DevicePcg::new(gpu.context().clone());
+    for (pre, name) in [(DevicePreconditioner::Identity, "CG"), (DevicePreconditioner::Jacobi, "Jacobi-CG")] {
+        let mut x = vec![0.0; a.rows];
+        let info = pcg.solve(&a, &b, &mut x, &pre, 1e-8, 2000).expect(name);
+        let mut r = vec![0.0; a.rows];
+        CpuBackend.spmv(&a, &x, &mut r);
+        let res: f64 = r.iter().zip(&b).map(|(ax, b)| (b - ax).powi(2)).sum::<f64>().sqrt();
+        let bn: f64 = b.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(res <= 1e-8 * bn, "{name}: f64 residual {:.2e}", res / bn);
+        assert!(info.relative_residual <= 1e-8);
+        // f32 alone stalls far above 1e-8: the refinement did work.
+        assert!(info.refinement_passes >= 2, "{name}: {} passes", info.refinement_passes);
+        // Unpreconditioned CG on a 64^2 Laplacian needs about 200 iterations to 1e-8 in
+        // exact arithmetic (sqrt(condition) ~ 64 times ln(2/1e-8) / 2); restarts cost more.
+        assert!(info.iterations < 600, "{name}: {} iterations", info.iterations);
+        eprintln!("{name}: {} iterations in {} passes", info.iterations, info.refinement_passes);
+    }
+}

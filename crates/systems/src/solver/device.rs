@@ -1,0 +1,182 @@
+//! The pressure solve on the GPU: the same CG and background-cell multigrid as the CPU
+//! solvers, run by [`gpu::device::pcg::DevicePcg`] with every iteration on the device.
+//! The hierarchy (cells, classes, Galerkin or re-discretised level operators) is built on
+//! the host by [`MultigridPreconditioner::setup`], exactly as for the CPU solve, and
+//! uploaded once per step with the matrix; the V-cycle, SpMV and reductions run on the
+//! device. f32 on the device, f64 refinement on the host (see `pcg.rs`).
+
+use super::{
+    CellGeometry, CellLevelView, MultigridPreconditioner, Preconditioner, PressureSolver,
+    SolveError, SolveInfo, SolveParams,
+};
+use gpu::device::pcg::{DevicePcg, DevicePreconditioner, DeviceSolveError};
+use gpu::{ComputeBackend, GpuContext};
+use sim_core::case::SolverChoice;
+use sim_core::linalg::CsrMatrix;
+use std::sync::Arc;
+
+/// Which preconditioner the device CG applies.
+pub enum DeviceMethod {
+    Identity,
+    Jacobi,
+    Multigrid(Box<MultigridPreconditioner>),
+}
+
+pub struct DeviceSolver {
+    pub params: SolveParams,
+    pub method: DeviceMethod,
+    pub pcg: DevicePcg,
+    /// Refinement passes of the last solve (f64 residual on the host).
+    pub last_refinement_passes: usize,
+}
+
+impl DeviceSolver {
+    pub fn new(ctx: Arc<GpuContext>, params: SolveParams, method: DeviceMethod) -> Self {
+        Self {
+            params,
+            method,
+            pcg: DevicePcg::new(ctx),
+            last_refinement_passes: 0,
+        }
+    }
+
+    /// The device solver a case asks for.
+    pub fn from_choice(ctx: Arc<GpuContext>, choice: &SolverChoice) -> Self {
+        let (params, method) = match choice {
+            SolverChoice::Cg { tol, max_iter } => (solve_params(*tol, *max_iter), DeviceMethod::Identity),
+            SolverChoice::JacobiCg { tol, max_iter } => {
+                (solve_params(*tol, *max_iter), DeviceMethod::Jacobi)
+            }
+            SolverChoice::Mgcg {
+                tol,
+                max_iter,
+                levels,
+                pre_smooth,
+                post_smooth,
+                damping,
+                cell_operator,
+                cycle,
+                shape,
+            } => (
+                solve_params(*tol, *max_iter),
+                DeviceMethod::Multigrid(Box::new(
+                    MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth)
+                        .with_damping(*damping)
+                        .with_operator(*cell_operator)
+                        .with_cycle(*cycle)
+                        .with_shape(*shape),
+                )),
+            ),
+        };
+        Self::new(ctx, params, method)
+    }
+}
+
+fn solve_params(tol: f64, max_iter: usize) -> SolveParams {
+    SolveParams {
+        tol,
+        max_iter,
+        record_history: false,
+    }
+}
+
+impl PressureSolver for DeviceSolver {
+    fn name(&self) -> String {
+        let p = match &self.method {
+            DeviceMethod::Identity => "none",
+            DeviceMethod::Jacobi => "jacobi",
+            DeviceMethod::Multigrid(m) => m.name(),
+        };
+        format!("device-cg(preconditioner={p})")
+    }
+
+    fn params(&self) -> &SolveParams {
+        &self.params
+    }
+
+    fn solve(
+        &mut self,
+        a: &CsrMatrix,
+        b: &[f64],
+        x: &mut [f64],
+        _backend: &dyn ComputeBackend,
+    ) -> Result<SolveInfo, SolveError> {
+        let mut info = SolveInfo::default();
+        let setup = std::time::Instant::now();
+        let pre = match &mut self.method {
+            DeviceMethod::Identity => DevicePreconditioner::Identity,
+            DeviceMethod::Jacobi => DevicePreconditioner::Jacobi,
+            DeviceMethod::Multigrid(m) => {
+                m.setup(a);
+                match m.export_device() {
+                    Some(h) => DevicePreconditioner::Multigrid(h),
+                    None => DevicePreconditioner::Jacobi,
+                }
+            }
+        };
+        info.preconditioner_setup_s = setup.elapsed().as_secs_f64();
+        let result = self
+            .pcg
+            .solve(a, b, x, &pre, self.params.tol, self.params.max_iter);
+        let convert = |d: gpu::device::pcg::DeviceSolveInfo, info: &mut SolveInfo| {
+            info.iterations = d.iterations;
+            info.relative_residual = d.relative_residual;
+            info.fell_back_to_jacobi = d.fell_back_to_jacobi;
+            if self.params.record_history {
+                info.residual_history = d.residual_history.clone();
+            }
+            d.refinement_passes
+        };
+        match result {
+            Ok(d) => {
+                self.last_refinement_passes = convert(d, &mut info);
+                Ok(info)
+            }
+            Err(DeviceSolveError::NoConvergence { info: d, tol }) => {
+                self.last_refinement_passes = convert(d, &mut info);
+                Err(SolveError::NoConvergence { info, tol })
+            }
+            Err(DeviceSolveError::Breakdown { iteration }) => Err(SolveError::Breakdown {
+                iteration,
+                what: "p.Ap <= 0 on the device",
+            }),
+            Err(DeviceSolveError::NonFinite { what }) => Err(SolveError::NonFinite { what }),
+            Err(DeviceSolveError::Gpu(e)) => Err(SolveError::Device(e.to_string())),
+        }
+    }
+
+    fn memory_bytes(&self) -> usize {
+        match &self.method {
+            DeviceMethod::Multigrid(m) => m.memory_bytes(),
+            _ => 0,
+        }
+    }
+
+    fn device_bytes(&self) -> usize {
+        self.pcg.device_bytes()
+    }
+
+    fn hierarchy_bytes(&self) -> usize {
+        match &self.method {
+            DeviceMethod::Multigrid(m) => m.hierarchy_bytes(),
+            _ => 0,
+        }
+    }
+
+    fn wants_cells(&self) -> bool {
+        matches!(self.method, DeviceMethod::Multigrid(_))
+    }
+
+    fn set_geometry(&mut self, geometry: CellGeometry) {
+        if let DeviceMethod::Multigrid(m) = &mut self.method {
+            m.set_geometry(geometry);
+        }
+    }
+
+    fn cell_levels(&self) -> Vec<CellLevelView> {
+        match &self.method {
+            DeviceMethod::Multigrid(m) => m.cell_levels(),
+            _ => Vec::new(),
+        }
+    }
+}
