@@ -1,7 +1,27 @@
 #!/usr/bin/env bash
-# The project's test command: on a fresh machine with only the Rust toolchain it needs no
-# other set-up (no GPU code is tested yet). Heavy physics tests run in the optimised
-# `ci-test` profile.
+# The project's test command. On a fresh machine with only the Rust toolchain it installs
+# what the GPU tests need (Mesa's software Vulkan driver, lavapipe, from Debian's packages)
+# and then requires them to run: ISPH_REQUIRE_GPU makes a GPU test fail instead of skipping
+# when no adapter is found. Heavy physics tests run in the optimised `ci-test` profile.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+have_vulkan_driver() {
+    ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1 &&
+        ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1'
+}
+
+if ! have_vulkan_driver; then
+    echo "test.sh: installing Mesa's software Vulkan driver (mesa-vulkan-drivers, libvulkan1)" >&2
+    SUDO=""
+    if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $SUDO apt-get update -qq >/dev/null || true
+    $SUDO apt-get install -y -qq --no-install-recommends mesa-vulkan-drivers libvulkan1 >/dev/null
+fi
+
+# The GPU tests must run, not skip (unset ISPH_REQUIRE_GPU=0 to allow skipping).
+if [ "${ISPH_REQUIRE_GPU:-1}" != 0 ]; then export ISPH_REQUIRE_GPU=1; else unset ISPH_REQUIRE_GPU; fi
+# Mesa's WSI layer complains without one; the tests open no window.
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 cargo test --profile ci-test --workspace "$@"

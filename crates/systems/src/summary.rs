@@ -23,6 +23,10 @@ pub struct Summary {
     pub ecs_bookkeeping_s: f64,
     pub us_per_particle_step: f64,
     pub solver: String,
+    /// Where the kernels ran: "cpu", or "gpu: <adapter> (<driver>, <API>, <device type>)".
+    pub backend: String,
+    /// Device memory held by the pressure solver at the end, bytes (0 on the CPU).
+    pub device_bytes: u64,
     pub solver_iterations_mean: f64,
     pub solver_iterations_max: u64,
     pub solver_failures: u64,
@@ -78,6 +82,11 @@ impl Summary {
             ecs_bookkeeping_s: timers.ecs_sync_s,
             us_per_particle_step: timers.total_s() * 1e6 / particle_steps,
             solver: w.resource::<PressureSolverRes>().0.name(),
+            backend: match w.resource::<gpu::Backend>().device() {
+                Some(ctx) => format!("gpu: {}", ctx.describe()),
+                None => w.resource::<gpu::Backend>().name().to_string(),
+            },
+            device_bytes: w.resource::<PressureSolverRes>().0.device_bytes() as u64,
             solver_iterations_mean: if stats.solves > 0 {
                 stats.iterations_total as f64 / stats.solves as f64
             } else {

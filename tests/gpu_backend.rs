@@ -1,0 +1,183 @@
+//! The GPU backend against the CPU: one multigrid cycle on dam-break PPE systems, the whole
+//! MGCG solve, and a short dam break run end to end on each backend. On Mesa's software
+//! Vulkan driver in CI; without an adapter the tests print SKIPPED and pass, unless
+//! ISPH_REQUIRE_GPU is set (the test command sets it), where they fail.
+
+mod common;
+use isph::driver::{run_case, RunOptions};
+use isph::prelude::*;
+use isph::sim_core::case::{CellOperator, MgCycle, MgShape};
+use isph::systems::pressure_solve::cell_geometry;
+use isph::systems::solver::{ConjugateGradient, MultigridPreconditioner, Preconditioner};
+use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
+use isph::gpu::{CpuBackend, GpuContext};
+use std::sync::Arc;
+
+fn device() -> Option<Arc<GpuContext>> {
+    match GpuContext::shared() {
+        Ok(c) => {
+            eprintln!("device: {}", c.describe());
+            Some(c)
+        }
+        Err(e) => {
+            if std::env::var_os("ISPH_REQUIRE_GPU").is_some() {
+                panic!("ISPH_REQUIRE_GPU is set, but there is no GPU backend: {e}");
+            }
+            eprintln!("SKIPPED: no GPU adapter ({e})");
+            None
+        }
+    }
+}
+
+/// The PPE system and cells of the dam break after `steps` CPU steps.
+fn frozen(overrides: &[&str], steps: usize) -> (CsrMatrix, Vec<f64>, isph::systems::solver::CellGeometry) {
+    let mut sim = Simulation::new(&common::load_case("dam_break_2d.ron", overrides));
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    let ppe = sim.world.resource::<PpeSystem>();
+    let arrays = sim.arrays::<DVec2>();
+    let grid = &sim.world.resource::<GridIndex>().grid;
+    (ppe.matrix.clone(), ppe.rhs.clone(), cell_geometry(arrays, ppe, grid))
+}
+
+fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+const VARIANTS: [(CellOperator, MgCycle, MgShape); 4] = [
+    (CellOperator::Galerkin, MgCycle::Additive, MgShape::V),
+    (CellOperator::Galerkin, MgCycle::Additive, MgShape::W),
+    (CellOperator::Galerkin, MgCycle::Multiplicative, MgShape::V),
+    (CellOperator::Rediscretised, MgCycle::Additive, MgShape::V),
+];
+
+fn multigrid(op: CellOperator, cycle: MgCycle, shape: MgShape) -> MultigridPreconditioner {
+    MultigridPreconditioner::new(6, 2, 2)
+        .with_operator(op)
+        .with_cycle(cycle)
+        .with_shape(shape)
+}
+
+#[test]
+fn one_multigrid_cycle_on_the_device_matches_the_cpu() {
+    let Some(ctx) = device() else { return };
+    let (a, b, cells) = frozen(&[], 30);
+    let mut pcg = DevicePcg::new(ctx);
+    for (op, cycle, shape) in VARIANTS {
+        let mut mg = multigrid(op, cycle, shape);
+        mg.set_geometry(cells.clone());
+        mg.setup(&a);
+        assert!(mg.built_levels() >= 3, "{op:?}: {} levels", mg.built_levels());
+        let mut z_cpu = vec![0.0; a.rows];
+        mg.apply(&a, &b, &mut z_cpu, &CpuBackend);
+        let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
+        let z_dev = pcg.apply_preconditioner(&a, &pre, &b).expect("device cycle");
+        let diff: Vec<f64> = z_dev.iter().zip(&z_cpu).map(|(x, y)| x - y).collect();
+        let rel = norm(&diff) / norm(&z_cpu);
+        println!("{op:?} {cycle:?} {shape:?}: |z_gpu - z_cpu| / |z_cpu| = {rel:.2e}");
+        // f32 through the levels (measured 1e-7 to 4e-7 on lavapipe).
+        assert!(rel < 1e-5, "{op:?} {cycle:?} {shape:?}: relative difference {rel:.2e}");
+    }
+}
+
+#[test]
+fn device_mgcg_solves_the_dam_break_ppe_like_the_cpu() {
+    let Some(ctx) = device() else { return };
+    let (a, b, cells) = frozen(&[], 30);
+    let tol = 1e-8;
+    let params = SolveParams {
+        tol,
+        max_iter: 1000,
+        record_history: false,
+    };
+    let mut pcg = DevicePcg::new(ctx);
+    for (op, cycle, shape) in VARIANTS {
+        let mut cpu = ConjugateGradient::new(params.clone(), multigrid(op, cycle, shape));
+        cpu.preconditioner.set_geometry(cells.clone());
+        let mut x_cpu = vec![0.0; a.rows];
+        let info_cpu = cpu.solve(&a, &b, &mut x_cpu, &CpuBackend).expect("CPU MGCG");
+        let mut mg = multigrid(op, cycle, shape);
+        mg.set_geometry(cells.clone());
+        mg.setup(&a);
+        let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
+        let mut x_dev = vec![0.0; a.rows];
+        let info = pcg.solve(&a, &b, &mut x_dev, &pre, tol, 1000).expect("device MGCG");
+        let diff: Vec<f64> = x_dev.iter().zip(&x_cpu).map(|(x, y)| x - y).collect();
+        let rel = norm(&diff) / norm(&x_cpu);
+        println!(
+            "{op:?} {cycle:?} {shape:?}: CPU {} iterations, device {} in {} passes, |x_gpu - x_cpu| / |x_cpu| = {rel:.2e}",
+            info_cpu.iterations, info.iterations, info.refinement_passes
+        );
+        assert!(info.relative_residual <= tol, "f64 residual {:.2e}", info.relative_residual);
+        // Both meet 1e-8 in f64; measured 4e-10 to 1.4e-9 apart.
+        assert!(rel < 1e-7, "solutions differ by {rel:.2e}");
+        // Restarting CG at each refinement pass and the batch overshoot cost iterations:
+        // the margin is 50 % plus one batch per pass.
+        let margin = info_cpu.iterations * 3 / 2 + 4 * info.refinement_passes;
+        assert!(
+            info.iterations <= margin,
+            "device {} iterations against the CPU's {}",
+            info.iterations,
+            info_cpu.iterations
+        );
+    }
+}
+
+#[test]
+fn short_dam_break_on_the_gpu_matches_the_cpu() {
+    if device().is_none() {
+        return;
+    }
+    let out = common::temp_dir("gpu-dam-break");
+    // a / 25 (1,250 fluid particles) to T = 1.2, past the start of the surge.
+    let run = |backend: &str| {
+        let options = RunOptions {
+            case_path: common::case_path("dam_break_2d.ron"),
+            out_dir: Some(out.join(backend)),
+            overrides: vec!["spacing_m=0.00584".into(), format!("backend={backend}")],
+            until_s: Some(0.1),
+            no_pictures: true,
+            no_vtk: true,
+            ..Default::default()
+        };
+        let s = run_case(&options).expect("run");
+        let probes = common::read_probes(&out.join(backend).join("probes.csv"));
+        (s, probes)
+    };
+    let (cpu, (header, rows_cpu)) = run("Cpu");
+    let (gpu, (_, rows_gpu)) = run("Gpu");
+    println!("cpu: {} steps, {:.1} iterations/step; gpu ({}): {} steps, {:.1} iterations/step, {} device bytes",
+        cpu.steps, cpu.solver_iterations_mean, gpu.backend, gpu.steps, gpu.solver_iterations_mean, gpu.device_bytes);
+    assert_eq!(cpu.backend, "cpu");
+    assert!(gpu.backend.starts_with("gpu: "), "{}", gpu.backend);
+    assert!(gpu.solver.starts_with("device-cg"), "{}", gpu.solver);
+    assert!(gpu.device_bytes > 0);
+    assert_eq!(gpu.status, "completed");
+    assert_eq!(gpu.particles.total(), cpu.particles.total());
+    assert_eq!(gpu.particles.fluid, cpu.particles.fluid);
+    // Iterations per step within 20 % plus one sync batch (4) of the CPU's.
+    assert!(
+        (gpu.solver_iterations_mean - cpu.solver_iterations_mean).abs()
+            <= 0.2 * cpu.solver_iterations_mean + 4.0,
+        "iterations/step: gpu {} cpu {}",
+        gpu.solver_iterations_mean,
+        cpu.solver_iterations_mean
+    );
+    // Probes: front and water height within a quarter spacing, floor pressure within 2 % of
+    // the initial hydrostatic pressure (rho g 2a). The runs may take different step counts,
+    // so compare at the probe times both have.
+    let spacing = 0.00584;
+    let p_ref = 1000.0 * 9.81 * 0.292;
+    let col = |name: &str| header.iter().position(|h| h == name).expect(name);
+    let (front, h_back, p_floor) = (col("front"), col("h_back"), col("p_floor_back"));
+    let n = rows_cpu.len().min(rows_gpu.len());
+    assert!(n > 20, "{n} probe rows");
+    for k in 0..n {
+        let (c, g) = (&rows_cpu[k], &rows_gpu[k]);
+        assert!((c[0] - g[0]).abs() < 1e-9, "probe times differ: {} {}", c[0], g[0]);
+        assert!((c[front] - g[front]).abs() < 0.25 * spacing, "t = {}: front {} against {}", c[0], g[front], c[front]);
+        assert!((c[h_back] - g[h_back]).abs() < 0.25 * spacing, "t = {}: h_back {} against {}", c[0], g[h_back], c[h_back]);
+        assert!((c[p_floor] - g[p_floor]).abs() < 0.02 * p_ref, "t = {}: p_floor {} against {}", c[0], g[p_floor], c[p_floor]);
+    }
+}
