@@ -181,3 +181,33 @@ fn short_dam_break_on_the_gpu_matches_the_cpu() {
         assert!((c[p_floor] - g[p_floor]).abs() < 0.02 * p_ref, "t = {}: p_floor {} against {}", c[0], g[p_floor], c[p_floor]);
     }
 }
+
+/// `isph run --backend gpu` without any adapter: a clear error and a non-zero exit;
+/// `--backend auto` runs on the CPU and says so. (WGPU_BACKEND=metal leaves a Linux build
+/// with no usable API, so no adapter is found.)
+#[cfg(target_os = "linux")]
+#[test]
+fn no_adapter_is_an_error_for_gpu_and_a_cpu_fallback_for_auto() {
+    let run = |backend: &str| {
+        let dir = common::temp_dir(&format!("no-adapter-{backend}"));
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_isph"))
+            .args(["run", common::case_path("dam_break_2d.ron").to_str().expect("utf8")])
+            .args(["--out", dir.to_str().expect("utf8"), "--backend", backend])
+            .args(["--until", "0.003", "--no-rrd", "--no-vtk", "--no-pictures"])
+            .env("WGPU_BACKEND", "metal")
+            .output()
+            .expect("runs");
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(!text.contains("panicked"), "must not panic:\n{text}");
+        (out.status.code().unwrap_or(-1), text, dir)
+    };
+    let (code, text, _) = run("gpu");
+    assert_ne!(code, 0, "{text}");
+    assert!(text.contains("no GPU adapter"), "{text}");
+    assert!(text.contains("--backend cpu"), "the error says what to do instead:\n{text}");
+    let (code, text, dir) = run("auto");
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("running on the CPU"), "{text}");
+    let summary = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
+    assert!(summary.contains("\"backend\": \"cpu\""), "{summary}");
+}

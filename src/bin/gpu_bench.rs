@@ -1,0 +1,155 @@
+//! GPU benchmark report (not a pass/fail test): dam_break_3d at 1M, 4M and the largest
+//! fluid-particle count that fits the device, with CG and MGCG, on the GPU and the CPU
+//! backend of the same machine. Prints per-stage time, microseconds per particle-step,
+//! solver iterations per step and device memory per particle.
+//!
+//! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
+//!  [--backends cpu,gpu] [--solvers cg,mgcg]`
+//!
+//! "max" is the count whose PPE matrix fills the device's largest storage binding (every
+//! device array is one binding), from the nonzeros per row measured at the first count.
+//! Timings from a software adapter (lavapipe) prove correctness only; the adapter is named
+//! in the output.
+
+use isph::gpu::{Backend, CpuBackend, WgpuBackend};
+use isph::prelude::*;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Fluid volume of dam_break_3d: a x 2a x a/2 with a = 0.146 m.
+const FLUID_VOLUME_M3: f64 = 0.146 * 0.292 * 0.073;
+
+fn case(spacing_m: f64, solver: &str) -> Case {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_3d.ron");
+    let solver = match solver {
+        "cg" => "Cg(tol: 1.0e-8, max_iter: 20000)",
+        _ => "Mgcg(tol: 1.0e-8, max_iter: 1000, levels: 6)",
+    };
+    Case::load_with_overrides(
+        &path,
+        &[format!("spacing_m={spacing_m}"), format!("solver={solver}")],
+    )
+    .expect("case")
+}
+
+struct Row {
+    nnz_per_row: f64,
+}
+
+fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Row {
+    let mut sim = Simulation::with_backend(case, backend);
+    sim.initialize().expect("schedule");
+    for _ in 0..warmup {
+        sim.step().expect("warm-up step");
+    }
+    let t0 = sim.world.resource::<StageTimers>().clone();
+    let it0 = sim.world.resource::<SolverStats>().iterations_total;
+    let wall = Instant::now();
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    let wall_s = wall.elapsed().as_secs_f64();
+    let t1 = sim.world.resource::<StageTimers>().clone();
+    let its = sim.world.resource::<SolverStats>().iterations_total - it0;
+    let fluid = sim.particle_counts.fluid as f64;
+    let total: f64 = Stage::ALL
+        .iter()
+        .map(|&s| t1.seconds[s as usize] - t0.seconds[s as usize])
+        .sum();
+    let solver = sim
+        .world
+        .resource::<isph::systems::pressure_solve::PressureSolverRes>();
+    let device_bytes = solver.0.device_bytes() as f64;
+    let ppe = sim.world.resource::<PpeSystem>();
+    let nnz_per_row = ppe.matrix.nnz() as f64 / ppe.matrix.rows.max(1) as f64;
+    print!(
+        "{label:<16} fluid {:>9}  us/particle-step {:>8.3}  it/step {:>7.1}  device B/particle {:>6.0}  host B/particle {:>6.0} |",
+        fluid as usize,
+        total * 1e6 / (fluid * steps as f64),
+        its as f64 / steps as f64,
+        device_bytes / fluid,
+        sim.memory_bytes() as f64 / fluid,
+    );
+    for s in Stage::ALL {
+        print!(
+            " {} {:.1}ms",
+            s.name(),
+            1e3 * (t1.seconds[s as usize] - t0.seconds[s as usize]) / steps as f64
+        );
+    }
+    println!("  (wall {wall_s:.1} s, {steps} steps)");
+    Row { nnz_per_row }
+}
+
+fn arg<'a>(args: &'a [String], key: &str) -> Option<&'a str> {
+    args.iter()
+        .position(|a| a == key)
+        .and_then(|i| args.get(i + 1))
+        .map(|s| s.as_str())
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let counts = arg(&args, "--particles").unwrap_or("1e6,4e6,max").to_string();
+    let steps: usize = arg(&args, "--steps").map_or(5, |s| s.parse().expect("--steps N"));
+    let warmup: usize = arg(&args, "--warmup").map_or(2, |s| s.parse().expect("--warmup N"));
+    let backends: Vec<String> = arg(&args, "--backends")
+        .unwrap_or("gpu,cpu")
+        .split(',')
+        .map(String::from)
+        .collect();
+    let solvers: Vec<String> = arg(&args, "--solvers")
+        .unwrap_or("mgcg,cg")
+        .split(',')
+        .map(String::from)
+        .collect();
+    let gpu = WgpuBackend::shared();
+    match &gpu {
+        Ok(g) => {
+            let c = g.context();
+            println!(
+                "device: {}; largest storage binding {:.2} GB{}",
+                c.describe(),
+                c.max_binding_bytes() as f64 / 1e9,
+                if c.is_software() {
+                    " (software adapter: timings prove correctness only)"
+                } else {
+                    ""
+                }
+            );
+        }
+        Err(e) => println!("device: none ({e}); CPU rows only"),
+    }
+    println!("CPU threads: {}", rayon::current_num_threads());
+    let mut nnz_per_row: Option<f64> = None;
+    for count in counts.split(',') {
+        let n = if count == "max" {
+            let (Ok(g), Some(nnz)) = (&gpu, nnz_per_row) else {
+                println!("max: needs a device and a measured count before it");
+                continue;
+            };
+            // The matrix values (f32, one per nonzero) are the largest device array.
+            let n = g.context().max_binding_bytes() as f64 / (4.0 * nnz) * 0.95;
+            println!("max: {:.2e} fluid particles fill the largest binding at {nnz:.1} nonzeros per row", n);
+            n
+        } else {
+            count.parse::<f64>().expect("--particles: numbers or max")
+        };
+        let spacing_m = (FLUID_VOLUME_M3 / n).cbrt();
+        for solver in &solvers {
+            let c = case(spacing_m, solver);
+            for backend in &backends {
+                let label = format!("{backend} {solver}");
+                let b = match backend.as_str() {
+                    "gpu" => match &gpu {
+                        Ok(_) => Backend(Box::new(WgpuBackend::shared().expect("device"))),
+                        Err(_) => continue,
+                    },
+                    _ => Backend(Box::new(CpuBackend)),
+                };
+                let row = run(&label, &c, b, warmup, steps);
+                nnz_per_row.get_or_insert(row.nnz_per_row);
+            }
+        }
+    }
+}
