@@ -91,7 +91,9 @@ fn set_end_time(case: &mut Case, t: f64) -> Result<()> {
 
 fn build(case: &Case, customise: impl FnOnce(&mut Simulation)) -> Result<Simulation> {
     let mut sim = Simulation::try_new(case).map_err(|e| {
-        anyhow::anyhow!("backend: {e} (the case or --backend asked for the GPU; use --backend cpu or auto)")
+        anyhow::anyhow!(
+            "backend: {e} (the case or --backend asked for the GPU; use --backend cpu or auto)"
+        )
     })?;
     customise(&mut sim);
     sim.initialize()

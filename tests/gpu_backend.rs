@@ -5,12 +5,12 @@
 
 mod common;
 use isph::driver::{run_case, RunOptions};
+use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
+use isph::gpu::{CpuBackend, GpuContext};
 use isph::prelude::*;
 use isph::sim_core::case::{CellOperator, MgCycle, MgShape};
 use isph::systems::pressure_solve::cell_geometry;
 use isph::systems::solver::{ConjugateGradient, MultigridPreconditioner, Preconditioner};
-use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
-use isph::gpu::{CpuBackend, GpuContext};
 use std::sync::Arc;
 
 fn device() -> Option<Arc<GpuContext>> {
@@ -30,7 +30,10 @@ fn device() -> Option<Arc<GpuContext>> {
 }
 
 /// The PPE system and cells of the dam break after `steps` CPU steps.
-fn frozen(overrides: &[&str], steps: usize) -> (CsrMatrix, Vec<f64>, isph::systems::solver::CellGeometry) {
+fn frozen(
+    overrides: &[&str],
+    steps: usize,
+) -> (CsrMatrix, Vec<f64>, isph::systems::solver::CellGeometry) {
     let mut sim = Simulation::new(&common::load_case("dam_break_2d.ron", overrides));
     for _ in 0..steps {
         sim.step().expect("step");
@@ -38,7 +41,11 @@ fn frozen(overrides: &[&str], steps: usize) -> (CsrMatrix, Vec<f64>, isph::syste
     let ppe = sim.world.resource::<PpeSystem>();
     let arrays = sim.arrays::<DVec2>();
     let grid = &sim.world.resource::<GridIndex>().grid;
-    (ppe.matrix.clone(), ppe.rhs.clone(), cell_geometry(arrays, ppe, grid))
+    (
+        ppe.matrix.clone(),
+        ppe.rhs.clone(),
+        cell_geometry(arrays, ppe, grid),
+    )
 }
 
 fn norm(v: &[f64]) -> f64 {
@@ -68,16 +75,25 @@ fn one_multigrid_cycle_on_the_device_matches_the_cpu() {
         let mut mg = multigrid(op, cycle, shape);
         mg.set_geometry(cells.clone());
         mg.setup(&a);
-        assert!(mg.built_levels() >= 3, "{op:?}: {} levels", mg.built_levels());
+        assert!(
+            mg.built_levels() >= 3,
+            "{op:?}: {} levels",
+            mg.built_levels()
+        );
         let mut z_cpu = vec![0.0; a.rows];
         mg.apply(&a, &b, &mut z_cpu, &CpuBackend);
         let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
-        let z_dev = pcg.apply_preconditioner(&a, &pre, &b).expect("device cycle");
+        let z_dev = pcg
+            .apply_preconditioner(&a, &pre, &b)
+            .expect("device cycle");
         let diff: Vec<f64> = z_dev.iter().zip(&z_cpu).map(|(x, y)| x - y).collect();
         let rel = norm(&diff) / norm(&z_cpu);
         println!("{op:?} {cycle:?} {shape:?}: |z_gpu - z_cpu| / |z_cpu| = {rel:.2e}");
         // f32 through the levels (measured 1e-7 to 4e-7 on lavapipe).
-        assert!(rel < 1e-5, "{op:?} {cycle:?} {shape:?}: relative difference {rel:.2e}");
+        assert!(
+            rel < 1e-5,
+            "{op:?} {cycle:?} {shape:?}: relative difference {rel:.2e}"
+        );
     }
 }
 
@@ -96,20 +112,28 @@ fn device_mgcg_solves_the_dam_break_ppe_like_the_cpu() {
         let mut cpu = ConjugateGradient::new(params.clone(), multigrid(op, cycle, shape));
         cpu.preconditioner.set_geometry(cells.clone());
         let mut x_cpu = vec![0.0; a.rows];
-        let info_cpu = cpu.solve(&a, &b, &mut x_cpu, &CpuBackend).expect("CPU MGCG");
+        let info_cpu = cpu
+            .solve(&a, &b, &mut x_cpu, &CpuBackend)
+            .expect("CPU MGCG");
         let mut mg = multigrid(op, cycle, shape);
         mg.set_geometry(cells.clone());
         mg.setup(&a);
         let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
         let mut x_dev = vec![0.0; a.rows];
-        let info = pcg.solve(&a, &b, &mut x_dev, &pre, tol, 1000).expect("device MGCG");
+        let info = pcg
+            .solve(&a, &b, &mut x_dev, &pre, tol, 1000)
+            .expect("device MGCG");
         let diff: Vec<f64> = x_dev.iter().zip(&x_cpu).map(|(x, y)| x - y).collect();
         let rel = norm(&diff) / norm(&x_cpu);
         println!(
             "{op:?} {cycle:?} {shape:?}: CPU {} iterations, device {} in {} passes, |x_gpu - x_cpu| / |x_cpu| = {rel:.2e}",
             info_cpu.iterations, info.iterations, info.refinement_passes
         );
-        assert!(info.relative_residual <= tol, "f64 residual {:.2e}", info.relative_residual);
+        assert!(
+            info.relative_residual <= tol,
+            "f64 residual {:.2e}",
+            info.relative_residual
+        );
         // Both meet 1e-8 in f64; measured 4e-10 to 1.4e-9 apart.
         assert!(rel < 1e-7, "solutions differ by {rel:.2e}");
         // Restarting CG at each refinement pass and the batch overshoot cost iterations:
@@ -175,10 +199,33 @@ fn short_dam_break_on_the_gpu_matches_the_cpu() {
     assert!(n > 20, "{n} probe rows");
     for k in 0..n {
         let (c, g) = (&rows_cpu[k], &rows_gpu[k]);
-        assert!((c[0] - g[0]).abs() < 1e-9, "probe times differ: {} {}", c[0], g[0]);
-        assert!((c[front] - g[front]).abs() < 0.25 * spacing, "t = {}: front {} against {}", c[0], g[front], c[front]);
-        assert!((c[h_back] - g[h_back]).abs() < 0.25 * spacing, "t = {}: h_back {} against {}", c[0], g[h_back], c[h_back]);
-        assert!((c[p_floor] - g[p_floor]).abs() < 0.02 * p_ref, "t = {}: p_floor {} against {}", c[0], g[p_floor], c[p_floor]);
+        assert!(
+            (c[0] - g[0]).abs() < 1e-9,
+            "probe times differ: {} {}",
+            c[0],
+            g[0]
+        );
+        assert!(
+            (c[front] - g[front]).abs() < 0.25 * spacing,
+            "t = {}: front {} against {}",
+            c[0],
+            g[front],
+            c[front]
+        );
+        assert!(
+            (c[h_back] - g[h_back]).abs() < 0.25 * spacing,
+            "t = {}: h_back {} against {}",
+            c[0],
+            g[h_back],
+            c[h_back]
+        );
+        assert!(
+            (c[p_floor] - g[p_floor]).abs() < 0.02 * p_ref,
+            "t = {}: p_floor {} against {}",
+            c[0],
+            g[p_floor],
+            c[p_floor]
+        );
     }
 }
 
@@ -191,20 +238,32 @@ fn no_adapter_is_an_error_for_gpu_and_a_cpu_fallback_for_auto() {
     let run = |backend: &str| {
         let dir = common::temp_dir(&format!("no-adapter-{backend}"));
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_isph"))
-            .args(["run", common::case_path("dam_break_2d.ron").to_str().expect("utf8")])
+            .args([
+                "run",
+                common::case_path("dam_break_2d.ron")
+                    .to_str()
+                    .expect("utf8"),
+            ])
             .args(["--out", dir.to_str().expect("utf8"), "--backend", backend])
             .args(["--until", "0.003", "--no-rrd", "--no-vtk", "--no-pictures"])
             .env("WGPU_BACKEND", "metal")
             .output()
             .expect("runs");
-        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
         assert!(!text.contains("panicked"), "must not panic:\n{text}");
         (out.status.code().unwrap_or(-1), text, dir)
     };
     let (code, text, _) = run("gpu");
     assert_ne!(code, 0, "{text}");
     assert!(text.contains("no GPU adapter"), "{text}");
-    assert!(text.contains("--backend cpu"), "the error says what to do instead:\n{text}");
+    assert!(
+        text.contains("--backend cpu"),
+        "the error says what to do instead:\n{text}"
+    );
     let (code, text, dir) = run("auto");
     assert_eq!(code, 0, "{text}");
     assert!(text.contains("running on the CPU"), "{text}");

@@ -6,8 +6,10 @@
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
 //!  [--backends cpu,gpu] [--solvers cg,mgcg]`
 //!
-//! "max" is the count whose PPE matrix fills the device's largest storage binding (every
-//! device array is one binding), from the nonzeros per row measured at the first count.
+//! "max" is the largest count that fits both memories, from the bytes per particle measured
+//! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
+//! `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo; the host assembles the
+//! PPE in f64).
 //! Timings from a software adapter (lavapipe) prove correctness only; the adapter is named
 //! in the output.
 
@@ -33,7 +35,8 @@ fn case(spacing_m: f64, solver: &str) -> Case {
 }
 
 struct Row {
-    nnz_per_row: f64,
+    device_bytes_per_particle: f64,
+    host_bytes_per_particle: f64,
 }
 
 fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Row {
@@ -60,16 +63,27 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         .world
         .resource::<isph::systems::pressure_solve::PressureSolverRes>();
     let device_bytes = solver.0.device_bytes() as f64;
-    let ppe = sim.world.resource::<PpeSystem>();
-    let nnz_per_row = ppe.matrix.nnz() as f64 / ppe.matrix.rows.max(1) as f64;
+    let host_bytes = sim.memory_bytes() as f64;
+    let stats = sim.world.resource::<SolverStats>();
     print!(
         "{label:<16} fluid {:>9}  us/particle-step {:>8.3}  it/step {:>7.1}  device B/particle {:>6.0}  host B/particle {:>6.0} |",
         fluid as usize,
         total * 1e6 / (fluid * steps as f64),
         its as f64 / steps as f64,
         device_bytes / fluid,
-        sim.memory_bytes() as f64 / fluid,
+        host_bytes / fluid,
     );
+    if stats.refinement_passes > 0 {
+        // Over warm-up and timed steps alike.
+        let solves = stats.solves.max(1) as f64;
+        print!(
+            " solve: upload {:.1}ms device {:.1}ms host-refine {:.1}ms passes {:.1} |",
+            1e3 * stats.device_upload_s / solves,
+            1e3 * stats.device_iterate_s / solves,
+            1e3 * stats.host_refinement_s / solves,
+            stats.refinement_passes as f64 / solves
+        );
+    }
     for s in Stage::ALL {
         print!(
             " {} {:.1}ms",
@@ -78,7 +92,10 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         );
     }
     println!("  (wall {wall_s:.1} s, {steps} steps)");
-    Row { nnz_per_row }
+    Row {
+        device_bytes_per_particle: device_bytes / fluid,
+        host_bytes_per_particle: host_bytes / fluid,
+    }
 }
 
 fn arg<'a>(args: &'a [String], key: &str) -> Option<&'a str> {
@@ -90,7 +107,9 @@ fn arg<'a>(args: &'a [String], key: &str) -> Option<&'a str> {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let counts = arg(&args, "--particles").unwrap_or("1e6,4e6,max").to_string();
+    let counts = arg(&args, "--particles")
+        .unwrap_or("1e6,4e6,max")
+        .to_string();
     let steps: usize = arg(&args, "--steps").map_or(5, |s| s.parse().expect("--steps N"));
     let warmup: usize = arg(&args, "--warmup").map_or(2, |s| s.parse().expect("--warmup N"));
     let backends: Vec<String> = arg(&args, "--backends")
@@ -121,16 +140,22 @@ fn main() {
         Err(e) => println!("device: none ({e}); CPU rows only"),
     }
     println!("CPU threads: {}", rayon::current_num_threads());
-    let mut nnz_per_row: Option<f64> = None;
+    let device_memory_gb: Option<f64> = arg(&args, "--device-memory-gb")
+        .map(|s| s.parse().expect("--device-memory-gb G"))
+        .or_else(nvidia_smi_memory_gb);
+    let mut measured: Option<Row> = None;
     for count in counts.split(',') {
         let n = if count == "max" {
-            let (Ok(g), Some(nnz)) = (&gpu, nnz_per_row) else {
-                println!("max: needs a device and a measured count before it");
+            let (Some(row), Some(gb)) = (&measured, device_memory_gb) else {
+                println!("max: needs a measured GPU MGCG count before it and the device memory (--device-memory-gb G)");
                 continue;
             };
-            // The matrix values (f32, one per nonzero) are the largest device array.
-            let n = g.context().max_binding_bytes() as f64 / (4.0 * nnz) * 0.95;
-            println!("max: {:.2e} fluid particles fill the largest binding at {nnz:.1} nonzeros per row", n);
+            let by_device = 0.9 * gb * 1e9 / row.device_bytes_per_particle.max(1.0);
+            let by_host = 0.8 * host_memory_bytes() / row.host_bytes_per_particle.max(1.0);
+            let n = by_device.min(by_host);
+            println!(
+                "max: {n:.3e} fluid particles (device {gb:.0} GB allows {by_device:.3e}, host allows {by_host:.3e})"
+            );
             n
         } else {
             count.parse::<f64>().expect("--particles: numbers or max")
@@ -148,8 +173,38 @@ fn main() {
                     _ => Backend(Box::new(CpuBackend)),
                 };
                 let row = run(&label, &c, b, warmup, steps);
-                nnz_per_row.get_or_insert(row.nnz_per_row);
+                if backend == "gpu" && solver == "mgcg" && measured.is_none() {
+                    measured = Some(row);
+                }
             }
         }
     }
+}
+
+/// Total memory of the first NVIDIA GPU, GB, if nvidia-smi answers.
+fn nvidia_smi_memory_gb() -> Option<f64> {
+    let out = std::process::Command::new("nvidia-smi")
+        .args(["--query-gpu=memory.total", "--format=csv,noheader,nounits"])
+        .output()
+        .ok()?;
+    let mib: f64 = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .next()?
+        .trim()
+        .parse()
+        .ok()?;
+    Some(mib * 1024.0 * 1024.0 / 1e9)
+}
+
+/// MemTotal from /proc/meminfo, bytes (64 GB if unreadable).
+fn host_memory_bytes() -> f64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("MemTotal:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(64e9, |kb| kb * 1024.0)
 }

@@ -94,7 +94,11 @@ fn random_matrix(rng: &mut Rng, rows: usize, per_row: usize) -> CsrMatrix {
         cols.dedup();
         for c in cols {
             m.col.push(c);
-            m.val.push(if c as usize == r { per_row as f64 + 1.0 } else { rng.next() - 1.0 });
+            m.val.push(if c as usize == r {
+                per_row as f64 + 1.0
+            } else {
+                rng.next() - 1.0
+            });
         }
         m.row_start.push(m.col.len());
     }
@@ -111,6 +115,13 @@ fn sparse_products_match_the_cpu() {
         let (mut y_gpu, mut y_cpu) = (vec![0.0; rows], vec![0.0; rows]);
         gpu.spmv(&a, &x, &mut y_gpu);
         CpuBackend.spmv(&a, &x, &mut y_cpu);
+        // Split into row blocks of at most 5,000 nonzeros (as a matrix beyond one binding
+        // is): the same products.
+        let mut split = WgpuBackend::new(gpu.context().clone());
+        split.max_block_words = Some(5000);
+        let mut y_split = vec![0.0; rows];
+        split.spmv(&a, &x, &mut y_split);
+        assert_eq!(y_split, y_gpu, "{rows} rows: split matrix");
         for r in 0..rows {
             let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
                 .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
@@ -126,11 +137,18 @@ fn sparse_products_match_the_cpu() {
 }
 
 /// Random particles, cell-sorted as the neighbour search sorts them.
-fn sorted_particles(rng: &mut Rng, grid: &CellGrid, n: usize, size: [f64; 3]) -> (Vec<f64>, Vec<u32>, Vec<(u32, u32)>) {
+fn sorted_particles(
+    rng: &mut Rng,
+    grid: &CellGrid,
+    n: usize,
+    size: [f64; 3],
+) -> (Vec<f64>, Vec<u32>, Vec<(u32, u32)>) {
     let dim = grid.dim;
     let mut pts: Vec<(u32, Vec<f64>)> = (0..n)
         .map(|_| {
-            let p: Vec<f64> = (0..dim).map(|k| grid.origin_m[k] + rng.next() * size[k]).collect();
+            let p: Vec<f64> = (0..dim)
+                .map(|k| grid.origin_m[k] + rng.next() * size[k])
+                .collect();
             let c = match dim {
                 2 => grid.cell_of(glam::DVec2::new(p[0], p[1])),
                 _ => grid.cell_of(glam::DVec3::new(p[0], p[1], p[2])),
@@ -161,8 +179,16 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
     let h = 0.1;
     // 2D periodic in x (with an origin away from zero), and 3D with walls.
     let cases = [
-        (CellGrid::new(2, &[0.0, 5.0], &[1.0, 6.0], h).with_periodic([true, false, false]), 4000, [1.0, 1.0, 0.0]),
-        (CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.4], h), 6000, [0.6, 0.5, 0.4]),
+        (
+            CellGrid::new(2, &[0.0, 5.0], &[1.0, 6.0], h).with_periodic([true, false, false]),
+            4000,
+            [1.0, 1.0, 0.0],
+        ),
+        (
+            CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.4], h),
+            6000,
+            [0.6, 0.5, 0.4],
+        ),
     ];
     for (grid, n, size) in cases {
         let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
@@ -171,6 +197,12 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         let cpu = CpuBackend.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
         let dev = gpu.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
         assert_eq!(dev.start.len(), n + 1);
+        // Filled in blocks of at most 3,000 indices: the same list.
+        let mut split = WgpuBackend::new(gpu.context().clone());
+        split.max_block_words = Some(3000);
+        let blocks = split.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
+        assert_eq!(blocks.start, dev.start);
+        assert_eq!(blocks.index, dev.index);
         let mut pairs = 0;
         let mut borderline = 0;
         for i in 0..n {
@@ -180,7 +212,12 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
                 continue;
             }
             // Only pairs within f32 rounding of the radius may differ.
-            let sym: Vec<u32> = a.iter().filter(|j| !b.contains(j)).chain(b.iter().filter(|j| !a.contains(j))).copied().collect();
+            let sym: Vec<u32> = a
+                .iter()
+                .filter(|j| !b.contains(j))
+                .chain(b.iter().filter(|j| !a.contains(j)))
+                .copied()
+                .collect();
             for j in sym {
                 let mut d2 = 0.0;
                 for k in 0..dim {
@@ -199,7 +236,10 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
                 borderline += 1;
             }
         }
-        assert!(pairs > 10 * n, "{pairs} pairs: the test should have many neighbours");
+        assert!(
+            pairs > 10 * n,
+            "{pairs} pairs: the test should have many neighbours"
+        );
         assert!(borderline < 5, "{borderline} borderline pairs");
     }
 }
@@ -210,7 +250,9 @@ fn counting_sort_by_cell_matches_a_stable_sort() {
     let mut rng = Rng(5);
     let cells = 1500;
     let n = 200_000;
-    let key: Vec<u32> = (0..n).map(|_| (rng.next() * cells as f64) as u32 % cells as u32).collect();
+    let key: Vec<u32> = (0..n)
+        .map(|_| (rng.next() * cells as f64) as u32 % cells as u32)
+        .collect();
     let (order, ranges) = gpu.sort_by_cell(&key, cells as usize).expect("sort");
     let mut expect: Vec<u32> = (0..n as u32).collect();
     expect.sort_by_key(|&i| key[i as usize]); // stable: by index within a cell
@@ -218,7 +260,9 @@ fn counting_sort_by_cell_matches_a_stable_sort() {
     for (c, (first, end)) in ranges.iter().enumerate() {
         let count = key.iter().filter(|&&k| k as usize == c).count() as u32;
         assert_eq!(end - first, count, "cell {c}");
-        assert!(order[*first as usize..*end as usize].iter().all(|&i| key[i as usize] as usize == c));
+        assert!(order[*first as usize..*end as usize]
+            .iter()
+            .all(|&i| key[i as usize] as usize == c));
     }
 }
 
@@ -232,10 +276,18 @@ fn laplacian(m: usize) -> CsrMatrix {
     for y in 0..m {
         for x in 0..m {
             let mut row = vec![((y * m + x) as u32, 4.0)];
-            if x > 0 { row.push(((y * m + x - 1) as u32, -1.0)); }
-            if x + 1 < m { row.push(((y * m + x + 1) as u32, -1.0)); }
-            if y > 0 { row.push((((y - 1) * m + x) as u32, -1.0)); }
-            if y + 1 < m { row.push((((y + 1) * m + x) as u32, -1.0)); }
+            if x > 0 {
+                row.push(((y * m + x - 1) as u32, -1.0));
+            }
+            if x + 1 < m {
+                row.push(((y * m + x + 1) as u32, -1.0));
+            }
+            if y > 0 {
+                row.push((((y - 1) * m + x) as u32, -1.0));
+            }
+            if y + 1 < m {
+                row.push((((y + 1) * m + x) as u32, -1.0));
+            }
             row.sort_by_key(|e| e.0);
             for (c, v) in row {
                 a.col.push(c);
@@ -254,20 +306,39 @@ fn device_cg_reaches_an_f64_tolerance_by_refinement() {
     let mut rng = Rng(9);
     let b: Vec<f64> = rng.vec(a.rows).iter().map(|v| 1e4 * v).collect();
     let mut pcg = DevicePcg::new(gpu.context().clone());
-    for (pre, name) in [(DevicePreconditioner::Identity, "CG"), (DevicePreconditioner::Jacobi, "Jacobi-CG")] {
+    for (pre, name) in [
+        (DevicePreconditioner::Identity, "CG"),
+        (DevicePreconditioner::Jacobi, "Jacobi-CG"),
+    ] {
         let mut x = vec![0.0; a.rows];
         let info = pcg.solve(&a, &b, &mut x, &pre, 1e-8, 2000).expect(name);
         let mut r = vec![0.0; a.rows];
         CpuBackend.spmv(&a, &x, &mut r);
-        let res: f64 = r.iter().zip(&b).map(|(ax, b)| (b - ax).powi(2)).sum::<f64>().sqrt();
+        let res: f64 = r
+            .iter()
+            .zip(&b)
+            .map(|(ax, b)| (b - ax).powi(2))
+            .sum::<f64>()
+            .sqrt();
         let bn: f64 = b.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(res <= 1e-8 * bn, "{name}: f64 residual {:.2e}", res / bn);
         assert!(info.relative_residual <= 1e-8);
         // f32 alone stalls far above 1e-8: the refinement did work.
-        assert!(info.refinement_passes >= 2, "{name}: {} passes", info.refinement_passes);
+        assert!(
+            info.refinement_passes >= 2,
+            "{name}: {} passes",
+            info.refinement_passes
+        );
         // Unpreconditioned CG on a 64^2 Laplacian needs about 200 iterations to 1e-8 in
         // exact arithmetic (sqrt(condition) ~ 64 times ln(2/1e-8) / 2); restarts cost more.
-        assert!(info.iterations < 600, "{name}: {} iterations", info.iterations);
-        eprintln!("{name}: {} iterations in {} passes", info.iterations, info.refinement_passes);
+        assert!(
+            info.iterations < 600,
+            "{name}: {} iterations",
+            info.iterations
+        );
+        eprintln!(
+            "{name}: {} iterations in {} passes",
+            info.iterations, info.refinement_passes
+        );
     }
 }

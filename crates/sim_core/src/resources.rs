@@ -248,6 +248,15 @@ pub struct SolverStats {
     pub preconditioner_fallbacks: u64,
     /// Wall time spent building preconditioners (the multigrid hierarchy, every step), s.
     pub preconditioner_setup_s: f64,
+    /// GPU solves only: uploads of the matrix and the hierarchy, s.
+    pub device_upload_s: f64,
+    /// GPU solves only: the device iterations, including the scalar readbacks, s.
+    pub device_iterate_s: f64,
+    /// GPU solves only: the f64 residuals and the corrections of the refinement on the
+    /// host, s.
+    pub host_refinement_s: f64,
+    /// GPU solves only: refinement passes over all solves.
+    pub refinement_passes: u64,
 }
 
 /// The stages of a time step, in order; each owns a wall-time accumulator.

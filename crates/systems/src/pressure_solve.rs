@@ -45,6 +45,10 @@ pub fn solve_pressure<V: Vector>(
     stats.unknowns_last = ppe.matrix.rows;
     if let Ok(info) | Err(SolveError::NoConvergence { info, .. }) = &result {
         stats.preconditioner_setup_s += info.preconditioner_setup_s;
+        stats.device_upload_s += info.device_upload_s;
+        stats.device_iterate_s += info.device_iterate_s;
+        stats.host_refinement_s += info.host_refinement_s;
+        stats.refinement_passes += info.refinement_passes as u64;
         if info.fell_back_to_jacobi {
             stats.preconditioner_fallbacks += 1;
             eprintln!(

@@ -27,6 +27,9 @@ pub struct Summary {
     pub backend: String,
     /// Device memory held by the pressure solver at the end, bytes (0 on the CPU).
     pub device_bytes: u64,
+    /// GPU solves: where the pressure-solve time went (absent on the CPU).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device_solve: Option<DeviceSolveSummary>,
     pub solver_iterations_mean: f64,
     pub solver_iterations_max: u64,
     pub solver_failures: u64,
@@ -50,6 +53,18 @@ pub struct Summary {
     /// Scalars that systems logged (`ParticleFields::set_scalar`), after the last step: the
     /// errors against closed forms among them.
     pub scalars: BTreeMap<String, f64>,
+}
+
+/// Where a GPU pressure solve spends its time, summed over the run, s.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct DeviceSolveSummary {
+    /// Matrix and hierarchy uploads.
+    pub upload_s: f64,
+    /// Device iterations with the scalar readbacks.
+    pub iterate_s: f64,
+    /// f64 residuals and corrections on the host.
+    pub host_refinement_s: f64,
+    pub refinement_passes_mean: f64,
 }
 
 impl Summary {
@@ -87,6 +102,12 @@ impl Summary {
                 None => w.resource::<gpu::Backend>().name().to_string(),
             },
             device_bytes: w.resource::<PressureSolverRes>().0.device_bytes() as u64,
+            device_solve: (stats.refinement_passes > 0).then(|| DeviceSolveSummary {
+                upload_s: stats.device_upload_s,
+                iterate_s: stats.device_iterate_s,
+                host_refinement_s: stats.host_refinement_s,
+                refinement_passes_mean: stats.refinement_passes as f64 / stats.solves.max(1) as f64,
+            }),
             solver_iterations_mean: if stats.solves > 0 {
                 stats.iterations_total as f64 / stats.solves as f64
             } else {

@@ -15,6 +15,9 @@ use wgpu::util::DeviceExt;
 
 pub struct WgpuBackend {
     ctx: Arc<GpuContext>,
+    /// Cap on the words of one output or matrix block (default: one binding); tests lower it
+    /// to exercise the splitting that large systems need.
+    pub max_block_words: Option<usize>,
 }
 
 /// A buffer made for one call.
@@ -34,7 +37,10 @@ impl Temp {
 
 impl WgpuBackend {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        Self { ctx }
+        Self {
+            ctx,
+            max_block_words: None,
+        }
     }
 
     /// The process's shared device (see [`GpuContext::shared`]).
@@ -58,15 +64,21 @@ impl WgpuBackend {
             self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(what),
                 size: 4,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_SRC
+                    | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             })
         } else {
-            self.ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(what),
-                contents: bytemuck::cast_slice(data),
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-            })
+            self.ctx
+                .device
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(what),
+                    contents: bytemuck::cast_slice(data),
+                    usage: wgpu::BufferUsages::STORAGE
+                        | wgpu::BufferUsages::COPY_SRC
+                        | wgpu::BufferUsages::COPY_DST,
+                })
         };
         Temp { buffer, words }
     }
@@ -86,7 +98,10 @@ impl WgpuBackend {
     }
 
     fn read_f64(&self, t: &Temp, out: &mut [f64]) {
-        let v: Vec<f32> = self.ctx.read_words(&t.buffer, out.len()).expect("device readback");
+        let v: Vec<f32> = self
+            .ctx
+            .read_words(&t.buffer, out.len())
+            .expect("device readback");
         for (o, x) in out.iter_mut().zip(v) {
             *o = x as f64;
         }
@@ -97,23 +112,43 @@ impl WgpuBackend {
     /// atomics, the offsets from a prefix sum, the scatter from atomics again; each cell's run
     /// is then ordered by particle index on the host, so the result is deterministic.
     /// Callers that want Morton order pass the Morton rank of each cell as the key.
-    pub fn sort_by_cell(&self, key: &[u32], cells: usize) -> Result<(Vec<u32>, Vec<(u32, u32)>), GpuError> {
+    pub fn sort_by_cell(
+        &self,
+        key: &[u32],
+        cells: usize,
+    ) -> Result<(Vec<u32>, Vec<(u32, u32)>), GpuError> {
         let n = key.len();
         let ctx = &*self.ctx;
         let k = self.temp("cell keys", key);
         let counts = self.temp("cell counts", &vec![0u32; cells]);
         let order = self.temp("sorted order", &vec![0u32; n]);
-        let (c1, _u1) = Launch::over(ctx, "cell_count", Params::n(n), &[k.view(), counts.view()], n);
+        let (c1, _u1) = Launch::over(
+            ctx,
+            "cell_count",
+            Params::n(n),
+            &[k.view(), counts.view()],
+            n,
+        );
         let (c2, _u2) = Launch::groups(ctx, "scan", Params::n(cells), &[counts.view()], 1);
         self.run(&[c1, c2]);
         let starts: Vec<u32> = ctx.read_words(&counts.buffer, cells)?;
-        let (c3, _u3) = Launch::over(ctx, "cell_scatter", Params::n(n), &[k.view(), counts.view(), order.view()], n);
+        let (c3, _u3) = Launch::over(
+            ctx,
+            "cell_scatter",
+            Params::n(n),
+            &[k.view(), counts.view(), order.view()],
+            n,
+        );
         self.run(&[c3]);
         let mut order: Vec<u32> = ctx.read_words(&order.buffer, n)?;
         let mut ranges = Vec::with_capacity(cells);
         for c in 0..cells {
             let first = starts[c];
-            let end = if c + 1 < cells { starts[c + 1] } else { n as u32 };
+            let end = if c + 1 < cells {
+                starts[c + 1]
+            } else {
+                n as u32
+            };
             order[first as usize..end as usize].sort_unstable();
             ranges.push((first, end));
         }
@@ -135,8 +170,20 @@ impl ComputeBackend for WgpuBackend {
         let (ta, tb) = (self.f32s("dot a", a), self.f32s("dot b", b));
         let parts = self.temp("partials", &[0f32; 256]);
         let sc = self.temp("scalars", &[0f32; 8]);
-        let (l1, _u1) = Launch::groups(ctx, "dot_partial", Params::n(a.len()).with_a(256 * 256), &[ta.view(), tb.view(), parts.view()], 256);
-        let (l2, _u2) = Launch::groups(ctx, "dot_final", Params::n(256), &[parts.view(), sc.view()], 1);
+        let (l1, _u1) = Launch::groups(
+            ctx,
+            "dot_partial",
+            Params::n(a.len()).with_a(256 * 256),
+            &[ta.view(), tb.view(), parts.view()],
+            256,
+        );
+        let (l2, _u2) = Launch::groups(
+            ctx,
+            "dot_final",
+            Params::n(256),
+            &[parts.view(), sc.view()],
+            1,
+        );
         self.run(&[l1, l2]);
         let v: Vec<f32> = ctx.read_words(&sc.buffer, 1).expect("device readback");
         v[0] as f64
@@ -144,33 +191,51 @@ impl ComputeBackend for WgpuBackend {
 
     fn axpy(&self, alpha: f64, x: &[f64], y: &mut [f64]) {
         let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));
-        let (l, _u) = Launch::over(&self.ctx, "axpy", Params::n(y.len()).with_f0(alpha as f32), &[tx.view(), ty.view()], y.len());
+        let (l, _u) = Launch::over(
+            &self.ctx,
+            "axpy",
+            Params::n(y.len()).with_f0(alpha as f32),
+            &[tx.view(), ty.view()],
+            y.len(),
+        );
         self.run(&[l]);
         self.read_f64(&ty, y);
     }
 
     fn xpby(&self, x: &[f64], beta: f64, y: &mut [f64]) {
         let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));
-        let (l, _u) = Launch::over(&self.ctx, "axpy", Params::n(y.len()).with_a(1).with_f0(beta as f32), &[tx.view(), ty.view()], y.len());
+        let (l, _u) = Launch::over(
+            &self.ctx,
+            "axpy",
+            Params::n(y.len()).with_a(1).with_f0(beta as f32),
+            &[tx.view(), ty.view()],
+            y.len(),
+        );
         self.run(&[l]);
         self.read_f64(&ty, y);
     }
 
     fn hadamard(&self, d: &[f64], x: &[f64], y: &mut [f64]) {
         let (td, tx, ty) = (self.f32s("d", d), self.f32s("x", x), self.f32s("y", y));
-        let (l, _u) = Launch::over(&self.ctx, "scale", Params::n(y.len()).with_f0(1.0), &[td.view(), tx.view(), ty.view()], y.len());
+        let (l, _u) = Launch::over(
+            &self.ctx,
+            "scale",
+            Params::n(y.len()).with_f0(1.0),
+            &[td.view(), tx.view(), ty.view()],
+            y.len(),
+        );
         self.run(&[l]);
         self.read_f64(&ty, y);
     }
 
     fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]) {
-        let rs: Vec<u32> = a.row_start.iter().map(|&v| v as u32).collect();
-        let trs = self.temp("row starts", &rs);
-        let tc = self.temp("columns", &a.col);
-        let tv = self.f32s("values", &a.val);
+        let mut m = super::DeviceMatrix::new();
+        m.max_block_nonzeros = self.max_block_words;
+        m.upload(&self.ctx, a).expect("matrix fits the device");
         let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));
-        let (l, _u) = Launch::over(&self.ctx, "spmv", Params::n(a.rows), &[trs.view(), tc.view(), tv.view(), tx.view(), ty.view()], a.rows);
-        self.run(&[l]);
+        let (launches, _u): (Vec<Launch>, Vec<wgpu::Buffer>) =
+            m.spmv(&self.ctx, tx.view(), ty.view()).into_iter().unzip();
+        self.run(&launches);
         self.read_f64(&ty, y);
     }
 
@@ -216,7 +281,21 @@ impl ComputeBackend for WgpuBackend {
         let prm = Params::n(n).with_b(dim as u32).with_f0(r2);
         // Count pass: the start buffer is unused, a one-word stand-in is bound.
         let dummy = self.temp("unused", &[0u32]);
-        let (l, _u) = Launch::over(ctx, "neighbours", prm, &[tp.view(), tcell.view(), tw.view(), tr.view(), tg.view(), dummy.view(), counts.view()], n);
+        let (l, _u) = Launch::over(
+            ctx,
+            "neighbours",
+            prm,
+            &[
+                tp.view(),
+                tcell.view(),
+                tw.view(),
+                tr.view(),
+                tg.view(),
+                dummy.view(),
+                counts.view(),
+            ],
+            n,
+        );
         self.run(&[l]);
         let c: Vec<u32> = ctx.read_words(&counts.buffer, n).expect("device readback");
         let mut start = Vec::with_capacity(n + 1);
@@ -227,14 +306,54 @@ impl ComputeBackend for WgpuBackend {
         }
         let total = *start.last().expect("non-empty") as usize;
         let ts = self.temp("neighbour starts", &start);
-        let out = self.temp("neighbour index", &vec![0u32; total.max(1)]);
-        let (l, _u) = Launch::over(ctx, "neighbours", prm.with_a(1), &[tp.view(), tcell.view(), tw.view(), tr.view(), tg.view(), ts.view(), out.view()], n);
-        self.run(&[l]);
-        let index: Vec<u32> = if total == 0 {
-            Vec::new()
-        } else {
-            ctx.read_words(&out.buffer, total).expect("device readback")
-        };
+        // Fill in particle blocks whose lists fit one binding (a 30 M-particle 3D list is
+        // about 9 GB; Vulkan binds at most 4 GiB).
+        let cap = self
+            .max_block_words
+            .unwrap_or(usize::MAX)
+            .min((ctx.max_binding_bytes() / 4) as usize)
+            .max(1);
+        let mut index: Vec<u32> = Vec::with_capacity(total);
+        let mut i0 = 0usize;
+        while i0 < n {
+            let mut i1 = i0 + 1;
+            while i1 < n && (start[i1 + 1] - start[i0]) as usize <= cap {
+                i1 += 1;
+            }
+            let words = (start[i1] - start[i0]) as usize;
+            assert!(
+                words <= cap || i1 == i0 + 1,
+                "one particle's neighbour list exceeds a device binding"
+            );
+            if words > 0 {
+                let out = self.temp("neighbour index", &vec![0u32; words]);
+                let (l, _u) = Launch::over(
+                    ctx,
+                    "neighbours",
+                    Params::n(i1 - i0)
+                        .with_a(1)
+                        .with_b(dim as u32)
+                        .with_c(i0 as u32)
+                        .with_f0(r2),
+                    &[
+                        tp.view(),
+                        tcell.view(),
+                        tw.view(),
+                        tr.view(),
+                        tg.view(),
+                        ts.view(),
+                        out.view(),
+                    ],
+                    i1 - i0,
+                );
+                self.run(&[l]);
+                index.extend(
+                    ctx.read_words::<u32>(&out.buffer, words)
+                        .expect("device readback"),
+                );
+            }
+            i0 = i1;
+        }
         NeighbourList { start, index }
     }
 }

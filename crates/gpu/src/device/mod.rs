@@ -60,6 +60,10 @@ impl Params {
         self.b = b;
         self
     }
+    pub fn with_c(mut self, c: u32) -> Self {
+        self.c = c;
+        self
+    }
     pub fn with_f0(mut self, f: f32) -> Self {
         self.f[0] = f;
         self
@@ -93,9 +97,8 @@ impl GpuContext {
     /// Open the highest-performance adapter (a discrete GPU before an integrated one, before
     /// a software rasteriser) and compile the kernels.
     pub fn open() -> Result<Self, GpuError> {
-        let instance = wgpu::Instance::new(
-            wgpu::InstanceDescriptor::new_without_display_handle_from_env(),
-        );
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::HighPerformance,
             force_fallback_adapter: false,
@@ -166,7 +169,12 @@ impl GpuContext {
     }
 
     /// Bind group of `kernel`: binding 0 the parameters, then `buffers` in order.
-    pub fn bind(&self, kernel: &str, params: &wgpu::Buffer, buffers: &[View<'_>]) -> wgpu::BindGroup {
+    pub fn bind(
+        &self,
+        kernel: &str,
+        params: &wgpu::Buffer,
+        buffers: &[View<'_>],
+    ) -> wgpu::BindGroup {
         let layout = self.pipeline(kernel).get_bind_group_layout(0);
         let mut entries = vec![wgpu::BindGroupEntry {
             binding: 0,
@@ -190,7 +198,11 @@ impl GpuContext {
     }
 
     /// Copy `len` 32-bit words of `src` back to the host.
-    pub fn read_words<T: bytemuck::Pod>(&self, src: &wgpu::Buffer, len: usize) -> Result<Vec<T>, GpuError> {
+    pub fn read_words<T: bytemuck::Pod>(
+        &self,
+        src: &wgpu::Buffer,
+        len: usize,
+    ) -> Result<Vec<T>, GpuError> {
         let bytes = (len.max(1) * 4) as u64;
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
@@ -270,7 +282,11 @@ impl DeviceArray {
         if self.buffer.is_some() && len <= self.capacity_words {
             return Ok(());
         }
-        let words = if self.buffer.is_some() { len + len / 2 } else { len };
+        let words = if self.buffer.is_some() {
+            len + len / 2
+        } else {
+            len
+        };
         let limit = ctx.max_binding_bytes();
         let bytes = (len * 4) as u64;
         if bytes > limit {
@@ -302,7 +318,11 @@ impl DeviceArray {
     }
 
     /// Reserve and write `data` (32-bit words).
-    pub fn upload<T: bytemuck::Pod>(&mut self, ctx: &GpuContext, data: &[T]) -> Result<(), GpuError> {
+    pub fn upload<T: bytemuck::Pod>(
+        &mut self,
+        ctx: &GpuContext,
+        data: &[T],
+    ) -> Result<(), GpuError> {
         self.reserve(ctx, data.len())?;
         if !data.is_empty() {
             ctx.queue
@@ -337,6 +357,127 @@ impl DeviceArray {
     }
 }
 
+/// A CSR matrix on the device, split into row blocks so that no block's arrays exceed one
+/// storage binding (Vulkan allows at most 4 GiB per binding: about 13 M 3D particles' worth
+/// of nonzeros). Each block's row starts count from the block's first nonzero.
+pub struct DeviceMatrix {
+    blocks: Vec<MatrixBlock>,
+    block_count: usize,
+    /// Cap on the nonzeros of one block (default: what one binding holds); tests lower it to
+    /// exercise the splitting.
+    pub max_block_nonzeros: Option<usize>,
+}
+
+struct MatrixBlock {
+    row0: usize,
+    rows: usize,
+    rs: DeviceArray,
+    col: DeviceArray,
+    val: DeviceArray,
+}
+
+impl Default for DeviceMatrix {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl DeviceMatrix {
+    pub fn new() -> Self {
+        Self {
+            blocks: Vec::new(),
+            block_count: 0,
+            max_block_nonzeros: None,
+        }
+    }
+
+    pub fn block_count(&self) -> usize {
+        self.block_count
+    }
+
+    pub fn upload(
+        &mut self,
+        ctx: &GpuContext,
+        a: &sim_core::linalg::CsrMatrix,
+    ) -> Result<(), GpuError> {
+        let limit_words = (ctx.max_binding_bytes() / 4) as usize;
+        let cap = self
+            .max_block_nonzeros
+            .unwrap_or(limit_words)
+            .min(limit_words)
+            .max(1);
+        let mut count = 0;
+        let mut r0 = 0;
+        while r0 < a.rows || (a.rows == 0 && count == 0) {
+            // Rows [r0, r1) while the nonzeros fit the cap (and the row starts one binding).
+            let mut r1 = r0;
+            while r1 < a.rows
+                && a.row_start[r1 + 1] - a.row_start[r0] <= cap
+                && r1 - r0 + 2 <= limit_words
+            {
+                r1 += 1;
+            }
+            if r1 == r0 && a.rows > 0 {
+                return Err(GpuError::TooLarge {
+                    what: "matrix row",
+                    bytes: ((a.row_start[r0 + 1] - a.row_start[r0]) * 4) as u64,
+                    limit: (cap * 4) as u64,
+                });
+            }
+            if self.blocks.len() <= count {
+                self.blocks.push(MatrixBlock {
+                    row0: 0,
+                    rows: 0,
+                    rs: DeviceArray::new("matrix row starts"),
+                    col: DeviceArray::new("matrix columns"),
+                    val: DeviceArray::new("matrix values"),
+                });
+            }
+            let b = &mut self.blocks[count];
+            let (k0, k1) = (a.row_start[r0], a.row_start[r1]);
+            let rs: Vec<u32> = a.row_start[r0..=r1]
+                .iter()
+                .map(|&k| (k - k0) as u32)
+                .collect();
+            b.row0 = r0;
+            b.rows = r1 - r0;
+            b.rs.upload(ctx, &rs)?;
+            b.col.upload(ctx, &a.col[k0..k1])?;
+            b.val.upload_f64(ctx, &a.val[k0..k1])?;
+            count += 1;
+            r0 = r1;
+            if a.rows == 0 {
+                break;
+            }
+        }
+        self.block_count = count;
+        Ok(())
+    }
+
+    /// y = A x: one launch per block.
+    pub fn spmv(&self, ctx: &GpuContext, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
+        self.blocks[..self.block_count]
+            .iter()
+            .map(|b| {
+                Launch::over(
+                    ctx,
+                    "spmv",
+                    Params::n(b.rows).with_c(b.row0 as u32),
+                    &[b.rs.view(), b.col.view(), b.val.view(), x, y],
+                    b.rows,
+                )
+            })
+            .collect()
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.blocks
+            .iter()
+            .map(|b| b.rs.bytes() + b.col.bytes() + b.val.bytes())
+            .sum()
+    }
+}
+
 /// One recorded kernel launch: replayed every iteration without re-creating anything.
 pub struct Launch {
     pub kernel: &'static str,
@@ -346,7 +487,13 @@ pub struct Launch {
 
 impl Launch {
     /// A launch over `threads` threads (one per row or element).
-    pub fn over(ctx: &GpuContext, kernel: &'static str, params: Params, buffers: &[View<'_>], threads: usize) -> (Self, wgpu::Buffer) {
+    pub fn over(
+        ctx: &GpuContext,
+        kernel: &'static str,
+        params: Params,
+        buffers: &[View<'_>],
+        threads: usize,
+    ) -> (Self, wgpu::Buffer) {
         let u = ctx.uniform(params);
         let bind_group = ctx.bind(kernel, &u, buffers);
         (
@@ -360,7 +507,13 @@ impl Launch {
     }
 
     /// A launch of exactly `groups` workgroups (reductions, one-thread kernels).
-    pub fn groups(ctx: &GpuContext, kernel: &'static str, params: Params, buffers: &[View<'_>], groups: u32) -> (Self, wgpu::Buffer) {
+    pub fn groups(
+        ctx: &GpuContext,
+        kernel: &'static str,
+        params: Params,
+        buffers: &[View<'_>],
+        groups: u32,
+    ) -> (Self, wgpu::Buffer) {
         let u = ctx.uniform(params);
         let bind_group = ctx.bind(kernel, &u, buffers);
         (

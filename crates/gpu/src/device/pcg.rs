@@ -14,7 +14,7 @@
 //! or three passes.
 
 use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW};
-use super::{encode, DeviceArray, GpuContext, GpuError, Launch, Params, View};
+use super::{encode, DeviceArray, DeviceMatrix, GpuContext, GpuError, Launch, Params, View};
 use crate::cpu::CpuBackend;
 use crate::ComputeBackend;
 use sim_core::linalg::CsrMatrix;
@@ -99,9 +99,7 @@ pub enum DeviceSolveError {
 }
 
 struct LevelBuffers {
-    rs: DeviceArray,
-    col: DeviceArray,
-    val: DeviceArray,
+    a: DeviceMatrix,
     d: DeviceArray,
     parent: DeviceArray,
     cs: DeviceArray,
@@ -115,9 +113,7 @@ struct LevelBuffers {
 impl LevelBuffers {
     fn new() -> Self {
         Self {
-            rs: DeviceArray::new("level row starts"),
-            col: DeviceArray::new("level columns"),
-            val: DeviceArray::new("level values"),
+            a: DeviceMatrix::new(),
             d: DeviceArray::new("level inverse diagonal"),
             parent: DeviceArray::new("level parents"),
             cs: DeviceArray::new("level child starts"),
@@ -129,10 +125,19 @@ impl LevelBuffers {
         }
     }
     fn bytes(&self) -> usize {
-        [&self.rs, &self.col, &self.val, &self.d, &self.parent, &self.cs, &self.ch, &self.b, &self.x, &self.tmp]
+        self.a.bytes()
+            + [
+                &self.d,
+                &self.parent,
+                &self.cs,
+                &self.ch,
+                &self.b,
+                &self.x,
+                &self.tmp,
+            ]
             .iter()
             .map(|a| a.bytes())
-            .sum()
+            .sum::<usize>()
     }
 }
 
@@ -140,9 +145,8 @@ impl LevelBuffers {
 pub struct DevicePcg {
     ctx: Arc<GpuContext>,
     pub sync_every: usize,
-    rs: DeviceArray,
-    col: DeviceArray,
-    val: DeviceArray,
+    /// The particle matrix (split into row blocks when it exceeds one binding).
+    pub a0: DeviceMatrix,
     d0: DeviceArray,
     parent0: DeviceArray,
     cs0: DeviceArray,
@@ -165,9 +169,7 @@ impl DevicePcg {
         Self {
             ctx,
             sync_every: DEFAULT_SYNC_EVERY,
-            rs: DeviceArray::new("matrix row starts"),
-            col: DeviceArray::new("matrix columns"),
-            val: DeviceArray::new("matrix values"),
+            a0: DeviceMatrix::new(),
             d0: DeviceArray::new("inverse diagonal"),
             parent0: DeviceArray::new("particle cells"),
             cs0: DeviceArray::new("cell particle starts"),
@@ -192,7 +194,23 @@ impl DevicePcg {
 
     /// Device memory held, bytes.
     pub fn device_bytes(&self) -> usize {
-        [&self.rs, &self.col, &self.val, &self.d0, &self.parent0, &self.cs0, &self.ch0, &self.x, &self.r, &self.z, &self.p, &self.q, &self.t0, &self.parts, &self.sc, &self.hist, &self.coarse_inverse]
+        self.a0.bytes()
+            + [
+                &self.d0,
+                &self.parent0,
+                &self.cs0,
+                &self.ch0,
+                &self.x,
+                &self.r,
+                &self.z,
+                &self.p,
+                &self.q,
+                &self.t0,
+                &self.parts,
+                &self.sc,
+                &self.hist,
+                &self.coarse_inverse,
+            ]
             .iter()
             .map(|a| a.bytes())
             .sum::<usize>()
@@ -258,12 +276,22 @@ impl DevicePcg {
             let inner_tol = (tol / rel).max(INNER_TOL).min(0.5);
             let scaled: Vec<f32> = r.iter().map(|v| (v / r_norm) as f32).collect();
             let td = Instant::now();
-            let outcome = self.run_pass(&launches, &scaled, inner_tol, max_iter - info.iterations, rel, &mut info)?;
+            let outcome = self.run_pass(
+                &launches,
+                &scaled,
+                inner_tol,
+                max_iter - info.iterations,
+                rel,
+                &mut info,
+            )?;
             info.device_s += td.elapsed().as_secs_f64();
             info.refinement_passes += 1;
             match outcome {
                 PassOutcome::Done => {}
-                PassOutcome::Breakdown { pq_failed, iteration } => {
+                PassOutcome::Breakdown {
+                    pq_failed,
+                    iteration,
+                } => {
                     if pq_failed || use_jacobi {
                         return Err(DeviceSolveError::Breakdown { iteration });
                     }
@@ -296,8 +324,10 @@ impl DevicePcg {
         let rec = self.record(n, pre, false);
         let r32: Vec<f32> = r.iter().map(|&v| v as f32).collect();
         let ctx = self.ctx.clone();
-        ctx.queue.write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(&r32));
-        ctx.queue.write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
+        ctx.queue
+            .write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(&r32));
+        ctx.queue
+            .write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
@@ -308,19 +338,29 @@ impl DevicePcg {
         Ok(z.into_iter().map(|v| v as f64).collect())
     }
 
-    fn upload(&mut self, a: &CsrMatrix, pre: &DevicePreconditioner, max_iter: usize) -> Result<(), GpuError> {
+    fn upload(
+        &mut self,
+        a: &CsrMatrix,
+        pre: &DevicePreconditioner,
+        max_iter: usize,
+    ) -> Result<(), GpuError> {
         let ctx = self.ctx.clone();
         let n = a.rows;
-        self.rs.upload_usize(&ctx, &a.row_start)?;
-        self.col.upload(&ctx, &a.col)?;
-        self.val.upload_f64(&ctx, &a.val)?;
+        self.a0.upload(&ctx, a)?;
         let inv: Vec<f64> = a
             .diagonal()
             .iter()
             .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
             .collect();
         self.d0.upload_f64(&ctx, &inv)?;
-        for v in [&mut self.x, &mut self.r, &mut self.z, &mut self.p, &mut self.q, &mut self.t0] {
+        for v in [
+            &mut self.x,
+            &mut self.r,
+            &mut self.z,
+            &mut self.p,
+            &mut self.q,
+            &mut self.t0,
+        ] {
             v.reserve(&ctx, n)?;
         }
         self.parts.reserve(&ctx, 256)?;
@@ -343,9 +383,7 @@ impl DevicePcg {
             }
             for (lv, buf) in mg.levels.iter().zip(self.levels.iter_mut()) {
                 buf.rows = lv.a.rows;
-                buf.rs.upload_usize(&ctx, &lv.a.row_start)?;
-                buf.col.upload(&ctx, &lv.a.col)?;
-                buf.val.upload_f64(&ctx, &lv.a.val)?;
+                buf.a.upload(&ctx, &lv.a)?;
                 buf.d.upload_f64(&ctx, &lv.inv_diag)?;
                 buf.parent.upload(&ctx, &lv.parent)?;
                 buf.cs.upload_usize(&ctx, &lv.child_start)?;
@@ -383,45 +421,122 @@ impl DevicePcg {
             a.view()
         }
         // z = M r
-        let precondition = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-            match (pre, jacobi) {
-                (DevicePreconditioner::Identity, false) => push(
-                    list,
-                    Launch::over(ctx, "axpy", Params::n(n).with_a(1), &[v(&self.r), v(&self.z)], n),
-                ),
-                (DevicePreconditioner::Multigrid(mg), false) if !mg.levels.is_empty() => {
-                    self.record_multigrid(mg, n, list, push)
+        let precondition =
+            |list: &mut Vec<Launch>,
+             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+                match (pre, jacobi) {
+                    (DevicePreconditioner::Identity, false) => push(
+                        list,
+                        Launch::over(
+                            ctx,
+                            "axpy",
+                            Params::n(n).with_a(1),
+                            &[v(&self.r), v(&self.z)],
+                            n,
+                        ),
+                    ),
+                    (DevicePreconditioner::Multigrid(mg), false) if !mg.levels.is_empty() => {
+                        self.record_multigrid(mg, n, list, push)
+                    }
+                    _ => push(
+                        list,
+                        Launch::over(
+                            ctx,
+                            "scale",
+                            Params::n(n).with_f0(1.0),
+                            &[v(&self.d0), v(&self.r), v(&self.z)],
+                            n,
+                        ),
+                    ),
                 }
-                _ => push(
-                    list,
-                    Launch::over(ctx, "scale", Params::n(n).with_f0(1.0), &[v(&self.d0), v(&self.r), v(&self.z)], n),
-                ),
-            }
-        };
-        let dot = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)), a: &DeviceArray, b: &DeviceArray, slot: u32| {
+            };
+        let dot = |list: &mut Vec<Launch>,
+                   push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+                   a: &DeviceArray,
+                   b: &DeviceArray,
+                   slot: u32| {
             push(
                 list,
-                Launch::groups(ctx, "dot_partial", Params::n(n).with_a(256 * 256), &[a.view(), b.view(), self.parts.view()], 256),
+                Launch::groups(
+                    ctx,
+                    "dot_partial",
+                    Params::n(n).with_a(256 * 256),
+                    &[a.view(), b.view(), self.parts.view()],
+                    256,
+                ),
             );
             push(
                 list,
-                Launch::groups(ctx, "dot_final", Params::n(256).with_b(slot), &[self.parts.view(), self.sc.view()], 1),
+                Launch::groups(
+                    ctx,
+                    "dot_final",
+                    Params::n(256).with_b(slot),
+                    &[self.parts.view(), self.sc.view()],
+                    1,
+                ),
             );
         };
         // Start: z = M r, rz = r.z, p = z.
         precondition(&mut start, &mut push);
         dot(&mut start, &mut push, &self.r, &self.z, SC_RZ);
-        push(&mut start, Launch::over(ctx, "cg_direction", Params::n(n).with_a(1), &[v(&self.sc), v(&self.z), v(&self.p)], n));
-        push(&mut start, Launch::groups(ctx, "cg_scalars", Params::n(1).with_a(1), &[v(&self.sc), v(&self.hist)], 1));
+        push(
+            &mut start,
+            Launch::over(
+                ctx,
+                "cg_direction",
+                Params::n(n).with_a(1),
+                &[v(&self.sc), v(&self.z), v(&self.p)],
+                n,
+            ),
+        );
+        push(
+            &mut start,
+            Launch::groups(
+                ctx,
+                "cg_scalars",
+                Params::n(1).with_a(1),
+                &[v(&self.sc), v(&self.hist)],
+                1,
+            ),
+        );
         // One iteration.
-        push(&mut iteration, Launch::over(ctx, "spmv", Params::n(n), &[v(&self.rs), v(&self.col), v(&self.val), v(&self.p), v(&self.q)], n));
+        for l in self.a0.spmv(ctx, v(&self.p), v(&self.q)) {
+            push(&mut iteration, l);
+        }
         dot(&mut iteration, &mut push, &self.p, &self.q, SC_PQ);
-        push(&mut iteration, Launch::over(ctx, "cg_update", Params::n(n), &[v(&self.sc), v(&self.p), v(&self.q), v(&self.x), v(&self.r)], n));
+        push(
+            &mut iteration,
+            Launch::over(
+                ctx,
+                "cg_update",
+                Params::n(n),
+                &[v(&self.sc), v(&self.p), v(&self.q), v(&self.x), v(&self.r)],
+                n,
+            ),
+        );
         dot(&mut iteration, &mut push, &self.r, &self.r, SC_RR);
         precondition(&mut iteration, &mut push);
         dot(&mut iteration, &mut push, &self.r, &self.z, SC_RZ_NEW);
-        push(&mut iteration, Launch::over(ctx, "cg_direction", Params::n(n), &[v(&self.sc), v(&self.z), v(&self.p)], n));
-        push(&mut iteration, Launch::groups(ctx, "cg_scalars", Params::n(1), &[v(&self.sc), v(&self.hist)], 1));
+        push(
+            &mut iteration,
+            Launch::over(
+                ctx,
+                "cg_direction",
+                Params::n(n),
+                &[v(&self.sc), v(&self.z), v(&self.p)],
+                n,
+            ),
+        );
+        push(
+            &mut iteration,
+            Launch::groups(
+                ctx,
+                "cg_scalars",
+                Params::n(1),
+                &[v(&self.sc), v(&self.hist)],
+                1,
+            ),
+        );
         Recorded {
             start,
             iteration,
@@ -439,27 +554,99 @@ impl DevicePcg {
         let ctx = &*self.ctx;
         let omega = mg.omega as f32;
         let l0 = &self.levels[0];
-        let spmv0 = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-            push(list, Launch::over(ctx, "spmv", Params::n(n), &[self.rs.view(), self.col.view(), self.val.view(), self.z.view(), self.t0.view()], n));
-        };
-        let update0 = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-            push(list, Launch::over(ctx, "jacobi_update", Params::n(n).with_f0(omega), &[self.d0.view(), self.r.view(), self.t0.view(), self.z.view()], n));
-        };
+        let spmv0 =
+            |list: &mut Vec<Launch>,
+             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+                for l in self.a0.spmv(ctx, self.z.view(), self.t0.view()) {
+                    push(list, l);
+                }
+            };
+        let update0 =
+            |list: &mut Vec<Launch>,
+             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+                push(
+                    list,
+                    Launch::over(
+                        ctx,
+                        "jacobi_update",
+                        Params::n(n).with_f0(omega),
+                        &[self.d0.view(), self.r.view(), self.t0.view(), self.z.view()],
+                        n,
+                    ),
+                );
+            };
         let cells = mg.levels[0].a.rows;
         if mg.multiplicative {
-            push(list, Launch::over(ctx, "scale", Params::n(n).with_f0(omega), &[self.d0.view(), self.r.view(), self.z.view()], n));
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "scale",
+                    Params::n(n).with_f0(omega),
+                    &[self.d0.view(), self.r.view(), self.z.view()],
+                    n,
+                ),
+            );
             for _ in 1..mg.pre_smooth {
                 spmv0(list, push);
                 update0(list, push);
             }
             spmv0(list, push);
-            push(list, Launch::over(ctx, "restrict", Params::n(cells).with_a(1), &[self.cs0.view(), self.ch0.view(), self.r.view(), self.t0.view(), l0.b.view()], cells));
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "restrict",
+                    Params::n(cells).with_a(1),
+                    &[
+                        self.cs0.view(),
+                        self.ch0.view(),
+                        self.r.view(),
+                        self.t0.view(),
+                        l0.b.view(),
+                    ],
+                    cells,
+                ),
+            );
         } else {
-            push(list, Launch::over(ctx, "scale", Params::n(n).with_f0(1.0), &[self.d0.view(), self.r.view(), self.z.view()], n));
-            push(list, Launch::over(ctx, "restrict", Params::n(cells), &[self.cs0.view(), self.ch0.view(), self.r.view(), self.r.view(), l0.b.view()], cells));
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "scale",
+                    Params::n(n).with_f0(1.0),
+                    &[self.d0.view(), self.r.view(), self.z.view()],
+                    n,
+                ),
+            );
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "restrict",
+                    Params::n(cells),
+                    &[
+                        self.cs0.view(),
+                        self.ch0.view(),
+                        self.r.view(),
+                        self.r.view(),
+                        l0.b.view(),
+                    ],
+                    cells,
+                ),
+            );
         }
         self.record_cycle(mg, 0, list, push);
-        push(list, Launch::over(ctx, "prolong_add", Params::n(n), &[self.parent0.view(), l0.x.view(), self.z.view()], n));
+        push(
+            list,
+            Launch::over(
+                ctx,
+                "prolong_add",
+                Params::n(n),
+                &[self.parent0.view(), l0.x.view(), self.z.view()],
+                n,
+            ),
+        );
         if mg.multiplicative {
             for _ in 0..mg.post_smooth {
                 spmv0(list, push);
@@ -480,24 +667,59 @@ impl DevicePcg {
         let omega = mg.omega as f32;
         let lv = &self.levels[k];
         let m = lv.rows;
-        let spmv = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-            push(list, Launch::over(ctx, "spmv", Params::n(m), &[lv.rs.view(), lv.col.view(), lv.val.view(), lv.x.view(), lv.tmp.view()], m));
-        };
-        let sweep = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-            spmv(list, push);
-            push(list, Launch::over(ctx, "jacobi_update", Params::n(m).with_f0(omega), &[lv.d.view(), lv.b.view(), lv.tmp.view(), lv.x.view()], m));
-        };
-        let from_zero = |list: &mut Vec<Launch>, push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)), sweeps: usize| {
+        let spmv =
+            |list: &mut Vec<Launch>,
+             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+                for l in lv.a.spmv(ctx, lv.x.view(), lv.tmp.view()) {
+                    push(list, l);
+                }
+            };
+        let sweep =
+            |list: &mut Vec<Launch>,
+             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
+                spmv(list, push);
+                push(
+                    list,
+                    Launch::over(
+                        ctx,
+                        "jacobi_update",
+                        Params::n(m).with_f0(omega),
+                        &[lv.d.view(), lv.b.view(), lv.tmp.view(), lv.x.view()],
+                        m,
+                    ),
+                );
+            };
+        let from_zero = |list: &mut Vec<Launch>,
+                         push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+                         sweeps: usize| {
             // x = omega D^-1 b is the first sweep from x = 0 (no sweeps: x = 0).
             let w = if sweeps == 0 { 0.0 } else { omega };
-            push(list, Launch::over(ctx, "scale", Params::n(m).with_f0(w), &[lv.d.view(), lv.b.view(), lv.x.view()], m));
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "scale",
+                    Params::n(m).with_f0(w),
+                    &[lv.d.view(), lv.b.view(), lv.x.view()],
+                    m,
+                ),
+            );
             for _ in 1..sweeps {
                 sweep(list, push);
             }
         };
         if k + 1 == mg.levels.len() {
             if self.coarse_inverse.len_words == m * m && m > 0 {
-                push(list, Launch::over(ctx, "dense_matvec", Params::n(m), &[self.coarse_inverse.view(), lv.b.view(), lv.x.view()], m));
+                push(
+                    list,
+                    Launch::over(
+                        ctx,
+                        "dense_matvec",
+                        Params::n(m),
+                        &[self.coarse_inverse.view(), lv.b.view(), lv.x.view()],
+                        m,
+                    ),
+                );
             } else {
                 from_zero(list, push, COARSE_SWEEPS);
             }
@@ -508,9 +730,33 @@ impl DevicePcg {
         from_zero(list, push, mg.pre_smooth);
         for _ in 0..mg.cycle_index.max(1) {
             spmv(list, push);
-            push(list, Launch::over(ctx, "restrict", Params::n(mc).with_a(1), &[lv.cs.view(), lv.ch.view(), lv.b.view(), lv.tmp.view(), next.b.view()], mc));
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "restrict",
+                    Params::n(mc).with_a(1),
+                    &[
+                        lv.cs.view(),
+                        lv.ch.view(),
+                        lv.b.view(),
+                        lv.tmp.view(),
+                        next.b.view(),
+                    ],
+                    mc,
+                ),
+            );
             self.record_cycle(mg, k + 1, list, push);
-            push(list, Launch::over(ctx, "prolong_add", Params::n(m), &[lv.parent.view(), next.x.view(), lv.x.view()], m));
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "prolong_add",
+                    Params::n(m),
+                    &[lv.parent.view(), next.x.view(), lv.x.view()],
+                    m,
+                ),
+            );
         }
         for _ in 0..mg.post_smooth {
             sweep(list, push);
@@ -529,9 +775,12 @@ impl DevicePcg {
     ) -> Result<PassOutcome, DeviceSolveError> {
         let ctx = self.ctx.clone();
         let n = r_hat.len();
-        ctx.queue.write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(r_hat));
-        ctx.queue.write_buffer(self.x.buffer(), 0, bytemuck::cast_slice(&vec![0f32; n]));
-        ctx.queue.write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
+        ctx.queue
+            .write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(r_hat));
+        ctx.queue
+            .write_buffer(self.x.buffer(), 0, bytemuck::cast_slice(&vec![0f32; n]));
+        ctx.queue
+            .write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
@@ -556,9 +805,7 @@ impl DevicePcg {
             for (j, rr) in hist[done..done + k].iter().enumerate() {
                 let rel = (*rr as f64).max(0.0).sqrt();
                 if !rel.is_finite() {
-                    return Err(DeviceSolveError::NonFinite {
-                        what: "residual",
-                    });
+                    return Err(DeviceSolveError::NonFinite { what: "residual" });
                 }
                 info.residual_history.push(rel * scale);
                 let _ = j;

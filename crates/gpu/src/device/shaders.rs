@@ -34,7 +34,9 @@ pub struct KernelSource {
     pub body: &'static str,
 }
 
-/// y = A x for a CSR matrix, one thread per row.
+/// y = A x for a CSR matrix, one thread per row. A matrix larger than one storage binding is
+/// split into row blocks: `prm.c` is the block's first row, its `row_start` counts from the
+/// block's first nonzero, and `col`/`vals` hold only the block.
 pub const SPMV: KernelSource = KernelSource {
     name: "spmv",
     body: r#"
@@ -51,7 +53,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     for (var k = row_start[r]; k < row_start[r + 1u]; k = k + 1u) {
         s = s + vals[k] * x[col[k]];
     }
-    y[r] = s;
+    y[r + prm.c] = s;
 }
 "#,
 };
@@ -274,7 +276,9 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 };
 
 /// Neighbour count or fill (prm.a = 0: count, 1: fill at `start`). Positions are relative to
-/// the grid origin; cell ranges are (first, end) pairs of the cell-sorted particles.
+/// the grid origin; cell ranges are (first, end) pairs of the cell-sorted particles. The fill
+/// runs over particle blocks whose lists fit one binding: thread t handles particle
+/// t + prm.c and writes at start[i] - start[prm.c] of the block's output.
 /// prm.b = dimension, prm.f0 = radius^2; `grid` holds dims[3], periodic flags[3] and, as f32
 /// bits, the periods[3].
 pub const NEIGHBOURS: KernelSource = KernelSource {
@@ -290,11 +294,11 @@ pub const NEIGHBOURS: KernelSource = KernelSource {
 fn comp(i: u32, k: u32) -> f32 { return pos[i * prm.b + k]; }
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
-    let i = index(g, nw);
-    if (i >= prm.n) { return; }
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n + prm.c) { return; }
     var count = 0u;
     var w = 0u;
-    if (prm.a == 1u) { w = start[i]; }
+    if (prm.a == 1u) { w = start[i] - start[prm.c]; }
     if (wants[i] != 0u) {
         let dims = vec3<i32>(i32(grid[0]), i32(grid[1]), i32(grid[2]));
         let per = vec3<bool>(grid[3] != 0u, grid[4] != 0u, grid[5] != 0u);

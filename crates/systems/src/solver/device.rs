@@ -43,7 +43,9 @@ impl DeviceSolver {
     /// The device solver a case asks for.
     pub fn from_choice(ctx: Arc<GpuContext>, choice: &SolverChoice) -> Self {
         let (params, method) = match choice {
-            SolverChoice::Cg { tol, max_iter } => (solve_params(*tol, *max_iter), DeviceMethod::Identity),
+            SolverChoice::Cg { tol, max_iter } => {
+                (solve_params(*tol, *max_iter), DeviceMethod::Identity)
+            }
             SolverChoice::JacobiCg { tol, max_iter } => {
                 (solve_params(*tol, *max_iter), DeviceMethod::Jacobi)
             }
@@ -122,6 +124,10 @@ impl PressureSolver for DeviceSolver {
             info.iterations = d.iterations;
             info.relative_residual = d.relative_residual;
             info.fell_back_to_jacobi = d.fell_back_to_jacobi;
+            info.device_upload_s = d.upload_s;
+            info.device_iterate_s = d.device_s;
+            info.host_refinement_s = d.host_s;
+            info.refinement_passes = d.refinement_passes;
             if self.params.record_history {
                 info.residual_history = d.residual_history.clone();
             }

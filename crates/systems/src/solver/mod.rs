@@ -47,6 +47,12 @@ pub struct SolveInfo {
     /// The preconditioner lost positive definiteness (r.z <= 0) and the solve finished with
     /// Jacobi-PCG from the last iterate.
     pub fell_back_to_jacobi: bool,
+    /// GPU solves only (0 on the CPU): upload, device iteration and host refinement times,
+    /// s, and the refinement passes.
+    pub device_upload_s: f64,
+    pub device_iterate_s: f64,
+    pub host_refinement_s: f64,
+    pub refinement_passes: usize,
 }
 
 /// What the background-cell multigrid needs to know of the particles: the level-1
