@@ -270,3 +270,87 @@ fn no_adapter_is_an_error_for_gpu_and_a_cpu_fallback_for_auto() {
     let summary = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
     assert!(summary.contains("\"backend\": \"cpu\""), "{summary}");
 }
+
+/// The matrix-free PPE operator (from the particles, on the device) equals the assembled
+/// matrix times a vector: dam break 2D and 3D (free surface, walls) and the periodic closed
+/// Taylor-Green box (minimum image, diagonal shift).
+#[test]
+fn matrix_free_ppe_operator_matches_the_assembled_matrix() {
+    let Some(ctx) = device() else { return };
+    matrix_free_case::<DVec2>(&ctx, "dam_break_2d.ron", 30);
+    matrix_free_case::<DVec3>(&ctx, "dam_break_3d.ron", 5);
+    matrix_free_case::<DVec2>(&ctx, "taylor_green_2d.ron", 3);
+}
+
+fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
+    use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
+    use isph::gpu::device::{time_launches, DeviceArray};
+    use isph::systems::ppe_assembly::{PpeDumpRequest, PpeSnapshot};
+    let mut sim = Simulation::new(&common::load_case(case, &[]));
+    sim.world.resource_mut::<PpeDumpRequest>().0 = Some(step);
+    for _ in 0..step {
+        sim.step().expect("step");
+    }
+    let snap = sim.world.resource::<PpeSnapshot>().clone();
+    assert_eq!(snap.step, step);
+    let params = sim.world.resource::<SimParams<V>>();
+    let list = sim.world.resource::<NeighbourList>();
+    let grid = &sim.world.resource::<GridIndex>().grid;
+    let arrays = sim.arrays::<V>();
+    let a = &snap.matrix;
+    let particle_of_unknown: Vec<u32> = (0..snap.unknown_of_particle.len() as u32)
+        .filter(|&i| snap.unknown_of_particle[i as usize] != u32::MAX)
+        .collect();
+    assert_eq!(particle_of_unknown.len(), a.rows);
+    let closed = sim.world.resource::<PpeSystem>().closed_domain;
+    let diag_mean = a.diagonal().iter().sum::<f64>() / a.rows as f64;
+    let is_fluid: Vec<bool> = snap.kinds.iter().map(|k| k.is_fluid()).collect();
+    let particles = PpeParticles {
+        dim: V::DIM,
+        positions_m: &snap.positions_m,
+        origin_m: grid.origin_m,
+        volumes_m3: &arrays.volume,
+        is_fluid: &is_fluid,
+        unknown_of_particle: &snap.unknown_of_particle,
+        particle_of_unknown: &particle_of_unknown,
+        neighbours: list,
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
+        // ppe_assembly.rs shifts a closed domain's diagonal by 1e-9 of its mean.
+        diagonal_shift: if closed { 1e-9 * diag_mean } else { 0.0 },
+        periodic: params.periodic,
+    };
+    let mut op = MatrixFreeOperator::new();
+    op.upload(ctx, &particles).expect("upload");
+    let x: Vec<f64> = (0..a.rows)
+        .map(|k| ((k * 7919) % 1000) as f64 / 500.0 - 1.0)
+        .collect();
+    let mut y_cpu = vec![0.0; a.rows];
+    CpuBackend.spmv(a, &x, &mut y_cpu);
+    let mut xd = DeviceArray::new("x");
+    xd.upload_f64(ctx, &x).expect("x");
+    let mut yd = DeviceArray::new("y");
+    yd.reserve(ctx, a.rows).expect("y");
+    let (launch, _u) = op.apply(ctx, xd.view(), yd.view());
+    time_launches(ctx, &[launch], 1).expect("run");
+    let y: Vec<f32> = ctx.read_words(yd.buffer(), a.rows).expect("read");
+    let mut worst = 0.0f64;
+    for r in 0..a.rows {
+        let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
+            .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
+            .sum();
+        let err = (y[r] as f64 - y_cpu[r]).abs() / scale;
+        worst = worst.max(err);
+    }
+    println!(
+        "{case}: {} unknowns, worst row error {worst:.2e} of the row's absolute sum",
+        a.rows
+    );
+    // f32 positions: 1e-7 m of rounding on separations of a few mm gives a few 1e-5 of each
+    // pair coefficient (measured worst rows 2e-6 to 9e-6).
+    assert!(
+        worst < 3e-5,
+        "{case}: matrix-free row differs by {worst:.2e}"
+    );
+}

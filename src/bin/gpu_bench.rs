@@ -40,8 +40,13 @@ struct Row {
 }
 
 fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Row {
+    let on_gpu = backend.device().is_some();
     let mut sim = Simulation::with_backend(case, backend);
     sim.initialize().expect("schedule");
+    // Keep the last step's PPE geometry for the operator comparison.
+    sim.world
+        .resource_mut::<isph::systems::ppe_assembly::PpeDumpRequest>()
+        .0 = Some((warmup + steps) as u64);
     for _ in 0..warmup {
         sim.step().expect("warm-up step");
     }
@@ -92,6 +97,9 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         );
     }
     println!("  (wall {wall_s:.1} s, {steps} steps)");
+    if on_gpu {
+        operator_comparison(&sim);
+    }
     Row {
         device_bytes_per_particle: device_bytes / fluid,
         host_bytes_per_particle: host_bytes / fluid,
@@ -207,4 +215,67 @@ fn host_memory_bytes() -> f64 {
                 .and_then(|kb| kb.parse::<f64>().ok())
         })
         .map_or(64e9, |kb| kb * 1024.0)
+}
+
+/// The PPE operator on the device, assembled (CSR, f32 values) against matrix-free (from the
+/// particles and the neighbour list), on the last step's system: time per product and the
+/// bytes each keeps on the device.
+fn operator_comparison(sim: &Simulation) {
+    use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
+    use isph::gpu::device::{time_launches, DeviceArray, DeviceMatrix, GpuContext};
+    let ctx = GpuContext::shared().expect("device");
+    let snap = sim
+        .world
+        .resource::<isph::systems::ppe_assembly::PpeSnapshot>();
+    let params = sim.world.resource::<SimParams<DVec3>>();
+    let a = &snap.matrix;
+    let particle_of_unknown: Vec<u32> = (0..snap.unknown_of_particle.len() as u32)
+        .filter(|&i| snap.unknown_of_particle[i as usize] != u32::MAX)
+        .collect();
+    let is_fluid: Vec<bool> = snap.kinds.iter().map(|k| k.is_fluid()).collect();
+    let particles = PpeParticles {
+        dim: 3,
+        positions_m: &snap.positions_m,
+        origin_m: sim.world.resource::<GridIndex>().grid.origin_m,
+        volumes_m3: &sim.arrays::<DVec3>().volume,
+        is_fluid: &is_fluid,
+        unknown_of_particle: &snap.unknown_of_particle,
+        particle_of_unknown: &particle_of_unknown,
+        neighbours: sim.world.resource::<NeighbourList>(),
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
+        diagonal_shift: 0.0,
+        periodic: params.periodic,
+    };
+    let mut op = MatrixFreeOperator::new();
+    let mut m = DeviceMatrix::new();
+    let mut x = DeviceArray::new("x");
+    let mut y = DeviceArray::new("y");
+    let ready = op
+        .upload(&ctx, &particles)
+        .and_then(|_| m.upload(&ctx, a))
+        .and_then(|_| x.upload_f64(&ctx, &vec![1.0; a.rows]))
+        .and_then(|_| y.reserve(&ctx, a.rows));
+    if let Err(e) = ready {
+        println!("  operator comparison skipped: {e}");
+        return;
+    }
+    let repeats = 20;
+    let (assembled, _u): (Vec<_>, Vec<_>) = m.spmv(&ctx, x.view(), y.view()).into_iter().unzip();
+    let (free, _u2) = op.apply(&ctx, x.view(), y.view());
+    // Once each first: flushes the uploads and warms the pipelines.
+    time_launches(&ctx, &assembled, 1).expect("assembled");
+    let free = [free];
+    time_launches(&ctx, &free, 1).expect("matrix-free");
+    let t_a = time_launches(&ctx, &assembled, repeats).expect("assembled");
+    let t_f = time_launches(&ctx, &free, repeats).expect("matrix-free");
+    println!(
+        "  PPE operator on the device, {} rows: assembled {:.3} ms ({:.0} B/row held), matrix-free {:.3} ms ({:.0} B/row held)",
+        a.rows,
+        1e3 * t_a,
+        m.bytes() as f64 / a.rows as f64,
+        1e3 * t_f,
+        op.bytes() as f64 / a.rows as f64
+    );
 }

@@ -8,6 +8,7 @@
 //! not n.
 
 pub mod backend;
+pub mod operator;
 pub mod pcg;
 pub mod shaders;
 
@@ -544,4 +545,29 @@ pub fn encode(ctx: &GpuContext, pass: &mut wgpu::ComputePass<'_>, launches: &[La
         pass.set_bind_group(0, &l.bind_group, &[]);
         pass.dispatch_workgroups(l.groups.0, l.groups.1, 1);
     }
+}
+
+/// Run `launches` `repeats` times in one submission and wait: seconds of device time per
+/// repeat, as the host sees it (includes one submission and wait).
+pub fn time_launches(
+    ctx: &GpuContext,
+    launches: &[Launch],
+    repeats: usize,
+) -> Result<f64, GpuError> {
+    let start = std::time::Instant::now();
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        for _ in 0..repeats.max(1) {
+            encode(ctx, &mut pass, launches);
+        }
+    }
+    ctx.queue.submit([enc.finish()]);
+    ctx.device
+        .poll(wgpu::PollType::Wait {
+            submission_index: None,
+            timeout: None,
+        })
+        .map_err(|e| GpuError::Device(e.to_string()))?;
+    Ok(start.elapsed().as_secs_f64() / repeats.max(1) as f64)
 }

@@ -407,7 +407,8 @@ impl DevicePcg {
         Ok(())
     }
 
-    /// The launches of one solve: [start..., iteration...] split at `start_len`.
+    /// The launches of one solve: the start (z = M r, r.z, p = z) and one iteration, with
+    /// their uniform buffers; the iteration list is replayed every CG step.
     fn record(&self, n: usize, pre: &DevicePreconditioner, jacobi: bool) -> Recorded {
         let ctx = &*self.ctx;
         let mut start = Vec::new();

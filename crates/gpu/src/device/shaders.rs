@@ -402,7 +402,62 @@ fn main(@builtin(local_invocation_index) l: u32) {
 "#,
 };
 
-pub const ALL: [&KernelSource; 16] = [
+/// The PPE operator without a matrix: y = A x from the particles, for the unknowns
+/// (Cummins & Rudman 1999 eq. 13 / Shao & Lo 2003, as `ppe_assembly.rs` assembles it):
+///   (A x)_u = sum_j F_ij (x_u - x_j),  F_ij = -(V_i + V_j) (dW/dr / r) r^2 / (r^2 + eta^2),
+/// over fluid neighbours j, with x_j = 0 for free-surface (Dirichlet) particles; wall
+/// neighbours enter only the right-hand side. `code[j]` is j's unknown index, DIRICHLET or
+/// WALL; `pv` holds position (relative to the grid origin) and volume; `op` holds eta^2, the
+/// diagonal shift of a closed domain, the support radius, 20 alpha / R^2 of the Wendland C2
+/// kernel, the periods and the periodic flags (1.0 = periodic).
+pub const PPE_MATRIX_FREE: KernelSource = KernelSource {
+    name: "ppe_matrix_free",
+    body: r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> pv: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> code: array<u32>;
+@group(0) @binding(4) var<storage, read> part_of: array<u32>;
+@group(0) @binding(5) var<storage, read> nstart: array<u32>;
+@group(0) @binding(6) var<storage, read> nindex: array<u32>;
+@group(0) @binding(7) var<storage, read> x: array<f32>;
+@group(0) @binding(8) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let u = index(g, nw);
+    if (u >= prm.n) { return; }
+    let i = part_of[u];
+    let pi = pv[i];
+    let eta2 = op[0];
+    let support = op[2];
+    let c20 = op[3];
+    let period = vec3<f32>(op[4], op[5], op[6]);
+    let per = vec3<bool>(op[7] != 0.0, op[8] != 0.0, op[9] != 0.0);
+    var diag = 0.0;
+    var off = 0.0;
+    for (var k = nstart[i]; k < nstart[i + 1u]; k = k + 1u) {
+        let j = nindex[k];
+        let c = code[j];
+        if (c == 0xFFFFFFFEu) { continue; }
+        let pj = pv[j];
+        var d = pi.xyz - pj.xyz;
+        for (var a = 0u; a < 3u; a = a + 1u) {
+            if (per[a]) { d[a] = d[a] - period[a] * round(d[a] / period[a]); }
+        }
+        let r2 = dot(d, d);
+        let q = sqrt(r2) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let dwr = -c20 * t * t * t;
+        let f = -(pi.w + pj.w) * dwr * r2 / (r2 + eta2);
+        diag = diag + f;
+        if (c != 0xFFFFFFFFu) { off = off - f * x[c]; }
+    }
+    y[u] = (diag + op[1]) * x[u] + off;
+}
+"#,
+};
+
+pub const ALL: [&KernelSource; 17] = [
     &SPMV,
     &DOT_PARTIAL,
     &DOT_FINAL,
@@ -419,6 +474,7 @@ pub const ALL: [&KernelSource; 16] = [
     &CELL_COUNT,
     &CELL_SCATTER,
     &SCAN,
+    &PPE_MATRIX_FREE,
 ];
 
 pub fn source(k: &KernelSource) -> String {
