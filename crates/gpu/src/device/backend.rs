@@ -13,6 +13,9 @@ use std::num::NonZeroU64;
 use std::sync::Arc;
 use wgpu::util::DeviceExt;
 
+/// The particles listed cell by cell, and each cell's (first, end) range in that list.
+pub type CellOrder = (Vec<u32>, Vec<(u32, u32)>);
+
 pub struct WgpuBackend {
     ctx: Arc<GpuContext>,
     /// Cap on the words of one output or matrix block (default: one binding); tests lower it
@@ -112,11 +115,7 @@ impl WgpuBackend {
     /// atomics, the offsets from a prefix sum, the scatter from atomics again; each cell's run
     /// is then ordered by particle index on the host, so the result is deterministic.
     /// Callers that want Morton order pass the Morton rank of each cell as the key.
-    pub fn sort_by_cell(
-        &self,
-        key: &[u32],
-        cells: usize,
-    ) -> Result<(Vec<u32>, Vec<(u32, u32)>), GpuError> {
+    pub fn sort_by_cell(&self, key: &[u32], cells: usize) -> Result<CellOrder, GpuError> {
         let n = key.len();
         let ctx = &*self.ctx;
         let k = self.temp("cell keys", key);

@@ -14,7 +14,7 @@ pub mod shaders;
 
 use shaders::{KernelSource, MAX_GROUPS_X, WORKGROUP};
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, OnceLock};
 use thiserror::Error;
 
 #[derive(Clone, Debug, Error, PartialEq)]
@@ -82,17 +82,12 @@ pub struct GpuContext {
 
 /// One device per process: adapters are slow to open (lavapipe compiles every pipeline with
 /// LLVM), and tests and systems share it.
-static SHARED: OnceLock<Mutex<Option<Result<Arc<GpuContext>, GpuError>>>> = OnceLock::new();
+static SHARED: OnceLock<Result<Arc<GpuContext>, GpuError>> = OnceLock::new();
 
 impl GpuContext {
     /// The process's device, opened on first use.
     pub fn shared() -> Result<Arc<GpuContext>, GpuError> {
-        let cell = SHARED.get_or_init(|| Mutex::new(None));
-        let mut guard = cell.lock().unwrap_or_else(|e| e.into_inner());
-        if guard.is_none() {
-            *guard = Some(Self::open().map(Arc::new));
-        }
-        guard.as_ref().expect("set above").clone()
+        SHARED.get_or_init(|| Self::open().map(Arc::new)).clone()
     }
 
     /// Open the highest-performance adapter (a discrete GPU before an integrated one, before
@@ -156,7 +151,9 @@ impl GpuContext {
 
     /// Largest storage buffer one binding may hold, bytes.
     pub fn max_binding_bytes(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     pub fn uniform(&self, p: Params) -> wgpu::Buffer {

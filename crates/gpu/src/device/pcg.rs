@@ -21,6 +21,9 @@ use sim_core::linalg::CsrMatrix;
 use std::sync::Arc;
 use std::time::Instant;
 
+/// Appends a launch (and keeps its uniform buffer alive) to a launch list.
+type Push<'a> = dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)) + 'a;
+
 /// Relative residual each f32 pass aims for: two decades above where f32 CG stalls.
 pub const INNER_TOL: f64 = 1e-4;
 /// CG iterations recorded per submission before the host reads the residual back: fewer
@@ -273,7 +276,7 @@ impl DevicePcg {
             }
             last_rel = rel;
             // The pass solves A e = r / |r| (unit right-hand side: no f32 range problems).
-            let inner_tol = (tol / rel).max(INNER_TOL).min(0.5);
+            let inner_tol = (tol / rel).clamp(INNER_TOL, 0.5);
             let scaled: Vec<f32> = r.iter().map(|v| (v / r_norm) as f32).collect();
             let td = Instant::now();
             let outcome = self.run_pass(
@@ -422,37 +425,33 @@ impl DevicePcg {
             a.view()
         }
         // z = M r
-        let precondition =
-            |list: &mut Vec<Launch>,
-             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-                match (pre, jacobi) {
-                    (DevicePreconditioner::Identity, false) => push(
-                        list,
-                        Launch::over(
-                            ctx,
-                            "axpy",
-                            Params::n(n).with_a(1),
-                            &[v(&self.r), v(&self.z)],
-                            n,
-                        ),
-                    ),
-                    (DevicePreconditioner::Multigrid(mg), false) if !mg.levels.is_empty() => {
-                        self.record_multigrid(mg, n, list, push)
-                    }
-                    _ => push(
-                        list,
-                        Launch::over(
-                            ctx,
-                            "scale",
-                            Params::n(n).with_f0(1.0),
-                            &[v(&self.d0), v(&self.r), v(&self.z)],
-                            n,
-                        ),
-                    ),
-                }
-            };
+        let precondition = |list: &mut Vec<Launch>, push: &mut Push| match (pre, jacobi) {
+            (DevicePreconditioner::Identity, false) => push(
+                list,
+                Launch::over(
+                    ctx,
+                    "axpy",
+                    Params::n(n).with_a(1),
+                    &[v(&self.r), v(&self.z)],
+                    n,
+                ),
+            ),
+            (DevicePreconditioner::Multigrid(mg), false) if !mg.levels.is_empty() => {
+                self.record_multigrid(mg, n, list, push)
+            }
+            _ => push(
+                list,
+                Launch::over(
+                    ctx,
+                    "scale",
+                    Params::n(n).with_f0(1.0),
+                    &[v(&self.d0), v(&self.r), v(&self.z)],
+                    n,
+                ),
+            ),
+        };
         let dot = |list: &mut Vec<Launch>,
-                   push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+                   push: &mut Push,
                    a: &DeviceArray,
                    b: &DeviceArray,
                    slot: u32| {
@@ -550,32 +549,28 @@ impl DevicePcg {
         mg: &DeviceMultigrid,
         n: usize,
         list: &mut Vec<Launch>,
-        push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+        push: &mut Push,
     ) {
         let ctx = &*self.ctx;
         let omega = mg.omega as f32;
         let l0 = &self.levels[0];
-        let spmv0 =
-            |list: &mut Vec<Launch>,
-             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-                for l in self.a0.spmv(ctx, self.z.view(), self.t0.view()) {
-                    push(list, l);
-                }
-            };
-        let update0 =
-            |list: &mut Vec<Launch>,
-             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-                push(
-                    list,
-                    Launch::over(
-                        ctx,
-                        "jacobi_update",
-                        Params::n(n).with_f0(omega),
-                        &[self.d0.view(), self.r.view(), self.t0.view(), self.z.view()],
-                        n,
-                    ),
-                );
-            };
+        let spmv0 = |list: &mut Vec<Launch>, push: &mut Push| {
+            for l in self.a0.spmv(ctx, self.z.view(), self.t0.view()) {
+                push(list, l);
+            }
+        };
+        let update0 = |list: &mut Vec<Launch>, push: &mut Push| {
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "jacobi_update",
+                    Params::n(n).with_f0(omega),
+                    &[self.d0.view(), self.r.view(), self.t0.view(), self.z.view()],
+                    n,
+                ),
+            );
+        };
         let cells = mg.levels[0].a.rows;
         if mg.multiplicative {
             push(
@@ -662,37 +657,31 @@ impl DevicePcg {
         mg: &DeviceMultigrid,
         k: usize,
         list: &mut Vec<Launch>,
-        push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
+        push: &mut Push,
     ) {
         let ctx = &*self.ctx;
         let omega = mg.omega as f32;
         let lv = &self.levels[k];
         let m = lv.rows;
-        let spmv =
-            |list: &mut Vec<Launch>,
-             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-                for l in lv.a.spmv(ctx, lv.x.view(), lv.tmp.view()) {
-                    push(list, l);
-                }
-            };
-        let sweep =
-            |list: &mut Vec<Launch>,
-             push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer))| {
-                spmv(list, push);
-                push(
-                    list,
-                    Launch::over(
-                        ctx,
-                        "jacobi_update",
-                        Params::n(m).with_f0(omega),
-                        &[lv.d.view(), lv.b.view(), lv.tmp.view(), lv.x.view()],
-                        m,
-                    ),
-                );
-            };
-        let from_zero = |list: &mut Vec<Launch>,
-                         push: &mut dyn FnMut(&mut Vec<Launch>, (Launch, wgpu::Buffer)),
-                         sweeps: usize| {
+        let spmv = |list: &mut Vec<Launch>, push: &mut Push| {
+            for l in lv.a.spmv(ctx, lv.x.view(), lv.tmp.view()) {
+                push(list, l);
+            }
+        };
+        let sweep = |list: &mut Vec<Launch>, push: &mut Push| {
+            spmv(list, push);
+            push(
+                list,
+                Launch::over(
+                    ctx,
+                    "jacobi_update",
+                    Params::n(m).with_f0(omega),
+                    &[lv.d.view(), lv.b.view(), lv.tmp.view(), lv.x.view()],
+                    m,
+                ),
+            );
+        };
+        let from_zero = |list: &mut Vec<Launch>, push: &mut Push, sweeps: usize| {
             // x = omega D^-1 b is the first sweep from x = 0 (no sweeps: x = 0).
             let w = if sweeps == 0 { 0.0 } else { omega };
             push(
