@@ -258,6 +258,14 @@ fn bad_override_names_the_key() {
     ]);
     assert_ne!(code, 0);
     assert!(out.contains("spacing_m"), "{out}");
+    for (set, key) in [
+        ("ppe.relaxation_time_s=-1e-4", "ppe.relaxation_time_s"),
+        ("backend=Tpu", "Tpu"),
+    ] {
+        let (code, out) = isph(&["check", case.to_str().expect("utf8"), "--set", set]);
+        assert_ne!(code, 0, "{set}: {out}");
+        assert!(out.contains(key), "{set}: {out}");
+    }
     let (code, out) = isph(&[
         "check",
         case.to_str().expect("utf8"),

@@ -206,6 +206,13 @@ pub struct PpeParams {
     /// (Asai et al. 2012): source += alpha (rho - rho0) / dt^2. 0 gives pure divergence-free ISPH.
     #[serde(default = "default_relaxation")]
     pub relaxation: f64,
+    /// Shortest time scale of that relaxation, s: the source becomes
+    /// alpha (rho - rho0) / (dt max(dt, relaxation_time_s)). Without it the time scale is the
+    /// step, so halving dt (a finer resolution or a smaller CFL) makes the relaxation four
+    /// times stiffer; at 80,000 particles the dam break blows up through it (BENCHMARKS.md).
+    /// None: the step (Asai et al. 2012 as published).
+    #[serde(default)]
+    pub relaxation_time_s: Option<f64>,
     /// A fluid particle whose kernel-sum density is below this fraction of the lattice
     /// reference density is on the free surface (Dirichlet p = 0).
     #[serde(default = "default_free_surface_threshold")]
@@ -216,6 +223,7 @@ impl Default for PpeParams {
     fn default() -> Self {
         Self {
             relaxation: default_relaxation(),
+            relaxation_time_s: None,
             free_surface_threshold: default_free_surface_threshold(),
         }
     }
@@ -822,6 +830,14 @@ impl Case {
                 "ppe.relaxation",
                 format!("must be zero or positive, got {}", self.ppe.relaxation),
             );
+        }
+        if let Some(t) = self.ppe.relaxation_time_s {
+            if !(t.is_finite() && t > 0.0) {
+                return bad(
+                    "ppe.relaxation_time_s",
+                    format!("must be a positive time in s, got {t}"),
+                );
+            }
         }
         if !(self.ppe.free_surface_threshold > 0.0 && self.ppe.free_surface_threshold < 1.0) {
             return bad(

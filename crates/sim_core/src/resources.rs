@@ -35,6 +35,8 @@ pub struct SimParams<V: Vector> {
     pub viscous_coefficient: f64,
     pub force_coefficient: f64,
     pub relaxation: f64,
+    /// Shortest time scale of the density relaxation (`ppe.relaxation_time_s`), s.
+    pub relaxation_time_s: Option<f64>,
     pub free_surface_threshold: f64,
     pub solver: SolverChoice,
     pub on_solver_failure: FailurePolicy,
@@ -74,6 +76,7 @@ impl<V: Vector> SimParams<V> {
             viscous_coefficient: case.time.viscous,
             force_coefficient: case.time.force,
             relaxation: case.ppe.relaxation,
+            relaxation_time_s: case.ppe.relaxation_time_s,
             free_surface_threshold: case.ppe.free_surface_threshold,
             solver: case.solver.clone(),
             on_solver_failure: case.on_solver_failure,

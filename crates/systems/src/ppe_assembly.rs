@@ -66,6 +66,9 @@ pub fn assemble_ppe<V: Vector>(
     } else {
         dt
     };
+    // `ppe.relaxation_time_s` bounds the second time scale from below, so the relaxation
+    // does not stiffen as 1/dt^2 at fine resolution.
+    let dt_rule = dt_rule.max(params.relaxation_time_s.unwrap_or(0.0));
     let relax = params.relaxation * rho0 / (params.lattice_density_kg_m3 * dt * dt_rule);
     let rho_ref = params.lattice_density_kg_m3;
     let kernel = params.kernel;
