@@ -492,16 +492,7 @@ impl Launch {
         buffers: &[View<'_>],
         threads: usize,
     ) -> (Self, wgpu::Buffer) {
-        let u = ctx.uniform(params);
-        let bind_group = ctx.bind(kernel, &u, buffers);
-        (
-            Self {
-                kernel,
-                bind_group,
-                groups: groups_for(threads),
-            },
-            u,
-        )
+        Self::with_groups(ctx, kernel, params, buffers, groups_for(threads))
     }
 
     /// A launch of exactly `groups` workgroups (reductions, one-thread kernels).
@@ -512,13 +503,24 @@ impl Launch {
         buffers: &[View<'_>],
         groups: u32,
     ) -> (Self, wgpu::Buffer) {
+        Self::with_groups(ctx, kernel, params, buffers, (groups, 1))
+    }
+
+    /// The launch and its uniform buffer (which must outlive it).
+    fn with_groups(
+        ctx: &GpuContext,
+        kernel: &'static str,
+        params: Params,
+        buffers: &[View<'_>],
+        groups: (u32, u32),
+    ) -> (Self, wgpu::Buffer) {
         let u = ctx.uniform(params);
         let bind_group = ctx.bind(kernel, &u, buffers);
         (
             Self {
                 kernel,
                 bind_group,
-                groups: (groups, 1),
+                groups,
             },
             u,
         )

@@ -40,45 +40,14 @@ impl DeviceSolver {
         }
     }
 
-    /// The device solver a case asks for.
+    /// The device solver a case asks for (the same preconditioner as on the CPU).
     pub fn from_choice(ctx: Arc<GpuContext>, choice: &SolverChoice) -> Self {
-        let (params, method) = match choice {
-            SolverChoice::Cg { tol, max_iter } => {
-                (solve_params(*tol, *max_iter), DeviceMethod::Identity)
-            }
-            SolverChoice::JacobiCg { tol, max_iter } => {
-                (solve_params(*tol, *max_iter), DeviceMethod::Jacobi)
-            }
-            SolverChoice::Mgcg {
-                tol,
-                max_iter,
-                levels,
-                pre_smooth,
-                post_smooth,
-                damping,
-                cell_operator,
-                cycle,
-                shape,
-            } => (
-                solve_params(*tol, *max_iter),
-                DeviceMethod::Multigrid(Box::new(
-                    MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth)
-                        .with_damping(*damping)
-                        .with_operator(*cell_operator)
-                        .with_cycle(*cycle)
-                        .with_shape(*shape),
-                )),
-            ),
+        let method = match (choice, super::multigrid_of(choice)) {
+            (_, Some(mg)) => DeviceMethod::Multigrid(Box::new(mg)),
+            (SolverChoice::JacobiCg { .. }, None) => DeviceMethod::Jacobi,
+            _ => DeviceMethod::Identity,
         };
-        Self::new(ctx, params, method)
-    }
-}
-
-fn solve_params(tol: f64, max_iter: usize) -> SolveParams {
-    SolveParams {
-        tol,
-        max_iter,
-        record_history: false,
+        Self::new(ctx, super::solve_params_of(choice), method)
     }
 }
 

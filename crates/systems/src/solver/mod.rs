@@ -162,28 +162,24 @@ pub trait Preconditioner: Send + Sync {
     }
 }
 
-/// The solver a case asks for.
-pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
+/// The stopping rule of the solver a case asks for.
+pub fn solve_params_of(choice: &SolverChoice) -> SolveParams {
+    let (tol, max_iter) = match choice {
+        SolverChoice::Cg { tol, max_iter }
+        | SolverChoice::JacobiCg { tol, max_iter }
+        | SolverChoice::Mgcg { tol, max_iter, .. } => (*tol, *max_iter),
+    };
+    SolveParams {
+        tol,
+        max_iter,
+        record_history: false,
+    }
+}
+
+/// The background-cell multigrid a `Mgcg` choice asks for (None for the other solvers).
+pub fn multigrid_of(choice: &SolverChoice) -> Option<MultigridPreconditioner> {
     match choice {
-        SolverChoice::Cg { tol, max_iter } => Box::new(ConjugateGradient::new(
-            SolveParams {
-                tol: *tol,
-                max_iter: *max_iter,
-                record_history: false,
-            },
-            IdentityPreconditioner,
-        )),
-        SolverChoice::JacobiCg { tol, max_iter } => Box::new(ConjugateGradient::new(
-            SolveParams {
-                tol: *tol,
-                max_iter: *max_iter,
-                record_history: false,
-            },
-            JacobiPreconditioner::default(),
-        )),
         SolverChoice::Mgcg {
-            tol,
-            max_iter,
             levels,
             pre_smooth,
             post_smooth,
@@ -191,17 +187,27 @@ pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
             cell_operator,
             cycle,
             shape,
-        } => Box::new(ConjugateGradient::new(
-            SolveParams {
-                tol: *tol,
-                max_iter: *max_iter,
-                record_history: false,
-            },
+            ..
+        } => Some(
             MultigridPreconditioner::new(*levels, *pre_smooth, *post_smooth)
                 .with_damping(*damping)
                 .with_operator(*cell_operator)
                 .with_cycle(*cycle)
                 .with_shape(*shape),
+        ),
+        _ => None,
+    }
+}
+
+/// The solver a case asks for.
+pub fn solver_from_choice(choice: &SolverChoice) -> Box<dyn PressureSolver> {
+    let params = solve_params_of(choice);
+    match (choice, multigrid_of(choice)) {
+        (_, Some(mg)) => Box::new(ConjugateGradient::new(params, mg)),
+        (SolverChoice::JacobiCg { .. }, None) => Box::new(ConjugateGradient::new(
+            params,
+            JacobiPreconditioner::default(),
         )),
+        _ => Box::new(ConjugateGradient::new(params, IdentityPreconditioner)),
     }
 }
