@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU checks for a machine with a real GPU (issue 6's benchmark), as one short script.
 # Build here first (`cargo build --release --bin gpu_bench --bin isph`), then on the GPU
-# machine run `bash scripts/device_check.sh [OUT_DIR]` with target/release/ carried along.
+# machine run `bash scripts/device_check.sh [OUT_DIR]` with target/release/isph and
+# target/release/gpu_bench carried along (about 33 MB).
 # It prints the adapter, runs the dam-break backend comparison at a/50 and the gpu_bench
 # report (1M, 4M and the largest count that fits), and writes everything to OUT_DIR.
 set -uo pipefail
