@@ -34,25 +34,26 @@ pub const COARSE_SWEEPS: usize = 50;
 /// Refinement passes that may fail to reduce the residual tenfold before the solve stops.
 const STALLED_PASSES: usize = 2;
 
-/// One cell level of the multigrid, as the CPU hierarchy built it.
-#[derive(Clone, Debug, Default)]
-pub struct DeviceLevel {
-    pub a: CsrMatrix,
-    pub inv_diag: Vec<f64>,
+/// One cell level of the multigrid, borrowed from the hierarchy the CPU built (uploaded
+/// from there, not copied first).
+#[derive(Clone, Copy, Debug)]
+pub struct DeviceLevel<'a> {
+    pub a: &'a CsrMatrix,
+    pub inv_diag: &'a [f64],
     /// Coarse row of each row (u32::MAX: none); empty on the coarsest level.
-    pub parent: Vec<u32>,
-    pub child_start: Vec<usize>,
-    pub child: Vec<u32>,
+    pub parent: &'a [u32],
+    pub child_start: &'a [usize],
+    pub child: &'a [u32],
 }
 
-/// The multigrid preconditioner's data for the device.
-#[derive(Clone, Debug, Default)]
-pub struct DeviceMultigrid {
-    pub levels: Vec<DeviceLevel>,
+/// The multigrid preconditioner's data for the device, borrowed from the CPU hierarchy.
+#[derive(Clone, Debug)]
+pub struct DeviceMultigrid<'a> {
+    pub levels: Vec<DeviceLevel<'a>>,
     /// Level-1 cell of each particle unknown, and the cells' particle lists.
-    pub parent0: Vec<u32>,
-    pub child_start0: Vec<usize>,
-    pub child0: Vec<u32>,
+    pub parent0: &'a [u32],
+    pub child_start0: &'a [usize],
+    pub child0: &'a [u32],
     pub omega: f64,
     pub pre_smooth: usize,
     pub post_smooth: usize,
@@ -65,10 +66,10 @@ pub struct DeviceMultigrid {
 }
 
 #[derive(Clone, Debug)]
-pub enum DevicePreconditioner {
+pub enum DevicePreconditioner<'a> {
     Identity,
     Jacobi,
-    Multigrid(DeviceMultigrid),
+    Multigrid(DeviceMultigrid<'a>),
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -227,7 +228,7 @@ impl DevicePcg {
         a: &CsrMatrix,
         b: &[f64],
         x: &mut [f64],
-        pre: &DevicePreconditioner,
+        pre: &DevicePreconditioner<'_>,
         tol: f64,
         max_iter: usize,
     ) -> Result<DeviceSolveInfo, DeviceSolveError> {
@@ -319,7 +320,7 @@ impl DevicePcg {
     pub fn apply_preconditioner(
         &mut self,
         a: &CsrMatrix,
-        pre: &DevicePreconditioner,
+        pre: &DevicePreconditioner<'_>,
         r: &[f64],
     ) -> Result<Vec<f64>, GpuError> {
         let n = a.rows;
@@ -344,7 +345,7 @@ impl DevicePcg {
     fn upload(
         &mut self,
         a: &CsrMatrix,
-        pre: &DevicePreconditioner,
+        pre: &DevicePreconditioner<'_>,
         max_iter: usize,
     ) -> Result<(), GpuError> {
         let ctx = self.ctx.clone();
@@ -378,26 +379,26 @@ impl DevicePcg {
                 .collect();
             self.t0.upload_f64(&ctx, &vec![0.0; n])?;
             self.d0.upload_f64(&ctx, &inv0)?;
-            self.parent0.upload(&ctx, &mg.parent0)?;
-            self.cs0.upload_usize(&ctx, &mg.child_start0)?;
-            self.ch0.upload(&ctx, &mg.child0)?;
+            self.parent0.upload(&ctx, mg.parent0)?;
+            self.cs0.upload_usize(&ctx, mg.child_start0)?;
+            self.ch0.upload(&ctx, mg.child0)?;
             while self.levels.len() < mg.levels.len() {
                 self.levels.push(LevelBuffers::new());
             }
             for (lv, buf) in mg.levels.iter().zip(self.levels.iter_mut()) {
                 buf.rows = lv.a.rows;
-                buf.a.upload(&ctx, &lv.a)?;
-                buf.d.upload_f64(&ctx, &lv.inv_diag)?;
-                buf.parent.upload(&ctx, &lv.parent)?;
-                buf.cs.upload_usize(&ctx, &lv.child_start)?;
-                buf.ch.upload(&ctx, &lv.child)?;
+                buf.a.upload(&ctx, lv.a)?;
+                buf.d.upload_f64(&ctx, lv.inv_diag)?;
+                buf.parent.upload(&ctx, lv.parent)?;
+                buf.cs.upload_usize(&ctx, lv.child_start)?;
+                buf.ch.upload(&ctx, lv.child)?;
                 for v in [&mut buf.b, &mut buf.x, &mut buf.tmp] {
                     v.reserve(&ctx, lv.a.rows)?;
                 }
             }
             if let Some(last) = mg.levels.last() {
                 if last.a.rows <= mg.direct_solve_max.max(1) {
-                    if let Some(inv) = dense_inverse(&last.a) {
+                    if let Some(inv) = dense_inverse(last.a) {
                         self.coarse_inverse.upload_f64(&ctx, &inv)?;
                     } else {
                         self.coarse_inverse.len_words = 0;
@@ -412,7 +413,7 @@ impl DevicePcg {
 
     /// The launches of one solve: the start (z = M r, r.z, p = z) and one iteration, with
     /// their uniform buffers; the iteration list is replayed every CG step.
-    fn record(&self, n: usize, pre: &DevicePreconditioner, jacobi: bool) -> Recorded {
+    fn record(&self, n: usize, pre: &DevicePreconditioner<'_>, jacobi: bool) -> Recorded {
         let ctx = &*self.ctx;
         let mut start = Vec::new();
         let mut iteration = Vec::new();
@@ -546,7 +547,7 @@ impl DevicePcg {
 
     fn record_multigrid(
         &self,
-        mg: &DeviceMultigrid,
+        mg: &DeviceMultigrid<'_>,
         n: usize,
         list: &mut Vec<Launch>,
         push: &mut Push,
@@ -654,7 +655,7 @@ impl DevicePcg {
     /// The cycle on level k (mgcg.rs `cycle`).
     fn record_cycle(
         &self,
-        mg: &DeviceMultigrid,
+        mg: &DeviceMultigrid<'_>,
         k: usize,
         list: &mut Vec<Launch>,
         push: &mut Push,

@@ -200,7 +200,7 @@ impl MultigridPreconditioner {
     /// The hierarchy of the last setup for the device solver (`gpu::device::pcg`): the level
     /// operators, their inverse diagonals and the cell maps. None when no level was built
     /// (M = D^-1).
-    pub fn export_device(&self) -> Option<gpu::device::pcg::DeviceMultigrid> {
+    pub fn export_device(&self) -> Option<gpu::device::pcg::DeviceMultigrid<'_>> {
         if self.hierarchy.is_empty() {
             return None;
         }
@@ -209,16 +209,16 @@ impl MultigridPreconditioner {
                 .hierarchy
                 .iter()
                 .map(|l| gpu::device::pcg::DeviceLevel {
-                    a: l.a.clone(),
-                    inv_diag: l.inv_diag.clone(),
-                    parent: l.parent.clone(),
-                    child_start: l.child_start.clone(),
-                    child: l.child.clone(),
+                    a: &l.a,
+                    inv_diag: &l.inv_diag,
+                    parent: &l.parent,
+                    child_start: &l.child_start,
+                    child: &l.child,
                 })
                 .collect(),
-            parent0: self.parent0.clone(),
-            child_start0: self.child_start0.clone(),
-            child0: self.child0.clone(),
+            parent0: &self.parent0,
+            child_start0: &self.child_start0,
+            child0: &self.child0,
             omega: self.omega,
             pre_smooth: self.pre_smooth,
             post_smooth: self.post_smooth,
