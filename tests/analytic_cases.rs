@@ -56,13 +56,14 @@ fn taylor_green_vortex_decays_as_the_closed_form() {
             ke / ke0,
             l2
         );
-        // 50^2 particles: measured 3.2 % L2 error at t = 1 (BENCHMARKS.md); the kinetic
-        // energy within 8 % of the closed form (the amplitude decays 3 % too slowly).
+        // 50^2 particles: measured 1.7 % and 1.6 % L2 error at t = 0.5 and 1, the kinetic
+        // energy 1.9 % and 2.6 % below the closed form (BENCHMARKS.md; with the published
+        // operators the error was 3.2 % at t = 1, the amplitude 3 % too high).
         assert!(
-            (ke / ke0 / ke_ratio - 1.0).abs() < 0.08,
+            (ke / ke0 / ke_ratio - 1.0).abs() < 0.04,
             "KE/KE0 at t = {t}"
         );
-        assert!(l2 < 0.05, "L2 velocity error {l2} at t = {t}");
+        assert!(l2 < 0.025, "L2 velocity error {l2} at t = {t}");
         checked += 1;
     }
     assert!(checked >= 2);
@@ -131,10 +132,10 @@ fn poiseuille_start_up_follows_the_series_solution() {
         );
         worst = worst.max(err);
     }
-    // Measured 3-6 %: the no-slip plane of zero-velocity wall particles lies near the first
-    // wall layer, half a spacing outside the plates, which widens the channel by dx = L / 40
-    // (v0 scales with L^2: +5 %). Morris's wall-velocity extrapolation would remove it.
-    assert!(worst < 0.08, "worst centreline error {worst}");
+    // Measured 0.02-0.09 % with the case's mirrored wall velocity and normalised Laplacian
+    // (6.1 % at t = 0.225 s with zero-velocity walls and Morris's Laplacian as published: the
+    // no-slip plane then lies half a spacing outside each plate).
+    assert!(worst < 0.005, "worst centreline error {worst}");
     assert_eq!(sim.world.resource::<WallGuard>().events, 0);
 }
 

@@ -55,6 +55,17 @@ pub struct Case {
     /// Include laminar viscosity (Morris et al. 1997). `false` drops the system from the schedule.
     #[serde(default = "default_true")]
     pub viscosity: bool,
+    /// The particle Laplacian of the viscosity system: `Morris` (default) or `Normalised`
+    /// (Morris's sum divided by the particle's own second kernel moment, exact for quadratic
+    /// fields on any neighbourhood; for flows with no free surface).
+    #[serde(default)]
+    pub viscous_laplacian: ViscousLaplacian,
+    /// What velocity a tank-wall particle shows the viscosity system: `WallParticles`
+    /// (default, the wall's own: the no-slip plane then lies near the first wall layer, half
+    /// a spacing outside the face) or `Extrapolated` (Morris et al. 1997: the fluid velocity
+    /// mirrored through the tank face, so the no-slip plane is the face).
+    #[serde(default)]
+    pub no_slip: NoSlip,
     /// Artificial viscosity coefficient alpha (Monaghan 1992): adds
     /// nu_art = alpha h c_ref / (2 (d + 2)) to nu in the viscosity system, with h half the
     /// support radius and c_ref = 10 sqrt(|g| H) (H the initial fluid height), the numerical
@@ -217,6 +228,25 @@ pub struct PpeParams {
     /// reference density is on the free surface (Dirichlet p = 0).
     #[serde(default = "default_free_surface_threshold")]
     pub free_surface_threshold: f64,
+    /// The discrete divergence of u* in the source: `Difference` (default) or `Renormalised`.
+    #[serde(default)]
+    pub divergence: Divergence,
+}
+
+/// The discrete divergence of the PPE source.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum Divergence {
+    /// sum_j V_j (u*_j - u*_i) . grad_i W_ij (Cummins & Rudman 1999): exact for linear fields
+    /// only on a neighbourhood whose first kernel moment is the continuum's.
+    #[default]
+    Difference,
+    /// The trace of the velocity gradient with the kernel-gradient renormalisation of Bonet &
+    /// Lok (1999), the corrector's gradient: exact for linear fields on any neighbourhood.
+    /// A divergence-free field sampled on disordered particles then has a discrete
+    /// divergence of second order, not of the order of the disorder, so the projection does
+    /// not alter it every step. Particles with wall neighbours keep the difference form,
+    /// which the walls' ghost pressure is built for.
+    Renormalised,
 }
 
 impl Default for PpeParams {
@@ -225,6 +255,7 @@ impl Default for PpeParams {
             relaxation: default_relaxation(),
             relaxation_time_s: None,
             free_surface_threshold: default_free_surface_threshold(),
+            divergence: Divergence::Difference,
         }
     }
 }
@@ -391,6 +422,39 @@ pub enum Shifting {
         #[serde(default)]
         speed: ShiftSpeed,
     },
+}
+
+/// The particle Laplacian of the viscosity system.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum ViscousLaplacian {
+    /// Morris, Fox & Zhu (1997, eq. 8) as published: exact for quadratic fields only where
+    /// the neighbourhood's second kernel moment is that of the continuum (measured on a
+    /// perfect lattice with 3.2 spacings of support: 0.4 % low; more on a disordered one).
+    #[default]
+    Morris,
+    /// Morris's sum divided by s_i = -(1/d) sum_j V_j F_ij r_ij^2, the particle's own second
+    /// moment (1 in the continuum), so that the Laplacian of |x|^2 is exactly 2d on any
+    /// neighbourhood: the corrective normalisation of CSPM (Chen, Beraun & Carney 1999, Int.
+    /// J. Numer. Methods Eng. 46) in its scalar form. A truncated support (free surface)
+    /// would be amplified, so s_i is not taken below one half.
+    Normalised,
+}
+
+/// The no-slip condition of the viscosity system at the tank walls.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum NoSlip {
+    /// Wall particles enter with the wall's velocity.
+    #[default]
+    WallParticles,
+    /// Wall particle b seen from fluid particle a enters with u_w - (d_b / d_a)(u_a - u_w),
+    /// d the distances to the tank face (Morris, Fox & Zhu 1997), so that the
+    /// interpolated velocity vanishes on the face. The factor 1 + d_b / d_a is capped at 2
+    /// (the first wall layer mirrors the first fluid layer exactly; Adami, Hu & Adams 2012
+    /// cap it at 1.5: on the Poiseuille case at t = 0.225 s, 3.6 % high against 2.5 % at 2
+    /// with the Morris Laplacian, and 0.09 % at 2 with the normalised one) so that a fluid particle close to the face
+    /// does not see a stiff wall. Wall particles inside the tank (a gate) keep their own
+    /// velocity.
+    Extrapolated,
 }
 
 /// Which speed scales the shifting coefficient.

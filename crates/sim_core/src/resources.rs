@@ -1,7 +1,10 @@
 //! ECS resources: parameters, time, the packed particle arrays of the hot loops, the grid
 //! index, the PPE system, solver statistics, timers, faults and probe records.
 
-use crate::case::{Case, FailurePolicy, Probe, Scheme, Shifting, SolverChoice};
+use crate::case::{
+    Case, Divergence, FailurePolicy, NoSlip, Probe, Scheme, Shifting, SolverChoice,
+    ViscousLaplacian,
+};
 use crate::components::ParticleKind;
 use crate::grid::{CellGrid, Periodic};
 use crate::kernel::WendlandC2;
@@ -18,6 +21,8 @@ pub struct SimParams<V: Vector> {
     pub rest_density_kg_m3: f64,
     /// Physical plus artificial kinematic viscosity (see `Case::effective_viscosity_m2_s`).
     pub kinematic_viscosity_m2_s: f64,
+    pub viscous_laplacian: ViscousLaplacian,
+    pub no_slip: NoSlip,
     pub gravity_m_s2: V,
     /// Particle volume spacing^D in m^D.
     pub particle_volume_m: f64,
@@ -38,6 +43,7 @@ pub struct SimParams<V: Vector> {
     /// Shortest time scale of the density relaxation (`ppe.relaxation_time_s`), s.
     pub relaxation_time_s: Option<f64>,
     pub free_surface_threshold: f64,
+    pub divergence: Divergence,
     pub solver: SolverChoice,
     pub on_solver_failure: FailurePolicy,
     pub shifting: Option<Shifting>,
@@ -65,6 +71,8 @@ impl<V: Vector> SimParams<V> {
             kernel,
             rest_density_kg_m3: rho0,
             kinematic_viscosity_m2_s: case.effective_viscosity_m2_s(),
+            viscous_laplacian: case.viscous_laplacian,
+            no_slip: case.no_slip,
             gravity_m_s2: V::from_slice(&case.gravity_m_s2),
             particle_volume_m: volume,
             lattice_density_kg_m3: rho0 * lattice_kernel_sum(&kernel, spacing, d) * volume,
@@ -78,6 +86,7 @@ impl<V: Vector> SimParams<V> {
             relaxation: case.ppe.relaxation,
             relaxation_time_s: case.ppe.relaxation_time_s,
             free_surface_threshold: case.ppe.free_surface_threshold,
+            divergence: case.ppe.divergence,
             solver: case.solver.clone(),
             on_solver_failure: case.on_solver_failure,
             shifting: case.shifting.clone(),

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 /// Smallest determinant of the renormalisation matrix that is inverted; below it (a splash
 /// particle with few neighbours) the plain sum is used.
-fn min_renormalisation_det(dim: usize) -> f64 {
+pub fn min_renormalisation_det(dim: usize) -> f64 {
     if dim == 2 {
         0.1
     } else {

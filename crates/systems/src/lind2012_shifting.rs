@@ -4,6 +4,7 @@
 //! the part tangential to the surface (normal from grad C) is kept, so the surface is not
 //! smeared outwards. The shift is capped at a fraction of the spacing.
 
+use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
 use sim_core::prelude::*;
@@ -75,7 +76,11 @@ pub fn shift_particles<V: Vector>(
         })
         .collect();
     if correct_velocity {
-        // u_i += (dr_i . grad) u_i with grad u_i = sum_j V_j (u_j - u_i) (x) grad_i W_ij.
+        // u_i += (dr_i . grad) u_i, with grad u_i the renormalised difference form of the
+        // corrector (Bonet & Lok 1999): column c solves M g_c = sum_j V_j (u_j - u_i)_c
+        // grad_i W_ij, M = sum_j V_j grad_i W_ij (x) (r_j - r_i). The plain sum's error on
+        // the disordered particles that shifting acts on is of the order of the disorder.
+        let min_det = min_renormalisation_det(V::DIM);
         let corrected: Vec<V> = (0..a.len())
             .into_par_iter()
             .map(|i| {
@@ -83,14 +88,24 @@ pub fn shift_particles<V: Vector>(
                 if !a.kind[i].is_fluid() || dr == V::zero() {
                     return a.velocity[i];
                 }
-                let mut du = V::zero();
+                let mut m = [0.0f64; 9];
+                let mut columns = [V::zero(); 3];
                 for &j in list.of(i) {
                     let j = j as usize;
                     let rij = params.separation(a.position[i], a.position[j]);
-                    let dr_dot_grad_w = dr.dot(rij) * kernel.dw_dr_over_r(rij.norm());
-                    du += (a.velocity[j] - a.velocity[i]) * (a.volume[j] * dr_dot_grad_w);
+                    let grad_w = rij * (a.volume[j] * kernel.dw_dr_over_r(rij.norm()));
+                    grad_w.add_outer(-rij, 1.0, &mut m);
+                    let du = a.velocity[j] - a.velocity[i];
+                    for (c, column) in columns.iter_mut().enumerate().take(V::DIM) {
+                        *column += grad_w * du.axis(c);
+                    }
                 }
-                a.velocity[i] + du
+                let mut du = [0.0f64; 3];
+                for c in 0..V::DIM {
+                    let g = solve_small(&m, columns[c], min_det).unwrap_or(columns[c]);
+                    du[c] = dr.dot(g);
+                }
+                a.velocity[i] + V::from_slice(&du[..V::DIM])
             })
             .collect();
         arrays.velocity = corrected;

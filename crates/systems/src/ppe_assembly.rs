@@ -12,6 +12,7 @@
 //! normal component equal the wall's. Its Laplacian term is then known and moves to the
 //! right-hand side, and the corrector uses the same ghost pressures in its gradient.
 
+use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
 use sim_core::prelude::*;
@@ -75,6 +76,8 @@ pub fn assemble_ppe<V: Vector>(
     let eta2 = 0.01 * params.spacing_m * params.spacing_m;
     let unknown_of = &ppe.unknown_of_particle;
     let rows = &ppe.particle_of_unknown;
+    let renormalised = params.divergence == Divergence::Renormalised;
+    let min_det = min_renormalisation_det(V::DIM);
     let chunk = 1024;
     let parts: Vec<(Vec<usize>, Vec<u32>, Vec<f64>, Vec<f64>)> = (0..m.div_ceil(chunk))
         .into_par_iter()
@@ -92,6 +95,10 @@ pub fn assemble_ppe<V: Vector>(
                 let mut diag = 0.0;
                 let mut div = 0.0;
                 let mut b = 0.0;
+                // Renormalisation matrix and velocity-gradient columns (`Divergence::Renormalised`).
+                let mut m = [0.0f64; 9];
+                let mut grad_u = [V::zero(); 3];
+                let mut wall_neighbour = false;
                 row.clear();
                 for &j in list.of(i) {
                     let j = j as usize;
@@ -101,16 +108,35 @@ pub fn assemble_ppe<V: Vector>(
                     let coeff = -(vi + a.volume[j]) * dwr * r2 / (r2 + eta2);
                     if a.kind[j].is_fluid() {
                         // div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij
-                        div += a.volume[j] * (a.velocity_star[j] - usi).dot(rij) * dwr;
+                        let du = a.velocity_star[j] - usi;
+                        div += a.volume[j] * du.dot(rij) * dwr;
+                        if renormalised {
+                            let grad_w = rij * (a.volume[j] * dwr);
+                            grad_w.add_outer(-rij, 1.0, &mut m);
+                            for (k, g) in grad_u.iter_mut().enumerate().take(V::DIM) {
+                                *g += grad_w * du.axis(k);
+                            }
+                        }
                         diag += coeff;
                         let uj = unknown_of[j];
                         if uj != NOT_UNKNOWN {
                             row.push((uj, -coeff));
                         }
                     } else {
+                        wall_neighbour = true;
                         let jump =
                             wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], a.normal[j], -rij);
                         b += coeff * jump;
+                    }
+                }
+                if renormalised && !wall_neighbour {
+                    // div u = sum_k (M^-1 sum_j V_j (u_j - u_i)_k grad_i W_ij)_k; a splash
+                    // particle whose M is near-singular keeps the difference form.
+                    let trace: Option<f64> = (0..V::DIM)
+                        .map(|k| solve_small(&m, grad_u[k], min_det).map(|g| g.axis(k)))
+                        .sum();
+                    if let Some(t) = trace {
+                        div = t;
                     }
                 }
                 b += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
