@@ -167,3 +167,36 @@ fn normalised_viscous_laplacian_converges_where_morris_stalls() {
     println!("stretched lattice, 100^2: Morris {morris}, normalised {normalised}");
     assert!(normalised < 0.8 * morris, "{morris} against {normalised}");
 }
+
+#[test]
+fn least_squares_viscous_laplacian_converges_on_strained_and_jittered_lattices() {
+    use Disturbance::*;
+    // The LSMPS fit is exact for quadratic fields on any neighbourhood, so what is left is
+    // the cubic and quartic Taylor terms: it converges where the scalar normalisation stalls
+    // (the stretched lattice), and it is far closer on a randomly jittered one.
+    for disturbance in [Lattice, Stretch] {
+        let corrected: Vec<f64> = [50, 100]
+            .iter()
+            .map(|&n| laplacian_error(n, disturbance, 2.6, "Corrected"))
+            .collect();
+        let normalised = laplacian_error(100, disturbance, 2.6, "Normalised");
+        println!("corrected Laplacian at 50^2 and 100^2: {corrected:?} (normalised at 100^2: {normalised})");
+        let order = (corrected[0] / corrected[1]).log2();
+        assert!(order > 1.5, "observed order {order}");
+        if let Stretch = disturbance {
+            assert!(
+                corrected[1] < normalised,
+                "{corrected:?} against {normalised}"
+            );
+        }
+    }
+    let jittered = [
+        laplacian_error(100, Jitter, 2.6, "Morris"),
+        laplacian_error(100, Jitter, 2.6, "Corrected"),
+    ];
+    println!(
+        "jittered lattice, 100^2: Morris {} corrected {}",
+        jittered[0], jittered[1]
+    );
+    assert!(jittered[1] < 0.2 * jittered[0], "{jittered:?}");
+}

@@ -438,6 +438,14 @@ pub enum ViscousLaplacian {
     /// J. Numer. Methods Eng. 46) in its scalar form. A truncated support (free surface)
     /// would be amplified, so s_i is not taken below one half.
     Normalised,
+    /// The least-squares Laplacian of LSMPS (Tamai & Koshizuka 2014, Comput. Part. Mech. 1):
+    /// the gradient and Hessian of each velocity component fitted to the neighbours by
+    /// kernel-weighted least squares on the quadratic Taylor polynomial, and the Laplacian
+    /// the Hessian's trace. Exact for quadratic fields on any neighbourhood that determines
+    /// them, an anisotropic (strained) one included, which the scalar normalisation is not.
+    /// Not pairwise antisymmetric, so momentum is not conserved to round-off. Where the fit
+    /// is singular (fewer than 5 or 9 well-placed neighbours) the normalised sum is used.
+    Corrected,
 }
 
 /// The no-slip condition of the viscosity system at the tank walls.

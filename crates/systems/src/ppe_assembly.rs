@@ -11,6 +11,9 @@
 //! the linear extension of p with the normal gradient that makes the corrected velocity's
 //! normal component equal the wall's. Its Laplacian term is then known and moves to the
 //! right-hand side, and the corrector uses the same ghost pressures in its gradient.
+//! The divergence of u* is the difference form sum_j V_j (u*_j - u*_i) . grad_i W_ij, or with
+//! `ppe.divergence: Renormalised` the trace of the velocity gradient renormalised as in the
+//! corrector (Bonet & Lok 1999, eq. 36), exact for linear fields on any neighbourhood.
 
 use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;

@@ -7,7 +7,8 @@
 //! With `no_slip: Extrapolated` a tank-wall particle b enters with u_w - (d_b / d_a)(u_a - u_w)
 //! (Morris et al. 1997), so u_ab = beta (u_a - u_w) with beta = min(1 + d_b / d_a, 2).
 //! With `viscous_laplacian: Normalised` the sum is divided by the particle's second kernel
-//! moment s_i = -(1/d) sum_j V_j F_ij r_ij^2 (see `ViscousLaplacian`).
+//! moment s_i = -(1/d) sum_j V_j F_ij r_ij^2; with `Corrected` it is the trace of the
+//! least-squares Hessian of LSMPS (Tamai & Koshizuka 2014) (see `ViscousLaplacian`).
 
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
@@ -24,7 +25,9 @@ pub fn apply_viscosity<V: Vector>(
     let nu = params.kinematic_viscosity_m2_s;
     let kernel = params.kernel;
     let eta2 = 0.01 * params.spacing_m * params.spacing_m;
-    let normalised = params.viscous_laplacian == ViscousLaplacian::Normalised;
+    let normalised = params.viscous_laplacian != ViscousLaplacian::Morris;
+    let corrected = params.viscous_laplacian == ViscousLaplacian::Corrected;
+    let h = 0.5 * kernel.support_m;
     let dim = V::DIM as f64;
     let extrapolate = params.no_slip == NoSlip::Extrapolated;
     let (size, periodic, closed_top) = (params.tank_size_m, params.periodic, params.closed_top);
@@ -59,6 +62,7 @@ pub fn apply_viscosity<V: Vector>(
             }
             let mut sum = V::zero();
             let mut moment = 0.0;
+            let mut fit = corrected.then(|| QuadraticFit::new(V::DIM));
             for &j in list.of(i) {
                 let j = j as usize;
                 let r = params.separation(pos[i], pos[j]);
@@ -81,6 +85,14 @@ pub fn apply_viscosity<V: Vector>(
                 }
                 sum += uij * (2.0 * nu * vol[j] * f);
                 moment -= vol[j] * f * r2;
+                if let Some(fit) = fit.as_mut() {
+                    // r_j - r_i over h, and u_j - u_i (the mirrored wall velocity included).
+                    fit.add(-r * (1.0 / h), vol[j] * kernel.w(r2.sqrt()), -uij);
+                }
+            }
+            if let Some(laplacian) = fit.and_then(|fit| fit.laplacian::<V>()) {
+                *acc += laplacian * (nu / (h * h));
+                return;
             }
             if normalised {
                 // The Laplacian of |x|^2 by the sum above is 2 d s_i; the continuum's is 2 d.
@@ -89,4 +101,120 @@ pub fn apply_viscosity<V: Vector>(
             *acc += sum;
         });
     timers.add(Stage::Forces, start);
+}
+
+/// Kernel-weighted least-squares fit of the quadratic Taylor polynomial
+///   u_j - u_i = s . g + sum_{a <= b} c_ab s_a s_b H_ab,  s = (r_j - r_i) / h,
+/// c_aa = 1/2, c_ab = 1 (a < b), for each velocity component: the normal equations of LSMPS
+/// (Tamai & Koshizuka 2014), with d + d(d+1)/2 unknowns (5 in 2D, 9 in 3D). The
+/// Laplacian is the trace of H, in units of 1/h^2.
+struct QuadraticFit {
+    dim: usize,
+    n: usize,
+    /// Normal matrix sum_j w_j p_j p_j^T (row-major, n x n, n <= 9).
+    a: [f64; 81],
+    /// Right-hand sides sum_j w_j p_j (u_j - u_i)_c, one column per component c.
+    b: [[f64; 9]; 3],
+}
+
+impl QuadraticFit {
+    fn new(dim: usize) -> Self {
+        Self {
+            dim,
+            n: dim + dim * (dim + 1) / 2,
+            a: [0.0; 81],
+            b: [[0.0; 9]; 3],
+        }
+    }
+
+    /// The basis p(s): s_a, then c_ab s_a s_b for a <= b in row order of the upper triangle.
+    fn basis<V: Vector>(&self, s: V, p: &mut [f64; 9]) {
+        let d = self.dim;
+        for (a, pa) in p.iter_mut().enumerate().take(d) {
+            *pa = s.axis(a);
+        }
+        let mut k = d;
+        for a in 0..d {
+            for b in a..d {
+                p[k] = s.axis(a) * s.axis(b) * if a == b { 0.5 } else { 1.0 };
+                k += 1;
+            }
+        }
+    }
+
+    fn add<V: Vector>(&mut self, s: V, weight: f64, du: V) {
+        let mut p = [0.0; 9];
+        self.basis(s, &mut p);
+        let n = self.n;
+        for r in 0..n {
+            let wp = weight * p[r];
+            for c in 0..n {
+                self.a[r * 9 + c] += wp * p[c];
+            }
+            for comp in 0..self.dim {
+                self.b[comp][r] += wp * du.axis(comp);
+            }
+        }
+    }
+
+    /// sum_a H_aa per component (the Laplacian times h^2), or None where the fit is singular.
+    fn laplacian<V: Vector>(mut self) -> Option<V> {
+        let n = self.n;
+        let scale = (0..n).map(|r| self.a[r * 9 + r]).fold(0.0, f64::max);
+        if !(scale > 0.0) {
+            return None;
+        }
+        // Gaussian elimination with partial pivoting on [A | B].
+        for col in 0..n {
+            let pivot = (col..n)
+                .max_by(|&x, &y| {
+                    self.a[x * 9 + col]
+                        .abs()
+                        .total_cmp(&self.a[y * 9 + col].abs())
+                })
+                .expect("non-empty");
+            if !(self.a[pivot * 9 + col].abs() > 1e-8 * scale) {
+                return None;
+            }
+            if pivot != col {
+                for c in 0..n {
+                    self.a.swap(pivot * 9 + c, col * 9 + c);
+                }
+                for comp in 0..self.dim {
+                    self.b[comp].swap(pivot, col);
+                }
+            }
+            let inv = 1.0 / self.a[col * 9 + col];
+            for r in col + 1..n {
+                let f = self.a[r * 9 + col] * inv;
+                if f == 0.0 {
+                    continue;
+                }
+                for c in col..n {
+                    self.a[r * 9 + c] -= f * self.a[col * 9 + c];
+                }
+                for comp in 0..self.dim {
+                    self.b[comp][r] -= f * self.b[comp][col];
+                }
+            }
+        }
+        let mut out = [0.0; 3];
+        for comp in 0..self.dim {
+            let mut x = [0.0; 9];
+            for r in (0..n).rev() {
+                let mut v = self.b[comp][r];
+                for c in r + 1..n {
+                    v -= self.a[r * 9 + c] * x[c];
+                }
+                x[r] = v / self.a[r * 9 + r];
+            }
+            // H_aa sit at d, then after each row of the upper triangle.
+            let mut k = self.dim;
+            for a in 0..self.dim {
+                out[comp] += x[k];
+                k += self.dim - a;
+            }
+        }
+        Some(V::from_slice(&out[..self.dim]))
+    }
 }
