@@ -55,9 +55,9 @@ pub struct Case {
     /// Include laminar viscosity (Morris et al. 1997). `false` drops the system from the schedule.
     #[serde(default = "default_true")]
     pub viscosity: bool,
-    /// The particle Laplacian of the viscosity system: `Morris` (default) or `Normalised`
-    /// (Morris's sum divided by the particle's own second kernel moment, exact for quadratic
-    /// fields on any neighbourhood; for flows with no free surface).
+    /// The particle Laplacian of the viscosity system: `Morris` (default), `Normalised`
+    /// (Morris's sum divided by the particle's own second kernel moment; for flows with no
+    /// free surface) or `Corrected` (the LSMPS least-squares Laplacian).
     #[serde(default)]
     pub viscous_laplacian: ViscousLaplacian,
     /// What velocity a tank-wall particle shows the viscosity system: `WallParticles`
@@ -428,13 +428,15 @@ pub enum Shifting {
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum ViscousLaplacian {
     /// Morris, Fox & Zhu (1997, eq. 8) as published: exact for quadratic fields only where
-    /// the neighbourhood's second kernel moment is that of the continuum (measured on a
-    /// perfect lattice with 3.2 spacings of support: 0.4 % low; more on a disordered one).
+    /// the neighbourhood's second kernel moment is that of the continuum (the viscous
+    /// acceleration of the Taylor-Green field on a perfect lattice is 3.4-3.6 % off at 2.6
+    /// spacings of support, 1.1-1.5 % at 3.2; `tests/consistent_operators.rs`).
     #[default]
     Morris,
     /// Morris's sum divided by s_i = -(1/d) sum_j V_j F_ij r_ij^2, the particle's own second
     /// moment (1 in the continuum), so that the Laplacian of |x|^2 is exactly 2d on any
-    /// neighbourhood: the corrective normalisation of CSPM (Chen, Beraun & Carney 1999, Int.
+    /// neighbourhood (and of any quadratic field where the second-moment tensor is
+    /// isotropic; on a strained lattice only its trace is corrected): the corrective normalisation of CSPM (Chen, Beraun & Carney 1999, Int.
     /// J. Numer. Methods Eng. 46) in its scalar form. A truncated support (free surface)
     /// would be amplified, so s_i is not taken below one half.
     Normalised,
