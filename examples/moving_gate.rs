@@ -3,7 +3,10 @@
 //! to the case, moved by a kinematic system: one file, one registration line.
 //!
 //! Run: `cargo run --release --example moving_gate -- 1.0` (lift speed in m/s; outputs in
-//! `out/moving_gate`).
+//! `out/moving_gate/lift_1`). Several speeds and `instant` (no gate) make a sweep, and
+//! `--set KEY=VALUE` overrides the case, e.g.
+//! `cargo run --release --example moving_gate -- instant 0.5 1 2 --set spacing_m=0.00146`;
+//! each row prints the front error against Martin & Moyce for T <= 3.5.
 
 use isph::prelude::*;
 use std::path::{Path, PathBuf};
@@ -58,8 +61,9 @@ fn gate_particles(case: &Case) -> Vec<(DVec2, ParticleKind, DVec2)> {
 }
 
 /// Run the dam break with the gate lifted at `speed_m_s` (None: no gate, the default case).
+#[cfg(test)]
 fn run(out: &Path, speed_m_s: Option<f64>, until_s: f64, overrides: &[&str]) -> Summary {
-    run_with(out, speed_m_s, until_s, overrides, None)
+    run_with(out, speed_m_s, until_s, overrides, None).expect("run")
 }
 
 fn run_with(
@@ -68,7 +72,7 @@ fn run_with(
     until_s: f64,
     overrides: &[&str],
     checkpoint_every_s: Option<f64>,
-) -> Summary {
+) -> anyhow::Result<Summary> {
     let options = RunOptions {
         case_path: Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron"),
         out_dir: Some(out.to_path_buf()),
@@ -77,7 +81,7 @@ fn run_with(
         checkpoint_every_s,
         ..Default::default()
     };
-    let case = Case::load_with_overrides(&options.case_path, &options.overrides).expect("case");
+    let case = Case::load_with_overrides(&options.case_path, &options.overrides)?;
     isph::driver::run_case_with(&options, |sim| {
         if let Some(speed_m_s) = speed_m_s {
             let gate = sim.add_boundary_particles(&gate_particles(&case));
@@ -88,28 +92,117 @@ fn run_with(
             sim.add_kinematic_system(lift_gate); // <- the one registration line
         }
     })
-    .expect("run")
 }
 
 /// As [`run`], writing a checkpoint at the end (the final particle state).
 #[cfg(test)]
 fn run_checkpointed(out: &Path, speed_m_s: Option<f64>, until_s: f64, overrides: &[&str]) {
-    run_with(out, speed_m_s, until_s, overrides, Some(until_s));
+    run_with(out, speed_m_s, until_s, overrides, Some(until_s)).expect("run");
 }
 
+/// Martin & Moyce's time of comparison, T = t sqrt(2 g / a) <= 3.5, in s (as the study's).
+const COMPARE_UNTIL_S: f64 = 0.30196;
+
+/// Mean |Z| front error against the case's Martin & Moyce reference for T <= 3.5 (the
+/// metric of `assets/studies/dam_break_resolution.ron`), from the run in `dir`.
+fn front_error(dir: &Path, case: &Case) -> Result<f64, String> {
+    let reference = case
+        .output
+        .probe_references
+        .iter()
+        .find(|r| r.probe == "front")
+        .ok_or("the case has no probe_references entry for \"front\"")?;
+    let points: Vec<(f64, f64)> = isph::output::pictures::read_reference(reference)?
+        .into_iter()
+        .filter(|(t, _)| *t <= COMPARE_UNTIL_S)
+        .collect();
+    let series =
+        isph::study::read_probe(&dir.join("probes.csv"), "front").map_err(|e| format!("{e:#}"))?;
+    let a_m = case.fluid_blocks[0].max_m[0] - case.fluid_blocks[0].min_m[0];
+    Ok(isph::study::mean_abs_difference(&series, &points) / a_m)
+}
+
+const USAGE: &str = "usage: moving_gate [SPEED_M_S | instant]... [--set KEY=VALUE]...
+  Runs dam_break_2d with the gate lifted at each speed (default 1.0 m/s; `instant`: the case
+  without a gate) to T = 3.5 and prints the front error against Martin & Moyce (T <= 3.5).";
+
 fn main() {
-    let speed: f64 = std::env::args()
-        .nth(1)
-        .map(|s| s.parse().expect("lift speed in m/s"))
-        .unwrap_or(1.0);
-    let out = PathBuf::from("out/moving_gate");
-    let s = run(&out, Some(speed), 0.30196, &[]);
-    println!(
-        "gate lifted at {speed} m/s: {} after {} steps; outputs in {}",
-        s.status,
-        s.steps,
-        out.display()
-    );
+    let mut speeds: Vec<Option<f64>> = Vec::new();
+    let mut overrides: Vec<String> = Vec::new();
+    let mut args = std::env::args().skip(1);
+    let fail = |message: String| -> ! {
+        eprintln!("moving_gate: {message}\n{USAGE}");
+        std::process::exit(2)
+    };
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            "--set" => match args.next() {
+                Some(kv) => overrides.push(kv),
+                None => fail("--set needs KEY=VALUE".into()),
+            },
+            "-h" | "--help" => {
+                println!("{USAGE}");
+                return;
+            }
+            "instant" => speeds.push(None),
+            s => match s.parse::<f64>() {
+                Ok(v) if v.is_finite() && v >= 0.0 => speeds.push(Some(v)),
+                _ => fail(format!(
+                    "{s:?} is not a lift speed in m/s (a number >= 0, or `instant`)"
+                )),
+            },
+        }
+    }
+    if speeds.is_empty() {
+        speeds.push(Some(1.0));
+    }
+    let case_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron");
+    let case = match Case::load_with_overrides(&case_path, &overrides) {
+        Ok(c) => c,
+        Err(e) => fail(format!("{e:#}")),
+    };
+    let set: Vec<&str> = overrides.iter().map(String::as_str).collect();
+    println!("| gate | status | steps | wall (s) | front error (Z, T <= 3.5) |");
+    println!("|---|---|---|---|---|");
+    let mut failed = false;
+    for speed in speeds {
+        let label = match speed {
+            Some(v) => format!("lifted at {v} m/s"),
+            None => "removed instantly".to_string(),
+        };
+        let out = PathBuf::from("out/moving_gate").join(match speed {
+            Some(v) => format!("lift_{v}"),
+            None => "instant".to_string(),
+        });
+        let s = match run_with(&out, speed, COMPARE_UNTIL_S, &set, None) {
+            Ok(s) => s,
+            Err(e) => {
+                // The run's summary.json and probes.csv in `out` keep its last good state:
+                // the front error up to the failure is still a figure.
+                eprintln!("moving_gate: {label}: {e:#}");
+                let error = front_error(&out, &case)
+                    .map(|e| format!("({e:.4} up to the failure)"))
+                    .unwrap_or_else(|e| format!("– ({e})"));
+                println!("| {label} | failed | – | – | {error} |");
+                failed = true;
+                continue;
+            }
+        };
+        let error = match front_error(&out, &case) {
+            Ok(e) if s.status == "completed" => format!("{e:.4}"),
+            Ok(_) => "–".to_string(),
+            Err(e) => format!("– ({e})"),
+        };
+        failed |= s.status != "completed";
+        println!(
+            "| {label} | {} | {} | {:.1} | {error} |",
+            s.status, s.steps, s.wall_time_s
+        );
+    }
+    println!("outputs in out/moving_gate/");
+    if failed {
+        std::process::exit(1);
+    }
 }
 
 #[cfg(test)]

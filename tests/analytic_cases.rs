@@ -76,6 +76,65 @@ fn taylor_green_vortex_decays_as_the_closed_form() {
         .all(|x| (0.0..1.0).contains(&x.x) && (0.0..1.0).contains(&x.y)));
 }
 
+/// The last value of a scalar that a system logged.
+fn scalar(sim: &Simulation, name: &str) -> f64 {
+    sim.world
+        .resource::<ParticleFields>()
+        .scalars
+        .iter()
+        .find(|(n, _)| n == name)
+        .unwrap_or_else(|| panic!("scalar {name} is logged"))
+        .1
+}
+
+/// The fitted amplitude of the vortex over the closed form's, minus 1, at `t_s` (50^2).
+fn taylor_green_amplitude_error(overrides: &[&str], t_s: f64) -> f64 {
+    let case = common::load_case("taylor_green_2d.ron", overrides);
+    let mut sim = Simulation::new(&case);
+    sim.run_until(t_s, |_| {}).expect("Taylor-Green runs");
+    let (amplitude, l2, residual) = (
+        scalar(&sim, "taylor_green_amplitude_error"),
+        scalar(&sim, "taylor_green_l2_error"),
+        scalar(&sim, "taylor_green_l2_residual"),
+    );
+    // The two parts are orthogonal: they add in squares to the L2 error.
+    assert!((amplitude.hypot(residual) - l2).abs() < 1e-9 * l2.max(1e-300) + 1e-12);
+    amplitude
+}
+
+/// The density-invariance source of the PPE, alpha (rho - rho0) / (rho0 dt tau), moves
+/// particles towards the lattice density with velocity kicks of about alpha delta h / tau
+/// (delta the relative density error). On the step's time scale (tau = dt, as published) the
+/// kick does not fall with the step, and it feeds the vortex: the smaller the step, the higher
+/// the vortex's amplitude (BENCHMARKS.md: at 100^2, +0.23 % at CFL 0.1, +0.57 % at CFL 0.05).
+/// On a fixed time scale (`ppe.relaxation_time_s`, the case's 2e-3 s) what the relaxation
+/// adds does not depend on the step. What it adds: the amplitude error minus that of the same
+/// run without relaxation. Measured at 50^2, t = 0.5: +0.63 % at CFL 0.1 (where dt >= 2e-3 s,
+/// so both forms are the same), at CFL 0.05 +0.82 % on the step's scale, +0.58 % on the
+/// fixed one.
+#[test]
+fn density_relaxation_on_a_fixed_time_scale_feeds_the_vortex_no_more_as_the_step_shrinks() {
+    let t = 0.5;
+    let fixed = "ppe.relaxation_time_s=Some(0.002)";
+    let step = "ppe.relaxation_time_s=None";
+    let without_01 = taylor_green_amplitude_error(&["time.cfl=0.1", "ppe.relaxation=0.0"], t);
+    let without_005 = taylor_green_amplitude_error(&["time.cfl=0.05", "ppe.relaxation=0.0"], t);
+    let at_01 = taylor_green_amplitude_error(&["time.cfl=0.1", fixed], t) - without_01;
+    let fixed_005 = taylor_green_amplitude_error(&["time.cfl=0.05", fixed], t) - without_005;
+    let step_005 = taylor_green_amplitude_error(&["time.cfl=0.05", step], t) - without_005;
+    println!("amplitude error without relaxation: {without_01:+.5} at CFL 0.1, {without_005:+.5} at CFL 0.05");
+    println!("added by the relaxation: {at_01:+.5} at CFL 0.1; at CFL 0.05 {fixed_005:+.5} (fixed time scale), {step_005:+.5} (the step's)");
+    assert!(at_01 > 0.0, "the relaxation raises the amplitude: {at_01}");
+    assert!(
+        step_005 > 1.15 * at_01,
+        "on the step's time scale it adds more at the smaller step: {step_005} against {at_01}"
+    );
+    assert!(
+        (fixed_005 / at_01 - 1.0).abs() < 0.15,
+        "on a fixed time scale it adds the same: {fixed_005} against {at_01}"
+    );
+}
+
 /// Morris et al. (1997), eq. 21: u(y, t) = F/(2 nu) y (L - y)
 ///   - sum_{n >= 0} 4 F L^2 / (nu pi^3 (2n+1)^3) sin(pi y (2n+1) / L) exp(-(2n+1)^2 pi^2 nu t / L^2).
 fn poiseuille_series(y: f64, t: f64, l: f64, nu: f64, f: f64) -> f64 {

@@ -46,6 +46,13 @@ impl TaylorGreenReference {
 /// Relative L2 velocity error of the fluid particles against the Taylor-Green vortex,
 /// sqrt(sum |u_i - u(x_i, t)|^2 / sum |u(x_i, t)|^2), and the largest speed over the
 /// amplitude U e^{bt} (1 when the decay is exact).
+///
+/// The error is also split in two orthogonal parts, so that a study can tell a wrong decay
+/// rate from particle noise: the amplitude of the vortex mode fitted by least squares,
+/// A = sum u_i . u(x_i, t) / sum |u(x_i, t)|^2, gives `taylor_green_amplitude_error` = A - 1
+/// (negative: the vortex decayed too fast), and what the mode does not explain,
+/// sqrt(sum |u_i - A u(x_i, t)|^2 / sum |u(x_i, t)|^2), is `taylor_green_l2_residual`.
+/// The two add in squares to the L2 error.
 pub fn taylor_green_error(
     arrays: Res<ParticleArrays<DVec2>>,
     reference: Res<TaylorGreenReference>,
@@ -53,14 +60,20 @@ pub fn taylor_green_error(
     mut fields: ResMut<ParticleFields>,
 ) {
     let t = clock.time_s;
-    let (mut err2, mut ref2, mut umax) = (0.0, 0.0, 0.0f64);
+    let (mut err2, mut ref2, mut projection, mut umax) = (0.0, 0.0, 0.0, 0.0f64);
     for i in (0..arrays.len()).filter(|&i| arrays.kind[i].is_fluid()) {
         let exact = reference.velocity(arrays.position[i], t);
         err2 += (arrays.velocity[i] - exact).length_squared();
         ref2 += exact.length_squared();
+        projection += arrays.velocity[i].dot(exact);
         umax = umax.max(arrays.velocity[i].length());
     }
+    let amplitude = projection / ref2;
+    // |u - A e|^2 = |u - e|^2 - (A - 1)^2 |e|^2 summed, as u - A e is orthogonal to e.
+    let residual2 = (err2 / ref2 - (amplitude - 1.0).powi(2)).max(0.0);
     fields.set_scalar("taylor_green_l2_error", (err2 / ref2).sqrt());
+    fields.set_scalar("taylor_green_amplitude_error", amplitude - 1.0);
+    fields.set_scalar("taylor_green_l2_residual", residual2.sqrt());
     fields.set_scalar(
         "taylor_green_umax_over_exact",
         umax / (reference.speed_m_s * reference.decay(t)),
