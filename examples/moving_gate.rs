@@ -105,21 +105,9 @@ const COMPARE_UNTIL_S: f64 = 0.30196;
 
 /// Mean |Z| front error against the case's Martin & Moyce reference for T <= 3.5 (the
 /// metric of `assets/studies/dam_break_resolution.ron`), from the run in `dir`.
-fn front_error(dir: &Path, case: &Case) -> Result<f64, String> {
-    let reference = case
-        .output
-        .probe_references
-        .iter()
-        .find(|r| r.probe == "front")
-        .ok_or("the case has no probe_references entry for \"front\"")?;
-    let points: Vec<(f64, f64)> = isph::output::pictures::read_reference(reference)?
-        .into_iter()
-        .filter(|(t, _)| *t <= COMPARE_UNTIL_S)
-        .collect();
-    let series =
-        isph::study::read_probe(&dir.join("probes.csv"), "front").map_err(|e| format!("{e:#}"))?;
+fn front_error(dir: &Path, case: &Case) -> anyhow::Result<f64> {
     let a_m = case.fluid_blocks[0].max_m[0] - case.fluid_blocks[0].min_m[0];
-    Ok(isph::study::mean_abs_difference(&series, &points) / a_m)
+    isph::study::probe_reference_error(case, dir, "front", COMPARE_UNTIL_S, a_m).map(|(e, _)| e)
 }
 
 const USAGE: &str = "usage: moving_gate [SPEED_M_S | instant]... [--set KEY=VALUE]...
@@ -182,7 +170,7 @@ fn main() {
                 eprintln!("moving_gate: {label}: {e:#}");
                 let error = front_error(&out, &case)
                     .map(|e| format!("({e:.4} up to the failure)"))
-                    .unwrap_or_else(|e| format!("– ({e})"));
+                    .unwrap_or_else(|e| format!("– ({e:#})"));
                 println!("| {label} | failed | – | – | {error} |");
                 failed = true;
                 continue;
@@ -191,7 +179,7 @@ fn main() {
         let error = match front_error(&out, &case) {
             Ok(e) if s.status == "completed" => format!("{e:.4}"),
             Ok(_) => "–".to_string(),
-            Err(e) => format!("– ({e})"),
+            Err(e) => format!("– ({e:#})"),
         };
         failed |= s.status != "completed";
         println!(

@@ -258,26 +258,8 @@ fn study_rows(
                     probe,
                     max_time_s,
                     scale,
-                } => {
-                    let series = read_probe(&run_dir.join("probes.csv"), probe).unwrap_or_default();
-                    let reference = case
-                        .output
-                        .probe_references
-                        .iter()
-                        .find(|r| &r.probe == probe)
-                        .with_context(|| {
-                            format!(
-                                "{}: the case has no probe_references entry for probe {probe:?}",
-                                path.display()
-                            )
-                        })?;
-                    let points: Vec<(f64, f64)> = read_reference(reference)
-                        .map_err(|e| anyhow::anyhow!(e))?
-                        .into_iter()
-                        .filter(|(t, _)| *t <= *max_time_s)
-                        .collect();
-                    (mean_abs_difference(&series, &points) / scale, series)
-                }
+                } => probe_reference_error(&case, &run_dir, probe, *max_time_s, *scale)
+                    .with_context(|| path.display().to_string())?,
                 Metric::Stability { .. } => (f64::NAN, Vec::new()),
             };
             let stability = match (&study.metric, &summary) {
@@ -367,6 +349,31 @@ fn study_rows(
         write_chart(&out_dir.join("study.svg"), &title, &study, &rows, &peers)?;
     }
     Ok(rows)
+}
+
+/// The `ProbeReference` metric of the run in `run_dir`: the mean |probe - reference| over the
+/// case's reference points for `probe` up to `max_time_s`, divided by `scale`, and the run's
+/// probe series (empty, and the error NaN, where the run wrote no samples).
+pub fn probe_reference_error(
+    case: &Case,
+    run_dir: &Path,
+    probe: &str,
+    max_time_s: f64,
+    scale: f64,
+) -> Result<(f64, Vec<(f64, f64)>)> {
+    let series = read_probe(&run_dir.join("probes.csv"), probe).unwrap_or_default();
+    let reference = case
+        .output
+        .probe_references
+        .iter()
+        .find(|r| r.probe == probe)
+        .with_context(|| format!("the case has no probe_references entry for probe {probe:?}"))?;
+    let points: Vec<(f64, f64)> = read_reference(reference)
+        .map_err(|e| anyhow::anyhow!(e))?
+        .into_iter()
+        .filter(|(t, _)| *t <= max_time_s)
+        .collect();
+    Ok((mean_abs_difference(&series, &points) / scale, series))
 }
 
 /// Mean |f(t) - v| over the points (t, v), f interpolated linearly in its samples (points

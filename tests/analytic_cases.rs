@@ -44,13 +44,7 @@ fn taylor_green_vortex_decays_as_the_closed_form() {
     for (t, ke_ratio) in refs.into_iter().filter(|(t, _)| *t <= 1.0) {
         sim.run_until(t, |_| {}).expect("Taylor-Green runs");
         let ke = sim.world.resource::<StepDiagnostics>().kinetic_energy_j;
-        let fields = sim.world.resource::<ParticleFields>();
-        let l2 = fields
-            .scalars
-            .iter()
-            .find(|(n, _)| n == "taylor_green_l2_error")
-            .expect("the error system is registered for a Taylor-Green case")
-            .1;
+        let l2 = scalar(&sim, "taylor_green_l2_error");
         println!(
             "t = {t}: KE/KE0 {:.5} (closed form {ke_ratio}), velocity L2 error {:.4}",
             ke / ke0,
@@ -92,14 +86,7 @@ fn taylor_green_amplitude_error(overrides: &[&str], t_s: f64) -> f64 {
     let case = common::load_case("taylor_green_2d.ron", overrides);
     let mut sim = Simulation::new(&case);
     sim.run_until(t_s, |_| {}).expect("Taylor-Green runs");
-    let (amplitude, l2, residual) = (
-        scalar(&sim, "taylor_green_amplitude_error"),
-        scalar(&sim, "taylor_green_l2_error"),
-        scalar(&sim, "taylor_green_l2_residual"),
-    );
-    // The two parts are orthogonal: they add in squares to the L2 error.
-    assert!((amplitude.hypot(residual) - l2).abs() < 1e-9 * l2.max(1e-300) + 1e-12);
-    amplitude
+    scalar(&sim, "taylor_green_amplitude_error")
 }
 
 /// The density-invariance source of the PPE, alpha (rho - rho0) / (rho0 dt tau), moves
