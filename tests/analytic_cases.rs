@@ -122,6 +122,61 @@ fn density_relaxation_on_a_fixed_time_scale_feeds_the_vortex_no_more_as_the_step
     );
 }
 
+/// Amplitude error of the vortex at `t_s` (50^2, no density relaxation) and the first-order
+/// loss that semi-implicit Euler's projection predicts: the projection removes the gradient
+/// part of the drifted velocity, dt grad p / rho0, with the kinetic energy
+/// dt^2 |grad p / rho0|^2 every step. For the vortex |grad p / rho0|^2 / |u|^2 = k^2 U^2 / 2
+/// (p = -rho0 U^2 (cos 2kx + cos 2ky) / 4, k = 2 pi), so the amplitude loses dt^2 k^2 U^2 / 4
+/// per step, U = exp(-2 k^2 nu t) the closed form's.
+fn amplitude_error_and_projection_loss(overrides: &[&str], t_s: f64) -> (f64, f64) {
+    let mut all = vec!["ppe.relaxation=0.0"];
+    all.extend_from_slice(overrides);
+    let case = common::load_case("taylor_green_2d.ron", &all);
+    let k = 2.0 * std::f64::consts::PI;
+    let decay = -2.0 * k * k * case.fluid.kinematic_viscosity_m2_s;
+    let mut sim = Simulation::new(&case);
+    let mut loss = 0.0;
+    sim.run_until(t_s, |sim| {
+        let clock = sim.world.resource::<SimClock>();
+        let u = (decay * (clock.time_s - 0.5 * clock.dt_s)).exp();
+        loss += clock.dt_s * clock.dt_s * k * k * u * u / 4.0;
+    })
+    .expect("Taylor-Green runs");
+    (scalar(&sim, "taylor_green_amplitude_error"), loss)
+}
+
+/// `time.integrator`: semi-implicit Euler's first-order amplitude error is the projection's
+/// energy loss, and the kick-drift-kick split removes it. The time error is isolated by
+/// halving the CFL number (the spatial error stays). Measured at 50^2, t = 0.5: Euler
+/// -0.730 % at CFL 0.1, -0.298 % at 0.05 (difference -0.43 %; the loss predicts -0.42 %);
+/// KickDriftKick +0.071 % and +0.097 % (difference -0.025 %).
+#[test]
+fn kick_drift_kick_removes_the_first_order_energy_loss_of_the_projection() {
+    let t = 0.5;
+    let kdk = "time.integrator=KickDriftKick";
+    let (euler_01, loss_01) = amplitude_error_and_projection_loss(&["time.cfl=0.1"], t);
+    let (euler_005, loss_005) = amplitude_error_and_projection_loss(&["time.cfl=0.05"], t);
+    let (kdk_01, _) = amplitude_error_and_projection_loss(&["time.cfl=0.1", kdk], t);
+    let (kdk_005, _) = amplitude_error_and_projection_loss(&["time.cfl=0.05", kdk], t);
+    let euler_time = euler_01 - euler_005;
+    let predicted = -(loss_01 - loss_005);
+    let kdk_time = kdk_01 - kdk_005;
+    println!("semi-implicit Euler: amplitude error {euler_01:+.5} (CFL 0.1), {euler_005:+.5} (CFL 0.05): time part {euler_time:+.5}, predicted {predicted:+.5}");
+    println!("kick-drift-kick: {kdk_01:+.5} (CFL 0.1), {kdk_005:+.5} (CFL 0.05): time part {kdk_time:+.5}");
+    assert!(
+        euler_time < 0.0 && (euler_time / predicted - 1.0).abs() < 0.25,
+        "Euler's time error is the projection's energy loss: {euler_time} against {predicted}"
+    );
+    assert!(
+        kdk_time.abs() < 0.2 * euler_time.abs(),
+        "the split kick's time error is a fraction of Euler's: {kdk_time} against {euler_time}"
+    );
+    assert!(
+        kdk_01.abs() < 0.25 * euler_01.abs(),
+        "and so is its amplitude error at CFL 0.1: {kdk_01} against {euler_01}"
+    );
+}
+
 /// Morris et al. (1997), eq. 21: u(y, t) = F/(2 nu) y (L - y)
 ///   - sum_{n >= 0} 4 F L^2 / (nu pi^3 (2n+1)^3) sin(pi y (2n+1) / L) exp(-(2n+1)^2 pi^2 nu t / L^2).
 fn poiseuille_series(y: f64, t: f64, l: f64, nu: f64, f: f64) -> f64 {

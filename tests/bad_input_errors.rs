@@ -261,6 +261,9 @@ fn bad_override_names_the_key() {
     for (set, key) in [
         ("ppe.relaxation_time_s=-1e-4", "ppe.relaxation_time_s"),
         ("backend=Tpu", "Tpu"),
+        // The dam break has a free surface, where the split kick is not stable.
+        ("time.integrator=KickDriftKick", "time.integrator"),
+        ("time.integrator=Leapfrog", "Leapfrog"),
     ] {
         let (code, out) = isph(&["check", case.to_str().expect("utf8"), "--set", set]);
         assert_ne!(code, 0, "{set}: {out}");

@@ -208,6 +208,29 @@ pub struct TimeControl {
     /// Body-force limit: dt <= force * sqrt(spacing / |a|max).
     #[serde(default = "default_force")]
     pub force: f64,
+    /// How ISPH's projection step advances in time: `SemiImplicitEuler` (default, as
+    /// published) or `KickDriftKick`.
+    #[serde(default)]
+    pub integrator: Integrator,
+}
+
+/// The time integration of the projection step (ISPH only).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum Integrator {
+    /// Cummins & Rudman (1999, eqs. 10-11): the whole pressure kick at x^n,
+    /// u^{n+1} = P(u^n + dt a), then x^{n+1} = x^n + dt u^{n+1}. The projection removes the
+    /// part of the velocity that the motion made divergent, so every step loses the kinetic
+    /// energy dt^2 |grad p / rho|^2: a first-order decay error (a vortex decays too fast).
+    #[default]
+    SemiImplicitEuler,
+    /// Velocity Verlet with the pressure kick split in halves (the RATTLE order of
+    /// constrained dynamics, Andersen 1983): half a kick with the carried pressure at x^n,
+    /// the drift to x^{n+1}, a neighbour search there, and half a kick with the pressure
+    /// that makes u^{n+1} divergence-free at x^{n+1}. The two halves' energy changes cancel
+    /// to second order. The carried pressure is the mean of the new solve and the previous
+    /// carried value, which damps the alternating pressure mode that the approximate
+    /// projection otherwise lets grow. One more neighbour search per step.
+    KickDriftKick,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -1019,6 +1042,24 @@ impl Case {
                 return bad(
                     "solver.cell_operator",
                     "Rediscretised cell levels do not wrap around periodic axes; use Galerkin"
+                        .into(),
+                );
+            }
+        }
+        if self.time.integrator == Integrator::KickDriftKick {
+            if matches!(self.scheme, Scheme::Wcsph { .. }) {
+                return bad(
+                    "time.integrator",
+                    "KickDriftKick splits the kick of ISPH's pressure solve; WCSPH has none (use SemiImplicitEuler)"
+                        .into(),
+                );
+            }
+            if !self.fills_closed_domain() {
+                return bad(
+                    "time.integrator",
+                    "KickDriftKick is for a fluid that fills a closed domain (periodic or walled on every side); \
+                     with a free surface it is not stable (measured: the 2D dam break blows up before T = 3.5, \
+                     BENCHMARKS.md); use SemiImplicitEuler"
                         .into(),
                 );
             }

@@ -2,7 +2,7 @@
 //! index, the PPE system, solver statistics, timers, faults and probe records.
 
 use crate::case::{
-    Case, Divergence, FailurePolicy, NoSlip, Probe, Scheme, Shifting, SolverChoice,
+    Case, Divergence, FailurePolicy, Integrator, NoSlip, Probe, Scheme, Shifting, SolverChoice,
     ViscousLaplacian,
 };
 use crate::components::ParticleKind;
@@ -44,6 +44,8 @@ pub struct SimParams<V: Vector> {
     pub relaxation_time_s: Option<f64>,
     pub free_surface_threshold: f64,
     pub divergence: Divergence,
+    /// The projection step's time integration (`time.integrator`).
+    pub integrator: Integrator,
     pub solver: SolverChoice,
     pub on_solver_failure: FailurePolicy,
     pub shifting: Option<Shifting>,
@@ -87,6 +89,7 @@ impl<V: Vector> SimParams<V> {
             relaxation_time_s: case.ppe.relaxation_time_s,
             free_surface_threshold: case.ppe.free_surface_threshold,
             divergence: case.ppe.divergence,
+            integrator: case.time.integrator,
             solver: case.solver.clone(),
             on_solver_failure: case.on_solver_failure,
             shifting: case.shifting.clone(),

@@ -1,5 +1,8 @@
 //! Corrector of the projection method (Cummins & Rudman 1999, eq. 11):
 //! u^{n+1} = u* - dt / rho0 grad p, x^{n+1} = x^n + dt u^{n+1}.
+//! Under `time.integrator: KickDriftKick` it is the second half kick, u^{n+1} = u^{n+1/2} -
+//! dt / (2 rho0) grad p at the drifted positions, with no position update (see
+//! `kick_drift_kick`); it then sets the carried pressure.
 //! The gradient is the difference form sum_j V_j (p_j - p_i) grad_i W_ij with the kernel-gradient
 //! renormalisation of Bonet & Lok (1999, eq. 36), so it is exact for linear pressure fields also
 //! where the support is truncated (free surface). Boundary neighbours carry ghost pressures: the
@@ -8,7 +11,8 @@
 //! pressure variation of the water next to it.
 
 use crate::fault::{first_non_finite_vector, report};
-use crate::ppe_assembly::wall_ghost_jump;
+use crate::kick_drift_kick::CarriedPressure;
+use crate::ppe_assembly::{kick_fraction, wall_ghost_jump};
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
 use sim_core::grid::Periodic;
@@ -28,7 +32,7 @@ pub fn min_renormalisation_det(dim: usize) -> f64 {
 /// Renormalised difference-form gradient of particle i; `jump(j, r_ij)` gives p_j - p_i and
 /// `use_j(j)` selects the neighbours.
 #[inline]
-fn renormalised_gradient<V: Vector>(
+pub(crate) fn renormalised_gradient<V: Vector>(
     a: &ParticleArrays<V>,
     kernel: &WendlandC2,
     periodic: &Periodic,
@@ -53,7 +57,53 @@ fn renormalised_gradient<V: Vector>(
     solve_small(&m, grad, min_renormalisation_det(V::DIM)).unwrap_or(grad)
 }
 
+/// The ISPH pressure gradient of fluid particle i from `a.pressure`: the renormalised
+/// difference form, with the walls' ghost pressures where it has wall neighbours (the
+/// wall-normal jump of the Neumann condition for the kick of `rho0_over_dt`, from
+/// `a.velocity_star`; the tangential part from a fluid-only estimate).
+pub(crate) fn isph_pressure_gradient<V: Vector>(
+    a: &ParticleArrays<V>,
+    kernel: &WendlandC2,
+    periodic: &Periodic,
+    nbrs: &[u32],
+    i: usize,
+    rho0_over_dt: f64,
+) -> V {
+    let (pi, usi) = (a.pressure[i], a.velocity_star[i]);
+    let fluid_jump = |j: usize, _r: V| a.pressure[j] - pi;
+    let near_wall = nbrs.iter().any(|&j| !a.kind[j as usize].is_fluid());
+    if !near_wall {
+        return renormalised_gradient(a, kernel, periodic, nbrs, i, |_| true, fluid_jump);
+    }
+    let fluid_only = renormalised_gradient(
+        a,
+        kernel,
+        periodic,
+        nbrs,
+        i,
+        |j| a.kind[j].is_fluid(),
+        fluid_jump,
+    );
+    renormalised_gradient(
+        a,
+        kernel,
+        periodic,
+        nbrs,
+        i,
+        |_| true,
+        |j, rij| {
+            if a.kind[j].is_fluid() {
+                return a.pressure[j] - pi;
+            }
+            let (n, d) = (a.normal[j], -rij);
+            let tangential = fluid_only.dot(d.tangential_to(n));
+            wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], n, d) + tangential
+        },
+    )
+}
+
 pub fn correct_velocity_and_position<V: Vector>(
+    carried: Res<CarriedPressure>,
     mut arrays: ResMut<ParticleArrays<V>>,
     list: Res<NeighbourList>,
     params: Res<SimParams<V>>,
@@ -64,7 +114,11 @@ pub fn correct_velocity_and_position<V: Vector>(
     let start = Instant::now();
     let dt = clock.dt_s;
     let rho0 = params.rest_density_kg_m3;
-    let rho0_over_dt = rho0 / dt;
+    // The fraction of the pressure kick this corrector applies (1, or 1/2 for KickDriftKick);
+    // the ghost pressures are those of that kick.
+    let kick = kick_fraction(&params);
+    let split = kick < 1.0;
+    let rho0_over_dt = rho0 / (kick * dt);
     let kernel = params.kernel;
     let periodic = params.periodic;
     // WCSPH pairs the continuity equation's difference-form divergence with the symmetric
@@ -119,45 +173,33 @@ pub fn correct_velocity_and_position<V: Vector>(
                     sum += rij * (a.volume[j] * (pi + pj) * kernel.dw_dr_over_r(rij.norm()));
                 }
                 sum
-            } else if near_wall {
-                let fluid_only = renormalised_gradient(
-                    a,
-                    &kernel,
-                    &periodic,
-                    nbrs,
-                    i,
-                    |j| a.kind[j].is_fluid(),
-                    fluid_jump,
-                );
-                renormalised_gradient(
-                    a,
-                    &kernel,
-                    &periodic,
-                    nbrs,
-                    i,
-                    |_| true,
-                    |j, rij| {
-                        if a.kind[j].is_fluid() {
-                            return a.pressure[j] - pi;
-                        }
-                        let (n, d) = (a.normal[j], -rij);
-                        let tangential = fluid_only.dot(d.tangential_to(n));
-                        wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], n, d) + tangential
-                    },
-                )
             } else {
-                renormalised_gradient(a, &kernel, &periodic, nbrs, i, |_| true, fluid_jump)
+                isph_pressure_gradient(a, &kernel, &periodic, nbrs, i, rho0_over_dt)
             };
-            usi - grad * (dt / rho0)
+            usi - grad * (kick * dt / rho0)
         })
         .collect();
     a.velocity = new_velocity;
-    let (vel, kind) = (&a.velocity, &a.kind);
-    a.position.par_iter_mut().enumerate().for_each(|(i, x)| {
-        if kind[i].is_fluid() {
-            *x += vel[i] * dt;
-        }
-    });
+    if split {
+        // The carried pressure p_c = (p^{n+1} + p_c_previous) / 2. With the solve's pressure
+        // itself, the alternating mode that the approximate projection leaves (its discrete
+        // divergence of the gradient is not its Laplacian) flips sign and grows from step to
+        // step (measured: Taylor-Green 100^2 blew up at t = 0.15 s at CFL 0.1 and 0.05
+        // alike); the mean halves it every step, and lags the smooth pressure by half a step,
+        // which changes the kick's energy balance at third order per step only. It is
+        // also the pressure the outputs show.
+        a.pressure
+            .par_iter_mut()
+            .zip(carried.0.par_iter())
+            .for_each(|(p, c)| *p = 0.5 * (*p + c));
+    } else {
+        let (vel, kind) = (&a.velocity, &a.kind);
+        a.position.par_iter_mut().enumerate().for_each(|(i, x)| {
+            if kind[i].is_fluid() {
+                *x += vel[i] * dt;
+            }
+        });
+    }
     if let Some(i) =
         first_non_finite_vector(&a.velocity).or_else(|| first_non_finite_vector(&a.position))
     {

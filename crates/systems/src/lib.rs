@@ -17,6 +17,7 @@ pub mod corrector;
 pub mod fault;
 pub mod forces;
 pub mod free_surface;
+pub mod kick_drift_kick;
 pub mod lind2012_shifting;
 pub mod neighbour_search;
 pub mod output;
@@ -135,6 +136,7 @@ impl Simulation {
             None => solver::solver_from_choice(&case.solver),
         };
         world.insert_resource(backend);
+        world.init_resource::<kick_drift_kick::CarriedPressure>();
         world.insert_resource(ppe_assembly::PpeDumpRequest::default());
         world.insert_resource(ppe_assembly::PpeSnapshot::default());
         world.insert_resource(pressure_solve::PressureSolverRes(pressure_solver));
@@ -181,6 +183,27 @@ impl Simulation {
                 .distributive_run_if(no_fault)
                 .in_set(SimSet::Predictor),
         );
+        // Velocity Verlet for the projection step: the first half kick and the drift after
+        // the predictor, then a neighbour search at the drifted positions before the PPE.
+        if case.scheme == Scheme::Isph && case.time.integrator == Integrator::KickDriftKick {
+            schedule.add_systems(
+                kick_drift_kick::half_kick_and_drift::<V>
+                    .after(predictor::predict_velocity::<V>)
+                    .run_if(no_fault)
+                    .in_set(SimSet::Predictor),
+            );
+            schedule.add_systems(
+                (
+                    kick_drift_kick::resort_after_drift::<V>,
+                    neighbour_search::update_cells::<V>,
+                    neighbour_search::build_neighbour_list::<V>,
+                )
+                    .chain()
+                    .distributive_run_if(no_fault)
+                    .before(free_surface::detect_free_surface::<V>)
+                    .in_set(SimSet::PpeAssembly),
+            );
+        }
         let shifting_on = case.shifting.is_some();
         world.insert_resource(stability::SpeedLimit::from_case(case));
         match case.scheme {

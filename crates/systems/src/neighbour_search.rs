@@ -76,22 +76,26 @@ pub fn gather_particles<V: Vector>(
     a.acceleration.clear();
     a.acceleration.resize(n, V::zero());
     a.free_surface.resize(n, false);
-    // Cell ranges: particles of a cell are one contiguous run.
-    let ranges = &mut grid_index.cell_range;
+    index_cell_ranges(&mut grid_index.cell_range, &a.cell);
+    let elapsed = start.elapsed().as_secs_f64();
+    timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
+    timers.ecs_sync_s += elapsed;
+}
+
+/// Cell ranges of particles sorted by cell: the particles of a cell are one contiguous run.
+pub fn index_cell_ranges(ranges: &mut [(u32, u32)], cell_of_particle: &[u32]) {
+    let n = cell_of_particle.len();
     ranges.iter_mut().for_each(|r| *r = (0, 0));
     let mut i = 0usize;
     while i < n {
-        let c = a.cell[i];
+        let c = cell_of_particle[i];
         let mut j = i + 1;
-        while j < n && a.cell[j] == c {
+        while j < n && cell_of_particle[j] == c {
             j += 1;
         }
         ranges[c as usize] = (i as u32, j as u32);
         i = j;
     }
-    let elapsed = start.elapsed().as_secs_f64();
-    timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
-    timers.ecs_sync_s += elapsed;
 }
 
 /// Update the cell entities: which particles each holds and its occupancy class.

@@ -23,6 +23,16 @@ use std::time::Instant;
 
 pub const NOT_UNKNOWN: u32 = u32::MAX;
 
+/// The fraction of the step's pressure kick that the solved pressure applies: 1, or 1/2
+/// under `time.integrator: KickDriftKick` (its first half is the carried pressure's). The
+/// source and the wall ghost pressures scale with its inverse, so the kick is the same.
+pub fn kick_fraction<V: Vector>(params: &SimParams<V>) -> f64 {
+    match params.integrator {
+        Integrator::SemiImplicitEuler => 1.0,
+        Integrator::KickDriftKick => 0.5,
+    }
+}
+
 /// Ghost-pressure jump p_b - p_i of boundary particle b as seen from fluid particle i.
 #[inline]
 pub fn wall_ghost_jump<V: Vector>(
@@ -60,7 +70,8 @@ pub fn assemble_ppe<V: Vector>(
     let m = ppe.particle_of_unknown.len();
     let dt = clock.dt_s;
     let rho0 = params.rest_density_kg_m3;
-    let rho0_over_dt = rho0 / dt;
+    let kick = kick_fraction(&params);
+    let rho0_over_dt = rho0 / (kick * dt);
     // Asai et al. 2012: alpha (rho - rho0) / dt^2. One dt is the step's, the other the step
     // rule's (`dt_rule_s`): they differ only on the steps shortened to land on the end time,
     // where dt^2 would make the pressure O(1/dt^2) and kick the particles (the correction
@@ -73,7 +84,7 @@ pub fn assemble_ppe<V: Vector>(
     // `ppe.relaxation_time_s` bounds the second time scale from below, so the relaxation
     // does not stiffen as 1/dt^2 at fine resolution.
     let dt_rule = dt_rule.max(params.relaxation_time_s.unwrap_or(0.0));
-    let relax = params.relaxation * rho0 / (params.lattice_density_kg_m3 * dt * dt_rule);
+    let relax = params.relaxation * rho0 / (params.lattice_density_kg_m3 * kick * dt * dt_rule);
     let rho_ref = params.lattice_density_kg_m3;
     let kernel = params.kernel;
     let eta2 = 0.01 * params.spacing_m * params.spacing_m;
