@@ -46,6 +46,15 @@ pub struct Summary {
     /// Smallest distance between two fluid neighbours after the last step, over the initial
     /// spacing: particle clumping (the pairing of tensile instability) shows as a small value.
     pub min_pair_distance_over_spacing: f64,
+    /// Where that pair is (the midpoint, m), and whether one of the two is a free-surface
+    /// particle: free-surface particles carry the Dirichlet pressure p = 0, so two of them
+    /// that meet (splash drops, a jet closing over a cavity) feel no pressure between them.
+    pub min_pair_midpoint_m: Vec<f64>,
+    pub min_pair_on_free_surface: bool,
+    /// The smallest distance between two fluid neighbours that are both off the free
+    /// surface, where the pressure acts between them (the pairing of tensile instability),
+    /// over the initial spacing.
+    pub min_interior_pair_distance_over_spacing: f64,
     pub peak_rss_bytes: u64,
     pub bytes_per_particle: f64,
     /// Wall time spent writing frames, time series and checkpoints (outside the stages), s.
@@ -79,6 +88,11 @@ impl Summary {
             .map(|s| (s.name().to_string(), timers.seconds[*s as usize]))
             .collect();
         let particle_steps = (counts.fluid as f64) * (clock.step.max(1) as f64);
+        let pairs = if sim.dimension == 2 {
+            closest_pairs::<DVec2>(sim)
+        } else {
+            closest_pairs::<DVec3>(sim)
+        };
         Summary {
             status,
             case: case_name.to_string(),
@@ -121,11 +135,10 @@ impl Summary {
             final_max_speed_m_s: w.resource::<StepDiagnostics>().max_speed_m_s,
             final_kinetic_energy_j: w.resource::<StepDiagnostics>().kinetic_energy_j,
             wall_guard_events: w.resource::<WallGuard>().events,
-            min_pair_distance_over_spacing: if sim.dimension == 2 {
-                min_pair_distance::<DVec2>(sim)
-            } else {
-                min_pair_distance::<DVec3>(sim)
-            },
+            min_pair_distance_over_spacing: pairs.all_over_spacing,
+            min_pair_midpoint_m: pairs.all_midpoint_m,
+            min_pair_on_free_surface: pairs.all_on_free_surface,
+            min_interior_pair_distance_over_spacing: pairs.interior_over_spacing,
             peak_rss_bytes: peak_rss_bytes(),
             bytes_per_particle: sim.memory_bytes() as f64 / counts.total().max(1) as f64,
             output_wall_time_s: 0.0,
@@ -139,26 +152,55 @@ impl Summary {
     }
 }
 
-fn min_pair_distance<V: Vector>(sim: &Simulation) -> f64 {
+/// The closest fluid pairs after the last step (see the `Summary` fields).
+struct ClosestPairs {
+    all_over_spacing: f64,
+    all_midpoint_m: Vec<f64>,
+    all_on_free_surface: bool,
+    interior_over_spacing: f64,
+}
+
+fn closest_pairs<V: Vector>(sim: &Simulation) -> ClosestPairs {
     let w = &sim.world;
     let a = w.resource::<ParticleArrays<V>>();
     let list = w.resource::<NeighbourList>();
     let params = w.resource::<SimParams<V>>();
+    let mut out = ClosestPairs {
+        all_over_spacing: f64::NAN,
+        all_midpoint_m: Vec::new(),
+        all_on_free_surface: false,
+        interior_over_spacing: f64::NAN,
+    };
     if list.start.len() != a.len() + 1 {
-        return f64::NAN;
+        return out;
     }
-    let mut smallest = f64::INFINITY;
+    let (mut all, mut interior) = (f64::INFINITY, f64::INFINITY);
+    let mut closest = None;
     for i in (0..a.len()).filter(|&i| a.kind[i].is_fluid()) {
         for &j in list.of(i) {
-            if a.kind[j as usize].is_fluid() {
-                let d = params
-                    .separation(a.position[i], a.position[j as usize])
-                    .norm();
-                smallest = smallest.min(d);
+            let j = j as usize;
+            if !a.kind[j].is_fluid() {
+                continue;
+            }
+            let rij = params.separation(a.position[i], a.position[j]);
+            let d = rij.norm();
+            if d < all {
+                all = d;
+                closest = Some((i, j, rij));
+            }
+            if !a.free_surface[i] && !a.free_surface[j] {
+                interior = interior.min(d);
             }
         }
     }
-    smallest / params.spacing_m
+    out.all_over_spacing = all / params.spacing_m;
+    out.interior_over_spacing = interior / params.spacing_m;
+    if let Some((i, j, rij)) = closest {
+        // r_ij = r_i - r_j (nearest image): the midpoint is r_i - r_ij / 2.
+        out.all_midpoint_m = (a.position[i] - rij * 0.5).to_vec();
+        out.all_on_free_surface = a.free_surface[i] || a.free_surface[j];
+    }
+    out
 }
 
 /// Peak resident set size of this process (Linux VmHWM), 0 where unavailable.
