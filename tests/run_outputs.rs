@@ -248,3 +248,46 @@ fn recording_of_a_3d_run_has_3d_points_and_cell_boxes() {
     assert!(rec["cells/level_1"].contains_key("Boxes3D:half_sizes"));
     assert!(rec["cells/occupancy"].contains_key("Boxes3D:centers"));
 }
+
+/// summary.json's closest fluid pairs against a brute force over the final state (the
+/// end-of-run checkpoint): the closest pair, its midpoint, whether it touches the free
+/// surface, and the closest pair off the free surface.
+#[test]
+fn closest_pairs_in_the_summary_match_a_brute_force_over_the_final_state() {
+    let s = &run().summary;
+    let f = final_state().fluid;
+    let spacing = 0.00584;
+    let n = f.free_surface.len();
+    let x = |i: usize| [f.position_m[2 * i], f.position_m[2 * i + 1]];
+    let (mut all, mut interior) = ((f64::INFINITY, 0, 0), f64::INFINITY);
+    for i in 0..n {
+        for j in i + 1..n {
+            let (a, b) = (x(i), x(j));
+            let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+            if d < all.0 {
+                all = (d, i, j);
+            }
+            if !f.free_surface[i] && !f.free_surface[j] {
+                interior = interior.min(d);
+            }
+        }
+    }
+    let (d, i, j) = all;
+    println!(
+        "closest pair {:.4} spacings at {:?} (free surface: {}), interior {:.4}",
+        s.min_pair_distance_over_spacing,
+        s.min_pair_midpoint_m,
+        s.min_pair_on_free_surface,
+        s.min_interior_pair_distance_over_spacing
+    );
+    assert!((s.min_pair_distance_over_spacing - d / spacing).abs() < 1e-9);
+    assert!((s.min_interior_pair_distance_over_spacing - interior / spacing).abs() < 1e-9);
+    assert!(s.min_interior_pair_distance_over_spacing >= s.min_pair_distance_over_spacing);
+    let mid = [(x(i)[0] + x(j)[0]) / 2.0, (x(i)[1] + x(j)[1]) / 2.0];
+    assert_eq!(s.min_pair_midpoint_m.len(), 2);
+    assert!((0..2).all(|k| (s.min_pair_midpoint_m[k] - mid[k]).abs() < 1e-12));
+    assert_eq!(
+        s.min_pair_on_free_surface,
+        f.free_surface[i] || f.free_surface[j]
+    );
+}
