@@ -317,3 +317,59 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
         "pairs interact across the periodic boundaries ({across})"
     );
 }
+
+/// `time.integrator: KickDriftKick` searches neighbours a second time, after the drift: at
+/// the end of each step (no shifting, so nothing moves after that search) the particles are
+/// sorted by the cell of their drifted position, and the neighbour list is exactly the
+/// nearest-image pairs within the support there.
+#[test]
+fn kick_drift_kick_searches_neighbours_at_the_drifted_positions() {
+    let case = common::load_case(
+        "taylor_green_2d.ron",
+        &[
+            "time.integrator=KickDriftKick",
+            "ppe.relaxation=0.0",
+            "shifting=None",
+        ],
+    );
+    let radius = case.support_radius_m();
+    let grid = case.cell_grid();
+    let mut sim = Simulation::new(&case);
+    for _ in 0..3 {
+        sim.step().expect("a step");
+    }
+    let a = sim.arrays::<DVec2>();
+    let list = sim.world.resource::<NeighbourList>();
+    let moved = a
+        .position
+        .iter()
+        .zip(a.velocity.iter())
+        .filter(|(_, u)| u.length() > 0.1)
+        .count();
+    assert!(moved > 1000, "the vortex moves the particles ({moved})");
+    for i in 0..a.len() {
+        assert_eq!(
+            a.cell[i] as usize,
+            grid.linear(grid.cell_of(a.position[i])),
+            "particle {i} is binned at its position"
+        );
+        if i > 0 {
+            let (c0, c1) = (grid.cell_of(a.position[i - 1]), grid.cell_of(a.position[i]));
+            assert!(grid.morton(c0) <= grid.morton(c1), "sorted by Morton code");
+        }
+        let mut expected: Vec<u32> = (0..a.len())
+            .filter(|&j| j != i)
+            .filter(|&j| {
+                grid.periodic
+                    .separation(a.position[i], a.position[j])
+                    .length()
+                    < radius
+            })
+            .map(|j| j as u32)
+            .collect();
+        let mut got = list.of(i).to_vec();
+        expected.sort_unstable();
+        got.sort_unstable();
+        assert_eq!(got, expected, "neighbours of particle {i}");
+    }
+}
