@@ -11,8 +11,9 @@
 //! Why: the semi-implicit Euler step projects a velocity that the drift has made divergent,
 //! and the projection removes its gradient part, dt grad p / rho0, with its kinetic energy:
 //! dt^2 |grad p / rho0|^2 per step, a first-order decay error. Measured on the Taylor-Green
-//! vortex (50^2, t = 0.5, no density relaxation): the fitted amplitude is 0.73 % low; the
-//! estimate dt^2 |grad p / rho0|^2 summed over the steps gives 0.7 %. Split in halves, the
+//! vortex (50^2, t = 0.5, CFL 0.1, no density relaxation): the fitted amplitude is 0.73 %
+//! low; dt^2 |grad p / rho0|^2 summed over the steps predicts 0.8 % (a spatial error of about
+//! +0.1 % makes up the rest; tests/analytic_cases.rs checks the time part). Split in halves, the
 //! first half's energy gain (the kick at x^n, where u^n is divergence-free) cancels the
 //! second half's loss to second order: the amplitude error is +0.07 % on the same run.
 
@@ -29,8 +30,12 @@ use std::time::Instant;
 pub struct CarriedPressure(pub Vec<f64>);
 
 /// First half kick with the carried pressure at x^n, then the drift to x^{n+1}. The
-/// gradient is the corrector's renormalised difference form over fluid neighbours, exact for
-/// linear pressure fields (the hydrostatic one beside a wall included).
+/// gradient is the corrector's (`isph_pressure_gradient`): renormalised, with the walls'
+/// ghost pressures of the Neumann condition for this half kick, so that the half-kicked
+/// velocity has the wall's normal component, as after the corrector's half (a wall is a
+/// constraint of both halves in RATTLE). Measured on still water (hydrostatic_2d, 2 s): the
+/// fluid-only gradient instead let the largest speed grow to 1.1e-2 m/s, the ghost
+/// pressures to 3.0e-3 m/s (4.5e-5 m/s with semi-implicit Euler).
 pub fn half_kick_and_drift<V: Vector>(
     mut arrays: ResMut<ParticleArrays<V>>,
     list: Res<NeighbourList>,
