@@ -1058,8 +1058,8 @@ impl Case {
                 return bad(
                     "time.integrator",
                     "KickDriftKick is for a fluid that fills a closed domain (periodic or walled on every side); \
-                     with a free surface it is not stable (measured: the 2D dam break blows up before T = 3.5, \
-                     BENCHMARKS.md); use SemiImplicitEuler"
+                     with a free surface it is not stable (measured: the 2D dam break at a/100 blows up before \
+                     T = 3.5, BENCHMARKS.md); use SemiImplicitEuler"
                         .into(),
                 );
             }

@@ -187,11 +187,15 @@ pub fn correct_velocity_and_position<V: Vector>(
         // step (measured: Taylor-Green 100^2 blew up at t = 0.15 s at CFL 0.1 and 0.05
         // alike); the mean halves it every step, and lags the smooth pressure by half a step,
         // which changes the kick's energy balance at third order per step only. It is
-        // also the pressure the outputs show.
+        // also the pressure the outputs show. A free-surface particle carries its Dirichlet
+        // p = 0, not half its old pressure (measured, with the free-surface check of the
+        // case lifted: the a/50 dam break then completes, where it blew up at step 1,520).
+        let surface = &a.free_surface;
         a.pressure
             .par_iter_mut()
             .zip(carried.0.par_iter())
-            .for_each(|(p, c)| *p = 0.5 * (*p + c));
+            .enumerate()
+            .for_each(|(i, (p, c))| *p = if surface[i] { 0.0 } else { 0.5 * (*p + c) });
     } else {
         let (vel, kind) = (&a.velocity, &a.kind);
         a.position.par_iter_mut().enumerate().for_each(|(i, x)| {
