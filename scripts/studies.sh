@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Rerun every shipped study and copy its chart and table into docs/ (about 90 minutes on
-# 2 cores; the Taylor-Green 200^2 and dam break a/100 runs are most of it).
+# Rerun every shipped study and copy its chart and table into docs/ (about 2.5 hours on
+# 2 cores; the Taylor-Green 200^2 runs of its four series and the dam break a/100 runs are
+# most of it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release
