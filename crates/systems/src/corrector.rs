@@ -184,8 +184,8 @@ pub fn correct_velocity_and_position<V: Vector>(
         // The carried pressure p_c = (p^{n+1} + p_c_previous) / 2. With the solve's pressure
         // itself, the alternating mode that the approximate projection leaves (its discrete
         // divergence of the gradient is not its Laplacian) flips sign and grows from step to
-        // step (measured: Taylor-Green 100^2 blew up at t = 0.15 s at CFL 0.1 and 0.05
-        // alike); the mean halves it every step, and lags the smooth pressure by half a step,
+        // step (measured: Taylor-Green 100^2, CFL 0.1, no relaxation, blew up at step 150,
+        // t = 0.15 s); the mean halves it every step, and lags the smooth pressure by half a step,
         // which changes the kick's energy balance at third order per step only. It is
         // also the pressure the outputs show. A free-surface particle carries its Dirichlet
         // p = 0, not half its old pressure (measured, with the free-surface check of the
