@@ -197,3 +197,93 @@ fn the_tensile_term_of_the_shifting_keeps_pairs_apart_to_the_end_of_the_dam_brea
         "front error {tensile_front} with the term, {plain_front} without"
     );
 }
+
+/// The shift never moves a particle into a wall. Near the free surface Lind's shifting keeps
+/// only the part tangential to the surface, and at the contact line with a wall that tangent
+/// can point into the wall: with the tensile term the a/100 gated dam break and the a/200 one
+/// drove a particle against the back wall's face, where its pressure row was nearly singular,
+/// and blew up (BENCHMARKS.md, "The tensile term"). Here one step of the a/25 column on a
+/// jittered lattice sets up densities, surface flags and velocities, and the shifting system
+/// then runs once more alone: no fluid particle within one spacing of a boundary particle may
+/// be shifted against that particle's normal. Without the wall's part of the system 6 of the
+/// 34 shifted (particle, wall particle) pairs within one spacing are, beside the floor and the
+/// back wall (measured while writing this test).
+#[test]
+fn the_tensile_shifting_never_pushes_a_particle_into_a_wall() {
+    use bevy_ecs::system::RunSystemOnce;
+    let case = common::load_case(
+        "dam_break_2d.ron",
+        &[
+            "spacing_m=0.00584",
+            "shifting=Some(Lind(coefficient: 2.0, tensile_correction: 0.2))",
+        ],
+    );
+    let dx = case.spacing_m;
+    let block = &case.fluid_blocks[0];
+    let (nx, ny) = (
+        ((block.max_m[0] - block.min_m[0]) / dx).round() as usize,
+        ((block.max_m[1] - block.min_m[1]) / dx).round() as usize,
+    );
+    // A jitter of a quarter spacing per axis from a linear congruential sequence, kept off the
+    // walls' faces.
+    let mut state = 12345u64;
+    let mut uniform = move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+    };
+    let mut positions = Vec::new();
+    for iy in 0..ny {
+        for ix in 0..nx {
+            let x = ((ix as f64 + 0.5) * dx + 0.5 * dx * uniform()).max(0.1 * dx);
+            let y = ((iy as f64 + 0.5) * dx + 0.5 * dx * uniform()).max(0.1 * dx);
+            positions.push(DVec2::new(x, y));
+        }
+    }
+    // The collapse's flow, outwards and down, so the shift's coefficient A h |u| dt is not zero.
+    let velocities: Vec<DVec2> = positions
+        .iter()
+        .map(|p| DVec2::new(p.x / block.max_m[1], -p.y / block.max_m[1]))
+        .collect();
+    let mut sim = Simulation::new(&case);
+    sim.replace_fluid(&positions, &velocities);
+    sim.step().expect("one step");
+    let before = sim.arrays::<DVec2>().position.clone();
+    sim.world
+        .run_system_once(isph::systems::lind2012_shifting::shift_particles::<DVec2>)
+        .expect("the shifting system runs");
+    let a = sim.arrays::<DVec2>();
+    let list = sim.world.resource::<NeighbourList>();
+    let (mut beside_wall_shifted, mut into_wall) = (0, Vec::new());
+    for i in (0..a.len()).filter(|&i| a.kind[i].is_fluid()) {
+        let dr = a.position[i] - before[i];
+        for &j in list.of(i) {
+            let j = j as usize;
+            if a.kind[j].is_fluid() || (before[i] - a.position[j]).length() >= dx {
+                continue;
+            }
+            if dr.length() > 1e-6 * dx {
+                beside_wall_shifted += 1;
+            }
+            let into = dr.dot(a.normal[j]);
+            if into < -1e-12 * dx {
+                into_wall.push((before[i], into / dx));
+            }
+        }
+    }
+    println!(
+        "{beside_wall_shifted} shifted (particle, wall particle) pairs within one spacing; \
+         {} of them into the wall",
+        into_wall.len()
+    );
+    assert!(
+        beside_wall_shifted > 20,
+        "too few particles beside a wall were shifted to test anything"
+    );
+    assert!(
+        into_wall.is_empty(),
+        "shifted into a wall (position, shift along the wall's normal in spacings): {:?}",
+        &into_wall[..into_wall.len().min(5)]
+    );
+}

@@ -7,7 +7,9 @@
 //! surface are not shifted at all. The shift is capped at a fraction of the spacing.
 //! With `tensile_correction: R` > 0 each neighbour's share of the shift's gradient carries
 //! Lind et al.'s tensile weight 1 + R (W_ij / W(dx))^4 (eqs. 21-24), which pushes close
-//! pairs apart; near the surface that part alone shifts a particle, along the surface.
+//! pairs apart; near the surface that part alone shifts a particle, along the surface. With
+//! the term the shift is also kept out of the walls: within one spacing of a boundary
+//! particle, no part of it points against the wall's normal.
 
 use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
@@ -89,6 +91,27 @@ pub fn shift_particles<V: Vector>(
                 let g = grad_c.norm();
                 if g > 0.0 {
                     dr = dr.tangential_to(grad_c * (1.0 / g));
+                }
+            }
+            // The wall is impermeable to the shift too: with the tensile term, within one
+            // spacing of a boundary particle the part of the shift against its normal is
+            // dropped. Near the surface the tangent above can point into the wall at the
+            // contact line, and the tensile part then drives a particle against the wall's
+            // face, where its pressure row is nearly singular (the a/100 gated dam break and
+            // the a/200 one blew up so). The plain shifting is left as published: it pushes
+            // into a wall rarely, but applied there this changes the default case's run
+            // (1,168 steps at a/50 instead of 1,152), and every figure recorded with it.
+            if tensile_correction > 0.0 {
+                for &j in list.of(i) {
+                    let j = j as usize;
+                    if a.kind[j].is_fluid() {
+                        continue;
+                    }
+                    let r = params.separation(a.position[i], a.position[j]).norm();
+                    let into_wall = dr.dot(a.normal[j]);
+                    if r < params.spacing_m && into_wall < 0.0 {
+                        dr = dr - a.normal[j] * into_wall;
+                    }
                 }
             }
             let len = dr.norm();
