@@ -114,3 +114,51 @@ fn stability_classes_follow_the_summary() {
         "non-finite values"
     );
 }
+
+/// Every shipped study (assets/studies/*.ron) parses, and every one of its series at every
+/// point is a valid case: a typo in a study's override would otherwise surface only when
+/// the study reaches that run, possibly hours in.
+#[test]
+fn every_shipped_study_resolves_to_valid_cases() {
+    let dir = common::repo_root().join("assets/studies");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .expect("assets/studies")
+        .map(|e| e.expect("entry").path())
+        .filter(|p| p.extension().is_some_and(|x| x == "ron"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 6, "shipped studies: {files:?}");
+    let mut runs = 0;
+    for file in &files {
+        let study = isph::study::Study::load(file).unwrap_or_else(|e| panic!("{e:#}"));
+        let case_path = file.parent().expect("folder").join(&study.case);
+        if let Some(peers) = &study.peers {
+            let peers = file.parent().expect("folder").join(peers);
+            assert!(
+                peers.exists(),
+                "{}: peers file {}",
+                file.display(),
+                peers.display()
+            );
+        }
+        for series in &study.series {
+            for point in &study.points {
+                let mut overrides = series.set.clone();
+                overrides.extend(point.set.iter().cloned());
+                Case::load_with_overrides(&case_path, &overrides).unwrap_or_else(|e| {
+                    panic!(
+                        "{}: series {:?} at {:?}: {e}",
+                        file.display(),
+                        series.label,
+                        point.label
+                    )
+                });
+                runs += 1;
+            }
+        }
+    }
+    println!(
+        "{} studies, {runs} runs, every one a valid case",
+        files.len()
+    );
+}
