@@ -449,11 +449,11 @@ pub enum Shifting {
         /// gradient vanishes as two particles meet, so without the term a close pair barely
         /// pushes itself apart; with R = 0.2 (Lind et al.'s value) a pair at a twentieth of
         /// a spacing repels about twice as strongly as a neighbour one spacing away
-        /// (Wendland C2, 2.6 spacings of support). In the dam break to T = 3.5 it keeps the
-        /// closest pair at 0.68-0.70 spacings (0.033-0.106 without it) and lowers the front
-        /// error; at a/200, and at a/100 with the lifted gate, a particle on the back wall's
-        /// face blows up with it (BENCHMARKS.md, "The tensile term"), so it is off by
-        /// default. 0: no tensile term.
+        /// (Wendland C2, 2.6 spacings of support). With the term the shift also loses its
+        /// part into a wall within one spacing of it. In the dam break to T = 3.5 it keeps
+        /// the closest pair at 0.65-0.71 spacings from a/25 to a/200 (0.022-0.106 without
+        /// it) and lowers the front error (BENCHMARKS.md, "The tensile term"). Off by
+        /// default, so the figures recorded with the default case stand. 0: no tensile term.
         #[serde(default)]
         tensile_correction: f64,
     },
