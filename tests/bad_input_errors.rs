@@ -261,6 +261,7 @@ fn bad_override_names_the_key() {
     for (set, key) in [
         ("ppe.relaxation_time_s=-1e-4", "ppe.relaxation_time_s"),
         ("backend=Tpu", "Tpu"),
+        ("gpu.spmv=Ell", "Ell"),
         // The dam break has a free surface, where the split kick is not stable.
         ("time.integrator=KickDriftKick", "time.integrator"),
         ("time.integrator=Leapfrog", "Leapfrog"),

@@ -6,6 +6,7 @@
 mod common;
 use isph::driver::{run_case, RunOptions};
 use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
+use isph::gpu::device::SpmvLayout;
 use isph::gpu::{CpuBackend, GpuContext};
 use isph::prelude::*;
 use isph::sim_core::case::{CellOperator, MgCycle, MgShape};
@@ -146,6 +147,70 @@ fn device_mgcg_solves_the_dam_break_ppe_like_the_cpu() {
             info_cpu.iterations
         );
     }
+}
+
+/// The three device layouts of the matrix (`gpu.spmv`) give the same MGCG solve of a
+/// dam-break PPE: each meets 1e-8 in f64, within 1e-7 of the CSR solve's solution and
+/// within one sync batch per refinement pass of its iterations. The case key reaches the
+/// solve of a scheduled run.
+#[test]
+fn every_spmv_layout_solves_the_dam_break_ppe_like_csr() {
+    let Some(ctx) = device() else { return };
+    let (a, b, cells) = frozen(&[], 30);
+    let (op, cycle, shape) = VARIANTS[0];
+    let tol = 1e-8;
+    let mut csr: Option<(Vec<f64>, usize)> = None;
+    for layout in [
+        SpmvLayout::Csr,
+        SpmvLayout::SlicedEll,
+        SpmvLayout::VectorCsr,
+    ] {
+        let mut pcg = DevicePcg::new(ctx.clone());
+        pcg.spmv_layout = layout;
+        let mut mg = multigrid(op, cycle, shape);
+        mg.set_geometry(cells.clone());
+        mg.setup(&a);
+        let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
+        let mut x = vec![0.0; a.rows];
+        let info = pcg
+            .solve(&a, &b, &mut x, &pre, tol, 1000)
+            .expect("device MGCG");
+        assert!(
+            info.relative_residual <= tol,
+            "{layout:?}: f64 residual {:.2e}",
+            info.relative_residual
+        );
+        match &csr {
+            None => csr = Some((x, info.iterations)),
+            Some((x_csr, it_csr)) => {
+                let diff: Vec<f64> = x.iter().zip(x_csr).map(|(p, q)| p - q).collect();
+                let rel = norm(&diff) / norm(x_csr);
+                println!(
+                    "{layout:?}: {} iterations (CSR {it_csr}), |x - x_csr| / |x_csr| = {rel:.2e}",
+                    info.iterations
+                );
+                assert!(rel < 1e-7, "{layout:?}: solutions differ by {rel:.2e}");
+                assert!(
+                    info.iterations.abs_diff(*it_csr) <= 4 * info.refinement_passes,
+                    "{layout:?}: {} iterations against CSR's {it_csr}",
+                    info.iterations
+                );
+            }
+        }
+    }
+    let case = common::load_case(
+        "dam_break_2d.ron",
+        &["spacing_m=0.00584", "backend=Gpu", "gpu.spmv=SlicedEll"],
+    );
+    let mut sim = Simulation::new(&case);
+    sim.step().expect("step");
+    let name = sim
+        .world
+        .resource::<isph::systems::pressure_solve::PressureSolverRes>()
+        .0
+        .name();
+    assert!(name.contains("spmv=SlicedEll"), "{name}");
+    assert!(sim.world.resource::<SolverStats>().iterations_total > 0);
 }
 
 #[test]

@@ -4,7 +4,10 @@
 //! solver iterations per step and device memory per particle.
 //!
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
-//!  [--backends cpu,gpu] [--solvers cg,mgcg]`
+//!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]`
+//!
+//! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
+//! is timed on the last step's PPE matrix either way.
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -21,7 +24,7 @@ use std::time::Instant;
 /// Fluid volume of dam_break_3d: a x 2a x a/2 with a = 0.146 m.
 const FLUID_VOLUME_M3: f64 = 0.146 * 0.292 * 0.073;
 
-fn case(spacing_m: f64, solver: &str) -> Case {
+fn case(spacing_m: f64, solver: &str, spmv: &str) -> Case {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_3d.ron");
     let solver = match solver {
         "cg" => "Cg(tol: 1.0e-8, max_iter: 20000)",
@@ -29,7 +32,11 @@ fn case(spacing_m: f64, solver: &str) -> Case {
     };
     Case::load_with_overrides(
         &path,
-        &[format!("spacing_m={spacing_m}"), format!("solver={solver}")],
+        &[
+            format!("spacing_m={spacing_m}"),
+            format!("solver={solver}"),
+            format!("gpu.spmv={spmv}"),
+        ],
     )
     .expect("case")
 }
@@ -130,6 +137,16 @@ fn main() {
         .split(',')
         .map(String::from)
         .collect();
+    // The layout of the device solve's matrices (every layout's product is timed anyway).
+    let spmv = match arg(&args, "--spmv").unwrap_or("csr") {
+        "csr" => "Csr",
+        "sell" => "SlicedEll",
+        "vector" => "VectorCsr",
+        other => {
+            eprintln!("error: --spmv {other}: expected csr, sell or vector");
+            std::process::exit(2);
+        }
+    };
     let gpu = WgpuBackend::shared();
     match &gpu {
         Ok(g) => {
@@ -170,7 +187,7 @@ fn main() {
         };
         let spacing_m = (FLUID_VOLUME_M3 / n).cbrt();
         for solver in &solvers {
-            let c = case(spacing_m, solver);
+            let c = case(spacing_m, solver, spmv);
             for backend in &backends {
                 let label = format!("{backend} {solver}");
                 let b = match backend.as_str() {
@@ -222,7 +239,7 @@ fn host_memory_bytes() -> f64 {
 /// bytes each keeps on the device.
 fn operator_comparison(sim: &Simulation) {
     use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
-    use isph::gpu::device::{time_launches, DeviceArray, DeviceMatrix, GpuContext};
+    use isph::gpu::device::{time_launches, DeviceArray, DeviceMatrix, GpuContext, SpmvLayout};
     let ctx = GpuContext::shared().expect("device");
     let snap = sim
         .world
@@ -249,33 +266,64 @@ fn operator_comparison(sim: &Simulation) {
         periodic: params.periodic,
     };
     let mut op = MatrixFreeOperator::new();
-    let mut m = DeviceMatrix::new();
+    let layouts = [
+        SpmvLayout::Csr,
+        SpmvLayout::SlicedEll,
+        SpmvLayout::VectorCsr,
+    ];
+    let mut matrices: Vec<DeviceMatrix> = layouts
+        .iter()
+        .map(|&l| DeviceMatrix::with_layout(l))
+        .collect();
     let mut x = DeviceArray::new("x");
     let mut y = DeviceArray::new("y");
-    let ready = op
+    let mut ready = op
         .upload(&ctx, &particles)
-        .and_then(|_| m.upload(&ctx, a))
         .and_then(|_| x.upload_f64(&ctx, &vec![1.0; a.rows]))
         .and_then(|_| y.reserve(&ctx, a.rows));
+    let mut upload_ms = Vec::new();
+    for m in &mut matrices {
+        let t = Instant::now();
+        ready = ready.and_then(|_| m.upload(&ctx, a));
+        upload_ms.push(1e3 * t.elapsed().as_secs_f64());
+    }
     if let Err(e) = ready {
         println!("  operator comparison skipped: {e}");
         return;
     }
     let repeats = 20;
-    let (assembled, _u): (Vec<_>, Vec<_>) = m.spmv(&ctx, x.view(), y.view()).into_iter().unzip();
     let (free, _u2) = op.apply(&ctx, x.view(), y.view());
-    // Once each first: flushes the uploads and warms the pipelines.
-    time_launches(&ctx, &assembled, 1).expect("assembled");
     let free = [free];
+    // Once first: flushes the uploads and warms the pipeline.
     time_launches(&ctx, &free, 1).expect("matrix-free");
-    let t_a = time_launches(&ctx, &assembled, repeats).expect("assembled");
     let t_f = time_launches(&ctx, &free, repeats).expect("matrix-free");
     println!(
-        "  PPE operator on the device, {} rows: assembled {:.3} ms ({:.0} B/row held), matrix-free {:.3} ms ({:.0} B/row held)",
+        "  PPE operator on the device, {} rows, {} nonzeros: matrix-free {:.3} ms ({:.0} B/row held)",
         a.rows,
-        1e3 * t_a,
-        m.bytes() as f64 / a.rows as f64,
+        a.col.len(),
         1e3 * t_f,
         op.bytes() as f64 / a.rows as f64
     );
+    for ((m, layout), up_ms) in matrices.iter().zip(layouts).zip(upload_ms) {
+        let (launches, _u): (Vec<_>, Vec<_>) = m.spmv(&ctx, x.view(), y.view()).into_iter().unzip();
+        time_launches(&ctx, &launches, 1).expect("assembled");
+        let t = time_launches(&ctx, &launches, repeats).expect("assembled");
+        // The matrix's own traffic: values and columns of every stored entry, and the row
+        // (or slice) starts; the vector reads hit the cache as far as the ordering allows.
+        let stored = m.stored_entries() as f64;
+        let starts = match layout {
+            SpmvLayout::SlicedEll => a.rows.div_ceil(32),
+            _ => a.rows,
+        } as f64;
+        let matrix_gb_s = (8.0 * stored + 4.0 * starts) / t / 1e9;
+        println!(
+            "    assembled {:<9} {:.3} ms  {:.1} GB/s of matrix  stored/nonzeros {:.3}  {:.0} B/row held  upload {:.1} ms",
+            format!("{layout:?}"),
+            1e3 * t,
+            matrix_gb_s,
+            stored / a.col.len() as f64,
+            m.bytes() as f64 / a.rows as f64,
+            up_ms
+        );
+    }
 }

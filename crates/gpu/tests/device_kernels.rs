@@ -4,6 +4,7 @@
 //! test command sets it after installing Mesa's software Vulkan driver), where they fail.
 
 use gpu::device::pcg::{DevicePcg, DevicePreconditioner};
+use gpu::device::SpmvLayout;
 use gpu::{ComputeBackend, CpuBackend, WgpuBackend};
 use sim_core::grid::CellGrid;
 use sim_core::linalg::CsrMatrix;
@@ -109,31 +110,89 @@ fn random_matrix(rng: &mut Rng, rows: usize, per_row: usize) -> CsrMatrix {
 fn sparse_products_match_the_cpu() {
     let Some(gpu) = device() else { return };
     let mut rng = Rng(11);
+    // 1,000 rows: not a whole number of 32-row slices; 60,000 rows x 60: past one dispatch
+    // axis for the 8-threads-per-row kernel.
     for (rows, per_row) in [(1, 1), (1000, 20), (60_000, 60)] {
         let a = random_matrix(&mut rng, rows, per_row);
         let x = rng.vec(rows);
-        let (mut y_gpu, mut y_cpu) = (vec![0.0; rows], vec![0.0; rows]);
-        gpu.spmv(&a, &x, &mut y_gpu);
+        let mut y_cpu = vec![0.0; rows];
         CpuBackend.spmv(&a, &x, &mut y_cpu);
-        // Split into row blocks of at most 5,000 nonzeros (as a matrix beyond one binding
-        // is): the same products.
-        let mut split = WgpuBackend::new(gpu.context().clone());
-        split.max_block_words = Some(5000);
-        let mut y_split = vec![0.0; rows];
-        split.spmv(&a, &x, &mut y_split);
-        assert_eq!(y_split, y_gpu, "{rows} rows: split matrix");
-        for r in 0..rows {
-            let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
-                .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
-                .sum();
-            assert!(
-                (y_gpu[r] - y_cpu[r]).abs() <= 1e-6 * scale,
-                "row {r} of {rows}: {} against {}",
-                y_gpu[r],
-                y_cpu[r]
-            );
+        let mut y_csr = vec![0.0; rows];
+        for layout in [
+            SpmvLayout::Csr,
+            SpmvLayout::SlicedEll,
+            SpmvLayout::VectorCsr,
+        ] {
+            let mut whole = WgpuBackend::new(gpu.context().clone());
+            whole.spmv_layout = layout;
+            let mut y_gpu = vec![0.0; rows];
+            whole.spmv(&a, &x, &mut y_gpu);
+            // Split into row blocks of at most 5,000 stored entries (as a matrix beyond one
+            // binding is): the same products, bit for bit.
+            let mut split = WgpuBackend::new(gpu.context().clone());
+            split.spmv_layout = layout;
+            split.max_block_words = Some(5000);
+            let mut y_split = vec![0.0; rows];
+            split.spmv(&a, &x, &mut y_split);
+            assert_eq!(y_split, y_gpu, "{layout:?}, {rows} rows: split matrix");
+            for r in 0..rows {
+                let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
+                    .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
+                    .sum();
+                assert!(
+                    (y_gpu[r] - y_cpu[r]).abs() <= 1e-6 * scale,
+                    "{layout:?}, row {r} of {rows}: {} against {}",
+                    y_gpu[r],
+                    y_cpu[r]
+                );
+            }
+            if layout == SpmvLayout::Csr {
+                y_csr = y_gpu;
+            } else {
+                let same = y_gpu.iter().zip(&y_csr).filter(|(a, b)| a == b).count();
+                println!("{layout:?}, {rows} rows: {same} rows bit-identical to CSR");
+            }
         }
     }
+}
+
+/// The sliced layout on the host: every nonzero lands at slice start + 32 j + lane, and the
+/// padding is column 0 with value 0, so the stored entries are each slice's longest row times 32.
+#[test]
+fn sliced_ell_places_every_entry_and_pads_with_zeros() {
+    let mut rng = Rng(5);
+    let a = random_matrix(&mut rng, 100, 7);
+    let (starts, col, val) = gpu::device::sliced_ell(&a, 0, a.rows);
+    assert_eq!(starts.len(), 100usize.div_ceil(32) + 1);
+    let mut placed = 0;
+    for s in 0..starts.len() - 1 {
+        let rows = (32 * s)..(32 * (s + 1)).min(a.rows);
+        let longest = rows
+            .clone()
+            .map(|r| a.row_start[r + 1] - a.row_start[r])
+            .max()
+            .unwrap();
+        assert_eq!(starts[s + 1] - starts[s], 32 * longest as u32, "slice {s}");
+        for lane in 0..32 {
+            let r = 32 * s + lane;
+            let len = if r < a.rows {
+                a.row_start[r + 1] - a.row_start[r]
+            } else {
+                0
+            };
+            for j in 0..longest {
+                let k = starts[s] as usize + 32 * j + lane;
+                if j < len {
+                    let kc = a.row_start[r] + j;
+                    assert_eq!((col[k], val[k]), (a.col[kc], a.val[kc] as f32), "row {r}");
+                    placed += 1;
+                } else {
+                    assert_eq!((col[k], val[k]), (0, 0.0), "padding of row {r}");
+                }
+            }
+        }
+    }
+    assert_eq!(placed, a.col.len());
 }
 
 /// Random particles, cell-sorted as the neighbour search sorts them.

@@ -46,6 +46,10 @@ pub struct Case {
     /// `--backend` on the command line overrides it.
     #[serde(default)]
     pub backend: BackendChoice,
+    /// Settings of the GPU backend (ignored on the CPU): the sparse-matrix layout of the
+    /// device solve, `gpu: (spmv: SlicedEll)`.
+    #[serde(default)]
+    pub gpu: GpuOptions,
     /// What a non-converged pressure solve does.
     #[serde(default)]
     pub on_solver_failure: FailurePolicy,
@@ -374,6 +378,32 @@ pub enum BackendChoice {
     Gpu,
     /// The GPU if an adapter is found, else the CPU.
     Auto,
+}
+
+/// Settings of the GPU backend (the `gpu` key).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct GpuOptions {
+    /// How the device stores the PPE matrix and each multigrid level's operator.
+    #[serde(default)]
+    pub spmv: SpmvLayout,
+}
+
+/// Device storage of a sparse matrix, and so the kernel of its product (`gpu.spmv`).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum SpmvLayout {
+    /// Compressed rows, one thread per row ("scalar CSR"): neighbouring threads read
+    /// entries a whole row apart.
+    #[default]
+    Csr,
+    /// Sliced ELLPACK with slices of 32 rows (SELL-32-1; Kreutzer et al. 2014, SIAM J. Sci.
+    /// Comput. 36(5) C401): each slice is padded to its longest row and stored column-major,
+    /// so the 32 threads of a slice read 32 consecutive words at every step. Rows are in cell
+    /// order, so the rows of a slice are neighbouring particles of similar neighbour counts.
+    SlicedEll,
+    /// Compressed rows with 8 threads per row ("vector CSR"; Bell & Garland 2009, SC'09):
+    /// the threads of a row read consecutive entries and sum in workgroup memory.
+    VectorCsr,
 }
 
 /// Where the cell cycle sits in the preconditioner.

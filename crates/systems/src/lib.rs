@@ -132,7 +132,11 @@ impl Simulation {
         let mut world = World::new();
         let (fluid, wall, dummy) = setup::populate_world::<V>(&mut world, case);
         let pressure_solver: Box<dyn solver::PressureSolver> = match backend.device() {
-            Some(ctx) => Box::new(solver::device::DeviceSolver::from_choice(ctx, &case.solver)),
+            Some(ctx) => {
+                let mut solver = solver::device::DeviceSolver::from_choice(ctx, &case.solver);
+                solver.pcg.spmv_layout = case.gpu.spmv;
+                Box::new(solver)
+            }
             None => solver::solver_from_choice(&case.solver),
         };
         world.insert_resource(backend);

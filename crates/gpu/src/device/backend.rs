@@ -21,6 +21,8 @@ pub struct WgpuBackend {
     /// Cap on the words of one output or matrix block (default: one binding); tests lower it
     /// to exercise the splitting that large systems need.
     pub max_block_words: Option<usize>,
+    /// Layout of the matrix in [`ComputeBackend::spmv`] (the solve has its own setting).
+    pub spmv_layout: super::SpmvLayout,
 }
 
 /// A buffer made for one call.
@@ -43,6 +45,7 @@ impl WgpuBackend {
         Self {
             ctx,
             max_block_words: None,
+            spmv_layout: super::SpmvLayout::Csr,
         }
     }
 
@@ -228,7 +231,7 @@ impl ComputeBackend for WgpuBackend {
     }
 
     fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]) {
-        let mut m = super::DeviceMatrix::new();
+        let mut m = super::DeviceMatrix::with_layout(self.spmv_layout);
         m.max_block_nonzeros = self.max_block_words;
         m.upload(&self.ctx, a).expect("matrix fits the device");
         let (tx, ty) = (self.f32s("x", x), self.f32s("y", y));

@@ -13,6 +13,7 @@ pub mod pcg;
 pub mod shaders;
 
 use shaders::{KernelSource, MAX_GROUPS_X, WORKGROUP};
+pub use sim_core::case::SpmvLayout;
 use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 use thiserror::Error;
@@ -355,20 +356,27 @@ impl DeviceArray {
     }
 }
 
-/// A CSR matrix on the device, split into row blocks so that no block's arrays exceed one
+/// A sparse matrix on the device, split into row blocks so that no block's arrays exceed one
 /// storage binding (Vulkan allows at most 4 GiB per binding: about 13 M 3D particles' worth
-/// of nonzeros). Each block's row starts count from the block's first nonzero.
+/// of nonzeros). Stored in one of three layouts ([`SpmvLayout`]): CSR, with one thread or
+/// 8 threads per row in the product, or sliced ELL (SELL-32), whose blocks start on slice
+/// boundaries. Each block's row (or slice) starts count from the block's first stored entry.
 pub struct DeviceMatrix {
     blocks: Vec<MatrixBlock>,
     block_count: usize,
-    /// Cap on the nonzeros of one block (default: what one binding holds); tests lower it to
-    /// exercise the splitting.
+    /// The layout the next [`DeviceMatrix::upload`] writes and [`DeviceMatrix::spmv`] reads.
+    pub layout: SpmvLayout,
+    /// Cap on the stored entries of one block (default: what one binding holds); tests lower
+    /// it to exercise the splitting.
     pub max_block_nonzeros: Option<usize>,
+    /// Entries stored by the last upload (nonzeros plus the sliced layout's padding).
+    stored_entries: usize,
 }
 
 struct MatrixBlock {
     row0: usize,
     rows: usize,
+    /// Row starts (CSR) or slice starts (sliced ELL), relative to the block.
     rs: DeviceArray,
     col: DeviceArray,
     val: DeviceArray,
@@ -385,12 +393,50 @@ impl DeviceMatrix {
         Self {
             blocks: Vec::new(),
             block_count: 0,
+            layout: SpmvLayout::Csr,
             max_block_nonzeros: None,
+            stored_entries: 0,
+        }
+    }
+
+    pub fn with_layout(layout: SpmvLayout) -> Self {
+        Self {
+            layout,
+            ..Self::new()
         }
     }
 
     pub fn block_count(&self) -> usize {
         self.block_count
+    }
+
+    /// Entries the last upload stored: the nonzeros, plus the padding of the sliced layout.
+    pub fn stored_entries(&self) -> usize {
+        self.stored_entries
+    }
+
+    /// Rows a block grows by: one row, or one slice for the sliced layout (blocks must start
+    /// on slice boundaries).
+    fn row_unit(&self) -> usize {
+        match self.layout {
+            SpmvLayout::SlicedEll => shaders::SELL_SLICE,
+            SpmvLayout::Csr | SpmvLayout::VectorCsr => 1,
+        }
+    }
+
+    /// Entries stored for rows [r0, r1) (one unit of rows): their nonzeros, or the unit's
+    /// rows times its longest row for the sliced layout.
+    fn unit_entries(&self, a: &sim_core::linalg::CsrMatrix, r0: usize, r1: usize) -> usize {
+        match self.layout {
+            SpmvLayout::SlicedEll => {
+                let longest = (r0..r1)
+                    .map(|r| a.row_start[r + 1] - a.row_start[r])
+                    .max()
+                    .unwrap_or(0);
+                shaders::SELL_SLICE * longest
+            }
+            SpmvLayout::Csr | SpmvLayout::VectorCsr => a.row_start[r1] - a.row_start[r0],
+        }
     }
 
     pub fn upload(
@@ -404,21 +450,28 @@ impl DeviceMatrix {
             .unwrap_or(limit_words)
             .min(limit_words)
             .max(1);
+        let unit = self.row_unit();
         let mut count = 0;
+        let mut stored = 0;
         let mut r0 = 0;
         while r0 < a.rows || (a.rows == 0 && count == 0) {
-            // Rows [r0, r1) while the nonzeros fit the cap (and the row starts one binding).
-            let mut r1 = r0;
-            while r1 < a.rows
-                && a.row_start[r1 + 1] - a.row_start[r0] <= cap
-                && r1 - r0 + 2 <= limit_words
-            {
-                r1 += 1;
+            // Rows [r0, r1), a unit at a time, while the stored entries fit the cap (and the
+            // row starts one binding).
+            let (mut r1, mut entries) = (r0, 0);
+            while r1 < a.rows {
+                let next = (r1 + unit).min(a.rows);
+                let more = self.unit_entries(a, r1, next);
+                if entries + more > cap || next - r0 + 2 > limit_words {
+                    break;
+                }
+                entries += more;
+                r1 = next;
             }
             if r1 == r0 && a.rows > 0 {
+                let next = (r0 + unit).min(a.rows);
                 return Err(GpuError::TooLarge {
                     what: "matrix row",
-                    bytes: ((a.row_start[r0 + 1] - a.row_start[r0]) * 4) as u64,
+                    bytes: (self.unit_entries(a, r0, next) * 4) as u64,
                     limit: (cap * 4) as u64,
                 });
             }
@@ -432,16 +485,28 @@ impl DeviceMatrix {
                 });
             }
             let b = &mut self.blocks[count];
-            let (k0, k1) = (a.row_start[r0], a.row_start[r1]);
-            let rs: Vec<u32> = a.row_start[r0..=r1]
-                .iter()
-                .map(|&k| (k - k0) as u32)
-                .collect();
             b.row0 = r0;
             b.rows = r1 - r0;
-            b.rs.upload(ctx, &rs)?;
-            b.col.upload(ctx, &a.col[k0..k1])?;
-            b.val.upload_f64(ctx, &a.val[k0..k1])?;
+            match self.layout {
+                SpmvLayout::Csr | SpmvLayout::VectorCsr => {
+                    let (k0, k1) = (a.row_start[r0], a.row_start[r1]);
+                    let rs: Vec<u32> = a.row_start[r0..=r1]
+                        .iter()
+                        .map(|&k| (k - k0) as u32)
+                        .collect();
+                    b.rs.upload(ctx, &rs)?;
+                    b.col.upload(ctx, &a.col[k0..k1])?;
+                    b.val.upload_f64(ctx, &a.val[k0..k1])?;
+                }
+                SpmvLayout::SlicedEll => {
+                    let (ss, col, val) = sliced_ell(a, r0, r1);
+                    debug_assert_eq!(col.len(), entries);
+                    b.rs.upload(ctx, &ss)?;
+                    b.col.upload(ctx, &col)?;
+                    b.val.upload(ctx, &val)?;
+                }
+            }
+            stored += entries;
             count += 1;
             r0 = r1;
             if a.rows == 0 {
@@ -449,20 +514,26 @@ impl DeviceMatrix {
             }
         }
         self.block_count = count;
+        self.stored_entries = stored;
         Ok(())
     }
 
     /// y = A x: one launch per block.
     pub fn spmv(&self, ctx: &GpuContext, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
+        let (kernel, threads_per_row) = match self.layout {
+            SpmvLayout::Csr => ("spmv", 1),
+            SpmvLayout::SlicedEll => ("spmv_sell", 1),
+            SpmvLayout::VectorCsr => ("spmv_vector", shaders::VECTOR_CSR_LANES),
+        };
         self.blocks[..self.block_count]
             .iter()
             .map(|b| {
                 Launch::over(
                     ctx,
-                    "spmv",
+                    kernel,
                     Params::n(b.rows).with_c(b.row0 as u32),
                     &[b.rs.view(), b.col.view(), b.val.view(), x, y],
-                    b.rows,
+                    b.rows * threads_per_row,
                 )
             })
             .collect()
@@ -474,6 +545,55 @@ impl DeviceMatrix {
             .map(|b| b.rs.bytes() + b.col.bytes() + b.val.bytes())
             .sum()
     }
+}
+
+/// Rows [r0, r1) of `a` (r0 on a slice boundary) as SELL-32 arrays: slice starts relative to
+/// the block, then columns and f32 values, each slice column-major and padded to its longest
+/// row with column 0 and value 0. The last slice is padded to 32 rows.
+pub fn sliced_ell(
+    a: &sim_core::linalg::CsrMatrix,
+    r0: usize,
+    r1: usize,
+) -> (Vec<u32>, Vec<u32>, Vec<f32>) {
+    use rayon::prelude::*;
+    const C: usize = shaders::SELL_SLICE;
+    let slices = (r1 - r0).div_ceil(C);
+    let rows_of = |s: usize| (r0 + s * C)..(r0 + (s + 1) * C).min(r1);
+    let longest: Vec<usize> = (0..slices)
+        .into_par_iter()
+        .map(|s| {
+            rows_of(s)
+                .map(|r| a.row_start[r + 1] - a.row_start[r])
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    let mut starts = Vec::with_capacity(slices + 1);
+    starts.push(0u32);
+    for w in &longest {
+        starts.push(starts.last().copied().unwrap_or(0) + (C * w) as u32);
+    }
+    let total = *starts.last().unwrap_or(&0) as usize;
+    let mut col = vec![0u32; total];
+    let mut val = vec![0f32; total];
+    // Each slice's own stretch of the two arrays, filled in parallel.
+    let mut pieces = Vec::with_capacity(slices);
+    let (mut col_rest, mut val_rest) = (&mut col[..], &mut val[..]);
+    for w in &longest {
+        let (c, cr) = col_rest.split_at_mut(C * w);
+        let (v, vr) = val_rest.split_at_mut(C * w);
+        pieces.push((c, v));
+        (col_rest, val_rest) = (cr, vr);
+    }
+    pieces.into_par_iter().enumerate().for_each(|(s, (c, v))| {
+        for (lane, r) in rows_of(s).enumerate() {
+            for (j, k) in (a.row_start[r]..a.row_start[r + 1]).enumerate() {
+                c[j * C + lane] = a.col[k];
+                v[j * C + lane] = a.val[k] as f32;
+            }
+        }
+    });
+    (starts, col, val)
 }
 
 /// One recorded kernel launch: replayed every iteration without re-creating anything.

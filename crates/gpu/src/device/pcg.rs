@@ -14,7 +14,9 @@
 //! or three passes.
 
 use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW};
-use super::{encode, DeviceArray, DeviceMatrix, GpuContext, GpuError, Launch, Params, View};
+use super::{
+    encode, DeviceArray, DeviceMatrix, GpuContext, GpuError, Launch, Params, SpmvLayout, View,
+};
 use crate::cpu::CpuBackend;
 use crate::ComputeBackend;
 use sim_core::linalg::CsrMatrix;
@@ -149,6 +151,8 @@ impl LevelBuffers {
 pub struct DevicePcg {
     ctx: Arc<GpuContext>,
     pub sync_every: usize,
+    /// Layout of the particle matrix and of every level's operator (the case's `gpu.spmv`).
+    pub spmv_layout: SpmvLayout,
     /// The particle matrix (split into row blocks when it exceeds one binding).
     pub a0: DeviceMatrix,
     d0: DeviceArray,
@@ -173,6 +177,7 @@ impl DevicePcg {
         Self {
             ctx,
             sync_every: DEFAULT_SYNC_EVERY,
+            spmv_layout: SpmvLayout::Csr,
             a0: DeviceMatrix::new(),
             d0: DeviceArray::new("inverse diagonal"),
             parent0: DeviceArray::new("particle cells"),
@@ -350,6 +355,7 @@ impl DevicePcg {
     ) -> Result<(), GpuError> {
         let ctx = self.ctx.clone();
         let n = a.rows;
+        self.a0.layout = self.spmv_layout;
         self.a0.upload(&ctx, a)?;
         let inv: Vec<f64> = a
             .diagonal()
@@ -387,6 +393,7 @@ impl DevicePcg {
             }
             for (lv, buf) in mg.levels.iter().zip(self.levels.iter_mut()) {
                 buf.rows = lv.a.rows;
+                buf.a.layout = self.spmv_layout;
                 buf.a.upload(&ctx, lv.a)?;
                 buf.d.upload_f64(&ctx, lv.inv_diag)?;
                 buf.parent.upload(&ctx, lv.parent)?;

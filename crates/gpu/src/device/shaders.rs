@@ -58,6 +58,71 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// Rows per slice of the sliced-ELL layout (a warp on NVIDIA; half a wavefront on AMD).
+pub const SELL_SLICE: usize = 32;
+/// Threads per row of the vector-CSR product.
+pub const VECTOR_CSR_LANES: usize = 8;
+
+/// y = A x for a sliced-ELL matrix (SELL-32; Kreutzer et al. 2014): rows in slices of 32,
+/// each slice padded to its longest row and stored column-major, so entry j of the slice's
+/// row `lane` sits at `slice_start[s] + 32 j + lane` and the 32 threads of a slice read
+/// consecutive words. Padding holds column 0 and value 0. Row blocks as for `spmv`.
+pub const SPMV_SELL: KernelSource = KernelSource {
+    name: "spmv_sell",
+    body: r#"
+@group(0) @binding(1) var<storage, read> slice_start: array<u32>;
+@group(0) @binding(2) var<storage, read> col: array<u32>;
+@group(0) @binding(3) var<storage, read> vals: array<f32>;
+@group(0) @binding(4) var<storage, read> x: array<f32>;
+@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let r = index(g, nw);
+    if (r >= prm.n) { return; }
+    let s = r / 32u;
+    var acc = 0.0;
+    for (var k = slice_start[s] + r % 32u; k < slice_start[s + 1u]; k = k + 32u) {
+        acc = acc + vals[k] * x[col[k]];
+    }
+    y[r + prm.c] = acc;
+}
+"#,
+};
+
+/// y = A x for a CSR matrix with 8 threads per row (vector CSR; Bell & Garland 2009): the
+/// threads of a row read consecutive entries, then sum their 8 partials as a tree in
+/// workgroup memory. A workgroup of 256 threads takes 32 rows. Row blocks as for `spmv`.
+pub const SPMV_VECTOR: KernelSource = KernelSource {
+    name: "spmv_vector",
+    body: r#"
+@group(0) @binding(1) var<storage, read> row_start: array<u32>;
+@group(0) @binding(2) var<storage, read> col: array<u32>;
+@group(0) @binding(3) var<storage, read> vals: array<f32>;
+@group(0) @binding(4) var<storage, read> x: array<f32>;
+@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+var<workgroup> part: array<f32, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
+        @builtin(local_invocation_index) l: u32) {
+    let r = (wg.x + wg.y * nw.x) * 32u + l / 8u;
+    let lane = l % 8u;
+    var acc = 0.0;
+    if (r < prm.n) {
+        for (var k = row_start[r] + lane; k < row_start[r + 1u]; k = k + 8u) {
+            acc = acc + vals[k] * x[col[k]];
+        }
+    }
+    part[l] = acc;
+    workgroupBarrier();
+    if (lane < 4u) { part[l] = part[l] + part[l + 4u]; }
+    workgroupBarrier();
+    if (lane < 2u) { part[l] = part[l] + part[l + 2u]; }
+    workgroupBarrier();
+    if (lane == 0u && r < prm.n) { y[r + prm.c] = part[l] + part[l + 1u]; }
+}
+"#,
+};
+
 /// First stage of a dot product: each workgroup sums a grid-stride share of a . b and writes
 /// one partial sum (a tree reduction in workgroup memory). `prm.a` = number of threads.
 pub const DOT_PARTIAL: KernelSource = KernelSource {
@@ -457,8 +522,10 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 17] = [
+pub const ALL: [&KernelSource; 19] = [
     &SPMV,
+    &SPMV_SELL,
+    &SPMV_VECTOR,
     &DOT_PARTIAL,
     &DOT_FINAL,
     &CG_UPDATE,

@@ -58,7 +58,12 @@ impl PressureSolver for DeviceSolver {
             DeviceMethod::Jacobi => "jacobi",
             DeviceMethod::Multigrid(m) => m.name(),
         };
-        format!("device-cg(preconditioner={p})")
+        // The layout is named only when it is not the default, so that records of CSR runs
+        // keep their solver name.
+        match self.pcg.spmv_layout {
+            gpu::device::SpmvLayout::Csr => format!("device-cg(preconditioner={p})"),
+            l => format!("device-cg(preconditioner={p}, spmv={l:?})"),
+        }
     }
 
     fn params(&self) -> &SolveParams {
