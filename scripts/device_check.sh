@@ -1,23 +1,56 @@
 #!/usr/bin/env bash
-# The GPU checks for a machine with a real GPU (issue 6's benchmark), as one short script.
-# Build here first (`cargo build --release --bin gpu_bench --bin isph`), then on the GPU
-# machine run `bash scripts/device_check.sh [OUT_DIR]` with target/release/isph and
-# target/release/gpu_bench carried along (about 33 MB).
-# It prints the adapter, runs the dam-break backend comparison at a/50 and the gpu_bench
-# report (1M, 4M and the largest count that fits; every SpMV layout's product is timed, and
-# SPMV=csr|sell|vector picks the solve's), and writes everything to OUT_DIR.
+# The GPU checks for a machine with a real GPU (issue 6's benchmark), as one short script,
+# in the order of what only a GPU can tell, so that a session cut short keeps the most:
+#   1. the device kernels' tests on the real device (about a minute);
+#   2. the gpu_bench report on the GPU with MGCG at 1 M, 4 M and the largest count that fits
+#      (us per particle-step, per-stage time, device bytes per particle, and every SpMV
+#      layout's product time at each count);
+#   3. the GPU with CG at 4 M (the MGCG-against-CG ratio on the device);
+#   4. the a/50 dam break on both backends (compare the front in the two probes.csv);
+#   5. the CPU rows at 1 M, the same machine's baseline.
+# With the default time limits the whole script stays under 10 minutes (one device call).
+# Build here first:
+#   cargo build --release --bin gpu_bench --bin isph
+#   cargo test --release -p gpu --test device_kernels --no-run
+#   cp "$(ls -t target/release/deps/device_kernels-* | grep -v '\.d$' | head -1)" \
+#       target/release/device_kernels
+# then on the GPU machine run `bash scripts/device_check.sh [OUT_DIR]` with
+# target/release/{isph,gpu_bench,device_kernels} carried along (about 41 MB). Every part
+# writes to OUT_DIR as it goes. Environment: PARTICLES, CG_PARTICLES and CPU_PARTICLES (the
+# counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the solve's layout), and time
+# limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-${OUT:-out/device_check}}"
 mkdir -p "$out"
 bin=target/release
+steps="${STEPS:-3}"
+spmv="${SPMV:-csr}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 command -v nvidia-smi >/dev/null && nvidia-smi | tee "$out/nvidia-smi.txt"
-# 1. Correctness on the real device: a/50 dam break on both backends (about a minute).
-"$bin/isph" run assets/cases/dam_break_2d.ron --backend gpu --out "$out/dam_break_gpu" \
-    --no-vtk --no-pictures --no-rrd 2>&1 | tail -3 | tee "$out/dam_break_gpu.txt"
-"$bin/isph" run assets/cases/dam_break_2d.ron --backend cpu --out "$out/dam_break_cpu" \
-    --no-vtk --no-pictures --no-rrd 2>&1 | tail -3 | tee "$out/dam_break_cpu.txt"
-# 2. The benchmark report (per-stage time, us/particle-step, device memory per particle).
-timeout "${BENCH_TIMEOUT_S:-420}" "$bin/gpu_bench" --particles "${PARTICLES:-1e6,4e6,max}" \
-    --steps "${STEPS:-3}" --warmup 1 --spmv "${SPMV:-csr}" 2>&1 | tee "$out/gpu_bench.txt"
+# 1. The kernels against the CPU on random data, on this device (ISPH_REQUIRE_GPU: fail,
+#    not skip, if the adapter is missing).
+tests="$bin/device_kernels"
+[ -x "$tests" ] || tests=$(ls -t "$bin"/deps/device_kernels-* 2>/dev/null | grep -v '\.d$' | head -1)
+if [ -n "$tests" ]; then
+    ISPH_REQUIRE_GPU=1 timeout "${TEST_TIMEOUT_S:-60}" "$tests" --test-threads 1 2>&1 \
+        | tee "$out/device_kernels.txt"
+else
+    echo "no device_kernels test binary in $bin: part 1 skipped" | tee "$out/device_kernels.txt"
+fi
+# 2. MGCG on the GPU at the issue's counts and the largest that fits.
+timeout "${GPU_TIMEOUT_S:-240}" "$bin/gpu_bench" --particles "${PARTICLES:-1e6,4e6,max}" \
+    --backends gpu --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" 2>&1 \
+    | tee "$out/gpu_bench_gpu_mgcg.txt"
+# 3. CG on the GPU at 4 M.
+timeout "${CG_TIMEOUT_S:-90}" "$bin/gpu_bench" --particles "${CG_PARTICLES:-4e6}" --backends gpu --solvers cg \
+    --steps "$steps" --warmup 1 --spmv "$spmv" 2>&1 | tee "$out/gpu_bench_gpu_cg.txt"
+# 4. Correctness of a whole run on the real device: a/50 dam break on both backends.
+for backend in gpu cpu; do
+    timeout "${DAM_TIMEOUT_S:-60}" "$bin/isph" run assets/cases/dam_break_2d.ron \
+        --backend "$backend" --out "$out/dam_break_$backend" --no-vtk --no-pictures --no-rrd \
+        2>&1 | tail -3 | tee "$out/dam_break_$backend.txt"
+done
+# 5. The CPU baseline of the same machine.
+timeout "${CPU_TIMEOUT_S:-60}" "$bin/gpu_bench" --particles "${CPU_PARTICLES:-1e6}" --backends cpu \
+    --solvers mgcg,cg --steps "$steps" --warmup 1 2>&1 | tee "$out/gpu_bench_cpu.txt"

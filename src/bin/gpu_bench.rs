@@ -277,9 +277,11 @@ fn operator_comparison(sim: &Simulation) {
         .collect();
     let mut x = DeviceArray::new("x");
     let mut y = DeviceArray::new("y");
-    let mut ready = op
-        .upload(&ctx, &particles)
-        .and_then(|_| x.upload_f64(&ctx, &vec![1.0; a.rows]))
+    // The matrix-free operator binds its neighbour index whole: on a device whose binding
+    // limit it exceeds, only the assembled layouts are timed.
+    let free_ready = op.upload(&ctx, &particles);
+    let mut ready = x
+        .upload_f64(&ctx, &vec![1.0; a.rows])
         .and_then(|_| y.reserve(&ctx, a.rows));
     let mut upload_ms = Vec::new();
     for m in &mut matrices {
@@ -292,18 +294,26 @@ fn operator_comparison(sim: &Simulation) {
         return;
     }
     let repeats = 20;
-    let (free, _u2) = op.apply(&ctx, x.view(), y.view());
-    let free = [free];
-    // Once first: flushes the uploads and warms the pipeline.
-    time_launches(&ctx, &free, 1).expect("matrix-free");
-    let t_f = time_launches(&ctx, &free, repeats).expect("matrix-free");
-    println!(
-        "  PPE operator on the device, {} rows, {} nonzeros: matrix-free {:.3} ms ({:.0} B/row held)",
+    print!(
+        "  PPE operator on the device, {} rows, {} nonzeros: ",
         a.rows,
-        a.col.len(),
-        1e3 * t_f,
-        op.bytes() as f64 / a.rows as f64
+        a.col.len()
     );
+    match free_ready {
+        Ok(()) => {
+            let (free, _u2) = op.apply(&ctx, x.view(), y.view());
+            let free = [free];
+            // Once first: flushes the uploads and warms the pipeline.
+            time_launches(&ctx, &free, 1).expect("matrix-free");
+            let t_f = time_launches(&ctx, &free, repeats).expect("matrix-free");
+            println!(
+                "matrix-free {:.3} ms ({:.0} B/row held)",
+                1e3 * t_f,
+                op.bytes() as f64 / a.rows as f64
+            );
+        }
+        Err(e) => println!("matrix-free not timed: {e}"),
+    }
     for ((m, layout), up_ms) in matrices.iter().zip(layouts).zip(upload_ms) {
         let (launches, _u): (Vec<_>, Vec<_>) = m.spmv(&ctx, x.view(), y.view()).into_iter().unzip();
         time_launches(&ctx, &launches, 1).expect("assembled");
