@@ -386,8 +386,18 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         diagonal_shift: if closed { 1e-9 * diag_mean } else { 0.0 },
         periodic: params.periodic,
     };
+    // Whole, and with the neighbour index split into blocks of at most 5,000 entries (as
+    // past one binding): the same products, bit for bit.
     let mut op = MatrixFreeOperator::new();
     op.upload(ctx, &particles).expect("upload");
+    let mut split = MatrixFreeOperator::new();
+    split.max_block_pairs = Some(5000);
+    split.upload(ctx, &particles).expect("upload");
+    assert!(
+        split.block_count() > 1,
+        "{case}: {} blocks",
+        split.block_count()
+    );
     let x: Vec<f64> = (0..a.rows)
         .map(|k| ((k * 7919) % 1000) as f64 / 500.0 - 1.0)
         .collect();
@@ -397,9 +407,15 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     xd.upload_f64(ctx, &x).expect("x");
     let mut yd = DeviceArray::new("y");
     yd.reserve(ctx, a.rows).expect("y");
-    let (launch, _u) = op.apply(ctx, xd.view(), yd.view());
-    time_launches(ctx, &[launch], 1).expect("run");
-    let y: Vec<f32> = ctx.read_words(yd.buffer(), a.rows).expect("read");
+    let run = |op: &MatrixFreeOperator| {
+        let (launches, _u): (Vec<_>, Vec<_>) =
+            op.apply(ctx, xd.view(), yd.view()).into_iter().unzip();
+        time_launches(ctx, &launches, 1).expect("run");
+        ctx.read_words::<f32>(yd.buffer(), a.rows).expect("read")
+    };
+    let y = run(&op);
+    let y_split = run(&split);
+    assert_eq!(y_split, y, "{case}: split neighbour index");
     let mut worst = 0.0f64;
     for r in 0..a.rows {
         let scale: f64 = (a.row_start[r]..a.row_start[r + 1])

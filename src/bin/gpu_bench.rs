@@ -277,8 +277,6 @@ fn operator_comparison(sim: &Simulation) {
         .collect();
     let mut x = DeviceArray::new("x");
     let mut y = DeviceArray::new("y");
-    // The matrix-free operator binds its neighbour index whole: on a device whose binding
-    // limit it exceeds, only the assembled layouts are timed.
     let free_ready = op.upload(&ctx, &particles);
     let mut ready = x
         .upload_f64(&ctx, &vec![1.0; a.rows])
@@ -301,15 +299,16 @@ fn operator_comparison(sim: &Simulation) {
     );
     match free_ready {
         Ok(()) => {
-            let (free, _u2) = op.apply(&ctx, x.view(), y.view());
-            let free = [free];
+            let (free, _u2): (Vec<_>, Vec<_>) =
+                op.apply(&ctx, x.view(), y.view()).into_iter().unzip();
             // Once first: flushes the uploads and warms the pipeline.
             time_launches(&ctx, &free, 1).expect("matrix-free");
             let t_f = time_launches(&ctx, &free, repeats).expect("matrix-free");
             println!(
-                "matrix-free {:.3} ms ({:.0} B/row held)",
+                "matrix-free {:.3} ms ({:.0} B/row held, {} index blocks)",
                 1e3 * t_f,
-                op.bytes() as f64 / a.rows as f64
+                op.bytes() as f64 / a.rows as f64,
+                op.block_count()
             );
         }
         Err(e) => println!("matrix-free not timed: {e}"),

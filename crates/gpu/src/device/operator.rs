@@ -34,14 +34,28 @@ pub struct PpeParticles<'a> {
     pub periodic: Periodic,
 }
 
+/// The operator's neighbour index is split into blocks of unknowns, so that no block's
+/// share exceeds one storage binding (4 GiB on Vulkan: about 13 M 3D particles' pairs).
 pub struct MatrixFreeOperator {
     op: DeviceArray,
     pv: DeviceArray,
     code: DeviceArray,
     part_of: DeviceArray,
     nstart: DeviceArray,
-    nindex: DeviceArray,
+    blocks: Vec<IndexBlock>,
+    block_count: usize,
     rows: usize,
+    /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
+    pub max_block_pairs: Option<usize>,
+}
+
+/// Unknowns [u0, u1) and the neighbour entries of their particles, from entry `k0` of the
+/// whole list.
+struct IndexBlock {
+    u0: usize,
+    u1: usize,
+    k0: usize,
+    nindex: DeviceArray,
 }
 
 impl Default for MatrixFreeOperator {
@@ -58,13 +72,19 @@ impl MatrixFreeOperator {
             code: DeviceArray::new("particle codes"),
             part_of: DeviceArray::new("particle of unknown"),
             nstart: DeviceArray::new("neighbour starts"),
-            nindex: DeviceArray::new("neighbour index"),
+            blocks: Vec::new(),
+            block_count: 0,
             rows: 0,
+            max_block_pairs: None,
         }
     }
 
     pub fn rows(&self) -> usize {
         self.rows
+    }
+
+    pub fn block_count(&self) -> usize {
+        self.block_count
     }
 
     pub fn upload(&mut self, ctx: &GpuContext, p: &PpeParticles<'_>) -> Result<(), GpuError> {
@@ -101,42 +121,81 @@ impl MatrixFreeOperator {
         self.code.upload(ctx, &code)?;
         self.part_of.upload(ctx, p.particle_of_unknown)?;
         self.nstart.upload(ctx, &p.neighbours.start)?;
-        self.nindex.upload(ctx, &p.neighbours.index)?;
-        self.rows = p.particle_of_unknown.len();
+        // Blocks of unknowns whose particles' neighbour entries fit the cap. The unknowns
+        // are in particle order, so each block's entries are one stretch of the list.
+        let limit = (ctx.max_binding_bytes() / 4) as usize;
+        let cap = self.max_block_pairs.unwrap_or(limit).min(limit).max(1);
+        let (start, part_of) = (&p.neighbours.start, p.particle_of_unknown);
+        let first = |u: usize| start[part_of[u] as usize] as usize;
+        let end = |u: usize| start[part_of[u] as usize + 1] as usize;
+        let rows = part_of.len();
+        let (mut count, mut u0) = (0, 0);
+        while u0 < rows || (rows == 0 && count == 0) {
+            let k0 = if rows == 0 { 0 } else { first(u0) };
+            let mut u1 = u0;
+            while u1 < rows && end(u1) - k0 <= cap {
+                u1 += 1;
+            }
+            if u1 == u0 && rows > 0 {
+                return Err(GpuError::TooLarge {
+                    what: "neighbour index of one particle",
+                    bytes: ((end(u0) - k0) * 4) as u64,
+                    limit: (cap * 4) as u64,
+                });
+            }
+            let k1 = if u1 > u0 { end(u1 - 1) } else { k0 };
+            if self.blocks.len() <= count {
+                self.blocks.push(IndexBlock {
+                    u0: 0,
+                    u1: 0,
+                    k0: 0,
+                    nindex: DeviceArray::new("neighbour index"),
+                });
+            }
+            let b = &mut self.blocks[count];
+            (b.u0, b.u1, b.k0) = (u0, u1, k0);
+            b.nindex.upload(ctx, &p.neighbours.index[k0..k1])?;
+            count += 1;
+            u0 = u1;
+            if rows == 0 {
+                break;
+            }
+        }
+        self.block_count = count;
+        self.rows = rows;
         Ok(())
     }
 
-    /// y = A x as one launch.
-    pub fn apply(&self, ctx: &GpuContext, x: View<'_>, y: View<'_>) -> (Launch, wgpu::Buffer) {
-        Launch::over(
-            ctx,
-            "ppe_matrix_free",
-            Params::n(self.rows),
-            &[
-                self.op.view(),
-                self.pv.view(),
-                self.code.view(),
-                self.part_of.view(),
-                self.nstart.view(),
-                self.nindex.view(),
-                x,
-                y,
-            ],
-            self.rows,
-        )
+    /// y = A x: one launch per block of unknowns.
+    pub fn apply(&self, ctx: &GpuContext, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
+        self.blocks[..self.block_count]
+            .iter()
+            .map(|b| {
+                Launch::over(
+                    ctx,
+                    "ppe_matrix_free",
+                    Params::n(b.u1).with_b(b.k0 as u32).with_c(b.u0 as u32),
+                    &[
+                        self.op.view(),
+                        self.pv.view(),
+                        self.code.view(),
+                        self.part_of.view(),
+                        self.nstart.view(),
+                        b.nindex.view(),
+                        x,
+                        y,
+                    ],
+                    b.u1 - b.u0,
+                )
+            })
+            .collect()
     }
 
     pub fn bytes(&self) -> usize {
-        [
-            &self.op,
-            &self.pv,
-            &self.code,
-            &self.part_of,
-            &self.nstart,
-            &self.nindex,
-        ]
-        .iter()
-        .map(|a| a.bytes())
-        .sum()
+        [&self.op, &self.pv, &self.code, &self.part_of, &self.nstart]
+            .iter()
+            .map(|a| a.bytes())
+            .sum::<usize>()
+            + self.blocks.iter().map(|b| b.nindex.bytes()).sum::<usize>()
     }
 }

@@ -474,7 +474,9 @@ fn main(@builtin(local_invocation_index) l: u32) {
 /// neighbours enter only the right-hand side. `code[j]` is j's unknown index, DIRICHLET or
 /// WALL; `pv` holds position (relative to the grid origin) and volume; `op` holds eta^2, the
 /// diagonal shift of a closed domain, the support radius, 20 alpha / R^2 of the Wendland C2
-/// kernel, the periods and the periodic flags (1.0 = periodic).
+/// kernel, the periods and the periodic flags (1.0 = periodic). A launch covers one block of
+/// unknowns [`prm.c`, `prm.n`), whose neighbour entries `nindex` holds from entry `prm.b` of
+/// the whole list (`nstart` counts from the list's start).
 pub const PPE_MATRIX_FREE: KernelSource = KernelSource {
     name: "ppe_matrix_free",
     body: r#"
@@ -488,7 +490,7 @@ pub const PPE_MATRIX_FREE: KernelSource = KernelSource {
 @group(0) @binding(8) var<storage, read_write> y: array<f32>;
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
-    let u = index(g, nw);
+    let u = index(g, nw) + prm.c;
     if (u >= prm.n) { return; }
     let i = part_of[u];
     let pi = pv[i];
@@ -499,7 +501,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     let per = vec3<bool>(op[7] != 0.0, op[8] != 0.0, op[9] != 0.0);
     var diag = 0.0;
     var off = 0.0;
-    for (var k = nstart[i]; k < nstart[i + 1u]; k = k + 1u) {
+    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
         let j = nindex[k];
         let c = code[j];
         if (c == 0xFFFFFFFEu) { continue; }
