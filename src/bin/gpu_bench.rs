@@ -11,8 +11,9 @@
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
-//! `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo; the host assembles the
-//! PPE in f64).
+//! `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo), the host's share being
+//! the process's peak resident memory per particle at the first count (the host assembles
+//! the PPE in f64).
 //! Timings from a software adapter (lavapipe) prove correctness only; the adapter is named
 //! in the output.
 
@@ -76,14 +77,19 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         .resource::<isph::systems::pressure_solve::PressureSolverRes>();
     let device_bytes = solver.0.device_bytes() as f64;
     let host_bytes = sim.memory_bytes() as f64;
+    // The process's peak resident memory so far: what the host really needs per particle
+    // (the resources' own count misses the transient buffers of the step; 3.6 kB against
+    // 1.7 kB per particle at 1 M 3D). The largest count is sized from this one.
+    let peak_rss = peak_rss_bytes().unwrap_or(host_bytes);
     let stats = sim.world.resource::<SolverStats>();
     print!(
-        "{label:<16} fluid {:>9}  us/particle-step {:>8.3}  it/step {:>7.1}  device B/particle {:>6.0}  host B/particle {:>6.0} |",
+        "{label:<16} fluid {:>9}  us/particle-step {:>8.3}  it/step {:>7.1}  device B/particle {:>6.0}  host B/particle {:>6.0}  peak RSS B/particle {:>6.0} |",
         fluid as usize,
         total * 1e6 / (fluid * steps as f64),
         its as f64 / steps as f64,
         device_bytes / fluid,
         host_bytes / fluid,
+        peak_rss / fluid,
     );
     if stats.refinement_passes > 0 {
         // Over warm-up and timed steps alike.
@@ -109,7 +115,7 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     }
     Row {
         device_bytes_per_particle: device_bytes / fluid,
-        host_bytes_per_particle: host_bytes / fluid,
+        host_bytes_per_particle: peak_rss.max(host_bytes) / fluid,
     }
 }
 
@@ -219,6 +225,19 @@ fn nvidia_smi_memory_gb() -> Option<f64> {
         .parse()
         .ok()?;
     Some(mib * 1024.0 * 1024.0 / 1e9)
+}
+
+/// VmHWM (peak resident set) of this process from /proc/self/status, bytes.
+fn peak_rss_bytes() -> Option<f64> {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()?
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse::<f64>()
+        .ok()
+        .map(|kb| kb * 1024.0)
 }
 
 /// MemTotal from /proc/meminfo, bytes (64 GB if unreadable).

@@ -92,16 +92,46 @@ pub fn assemble_ppe<V: Vector>(
     let rows = &ppe.particle_of_unknown;
     let renormalised = params.divergence == Divergence::Renormalised;
     let min_det = min_renormalisation_det(V::DIM);
+    // Count pass: each row holds its unknown neighbours and the diagonal, so the matrix's
+    // arrays are sized once and each chunk of rows fills its own stretch of them in
+    // parallel (no per-chunk buffers to merge).
+    let mat = &mut ppe.matrix;
+    mat.rows = m;
+    mat.row_start.clear();
+    mat.row_start.push(0);
+    let mut total = 0usize;
+    for &i in rows.iter() {
+        total += 1 + list
+            .of(i as usize)
+            .iter()
+            .filter(|&&j| unknown_of[j as usize] != NOT_UNKNOWN)
+            .count();
+        mat.row_start.push(total);
+    }
+    // Only the growth past last step's length is zero-filled; every entry is written below.
+    mat.col.resize(total, 0);
+    mat.val.resize(total, 0.0);
+    ppe.rhs.resize(m, 0.0);
     let chunk = 1024;
-    let parts: Vec<(Vec<usize>, Vec<u32>, Vec<f64>, Vec<f64>)> = (0..m.div_ceil(chunk))
+    let mut pieces = Vec::with_capacity(m.div_ceil(chunk));
+    {
+        let (mut col_rest, mut val_rest, mut rhs_rest) =
+            (&mut mat.col[..], &mut mat.val[..], &mut ppe.rhs[..]);
+        for c in 0..m.div_ceil(chunk) {
+            let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(m));
+            let len = mat.row_start[hi] - mat.row_start[lo];
+            let (cc, cr) = col_rest.split_at_mut(len);
+            let (vc, vr) = val_rest.split_at_mut(len);
+            let (bc, br) = rhs_rest.split_at_mut(hi - lo);
+            pieces.push((lo, hi, cc, vc, bc));
+            (col_rest, val_rest, rhs_rest) = (cr, vr, br);
+        }
+    }
+    let row_start = &mat.row_start;
+    pieces
         .into_par_iter()
-        .map(|c| {
-            let lo = c * chunk;
-            let hi = (lo + chunk).min(m);
-            let mut counts = Vec::with_capacity(hi - lo);
-            let mut cols = Vec::with_capacity((hi - lo) * 24);
-            let mut vals = Vec::with_capacity((hi - lo) * 24);
-            let mut rhs = Vec::with_capacity(hi - lo);
+        .for_each(|(lo, hi, cols, vals, rhs)| {
+            let base = row_start[lo];
             let mut row: Vec<(u32, f64)> = Vec::with_capacity(64);
             for u in lo..hi {
                 let i = rows[u] as usize;
@@ -156,32 +186,15 @@ pub fn assemble_ppe<V: Vector>(
                 b += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
                 row.push((u as u32, diag));
                 row.sort_unstable_by_key(|e| e.0);
-                counts.push(row.len());
-                for &(col, v) in &row {
-                    cols.push(col);
-                    vals.push(v);
+                let k0 = row_start[u] - base;
+                debug_assert_eq!(row.len(), row_start[u + 1] - row_start[u]);
+                for (k, &(col, v)) in row.iter().enumerate() {
+                    cols[k0 + k] = col;
+                    vals[k0 + k] = v;
                 }
-                rhs.push(b);
+                rhs[u - lo] = b;
             }
-            (counts, cols, vals, rhs)
-        })
-        .collect();
-    let mat = &mut ppe.matrix;
-    mat.rows = m;
-    mat.row_start.clear();
-    mat.row_start.push(0);
-    mat.col.clear();
-    mat.val.clear();
-    ppe.rhs.clear();
-    for (counts, cols, vals, rhs) in parts {
-        for c in counts {
-            let last = *mat.row_start.last().expect("non-empty");
-            mat.row_start.push(last + c);
-        }
-        mat.col.extend_from_slice(&cols);
-        mat.val.extend_from_slice(&vals);
-        ppe.rhs.extend_from_slice(&rhs);
-    }
+        });
     ppe.closed_domain = m > 0 && m == (0..n).filter(|&i| a.kind[i].is_fluid()).count();
     if ppe.closed_domain {
         make_closed_system_solvable(ppe);
