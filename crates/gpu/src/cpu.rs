@@ -106,6 +106,24 @@ impl ComputeBackend for CpuBackend {
         cell_range: &[(u32, u32)],
         radius_m: f64,
     ) -> NeighbourList {
+        let mut out = NeighbourList::default();
+        self.neighbour_list_into(
+            positions, dim, cell_of, wants, grid, cell_range, radius_m, &mut out,
+        );
+        out
+    }
+
+    fn neighbour_list_into(
+        &self,
+        positions: &[f64],
+        dim: usize,
+        cell_of: &[u32],
+        wants: &[bool],
+        grid: &CellGrid,
+        cell_range: &[(u32, u32)],
+        radius_m: f64,
+        out: &mut NeighbourList,
+    ) {
         let n = wants.len();
         let r2 = radius_m * radius_m;
         let periodic = grid.periodic;
@@ -150,9 +168,14 @@ impl ComputeBackend for CpuBackend {
                 (counts, index)
             })
             .collect();
+        // Last step's arrays are reused (their pages are already mapped): only growth
+        // allocates.
         let total: usize = parts.iter().map(|p| p.1.len()).sum();
-        let mut start = Vec::with_capacity(n + 1);
-        let mut index = Vec::with_capacity(total);
+        let (start, index) = (&mut out.start, &mut out.index);
+        start.clear();
+        index.clear();
+        start.reserve(n + 1);
+        index.reserve(total);
         start.push(0u32);
         for (counts, idx) in parts {
             for c in counts {
@@ -161,7 +184,6 @@ impl ComputeBackend for CpuBackend {
             }
             index.extend_from_slice(&idx);
         }
-        NeighbourList { start, index }
     }
 }
 

@@ -44,6 +44,24 @@ pub trait ComputeBackend: Send + Sync {
         cell_range: &[(u32, u32)],
         radius_m: f64,
     ) -> NeighbourList;
+    /// As [`ComputeBackend::neighbour_list`], written into `out` (last step's list). The
+    /// default frees `out` before the new list is built, so two lists are never alive at
+    /// once; the CPU backend also reuses its allocation.
+    #[allow(clippy::too_many_arguments)]
+    fn neighbour_list_into(
+        &self,
+        positions: &[f64],
+        dim: usize,
+        cell_of: &[u32],
+        wants: &[bool],
+        grid: &CellGrid,
+        cell_range: &[(u32, u32)],
+        radius_m: f64,
+        out: &mut NeighbourList,
+    ) {
+        *out = NeighbourList::default();
+        *out = self.neighbour_list(positions, dim, cell_of, wants, grid, cell_range, radius_m);
+    }
     /// The device this backend runs on, if it is a GPU backend: the pressure solve uses it
     /// to keep its vectors resident.
     fn device(&self) -> Option<std::sync::Arc<GpuContext>> {

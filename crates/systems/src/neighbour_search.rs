@@ -144,7 +144,7 @@ pub fn build_neighbour_list<V: Vector>(
 ) {
     let start = Instant::now();
     let wants: Vec<bool> = arrays.kind.iter().map(|k| k.is_fluid()).collect();
-    *list = backend.neighbour_list(
+    backend.neighbour_list_into(
         V::flatten(&arrays.position),
         V::DIM,
         &arrays.cell,
@@ -152,6 +152,7 @@ pub fn build_neighbour_list<V: Vector>(
         &grid_index.grid,
         &grid_index.cell_range,
         params.kernel.support_m,
+        &mut list,
     );
     timers.add(Stage::NeighbourSearch, start);
 }
