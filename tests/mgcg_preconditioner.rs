@@ -217,7 +217,7 @@ fn cell_classification_at_walls_corners_and_free_surface() {
     let cells = mg.level_cells(0);
     let c = 1.0 / (h * h); // face coefficient h^(d-2) / V_p in 2D
     let row = |cell: [i32; 3]| {
-        let r = cells.iter().position(|x| *x == cell).expect("fluid cell") as usize;
+        let r = cells.iter().position(|x| *x == cell).expect("fluid cell");
         let mut diag = 0.0;
         let mut off = vec![];
         for k in a.row_start[r]..a.row_start[r + 1] {

@@ -47,7 +47,6 @@ pub trait ComputeBackend: Send + Sync {
     /// As [`ComputeBackend::neighbour_list`], written into `out` (last step's list). The
     /// default frees `out` before the new list is built, so two lists are never alive at
     /// once; the CPU backend also reuses its allocation.
-    #[allow(clippy::too_many_arguments)]
     fn neighbour_list_into(
         &self,
         positions: &[f64],

@@ -215,7 +215,7 @@ fn sorted_particles(
             (grid.linear(c) as u32, p)
         })
         .collect();
-    pts.sort_by(|a, b| a.0.cmp(&b.0));
+    pts.sort_by_key(|a| a.0);
     let mut ranges = vec![(0u32, 0u32); grid.cell_count()];
     let mut i = 0;
     while i < n {

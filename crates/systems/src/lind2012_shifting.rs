@@ -110,7 +110,7 @@ pub fn shift_particles<V: Vector>(
                     let r = params.separation(a.position[i], a.position[j]).norm();
                     let into_wall = dr.dot(a.normal[j]);
                     if r < params.spacing_m && into_wall < 0.0 {
-                        dr = dr - a.normal[j] * into_wall;
+                        dr -= a.normal[j] * into_wall;
                     }
                 }
             }
