@@ -272,15 +272,15 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
         r.1 = i as u32 + 1;
     }
     let radius = case.support_radius_m();
-    let list = CpuBackend.neighbour_list(
-        DVec2::flatten(&positions),
-        2,
-        &cells,
-        &vec![true; positions.len()],
-        &grid,
-        &ranges,
-        radius,
-    );
+    let list = CpuBackend.neighbour_list(&isph::gpu::NeighbourQuery {
+        positions: DVec2::flatten(&positions),
+        dim: 2,
+        cell_of: &cells,
+        wants: &vec![true; positions.len()],
+        grid: &grid,
+        cell_range: &ranges,
+        radius_m: radius,
+    });
     let image = |d: f64| d - d.round();
     let mut across = 0;
     for i in 0..positions.len() {

@@ -1,9 +1,8 @@
 //! The CPU backend: rayon over fixed-size chunks. Every reduction sums fixed chunks in order,
 //! so results do not depend on how many threads run.
 
-use crate::ComputeBackend;
+use crate::{ComputeBackend, NeighbourQuery};
 use rayon::prelude::*;
-use sim_core::grid::CellGrid;
 use sim_core::linalg::CsrMatrix;
 use sim_core::resources::NeighbourList;
 
@@ -96,34 +95,22 @@ impl ComputeBackend for CpuBackend {
             .for_each(|(c, ys)| rows(c * (CHUNK / 4), ys));
     }
 
-    fn neighbour_list(
-        &self,
-        positions: &[f64],
-        dim: usize,
-        cell_of: &[u32],
-        wants: &[bool],
-        grid: &CellGrid,
-        cell_range: &[(u32, u32)],
-        radius_m: f64,
-    ) -> NeighbourList {
+    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList {
         let mut out = NeighbourList::default();
-        self.neighbour_list_into(
-            positions, dim, cell_of, wants, grid, cell_range, radius_m, &mut out,
-        );
+        self.neighbour_list_into(q, &mut out);
         out
     }
 
-    fn neighbour_list_into(
-        &self,
-        positions: &[f64],
-        dim: usize,
-        cell_of: &[u32],
-        wants: &[bool],
-        grid: &CellGrid,
-        cell_range: &[(u32, u32)],
-        radius_m: f64,
-        out: &mut NeighbourList,
-    ) {
+    fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
+        let NeighbourQuery {
+            positions,
+            dim,
+            cell_of,
+            wants,
+            grid,
+            cell_range,
+            radius_m,
+        } = *q;
         let n = wants.len();
         let r2 = radius_m * radius_m;
         let periodic = grid.periodic;

@@ -18,6 +18,20 @@ use sim_core::grid::CellGrid;
 use sim_core::linalg::CsrMatrix;
 use sim_core::resources::NeighbourList;
 
+/// What a neighbour-list build reads: the cell-sorted positions (`dim` coordinates per
+/// particle, flattened), each particle's cell, which particles want a list, the grid and
+/// each cell's (first, end) particle range, and the radius.
+#[derive(Clone, Copy)]
+pub struct NeighbourQuery<'a> {
+    pub positions: &'a [f64],
+    pub dim: usize,
+    pub cell_of: &'a [u32],
+    pub wants: &'a [bool],
+    pub grid: &'a CellGrid,
+    pub cell_range: &'a [(u32, u32)],
+    pub radius_m: f64,
+}
+
 /// Kernels a backend provides. Reductions must not depend on the thread count, so that runs
 /// with 1 and N threads agree bit for bit.
 pub trait ComputeBackend: Send + Sync {
@@ -32,34 +46,14 @@ pub trait ComputeBackend: Send + Sync {
     fn hadamard(&self, d: &[f64], x: &[f64], y: &mut [f64]);
     /// `y = A x`
     fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]);
-    /// Neighbours within `radius_m` of every particle with `wants[i]`, from the cell-sorted
-    /// positions (`dim` coordinates per particle, flattened) and the cell ranges of `grid`.
-    fn neighbour_list(
-        &self,
-        positions: &[f64],
-        dim: usize,
-        cell_of: &[u32],
-        wants: &[bool],
-        grid: &CellGrid,
-        cell_range: &[(u32, u32)],
-        radius_m: f64,
-    ) -> NeighbourList;
+    /// Neighbours within `q.radius_m` of every particle with `q.wants[i]`.
+    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList;
     /// As [`ComputeBackend::neighbour_list`], written into `out` (last step's list). The
     /// default frees `out` before the new list is built, so two lists are never alive at
     /// once; the CPU backend also reuses its allocation.
-    fn neighbour_list_into(
-        &self,
-        positions: &[f64],
-        dim: usize,
-        cell_of: &[u32],
-        wants: &[bool],
-        grid: &CellGrid,
-        cell_range: &[(u32, u32)],
-        radius_m: f64,
-        out: &mut NeighbourList,
-    ) {
+    fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
         *out = NeighbourList::default();
-        *out = self.neighbour_list(positions, dim, cell_of, wants, grid, cell_range, radius_m);
+        *out = self.neighbour_list(q);
     }
     /// The device this backend runs on, if it is a GPU backend: the pressure solve uses it
     /// to keep its vectors resident.

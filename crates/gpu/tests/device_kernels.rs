@@ -5,7 +5,7 @@
 
 use gpu::device::pcg::{DevicePcg, DevicePreconditioner};
 use gpu::device::SpmvLayout;
-use gpu::{ComputeBackend, CpuBackend, WgpuBackend};
+use gpu::{ComputeBackend, CpuBackend, NeighbourQuery, WgpuBackend};
 use sim_core::grid::CellGrid;
 use sim_core::linalg::CsrMatrix;
 
@@ -253,13 +253,22 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
         let wants: Vec<bool> = (0..n).map(|i| i % 5 != 0).collect();
         let dim = grid.dim;
-        let cpu = CpuBackend.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
-        let dev = gpu.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
+        let query = NeighbourQuery {
+            positions: &pos,
+            dim,
+            cell_of: &cells,
+            wants: &wants,
+            grid: &grid,
+            cell_range: &ranges,
+            radius_m: h,
+        };
+        let cpu = CpuBackend.neighbour_list(&query);
+        let dev = gpu.neighbour_list(&query);
         assert_eq!(dev.start.len(), n + 1);
         // Filled in blocks of at most 3,000 indices: the same list.
         let mut split = WgpuBackend::new(gpu.context().clone());
         split.max_block_words = Some(3000);
-        let blocks = split.neighbour_list(&pos, dim, &cells, &wants, &grid, &ranges, h);
+        let blocks = split.neighbour_list(&query);
         assert_eq!(blocks.start, dev.start);
         assert_eq!(blocks.index, dev.index);
         let mut pairs = 0;

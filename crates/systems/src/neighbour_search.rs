@@ -144,15 +144,15 @@ pub fn build_neighbour_list<V: Vector>(
 ) {
     let start = Instant::now();
     let wants: Vec<bool> = arrays.kind.iter().map(|k| k.is_fluid()).collect();
-    backend.neighbour_list_into(
-        V::flatten(&arrays.position),
-        V::DIM,
-        &arrays.cell,
-        &wants,
-        &grid_index.grid,
-        &grid_index.cell_range,
-        params.kernel.support_m,
-        &mut list,
-    );
+    let query = gpu::NeighbourQuery {
+        positions: V::flatten(&arrays.position),
+        dim: V::DIM,
+        cell_of: &arrays.cell,
+        wants: &wants,
+        grid: &grid_index.grid,
+        cell_range: &grid_index.cell_range,
+        radius_m: params.kernel.support_m,
+    };
+    backend.neighbour_list_into(&query, &mut list);
     timers.add(Stage::NeighbourSearch, start);
 }

@@ -5,8 +5,7 @@
 //! device-resident neighbour search.
 
 use super::{GpuContext, GpuError, Launch, Params, View};
-use crate::ComputeBackend;
-use sim_core::grid::CellGrid;
+use crate::{ComputeBackend, NeighbourQuery};
 use sim_core::linalg::CsrMatrix;
 use sim_core::resources::NeighbourList;
 use std::num::NonZeroU64;
@@ -241,16 +240,16 @@ impl ComputeBackend for WgpuBackend {
         self.read_f64(&ty, y);
     }
 
-    fn neighbour_list(
-        &self,
-        positions: &[f64],
-        dim: usize,
-        cell_of: &[u32],
-        wants: &[bool],
-        grid: &CellGrid,
-        cell_range: &[(u32, u32)],
-        radius_m: f64,
-    ) -> NeighbourList {
+    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList {
+        let NeighbourQuery {
+            positions,
+            dim,
+            cell_of,
+            wants,
+            grid,
+            cell_range,
+            radius_m,
+        } = *q;
         let ctx = &*self.ctx;
         let n = wants.len();
         // Coordinates relative to the grid origin keep f32's relative precision for the
