@@ -330,13 +330,18 @@ impl DeviceArray {
         Ok(())
     }
 
+    /// Converted to f32 on all host threads: the matrix values are the bulk of every
+    /// step's upload (75 per row in 3D), and a serial conversion of a 30 M-particle matrix
+    /// alone would take seconds.
     pub fn upload_f64(&mut self, ctx: &GpuContext, data: &[f64]) -> Result<(), GpuError> {
-        let v: Vec<f32> = data.iter().map(|&x| x as f32).collect();
+        use rayon::prelude::*;
+        let v: Vec<f32> = data.par_iter().map(|&x| x as f32).collect();
         self.upload(ctx, &v)
     }
 
     pub fn upload_usize(&mut self, ctx: &GpuContext, data: &[usize]) -> Result<(), GpuError> {
-        let v: Vec<u32> = data.iter().map(|&x| x as u32).collect();
+        use rayon::prelude::*;
+        let v: Vec<u32> = data.par_iter().map(|&x| x as u32).collect();
         self.upload(ctx, &v)
     }
 
@@ -489,9 +494,10 @@ impl DeviceMatrix {
             b.rows = r1 - r0;
             match self.layout {
                 SpmvLayout::Csr | SpmvLayout::VectorCsr => {
+                    use rayon::prelude::*;
                     let (k0, k1) = (a.row_start[r0], a.row_start[r1]);
                     let rs: Vec<u32> = a.row_start[r0..=r1]
-                        .iter()
+                        .par_iter()
                         .map(|&k| (k - k0) as u32)
                         .collect();
                     b.rs.upload(ctx, &rs)?;
