@@ -54,11 +54,13 @@ pub fn gather_particles<V: Vector>(
     }
     keys.par_sort_unstable();
     let a = &mut *arrays;
+    // Each array is a gather in Morton order, filled on all threads (in place, so last
+    // step's allocation is reused).
     macro_rules! fill {
         ($field:ident, $idx:tt) => {
             a.$field.clear();
             a.$field
-                .extend(keys.iter().map(|k| records[k.2 as usize].$idx));
+                .par_extend(keys.par_iter().map(|k| records[k.2 as usize].$idx));
         };
     }
     fill!(entity, 0);
