@@ -272,15 +272,25 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
         r.1 = i as u32 + 1;
     }
     let radius = case.support_radius_m();
-    let list = CpuBackend.neighbour_list(&isph::gpu::NeighbourQuery {
+    let wants = vec![true; positions.len()];
+    let query = isph::gpu::NeighbourQuery {
         positions: DVec2::flatten(&positions),
         dim: 2,
         cell_of: &cells,
-        wants: &vec![true; positions.len()],
+        wants: &wants,
         grid: &grid,
         cell_range: &ranges,
         radius_m: radius,
-    });
+    };
+    let list = CpuBackend.neighbour_list(&query);
+    // Built into a used list (as every step builds into the last one), longer and holding
+    // other indices: the same list, so nothing of the old one survives.
+    let mut reused = isph::sim_core::resources::NeighbourList {
+        start: vec![7; 2 * positions.len()],
+        index: vec![u32::MAX; 2 * list.index.len()],
+    };
+    CpuBackend.neighbour_list_into(&query, &mut reused);
+    assert_eq!((&reused.start, &reused.index), (&list.start, &list.index));
     let image = |d: f64| d - d.round();
     let mut across = 0;
     for i in 0..positions.len() {
