@@ -102,59 +102,19 @@ impl ComputeBackend for CpuBackend {
     }
 
     fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
-        let NeighbourQuery {
-            positions,
-            dim,
-            cell_of,
-            wants,
-            grid,
-            cell_range,
-            radius_m,
-        } = *q;
-        let n = wants.len();
-        let r2 = radius_m * radius_m;
-        let periodic = grid.periodic;
+        let n = q.wants.len();
+        let r2 = q.radius_m * q.radius_m;
         let chunk = 1024;
-        let parts: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(chunk))
-            .into_par_iter()
-            .map(|c| {
-                let lo = c * chunk;
-                let hi = (lo + chunk).min(n);
-                let mut counts = Vec::with_capacity(hi - lo);
-                let mut index = Vec::with_capacity((hi - lo) * 24);
-                for i in lo..hi {
-                    let before = index.len();
-                    if wants[i] {
-                        let pi = &positions[i * dim..i * dim + dim];
-                        let ci = grid.coord_of_linear(cell_of[i] as usize);
-                        grid.for_each_neighbour_cell(ci, |cell| {
-                            let (first, end) = cell_range[cell];
-                            for j in first..end {
-                                let j = j as usize;
-                                if j == i {
-                                    continue;
-                                }
-                                let pj = &positions[j * dim..j * dim + dim];
-                                let mut d2 = 0.0;
-                                for k in 0..dim {
-                                    let mut d = pi[k] - pj[k];
-                                    if periodic.axes[k] {
-                                        let l = periodic.period_m[k];
-                                        d -= l * (d / l).round();
-                                    }
-                                    d2 += d * d;
-                                }
-                                if d2 < r2 {
-                                    index.push(j as u32);
-                                }
-                            }
-                        });
-                    }
-                    counts.push((index.len() - before) as u32);
-                }
-                (counts, index)
-            })
-            .collect();
+        // Cases are validated to 2 or 3 dimensions before a backend sees them.
+        let scan = |c: usize| match (q.dim, q.grid.periodic.any()) {
+            (2, false) => scan_chunk::<2, false>(q, r2, c, chunk),
+            (2, true) => scan_chunk::<2, true>(q, r2, c, chunk),
+            (3, false) => scan_chunk::<3, false>(q, r2, c, chunk),
+            (3, true) => scan_chunk::<3, true>(q, r2, c, chunk),
+            (d, _) => unreachable!("neighbour list: dimension {d} (cases have 2 or 3)"),
+        };
+        let parts: Vec<(Vec<u32>, Vec<u32>)> =
+            (0..n.div_ceil(chunk)).into_par_iter().map(scan).collect();
         // Last step's arrays are reused (their pages are already mapped): only growth
         // allocates.
         let total: usize = parts.iter().map(|p| p.1.len()).sum();
@@ -172,6 +132,60 @@ impl ComputeBackend for CpuBackend {
             index.extend_from_slice(&idx);
         }
     }
+}
+
+/// The pairs of the particles `c * chunk ..` within the radius (squared: `r2`): the count of
+/// each particle and the neighbours in cell order. The dimension and whether any axis is
+/// periodic are compile-time constants, so the distance loop is straight-line code; the
+/// arithmetic (d = x_i - x_j, wrapped on periodic axes, summed in axis order) is the same in
+/// every instance.
+fn scan_chunk<const D: usize, const PERIODIC: bool>(
+    q: &NeighbourQuery<'_>,
+    r2: f64,
+    c: usize,
+    chunk: usize,
+) -> (Vec<u32>, Vec<u32>) {
+    let (positions, grid, wants) = (q.positions, q.grid, q.wants);
+    let periodic = grid.periodic;
+    let lo = c * chunk;
+    let hi = (lo + chunk).min(wants.len());
+    let mut counts = Vec::with_capacity(hi - lo);
+    let mut index = Vec::with_capacity((hi - lo) * 24);
+    let point = |i: usize| -> [f64; D] {
+        positions[i * D..i * D + D]
+            .try_into()
+            .expect("D coordinates per particle")
+    };
+    for i in lo..hi {
+        let before = index.len();
+        if wants[i] {
+            let pi = point(i);
+            let ci = grid.coord_of_linear(q.cell_of[i] as usize);
+            grid.for_each_neighbour_cell(ci, |cell| {
+                let (first, end) = q.cell_range[cell];
+                for j in first as usize..end as usize {
+                    if j == i {
+                        continue;
+                    }
+                    let pj = point(j);
+                    let mut d2 = 0.0;
+                    for k in 0..D {
+                        let mut d = pi[k] - pj[k];
+                        if PERIODIC && periodic.axes[k] {
+                            let l = periodic.period_m[k];
+                            d -= l * (d / l).round();
+                        }
+                        d2 += d * d;
+                    }
+                    if d2 < r2 {
+                        index.push(j as u32);
+                    }
+                }
+            });
+        }
+        counts.push((index.len() - before) as u32);
+    }
+    (counts, index)
 }
 
 /// Dot product with four independent accumulators: a single running sum is bound by the

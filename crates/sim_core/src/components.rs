@@ -35,6 +35,7 @@ pub enum ParticleKind {
 }
 
 impl ParticleKind {
+    #[inline]
     pub fn is_fluid(self) -> bool {
         self == ParticleKind::Fluid
     }

@@ -136,6 +136,7 @@ impl CellGrid {
         (c[0] as usize) + self.dims[0] * ((c[1] as usize) + self.dims[1] * (c[2] as usize))
     }
 
+    #[inline]
     pub fn coord_of_linear(&self, mut i: usize) -> [i32; 3] {
         let x = i % self.dims[0];
         i /= self.dims[0];

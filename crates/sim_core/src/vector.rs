@@ -26,9 +26,11 @@ pub trait Vector:
     const DIM: usize;
     fn zero() -> Self;
     fn dot(self, other: Self) -> f64;
+    #[inline]
     fn norm_squared(self) -> f64 {
         self.dot(self)
     }
+    #[inline]
     fn norm(self) -> f64 {
         self.norm_squared().sqrt()
     }
@@ -39,13 +41,16 @@ pub trait Vector:
     fn flatten(values: &[Self]) -> &[f64];
     /// Build from the first `DIM` entries of `values`.
     fn from_slice(values: &[f64]) -> Self;
+    #[inline]
     fn to_vec(self) -> Vec<f64> {
         (0..Self::DIM).map(|k| self.axis(k)).collect()
     }
+    #[inline]
     fn is_finite(self) -> bool {
         (0..Self::DIM).all(|k| self.axis(k).is_finite())
     }
     /// Outer product `self ⊗ other` added to a row-major DIM×DIM matrix.
+    #[inline]
     fn add_outer(self, other: Self, scale: f64, m: &mut [f64; 9]) {
         for r in 0..Self::DIM {
             for c in 0..Self::DIM {
@@ -54,6 +59,7 @@ pub trait Vector:
         }
     }
     /// `(I - n ⊗ n) self`: the part of `self` normal to the unit vector `n` removed.
+    #[inline]
     fn tangential_to(self, n: Self) -> Self {
         self - n * self.dot(n)
     }
@@ -61,21 +67,27 @@ pub trait Vector:
 
 impl Vector for DVec2 {
     const DIM: usize = 2;
+    #[inline]
     fn zero() -> Self {
         DVec2::ZERO
     }
+    #[inline]
     fn dot(self, other: Self) -> f64 {
         DVec2::dot(self, other)
     }
+    #[inline]
     fn axis(self, k: usize) -> f64 {
         self[k]
     }
+    #[inline]
     fn set_axis(&mut self, k: usize, value: f64) {
         self[k] = value;
     }
+    #[inline]
     fn from_slice(values: &[f64]) -> Self {
         DVec2::new(values[0], values[1])
     }
+    #[inline]
     fn flatten(values: &[Self]) -> &[f64] {
         bytemuck::cast_slice(values)
     }
@@ -83,21 +95,27 @@ impl Vector for DVec2 {
 
 impl Vector for DVec3 {
     const DIM: usize = 3;
+    #[inline]
     fn zero() -> Self {
         DVec3::ZERO
     }
+    #[inline]
     fn dot(self, other: Self) -> f64 {
         DVec3::dot(self, other)
     }
+    #[inline]
     fn axis(self, k: usize) -> f64 {
         self[k]
     }
+    #[inline]
     fn set_axis(&mut self, k: usize, value: f64) {
         self[k] = value;
     }
+    #[inline]
     fn from_slice(values: &[f64]) -> Self {
         DVec3::new(values[0], values[1], values[2])
     }
+    #[inline]
     fn flatten(values: &[Self]) -> &[f64] {
         bytemuck::cast_slice(values)
     }
@@ -105,6 +123,7 @@ impl Vector for DVec3 {
 
 /// Solve `m x = b` for a row-major DIM×DIM matrix (DIM = 2 or 3) by Cramer's rule.
 /// Returns `None` when `det(m)` is below `min_det` (an ill-conditioned correction matrix).
+#[inline]
 pub fn solve_small<V: Vector>(m: &[f64; 9], b: V, min_det: f64) -> Option<V> {
     let e = |r: usize, c: usize| m[r * 3 + c];
     if V::DIM == 2 {
