@@ -1,5 +1,7 @@
 //! The neighbour search of the schedule (gather, Morton sort, cell ranges, neighbour list)
-//! finds exactly the pairs a brute-force search finds, with particles on cell edges and walls.
+//! finds exactly the pairs a brute-force search finds, with particles on cell edges and walls,
+//! in 2D and 3D, with and without a periodic axis (the CPU scan is compiled separately for
+//! each of the four).
 
 mod common;
 use isph::prelude::*;
@@ -17,8 +19,8 @@ impl Lcg {
     }
 }
 
-fn check<V: Vector>(case_name: &str, seed: u64) {
-    let case = common::load_case(case_name, &[]);
+fn check<V: Vector>(case_name: &str, overrides: &[&str], seed: u64) {
+    let case = common::load_case(case_name, overrides);
     let mut world = World::new();
     isph::systems::setup::populate_world::<V>(&mut world, &case);
     world.insert_resource(Backend::default());
@@ -59,14 +61,29 @@ fn check<V: Vector>(case_name: &str, seed: u64) {
     let a = world.resource::<ParticleArrays<V>>();
     let list = world.resource::<NeighbourList>();
     let r = world.resource::<SimParams<V>>().kernel.support_m;
+    let periodic = grid.periodic;
+    // The nearest image on a periodic axis, written out here (not the library's separation).
+    let distance = |p: V, q: V| {
+        let mut d2 = 0.0;
+        for k in 0..V::DIM {
+            let mut d = p.axis(k) - q.axis(k);
+            if periodic.axes[k] {
+                let l = periodic.period_m[k];
+                d -= l * (d / l).round();
+            }
+            d2 += d * d;
+        }
+        d2.sqrt()
+    };
     let n = a.len();
     let mut pairs = 0usize;
+    let mut across = 0usize;
     for i in 0..n {
         let mut found: Vec<u32> = list.of(i).to_vec();
         found.sort_unstable();
         let mut brute: Vec<u32> = if a.kind[i].is_fluid() {
             (0..n)
-                .filter(|&j| j != i && (a.position[i] - a.position[j]).norm() < r)
+                .filter(|&j| j != i && distance(a.position[i], a.position[j]) < r)
                 .map(|j| j as u32)
                 .collect()
         } else {
@@ -75,8 +92,18 @@ fn check<V: Vector>(case_name: &str, seed: u64) {
         brute.sort_unstable();
         assert_eq!(found, brute, "particle {i} at {:?}", a.position[i]);
         pairs += found.len();
+        across += found
+            .iter()
+            .filter(|&&j| (a.position[i] - a.position[j as usize]).norm() >= r)
+            .count();
     }
     assert!(pairs > n, "the test must exercise real neighbourhoods");
+    // Pairs through the periodic boundary exist exactly when an axis is periodic.
+    assert_eq!(
+        across > 0,
+        periodic.any(),
+        "{across} pairs across a periodic boundary"
+    );
     // Cell entities hold exactly the particles of their range, and every particle is in one.
     let mut held = 0;
     let mut cells = world
@@ -95,10 +122,24 @@ fn check<V: Vector>(case_name: &str, seed: u64) {
 
 #[test]
 fn neighbour_search_matches_brute_force_2d() {
-    check::<DVec2>("hydrostatic_2d.ron", 7);
+    check::<DVec2>("hydrostatic_2d.ron", &[], 7);
+}
+
+#[test]
+fn neighbour_search_matches_brute_force_2d_periodic_in_x() {
+    check::<DVec2>("hydrostatic_2d.ron", &["tank.periodic=[true,false]"], 5);
 }
 
 #[test]
 fn neighbour_search_matches_brute_force_3d() {
-    check::<DVec3>("dam_break_3d.ron", 11);
+    check::<DVec3>("dam_break_3d.ron", &[], 11);
+}
+
+#[test]
+fn neighbour_search_matches_brute_force_3d_periodic_in_z() {
+    check::<DVec3>(
+        "dam_break_3d.ron",
+        &["tank.periodic=[false,false,true]"],
+        13,
+    );
 }
