@@ -17,7 +17,8 @@
 # then on the GPU machine run `bash scripts/device_check.sh [OUT_DIR]` with
 # target/release/{isph,gpu_bench,device_kernels} carried along (about 41 MB). Every part
 # writes to OUT_DIR as it goes. Environment: PARTICLES, CG_PARTICLES and CPU_PARTICLES (the
-# counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the solve's layout), and time
+# counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the solve's layout),
+# OPERATOR=assembled|matrix-free (the solve's particle operator, `gpu.operator`), and time
 # limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -26,6 +27,7 @@ mkdir -p "$out"
 bin=target/release
 steps="${STEPS:-3}"
 spmv="${SPMV:-csr}"
+operator="${OPERATOR:-assembled}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 command -v nvidia-smi >/dev/null && nvidia-smi | tee "$out/nvidia-smi.txt"
 # 1. The kernels against the CPU on random data, on this device (ISPH_REQUIRE_GPU: fail,
@@ -40,11 +42,13 @@ else
 fi
 # 2. MGCG on the GPU at the issue's counts and the largest that fits.
 timeout "${GPU_TIMEOUT_S:-240}" "$bin/gpu_bench" --particles "${PARTICLES:-1e6,4e6,max}" \
-    --backends gpu --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" 2>&1 \
+    --backends gpu --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" \
+    --operator "$operator" 2>&1 \
     | tee "$out/gpu_bench_gpu_mgcg.txt"
 # 3. CG on the GPU at 4 M.
 timeout "${CG_TIMEOUT_S:-90}" "$bin/gpu_bench" --particles "${CG_PARTICLES:-4e6}" --backends gpu --solvers cg \
-    --steps "$steps" --warmup 1 --spmv "$spmv" 2>&1 | tee "$out/gpu_bench_gpu_cg.txt"
+    --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" 2>&1 \
+    | tee "$out/gpu_bench_gpu_cg.txt"
 # 4. Correctness of a whole run on the real device: a/50 dam break on both backends.
 for backend in gpu cpu; do
     timeout "${DAM_TIMEOUT_S:-60}" "$bin/isph" run assets/cases/dam_break_2d.ron \

@@ -262,6 +262,7 @@ fn bad_override_names_the_key() {
         ("ppe.relaxation_time_s=-1e-4", "ppe.relaxation_time_s"),
         ("backend=Tpu", "Tpu"),
         ("gpu.spmv=Ell", "Ell"),
+        ("gpu.operator=Implicit", "Implicit"),
         // The dam break has a free surface, where the split kick is not stable.
         ("time.integrator=KickDriftKick", "time.integrator"),
         ("time.integrator=Leapfrog", "Leapfrog"),

@@ -213,6 +213,135 @@ fn every_spmv_layout_solves_the_dam_break_ppe_like_csr() {
     assert!(sim.world.resource::<SolverStats>().iterations_total > 0);
 }
 
+/// `gpu.operator: MatrixFree` solves every step's PPE with products evaluated from the
+/// particles (no matrix on the device) as the uploaded matrix does: in the 2D and 3D dam
+/// break, run side by side from the same start, each step's solve meets the case's f64
+/// tolerance, the iterations match to within a sync batch per step, and the pressures agree
+/// to f32 rounding; the device holds less. Without the particles of the system, the solve is
+/// an error, not a stale operator.
+#[test]
+fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
+    let Some(ctx) = device() else { return };
+    for (case, overrides, steps) in [
+        ("dam_break_2d.ron", vec!["spacing_m=0.00584"], 12),
+        ("dam_break_3d.ron", vec![], 4),
+    ] {
+        let sim_with = |operator: &str| {
+            let mut o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+            o.push("backend=Gpu".into());
+            o.push(format!("gpu.operator={operator}"));
+            let o: Vec<&str> = o.iter().map(|s| s.as_str()).collect();
+            Simulation::new(&common::load_case(case, &o))
+        };
+        let mut assembled = sim_with("Assembled");
+        let mut free = sim_with("MatrixFree");
+        let solver_of = |sim: &Simulation| {
+            let s = &sim
+                .world
+                .resource::<isph::systems::pressure_solve::PressureSolverRes>()
+                .0;
+            (s.name(), s.params().tol, s.device_bytes())
+        };
+        let (name, tol, _) = solver_of(&free);
+        assert!(name.contains("operator=matrix-free"), "{case}: {name}");
+        assert!(!solver_of(&assembled).0.contains("matrix-free"));
+        let mut worst_pressure = 0.0f64;
+        let (mut it_assembled, mut it_free) = (0u64, 0u64);
+        for step in 1..=steps {
+            assembled.step().expect("step");
+            free.step().expect("step");
+            let (sa, sf) = (
+                assembled.world.resource::<SolverStats>(),
+                free.world.resource::<SolverStats>(),
+            );
+            assert_eq!(sf.failures, 0, "{case} step {step}");
+            assert!(
+                sf.last_relative_residual <= tol,
+                "{case} step {step}: f64 residual {:.2e}",
+                sf.last_relative_residual
+            );
+            assert!(
+                sf.last_iterations.abs_diff(sa.last_iterations) <= 4,
+                "{case} step {step}: {} iterations against {}",
+                sf.last_iterations,
+                sa.last_iterations
+            );
+            it_assembled += sa.last_iterations;
+            it_free += sf.last_iterations;
+            // Pressures relative to the largest: the two runs drift apart only by what the
+            // solves leave (1e-8) and f32 rounding of the operator.
+            let (pa, pf) = if case.contains("3d") {
+                (
+                    assembled.arrays::<DVec3>().pressure.clone(),
+                    free.arrays::<DVec3>().pressure.clone(),
+                )
+            } else {
+                (
+                    assembled.arrays::<DVec2>().pressure.clone(),
+                    free.arrays::<DVec2>().pressure.clone(),
+                )
+            };
+            let scale = pa.iter().fold(0.0f64, |m, p| m.max(p.abs()));
+            let diff = pa
+                .iter()
+                .zip(&pf)
+                .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+            worst_pressure = worst_pressure.max(diff / scale);
+        }
+        let (bytes_assembled, bytes_free) = (solver_of(&assembled).2, solver_of(&free).2);
+        println!(
+            "{case}: {steps} steps, iterations {it_free} (matrix-free) against {it_assembled}, \
+             largest pressure difference {worst_pressure:.2e} of the largest pressure, \
+             device bytes {bytes_free} against {bytes_assembled}"
+        );
+        assert!(
+            worst_pressure < 1e-5,
+            "{case}: pressures differ by {worst_pressure:.2e}"
+        );
+        assert!(
+            bytes_free < bytes_assembled,
+            "{case}: {bytes_free} >= {bytes_assembled}"
+        );
+    }
+    // A solve without the particles of its system is refused.
+    let (a, b, _) = frozen(&[], 3);
+    let mut pcg = DevicePcg::new(ctx.clone());
+    pcg.operator = isph::gpu::device::DeviceOperator::MatrixFree;
+    let mut x = vec![0.0; a.rows];
+    let refused = pcg.solve(&a, &b, &mut x, &DevicePreconditioner::Jacobi, 1e-8, 100);
+    assert!(
+        matches!(&refused, Err(e) if e.to_string().contains("set_particles")),
+        "{refused:?}"
+    );
+}
+
+/// A closed domain (the periodic Taylor-Green box: no free surface, the PPE definite only by
+/// a 1e-9 diagonal shift) is refused by `backend: Gpu` with the reason, and `Auto` runs it
+/// on the CPU. (Measured before the refusal: the device solve did not converge in the first
+/// step, with the matrix and with the matrix-free operator.)
+#[test]
+fn a_closed_domain_is_refused_by_the_gpu_backend_and_auto_runs_it_on_the_cpu() {
+    if device().is_none() {
+        return;
+    }
+    let err = Simulation::try_new(&common::load_case("taylor_green_2d.ron", &["backend=Gpu"]))
+        .err()
+        .expect("refused");
+    let text = err.to_string();
+    assert!(
+        text.contains("closed domain") && text.contains("--backend cpu"),
+        "{text}"
+    );
+    let auto = Simulation::try_new(&common::load_case("taylor_green_2d.ron", &["backend=Auto"]))
+        .expect("auto");
+    let backend = auto.world.resource::<Backend>();
+    assert_eq!(backend.name(), "cpu");
+    // A case with a free surface still gets the device.
+    let dam = Simulation::try_new(&common::load_case("dam_break_2d.ron", &["backend=Auto"]))
+        .expect("auto");
+    assert_ne!(dam.world.resource::<Backend>().name(), "cpu");
+}
+
 #[test]
 fn short_dam_break_on_the_gpu_matches_the_cpu() {
     if device().is_none() {

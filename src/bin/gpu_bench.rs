@@ -4,10 +4,12 @@
 //! solver iterations per step and device memory per particle.
 //!
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
-//!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]`
+//!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]
+//!  [--operator assembled|matrix-free]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
-//! is timed on the last step's PPE matrix either way.
+//! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
+//! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -25,7 +27,7 @@ use std::time::Instant;
 /// Fluid volume of dam_break_3d: a x 2a x a/2 with a = 0.146 m.
 const FLUID_VOLUME_M3: f64 = 0.146 * 0.292 * 0.073;
 
-fn case(spacing_m: f64, solver: &str, spmv: &str) -> Case {
+fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str) -> Case {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_3d.ron");
     let solver = match solver {
         "cg" => "Cg(tol: 1.0e-8, max_iter: 20000)",
@@ -37,6 +39,7 @@ fn case(spacing_m: f64, solver: &str, spmv: &str) -> Case {
             format!("spacing_m={spacing_m}"),
             format!("solver={solver}"),
             format!("gpu.spmv={spmv}"),
+            format!("gpu.operator={operator}"),
         ],
     )
     .expect("case")
@@ -153,6 +156,14 @@ fn main() {
             std::process::exit(2);
         }
     };
+    let operator = match arg(&args, "--operator").unwrap_or("assembled") {
+        "assembled" => "Assembled",
+        "matrix-free" => "MatrixFree",
+        other => {
+            eprintln!("error: --operator {other}: expected assembled or matrix-free");
+            std::process::exit(2);
+        }
+    };
     let gpu = WgpuBackend::shared();
     match &gpu {
         Ok(g) => {
@@ -193,7 +204,7 @@ fn main() {
         };
         let spacing_m = (FLUID_VOLUME_M3 / n).cbrt();
         for solver in &solvers {
-            let c = case(spacing_m, solver, spmv);
+            let c = case(spacing_m, solver, spmv, operator);
             for backend in &backends {
                 let label = format!("{backend} {solver}");
                 let b = match backend.as_str() {

@@ -47,7 +47,7 @@ pub struct Case {
     #[serde(default)]
     pub backend: BackendChoice,
     /// Settings of the GPU backend (ignored on the CPU): the sparse-matrix layout of the
-    /// device solve, `gpu: (spmv: SlicedEll)`.
+    /// device solve and its particle operator, `gpu: (spmv: SlicedEll, operator: MatrixFree)`.
     #[serde(default)]
     pub gpu: GpuOptions,
     /// What a non-converged pressure solve does.
@@ -387,6 +387,23 @@ pub struct GpuOptions {
     /// How the device stores the PPE matrix and each multigrid level's operator.
     #[serde(default)]
     pub spmv: SpmvLayout,
+    /// How the device solve applies the particle-level PPE operator.
+    #[serde(default)]
+    pub operator: DeviceOperator,
+}
+
+/// The particle-level operator of the device solve (`gpu.operator`).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum DeviceOperator {
+    /// The host's assembled matrix, converted to f32 and uploaded every step (in the layout
+    /// of `gpu.spmv`).
+    #[default]
+    Assembled,
+    /// No matrix on the device: every product evaluates the PPE's pair coefficients from
+    /// the particles' positions and volumes and the neighbour list (kernel
+    /// `ppe_matrix_free`). The multigrid levels and the host's f64 refinement still use the
+    /// assembled matrix.
+    MatrixFree,
 }
 
 /// Device storage of a sparse matrix, and so the kernel of its product (`gpu.spmv`).

@@ -237,6 +237,11 @@ pub struct PpeSystem {
     /// (periodic box, filled tank). The right-hand side is then made consistent and the
     /// solved pressure given zero mean.
     pub closed_domain: bool,
+    /// What was added to every diagonal entry to make a closed domain's matrix definite
+    /// (0 otherwise), so that an operator applied from the particles can add the same.
+    pub diagonal_shift: f64,
+    /// The eta^2 of the Laplacian's denominator r^2 + eta^2, m^2.
+    pub eta2_m2: f64,
 }
 
 impl PpeSystem {

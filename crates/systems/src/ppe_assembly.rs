@@ -88,6 +88,7 @@ pub fn assemble_ppe<V: Vector>(
     let rho_ref = params.lattice_density_kg_m3;
     let kernel = params.kernel;
     let eta2 = 0.01 * params.spacing_m * params.spacing_m;
+    ppe.eta2_m2 = eta2;
     let unknown_of = &ppe.unknown_of_particle;
     let rows = &ppe.particle_of_unknown;
     let renormalised = params.divergence == Divergence::Renormalised;
@@ -196,6 +197,7 @@ pub fn assemble_ppe<V: Vector>(
             }
         });
     ppe.closed_domain = m > 0 && m == (0..n).filter(|&i| a.kind[i].is_fluid()).count();
+    ppe.diagonal_shift = 0.0;
     if ppe.closed_domain {
         make_closed_system_solvable(ppe);
     }
@@ -223,6 +225,7 @@ fn make_closed_system_solvable(ppe: &mut PpeSystem) {
         }
     }
     let shift = 1e-9 * diag_sum / m as f64;
+    ppe.diagonal_shift = shift;
     for r in 0..m {
         for k in mat.row_start[r]..mat.row_start[r + 1] {
             if mat.col[k] as usize == r {

@@ -16,6 +16,7 @@ pub fn solve_pressure<V: Vector>(
     mut arrays: ResMut<ParticleArrays<V>>,
     mut ppe: ResMut<PpeSystem>,
     mut solver: ResMut<PressureSolverRes>,
+    list: Res<NeighbourList>,
     backend: Res<Backend>,
     grid_index: Res<GridIndex>,
     params: Res<SimParams<V>>,
@@ -38,9 +39,20 @@ pub fn solve_pressure<V: Vector>(
             .0
             .set_geometry(cell_geometry(a, ppe, &grid_index.grid));
     }
-    let result = solver
-        .0
-        .solve(&ppe.matrix, &ppe.rhs, &mut ppe.solution, &**backend);
+    // The positions are still those the system was assembled from (the corrector moves
+    // them later), so a matrix-free operator sees the same pairs as the matrix.
+    let result = if solver.0.wants_particles() {
+        with_ppe_particles(a, ppe, &list, &grid_index.grid, &params, |p| {
+            solver.0.set_particles(p)
+        })
+    } else {
+        Ok(())
+    };
+    let result = result.and_then(|()| {
+        solver
+            .0
+            .solve(&ppe.matrix, &ppe.rhs, &mut ppe.solution, &**backend)
+    });
     stats.solves += 1;
     stats.unknowns_last = ppe.matrix.rows;
     if let Ok(info) | Err(SolveError::NoConvergence { info, .. }) = &result {
@@ -110,6 +122,34 @@ pub fn solve_pressure<V: Vector>(
         crate::fault::report(&mut fault, &clock, "pressure_solve", a, i, "pressure");
     }
     timers.add(Stage::PressureSolve, start);
+}
+
+/// What an operator applied from the particles needs of the assembled system (the device's
+/// matrix-free PPE operator): the sorted particles, the neighbour list and the unknowns.
+pub fn with_ppe_particles<V: Vector, R>(
+    a: &ParticleArrays<V>,
+    ppe: &PpeSystem,
+    list: &NeighbourList,
+    grid: &CellGrid,
+    params: &SimParams<V>,
+    f: impl FnOnce(&gpu::device::operator::PpeParticles<'_>) -> R,
+) -> R {
+    let is_fluid: Vec<bool> = a.kind.iter().map(|k| k.is_fluid()).collect();
+    f(&gpu::device::operator::PpeParticles {
+        dim: V::DIM,
+        positions_m: V::flatten(&a.position),
+        origin_m: grid.origin_m,
+        volumes_m3: &a.volume,
+        is_fluid: &is_fluid,
+        unknown_of_particle: &ppe.unknown_of_particle,
+        particle_of_unknown: &ppe.particle_of_unknown,
+        neighbours: list,
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        eta2_m2: ppe.eta2_m2,
+        diagonal_shift: ppe.diagonal_shift,
+        periodic: params.periodic,
+    })
 }
 
 /// The background cells of the unknowns, of the free-surface fluid and of the walls.

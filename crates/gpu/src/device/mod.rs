@@ -13,7 +13,7 @@ pub mod pcg;
 pub mod shaders;
 
 use shaders::{KernelSource, MAX_GROUPS_X, WORKGROUP};
-pub use sim_core::case::SpmvLayout;
+pub use sim_core::case::{DeviceOperator, SpmvLayout};
 use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 use thiserror::Error;
@@ -34,6 +34,8 @@ pub enum GpuError {
     OutOfMemory { what: &'static str, reason: String },
     #[error("device error: {0}")]
     Device(String),
+    #[error("the GPU backend cannot run this case: {0}")]
+    Unsupported(String),
 }
 
 /// Launch parameters of a kernel (the `Params` uniform of `shaders.rs`).

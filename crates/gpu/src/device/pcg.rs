@@ -13,9 +13,11 @@
 //! costs one host SpMV and one upload and download of a vector; a solve to 1e-8 takes two
 //! or three passes.
 
+use super::operator::{MatrixFreeOperator, PpeParticles};
 use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW};
 use super::{
-    encode, DeviceArray, DeviceMatrix, GpuContext, GpuError, Launch, Params, SpmvLayout, View,
+    encode, DeviceArray, DeviceMatrix, DeviceOperator, GpuContext, GpuError, Launch, Params,
+    SpmvLayout, View,
 };
 use crate::cpu::CpuBackend;
 use crate::ComputeBackend;
@@ -153,8 +155,19 @@ pub struct DevicePcg {
     pub sync_every: usize,
     /// Layout of the particle matrix and of every level's operator (the case's `gpu.spmv`).
     pub spmv_layout: SpmvLayout,
-    /// The particle matrix (split into row blocks when it exceeds one binding).
+    /// How the particle-level products are taken (the case's `gpu.operator`). With
+    /// `MatrixFree`, [`DevicePcg::set_particles`] must be called before each solve.
+    pub operator: DeviceOperator,
+    /// The particle matrix (split into row blocks when it exceeds one binding); not
+    /// uploaded under `DeviceOperator::MatrixFree`.
     pub a0: DeviceMatrix,
+    /// The matrix-free operator of the particles of the next solve.
+    matrix_free: MatrixFreeOperator,
+    /// `set_particles` was called since the last solve's upload (a stale operator with the
+    /// same number of unknowns would otherwise go unnoticed).
+    particles_fresh: bool,
+    /// Time of that upload, s, reported with the solve's uploads.
+    particles_upload_s: f64,
     d0: DeviceArray,
     parent0: DeviceArray,
     cs0: DeviceArray,
@@ -178,7 +191,11 @@ impl DevicePcg {
             ctx,
             sync_every: DEFAULT_SYNC_EVERY,
             spmv_layout: SpmvLayout::Csr,
+            operator: DeviceOperator::Assembled,
             a0: DeviceMatrix::new(),
+            matrix_free: MatrixFreeOperator::new(),
+            particles_fresh: false,
+            particles_upload_s: 0.0,
             d0: DeviceArray::new("inverse diagonal"),
             parent0: DeviceArray::new("particle cells"),
             cs0: DeviceArray::new("cell particle starts"),
@@ -201,9 +218,35 @@ impl DevicePcg {
         &self.ctx
     }
 
+    /// Upload the particles, positions and neighbour list of the next solve's PPE, for the
+    /// matrix-free operator (`DeviceOperator::MatrixFree`; a no-op otherwise).
+    pub fn set_particles(&mut self, p: &PpeParticles<'_>) -> Result<(), GpuError> {
+        if self.operator == DeviceOperator::MatrixFree {
+            let t = Instant::now();
+            self.matrix_free.upload(&self.ctx, p)?;
+            self.particles_fresh = true;
+            self.particles_upload_s = t.elapsed().as_secs_f64();
+        }
+        Ok(())
+    }
+
+    /// The matrix-free operator (its blocks, for reports).
+    pub fn matrix_free(&self) -> &MatrixFreeOperator {
+        &self.matrix_free
+    }
+
+    /// y = A x on the particles, with the operator the solve uses.
+    fn particle_spmv(&self, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
+        match self.operator {
+            DeviceOperator::Assembled => self.a0.spmv(&self.ctx, x, y),
+            DeviceOperator::MatrixFree => self.matrix_free.apply(&self.ctx, x, y),
+        }
+    }
+
     /// Device memory held, bytes.
     pub fn device_bytes(&self) -> usize {
         self.a0.bytes()
+            + self.matrix_free.bytes()
             + [
                 &self.d0,
                 &self.parent0,
@@ -254,7 +297,7 @@ impl DevicePcg {
         }
         let t = Instant::now();
         self.upload(a, pre, max_iter)?;
-        info.upload_s = t.elapsed().as_secs_f64();
+        info.upload_s = t.elapsed().as_secs_f64() + std::mem::take(&mut self.particles_upload_s);
         let mut use_jacobi = matches!(pre, DevicePreconditioner::Jacobi);
         let mut launches = self.record(n, pre, use_jacobi);
         let mut r = vec![0.0; n];
@@ -355,8 +398,22 @@ impl DevicePcg {
     ) -> Result<(), GpuError> {
         let ctx = self.ctx.clone();
         let n = a.rows;
-        self.a0.layout = self.spmv_layout;
-        self.a0.upload(&ctx, a)?;
+        match self.operator {
+            DeviceOperator::Assembled => {
+                self.a0.layout = self.spmv_layout;
+                self.a0.upload(&ctx, a)?;
+            }
+            DeviceOperator::MatrixFree => {
+                if !self.particles_fresh || self.matrix_free.rows() != n {
+                    return Err(GpuError::Device(format!(
+                        "the matrix-free operator holds {} unknowns for a system of {n}: \
+                         set_particles must be called with this system's particles",
+                        self.matrix_free.rows()
+                    )));
+                }
+                self.particles_fresh = false;
+            }
+        }
         let inv: Vec<f64> = a
             .diagonal()
             .iter()
@@ -508,7 +565,7 @@ impl DevicePcg {
             ),
         );
         // One iteration.
-        for l in self.a0.spmv(ctx, v(&self.p), v(&self.q)) {
+        for l in self.particle_spmv(v(&self.p), v(&self.q)) {
             push(&mut iteration, l);
         }
         dot(&mut iteration, &mut push, &self.p, &self.q, SC_PQ);
@@ -563,7 +620,7 @@ impl DevicePcg {
         let omega = mg.omega as f32;
         let l0 = &self.levels[0];
         let spmv0 = |list: &mut Vec<Launch>, push: &mut Push| {
-            for l in self.a0.spmv(ctx, self.z.view(), self.t0.view()) {
+            for l in self.particle_spmv(self.z.view(), self.t0.view()) {
                 push(list, l);
             }
         };

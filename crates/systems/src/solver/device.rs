@@ -60,10 +60,14 @@ impl PressureSolver for DeviceSolver {
         };
         // The layout is named only when it is not the default, so that records of CSR runs
         // keep their solver name.
-        match self.pcg.spmv_layout {
-            gpu::device::SpmvLayout::Csr => format!("device-cg(preconditioner={p})"),
-            l => format!("device-cg(preconditioner={p}, spmv={l:?})"),
+        let mut name = format!("device-cg(preconditioner={p}");
+        if self.pcg.spmv_layout != gpu::device::SpmvLayout::Csr {
+            name += &format!(", spmv={:?}", self.pcg.spmv_layout);
         }
+        if self.pcg.operator == gpu::device::DeviceOperator::MatrixFree {
+            name += ", operator=matrix-free";
+        }
+        name + ")"
     }
 
     fn params(&self) -> &SolveParams {
@@ -145,6 +149,19 @@ impl PressureSolver for DeviceSolver {
 
     fn wants_cells(&self) -> bool {
         matches!(self.method, DeviceMethod::Multigrid(_))
+    }
+
+    fn wants_particles(&self) -> bool {
+        self.pcg.operator == gpu::device::DeviceOperator::MatrixFree
+    }
+
+    fn set_particles(
+        &mut self,
+        particles: &gpu::device::operator::PpeParticles<'_>,
+    ) -> Result<(), SolveError> {
+        self.pcg
+            .set_particles(particles)
+            .map_err(|e| SolveError::Device(e.to_string()))
     }
 
     fn set_geometry(&mut self, geometry: CellGeometry) {

@@ -123,6 +123,18 @@ pub trait PressureSolver: Send + Sync {
     }
     /// The cell geometry of the unknowns, before `solve`.
     fn set_geometry(&mut self, _geometry: CellGeometry) {}
+    /// Whether the solver applies the PPE from the particles (the device's matrix-free
+    /// operator) and so needs [`PressureSolver::set_particles`] before each `solve`.
+    fn wants_particles(&self) -> bool {
+        false
+    }
+    /// The particles, neighbour list and unknowns the next system was assembled from.
+    fn set_particles(
+        &mut self,
+        _particles: &gpu::device::operator::PpeParticles<'_>,
+    ) -> Result<(), SolveError> {
+        Ok(())
+    }
     /// The multigrid levels of the last solve, finest first (empty without a multigrid).
     fn cell_levels(&self) -> Vec<CellLevelView> {
         Vec::new()
