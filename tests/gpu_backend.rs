@@ -215,9 +215,10 @@ fn every_spmv_layout_solves_the_dam_break_ppe_like_csr() {
 
 /// `gpu.operator: MatrixFree` solves every step's PPE with products evaluated from the
 /// particles (no matrix on the device) as the uploaded matrix does: in the 2D and 3D dam
-/// break, run side by side from the same start, each step's solve meets the case's f64
-/// tolerance, the iterations match to within a sync batch per step, and the pressures agree
-/// to f32 rounding; the device holds less. Without the particles of the system, the solve is
+/// break and the closed Taylor-Green box (its diagonal shift included), run side by side
+/// from the same start, each step's solve meets the case's f64 tolerance, the iterations
+/// match to within a sync batch per step, and the pressures agree to f32 rounding; the
+/// device holds less. Without the particles of the system, the solve is
 /// an error, not a stale operator.
 #[test]
 fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
@@ -225,6 +226,7 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
     for (case, overrides, steps) in [
         ("dam_break_2d.ron", vec!["spacing_m=0.00584"], 12),
         ("dam_break_3d.ron", vec![], 4),
+        ("taylor_green_2d.ron", vec!["spacing_m=0.04"], 4),
     ] {
         let sim_with = |operator: &str| {
             let mut o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
@@ -316,30 +318,58 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
 }
 
 /// A closed domain (the periodic Taylor-Green box: no free surface, the PPE definite only by
-/// a 1e-9 diagonal shift) is refused by `backend: Gpu` with the reason, and `Auto` runs it
-/// on the CPU. (Measured before the refusal: the device solve did not converge in the first
-/// step, with the matrix and with the matrix-free operator.)
+/// a 1e-9 diagonal shift that f32 loses) solves on the GPU as on the CPU, with the matrix
+/// and matrix-free: the device iterates on the range of A (means removed) and drops a warm
+/// start worse than zero. Before both, the first step's solve stalled at 2e-1 (matrix) or
+/// broke down (matrix-free); with only the warm-start rule it still failed by step 4.
 #[test]
-fn a_closed_domain_is_refused_by_the_gpu_backend_and_auto_runs_it_on_the_cpu() {
+fn a_closed_domain_solves_on_the_gpu_like_the_cpu() {
     if device().is_none() {
         return;
     }
-    let err = Simulation::try_new(&common::load_case("taylor_green_2d.ron", &["backend=Gpu"]))
-        .err()
-        .expect("refused");
-    let text = err.to_string();
-    assert!(
-        text.contains("closed domain") && text.contains("--backend cpu"),
-        "{text}"
-    );
-    let auto = Simulation::try_new(&common::load_case("taylor_green_2d.ron", &["backend=Auto"]))
-        .expect("auto");
-    let backend = auto.world.resource::<Backend>();
-    assert_eq!(backend.name(), "cpu");
-    // A case with a free surface still gets the device.
-    let dam = Simulation::try_new(&common::load_case("dam_break_2d.ron", &["backend=Auto"]))
-        .expect("auto");
-    assert_ne!(dam.world.resource::<Backend>().name(), "cpu");
+    let out = common::temp_dir("gpu-closed-domain");
+    let run = |backend: &str, operator: &str| {
+        let options = RunOptions {
+            case_path: common::case_path("taylor_green_2d.ron"),
+            out_dir: Some(out.join(format!("{backend}-{operator}"))),
+            overrides: vec![
+                "spacing_m=0.04".into(),
+                format!("backend={backend}"),
+                format!("gpu.operator={operator}"),
+            ],
+            until_s: Some(0.05),
+            no_pictures: true,
+            no_vtk: true,
+            ..Default::default()
+        };
+        run_case(&options).expect("run")
+    };
+    let cpu = run("Cpu", "Assembled");
+    for operator in ["Assembled", "MatrixFree"] {
+        let gpu = run("Gpu", operator);
+        println!(
+            "{operator}: {} steps, {:.2} iterations/step (cpu {:.2}), kinetic energy {:.12e} (cpu {:.12e})",
+            gpu.steps,
+            gpu.solver_iterations_mean,
+            cpu.solver_iterations_mean,
+            gpu.final_kinetic_energy_j,
+            cpu.final_kinetic_energy_j
+        );
+        assert_eq!(gpu.status, "completed", "{operator}");
+        assert!(gpu.backend.starts_with("gpu: "), "{}", gpu.backend);
+        assert_eq!(gpu.steps, cpu.steps, "{operator}");
+        assert_eq!(gpu.solver_failures, 0, "{operator}");
+        // Each solve meets 1e-8 in f64, so the runs agree far below the scheme's error.
+        let de = (gpu.final_kinetic_energy_j - cpu.final_kinetic_energy_j).abs()
+            / cpu.final_kinetic_energy_j;
+        assert!(de < 1e-8, "{operator}: kinetic energy differs by {de:.2e}");
+        assert!(
+            gpu.solver_iterations_mean <= 1.5 * cpu.solver_iterations_mean + 4.0,
+            "{operator}: {} iterations/step against {}",
+            gpu.solver_iterations_mean,
+            cpu.solver_iterations_mean
+        );
+    }
 }
 
 #[test]

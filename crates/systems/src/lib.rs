@@ -113,25 +113,8 @@ impl Simulation {
 
     /// As [`Simulation::new`], with the compute backend of the case's `backend` key: an
     /// error when `Gpu` was asked for and no adapter exists.
-    ///
-    /// A closed domain (no free surface: a periodic box, a filled tank) is not run on the
-    /// GPU: its PPE is singular up to a constant, made definite by a diagonal shift of 1e-9
-    /// (`ppe_assembly`), which the f32 device solve loses (measured: the Taylor-Green box
-    /// on lavapipe did not converge in its first step, or broke down). `Gpu` is then an
-    /// error, and `Auto` runs on the CPU with a note.
     pub fn try_new(case: &Case) -> Result<Self, gpu::GpuError> {
-        let mut choice = case.backend;
-        if case.fills_closed_domain() && choice != gpu::BackendChoice::Cpu {
-            let why = "its fluid fills a closed domain (no free surface), whose pressure is \
-                       fixed only by a 1e-9 diagonal shift that the f32 device solve loses; \
-                       run it with --backend cpu";
-            if choice == gpu::BackendChoice::Gpu {
-                return Err(gpu::GpuError::Unsupported(why.into()));
-            }
-            eprintln!("note: the CPU backend runs this case: {why}");
-            choice = gpu::BackendChoice::Cpu;
-        }
-        let backend = Backend::choose(choice)?;
+        let backend = Backend::choose(case.backend)?;
         Ok(Self::with_backend(case, backend))
     }
 

@@ -39,6 +39,7 @@ pub fn solve_pressure<V: Vector>(
             .0
             .set_geometry(cell_geometry(a, ppe, &grid_index.grid));
     }
+    solver.0.set_closed_domain(ppe.closed_domain);
     // The positions are still those the system was assembled from (the corrector moves
     // them later), so a matrix-free operator sees the same pairs as the matrix.
     let result = if solver.0.wants_particles() {

@@ -14,7 +14,7 @@
 //! or three passes.
 
 use super::operator::{MatrixFreeOperator, PpeParticles};
-use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW};
+use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW, SC_SUM};
 use super::{
     encode, DeviceArray, DeviceMatrix, DeviceOperator, GpuContext, GpuError, Launch, Params,
     SpmvLayout, View,
@@ -155,6 +155,15 @@ pub struct DevicePcg {
     pub sync_every: usize,
     /// Layout of the particle matrix and of every level's operator (the case's `gpu.spmv`).
     pub spmv_layout: SpmvLayout,
+    /// The system is a closed domain's (no free surface): A is singular up to a constant,
+    /// definite only by a diagonal shift of 1e-9 that f32 loses. The device then iterates
+    /// on the range of A: every preconditioned residual has its mean removed, the
+    /// right-hand side of each pass too, and the coarsest level's dense inverse is taken
+    /// of A_c + s 1 1^T (s its mean diagonal over its rows), whose inverse is bounded and
+    /// equals the pseudo-inverse on the range.
+    pub closed_domain: bool,
+    /// Ones, for the sums of the mean removal.
+    ones: DeviceArray,
     /// How the particle-level products are taken (the case's `gpu.operator`). With
     /// `MatrixFree`, [`DevicePcg::set_particles`] must be called before each solve.
     pub operator: DeviceOperator,
@@ -191,6 +200,8 @@ impl DevicePcg {
             ctx,
             sync_every: DEFAULT_SYNC_EVERY,
             spmv_layout: SpmvLayout::Csr,
+            closed_domain: false,
+            ones: DeviceArray::new("ones"),
             operator: DeviceOperator::Assembled,
             a0: DeviceMatrix::new(),
             matrix_free: MatrixFreeOperator::new(),
@@ -307,7 +318,16 @@ impl DevicePcg {
             let th = Instant::now();
             cpu.spmv(a, x, &mut r);
             cpu.xpby(b, -1.0, &mut r);
-            let r_norm = cpu.dot(&r, &r).sqrt();
+            let mut r_norm = cpu.dot(&r, &r).sqrt();
+            // A warm start worse than zero is dropped: its residual is computed in f64 from
+            // |A x| >> |b|, and the rounding of that product (1e-16 |A| |x|) is a floor the
+            // passes cannot go below (measured: the Taylor-Green box's first step starts at
+            // 7.6e13 |b| from the initial pressure and stalls at 5e-3).
+            if info.refinement_passes == 0 && r_norm > b_norm {
+                x.iter_mut().for_each(|v| *v = 0.0);
+                r.copy_from_slice(b);
+                r_norm = b_norm;
+            }
             let rel = r_norm / b_norm;
             info.relative_residual = rel;
             info.host_s += th.elapsed().as_secs_f64();
@@ -326,7 +346,12 @@ impl DevicePcg {
             last_rel = rel;
             // The pass solves A e = r / |r| (unit right-hand side: no f32 range problems).
             let inner_tol = (tol / rel).clamp(INNER_TOL, 0.5);
-            let scaled: Vec<f32> = r.iter().map(|v| (v / r_norm) as f32).collect();
+            let mean = if self.closed_domain {
+                r.iter().sum::<f64>() / n as f64
+            } else {
+                0.0
+            };
+            let scaled: Vec<f32> = r.iter().map(|v| ((v - mean) / r_norm) as f32).collect();
             let td = Instant::now();
             let outcome = self.run_pass(
                 &launches,
@@ -430,6 +455,9 @@ impl DevicePcg {
         ] {
             v.reserve(&ctx, n)?;
         }
+        if self.closed_domain {
+            self.ones.upload(&ctx, &vec![1f32; n])?;
+        }
         self.parts.reserve(&ctx, 256)?;
         self.sc.reserve(&ctx, SC_LEN)?;
         self.hist.reserve(&ctx, max_iter + 1)?;
@@ -462,7 +490,13 @@ impl DevicePcg {
             }
             if let Some(last) = mg.levels.last() {
                 if last.a.rows <= mg.direct_solve_max.max(1) {
-                    if let Some(inv) = dense_inverse(last.a) {
+                    let constant = if self.closed_domain {
+                        let d = last.a.diagonal();
+                        d.iter().sum::<f64>() / (d.len() * d.len()).max(1) as f64
+                    } else {
+                        0.0
+                    };
+                    if let Some(inv) = dense_inverse_plus_constant(last.a, constant) {
                         self.coarse_inverse.upload_f64(&ctx, &inv)?;
                     } else {
                         self.coarse_inverse.len_words = 0;
@@ -541,8 +575,25 @@ impl DevicePcg {
                 ),
             );
         };
+        // A closed domain iterates on the range of A: z loses its mean (see `closed_domain`).
+        let project = |list: &mut Vec<Launch>, push: &mut Push| {
+            if self.closed_domain {
+                dot(list, push, &self.z, &self.ones, SC_SUM);
+                push(
+                    list,
+                    Launch::over(
+                        ctx,
+                        "remove_mean",
+                        Params::n(n).with_b(SC_SUM).with_f0(1.0 / n as f32),
+                        &[v(&self.sc), v(&self.z)],
+                        n,
+                    ),
+                );
+            }
+        };
         // Start: z = M r, rz = r.z, p = z.
         precondition(&mut start, &mut push);
+        project(&mut start, &mut push);
         dot(&mut start, &mut push, &self.r, &self.z, SC_RZ);
         push(
             &mut start,
@@ -581,6 +632,7 @@ impl DevicePcg {
         );
         dot(&mut iteration, &mut push, &self.r, &self.r, SC_RR);
         precondition(&mut iteration, &mut push);
+        project(&mut iteration, &mut push);
         dot(&mut iteration, &mut push, &self.r, &self.z, SC_RZ_NEW);
         push(
             &mut iteration,
@@ -896,11 +948,16 @@ enum PassOutcome {
 
 /// Dense inverse of a small SPD matrix (Gauss-Jordan in f64, row-major), None if singular.
 pub fn dense_inverse(a: &CsrMatrix) -> Option<Vec<f64>> {
+    dense_inverse_plus_constant(a, 0.0)
+}
+
+/// The inverse of A + c 1 1^T (c added to every entry), by Gauss-Jordan elimination.
+pub fn dense_inverse_plus_constant(a: &CsrMatrix, c: f64) -> Option<Vec<f64>> {
     let n = a.rows;
-    let mut m = vec![0.0; n * n];
+    let mut m = vec![c; n * n];
     for r in 0..n {
         for k in a.row_start[r]..a.row_start[r + 1] {
-            m[r * n + a.col[k] as usize] = a.val[k];
+            m[r * n + a.col[k] as usize] += a.val[k];
         }
     }
     let mut inv = vec![0.0; n * n];

@@ -27,6 +27,8 @@ pub const SC_RZ_NEW: u32 = 3;
 pub const SC_COUNT: u32 = 4;
 /// Set to 1 when p.Ap <= 0 or r.z <= 0 was met (a breakdown the host must handle).
 pub const SC_BREAKDOWN: u32 = 5;
+/// The sum of a vector's entries, for removing its mean (closed domains).
+pub const SC_SUM: u32 = 6;
 pub const SC_LEN: usize = 8;
 
 pub struct KernelSource {
@@ -229,6 +231,21 @@ fn main() {
     sc[4] = bitcast<f32>(k + 1u);
     if (!(sc[1] > 0.0) || !(sc[3] > 0.0)) { sc[5] = 1.0; }
     sc[0] = sc[3];
+}
+"#,
+};
+
+/// x -= sc[prm.b] * prm.f0 (prm.f0 = 1 / n): the mean removed, with the sum from `dot_final`.
+pub const REMOVE_MEAN: KernelSource = KernelSource {
+    name: "remove_mean",
+    body: r#"
+@group(0) @binding(1) var<storage, read> sc: array<f32>;
+@group(0) @binding(2) var<storage, read_write> x: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    x[i] = x[i] - sc[prm.b] * prm.f0;
 }
 "#,
 };
@@ -524,7 +541,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 19] = [
+pub const ALL: [&KernelSource; 20] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -534,6 +551,7 @@ pub const ALL: [&KernelSource; 19] = [
     &CG_DIRECTION,
     &CG_SCALARS,
     &SCALE,
+    &REMOVE_MEAN,
     &JACOBI_UPDATE,
     &RESTRICT,
     &PROLONG_ADD,

@@ -151,6 +151,10 @@ impl PressureSolver for DeviceSolver {
         matches!(self.method, DeviceMethod::Multigrid(_))
     }
 
+    fn set_closed_domain(&mut self, closed: bool) {
+        self.pcg.closed_domain = closed;
+    }
+
     fn wants_particles(&self) -> bool {
         self.pcg.operator == gpu::device::DeviceOperator::MatrixFree
     }

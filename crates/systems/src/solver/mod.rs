@@ -123,6 +123,9 @@ pub trait PressureSolver: Send + Sync {
     }
     /// The cell geometry of the unknowns, before `solve`.
     fn set_geometry(&mut self, _geometry: CellGeometry) {}
+    /// Whether the next system is a closed domain's (no free surface: singular up to a
+    /// constant, see `ppe_assembly`), before `solve`.
+    fn set_closed_domain(&mut self, _closed: bool) {}
     /// Whether the solver applies the PPE from the particles (the device's matrix-free
     /// operator) and so needs [`PressureSolver::set_particles`] before each `solve`.
     fn wants_particles(&self) -> bool {
