@@ -241,11 +241,6 @@ impl DevicePcg {
         Ok(())
     }
 
-    /// The matrix-free operator (its blocks, for reports).
-    pub fn matrix_free(&self) -> &MatrixFreeOperator {
-        &self.matrix_free
-    }
-
     /// y = A x on the particles, with the operator the solve uses.
     fn particle_spmv(&self, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
         match self.operator {
