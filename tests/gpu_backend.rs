@@ -526,8 +526,8 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         .filter(|&i| snap.unknown_of_particle[i as usize] != u32::MAX)
         .collect();
     assert_eq!(particle_of_unknown.len(), a.rows);
-    let closed = sim.world.resource::<PpeSystem>().closed_domain;
-    let diag_mean = a.diagonal().iter().sum::<f64>() / a.rows as f64;
+    // The snapshot is of the last step, whose system the PpeSystem still holds.
+    let ppe = sim.world.resource::<PpeSystem>();
     let is_fluid: Vec<bool> = snap.kinds.iter().map(|k| k.is_fluid()).collect();
     let particles = PpeParticles {
         dim: V::DIM,
@@ -540,9 +540,9 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         neighbours: list,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
-        eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
+        eta2_m2: ppe.eta2_m2,
         // ppe_assembly.rs shifts a closed domain's diagonal by 1e-9 of its mean.
-        diagonal_shift: if closed { 1e-9 * diag_mean } else { 0.0 },
+        diagonal_shift: ppe.diagonal_shift,
         periodic: params.periodic,
     };
     // Whole, and with the neighbour index split into blocks of at most 5,000 entries (as

@@ -291,8 +291,8 @@ fn operator_comparison(sim: &Simulation) {
         neighbours: sim.world.resource::<NeighbourList>(),
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
-        eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
-        diagonal_shift: 0.0,
+        eta2_m2: sim.world.resource::<PpeSystem>().eta2_m2,
+        diagonal_shift: sim.world.resource::<PpeSystem>().diagonal_shift,
         periodic: params.periodic,
     };
     let mut op = MatrixFreeOperator::new();
