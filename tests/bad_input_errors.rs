@@ -263,6 +263,7 @@ fn bad_override_names_the_key() {
         ("backend=Tpu", "Tpu"),
         ("gpu.spmv=Ell", "Ell"),
         ("gpu.operator=Implicit", "Implicit"),
+        ("gpu.corrector=Cpu", "Cpu"),
         // The dam break has a free surface, where the split kick is not stable.
         ("time.integrator=KickDriftKick", "time.integrator"),
         ("time.integrator=Leapfrog", "Leapfrog"),

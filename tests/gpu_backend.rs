@@ -594,3 +594,177 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         "{case}: matrix-free row differs by {worst:.2e}"
     );
 }
+
+/// The corrector's pressure gradient on the device (kernel `pressure_gradient`, f32 from
+/// split positions and pressures) against the host's f64 (`host_pressure_gradients`, what
+/// the CPU backend's corrector uses): the dam break in 2D and 3D (walls: the ghost
+/// pressures and their tangential part), the periodic Taylor-Green box (the minimum image)
+/// and KickDriftKick's half kick in a closed channel with walls (Poiseuille: rho0 / (dt/2)
+/// in the ghost jump).
+#[test]
+fn the_device_pressure_gradient_matches_the_host() {
+    let Some(ctx) = device() else { return };
+    gradient_case::<DVec2>(&ctx, "dam_break_2d.ron", &[], 30);
+    gradient_case::<DVec3>(&ctx, "dam_break_3d.ron", &[], 5);
+    gradient_case::<DVec2>(&ctx, "taylor_green_2d.ron", &[], 3);
+    let kdk = ["time.integrator=KickDriftKick"];
+    gradient_case::<DVec2>(&ctx, "poiseuille_2d.ron", &kdk, 20);
+}
+
+fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
+    use isph::gpu::device::gradient::PressureGradient;
+    use isph::systems::corrector::{gradient_query, host_pressure_gradients, kick_rho0_over_dt};
+    let mut sim = Simulation::new(&common::load_case(case, overrides));
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    let params = sim.world.resource::<SimParams<V>>();
+    let list = sim.world.resource::<NeighbourList>();
+    let origin_m = sim.world.resource::<GridIndex>().grid.origin_m;
+    let dt_s = sim.world.resource::<SimClock>().dt_s;
+    let a = sim.arrays::<V>();
+    let rho0_over_dt = kick_rho0_over_dt(params, dt_s);
+    let host = host_pressure_gradients(a, list, params, rho0_over_dt);
+    let q = gradient_query(a, list, params, origin_m, rho0_over_dt);
+    let mut whole = PressureGradient::new();
+    let dev = whole.compute(ctx, &q).expect("device gradient");
+    // With the neighbour index split into blocks of at most 5,000 entries (as past one
+    // binding): the same gradients, bit for bit.
+    let mut split = PressureGradient::new();
+    split.max_block_pairs = Some(5000);
+    let dev_split = split.compute(ctx, &q).expect("device gradient, split");
+    assert!(
+        split.block_count() > 1,
+        "{case}: {} blocks",
+        split.block_count()
+    );
+    assert_eq!(dev_split, dev, "{case}: split neighbour index");
+    let scale = host.iter().fold(0.0f64, |m, g| m.max(g.norm()));
+    assert!(scale > 0.0, "{case}: no pressure gradient to compare");
+    let (mut worst, mut sum2, mut fluid, mut far) = (0.0f64, 0.0f64, 0usize, 0usize);
+    for i in 0..a.len() {
+        let d = V::from_slice(&dev[i * V::DIM..]);
+        if !a.kind[i].is_fluid() {
+            assert_eq!(
+                d.norm(),
+                0.0,
+                "{case}: boundary particle {i} has a gradient"
+            );
+            continue;
+        }
+        fluid += 1;
+        let e = (d - host[i]).norm() / scale;
+        sum2 += e * e;
+        // A splash particle whose renormalisation determinant lies within f32 rounding of
+        // the threshold may take the other branch (the plain sum); those are counted.
+        if e > 1e-3 {
+            far += 1;
+        } else {
+            worst = worst.max(e);
+        }
+    }
+    let rms = (sum2 / fluid as f64).sqrt();
+    println!(
+        "{case} {overrides:?}: {fluid} fluid particles, {} blocks split, worst gradient \
+         error {worst:.2e} of the largest gradient ({scale:.3e} Pa/m), rms {rms:.2e}, \
+         {far} beyond 1e-3",
+        split.block_count()
+    );
+    // Measured 2e-7 to 6e-7. With single f32 positions and pressures (no lo parts) the 2D
+    // dam break's worst was 2.9e-6: the neighbour differences of ~60 Pa at ~3e3 Pa lose
+    // 1e-5 of themselves, and more in deeper or finer tanks.
+    assert!(
+        worst < 2e-6,
+        "{case}: device gradient differs by {worst:.2e}"
+    );
+    assert!(
+        far * 1000 <= fluid,
+        "{case}: {far} of {fluid} particles differ by > 1e-3"
+    );
+}
+
+/// Scheduled runs on the GPU backend with the corrector's gradient on the device and on the
+/// host, side by side: the same steps, positions within 1e-6 of a spacing and velocities
+/// within 1e-5 of the largest, every step (dam break 2D and 3D, the periodic Taylor-Green
+/// box); `gpu.corrector` reaches the system.
+#[test]
+fn the_device_corrector_steps_like_the_host_corrector() {
+    if device().is_none() {
+        return;
+    }
+    for (case, overrides, steps) in [
+        ("dam_break_2d.ron", vec!["spacing_m=0.00584"], 12),
+        ("dam_break_3d.ron", vec![], 4),
+        ("taylor_green_2d.ron", vec!["spacing_m=0.04"], 4),
+    ] {
+        let sim_with = |place: &str| {
+            let mut o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+            o.push("backend=Gpu".into());
+            o.push(format!("gpu.corrector={place}"));
+            let o: Vec<&str> = o.iter().map(|s| s.as_str()).collect();
+            Simulation::new(&common::load_case(case, &o))
+        };
+        let mut host = sim_with("Host");
+        let mut dev = sim_with("Device");
+        let spacing = if case.contains("3d") {
+            host.world.resource::<SimParams<DVec3>>().spacing_m
+        } else {
+            host.world.resource::<SimParams<DVec2>>().spacing_m
+        };
+        let (mut worst_x, mut worst_u) = (0.0f64, 0.0f64);
+        for step in 1..=steps {
+            host.step().expect("step");
+            dev.step().expect("step");
+            let (sh, sd) = (
+                host.world.resource::<SolverStats>(),
+                dev.world.resource::<SolverStats>(),
+            );
+            assert!(
+                sd.last_iterations.abs_diff(sh.last_iterations) <= 4,
+                "{case} step {step}: {} iterations against {}",
+                sd.last_iterations,
+                sh.last_iterations
+            );
+            let flat = |sim: &Simulation| -> (Vec<f64>, Vec<f64>) {
+                if case.contains("3d") {
+                    let a = sim.arrays::<DVec3>();
+                    (
+                        DVec3::flatten(&a.position).to_vec(),
+                        DVec3::flatten(&a.velocity).to_vec(),
+                    )
+                } else {
+                    let a = sim.arrays::<DVec2>();
+                    (
+                        DVec2::flatten(&a.position).to_vec(),
+                        DVec2::flatten(&a.velocity).to_vec(),
+                    )
+                }
+            };
+            let ((xh, uh), (xd, ud)) = (flat(&host), flat(&dev));
+            assert_eq!(xh.len(), xd.len(), "{case}: particle counts");
+            let max_diff = |a: &[f64], b: &[f64]| {
+                a.iter()
+                    .zip(b)
+                    .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()))
+            };
+            let u_scale = uh.iter().fold(0.0f64, |m, u| m.max(u.abs()));
+            worst_x = worst_x.max(max_diff(&xh, &xd) / spacing);
+            worst_u = worst_u.max(max_diff(&uh, &ud) / u_scale);
+        }
+        println!(
+            "{case}: {steps} steps, positions within {worst_x:.2e} of a spacing, velocities \
+             within {worst_u:.2e} of the largest"
+        );
+        // The f32 gradient differs from the f64 one somewhere: identical runs would mean
+        // both corrected on the host (the runs are deterministic).
+        assert!(
+            worst_u > 0.0,
+            "{case}: gpu.corrector=Device ran on the host"
+        );
+        assert!(
+            worst_x < 1e-6,
+            "{case}: positions differ by {worst_x:.2e} spacings"
+        );
+        assert!(worst_u < 1e-5, "{case}: velocities differ by {worst_u:.2e}");
+    }
+}

@@ -11,6 +11,7 @@ pub mod device;
 
 pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
+pub use device::gradient::GradientQuery;
 pub use device::{GpuContext, GpuError};
 
 use bevy_ecs::prelude::*;
@@ -54,6 +55,17 @@ pub trait ComputeBackend: Send + Sync {
     fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
         *out = NeighbourList::default();
         *out = self.neighbour_list(q);
+    }
+    /// The corrector's pressure gradient of every particle (`dim` entries each, zero for
+    /// boundary particles) computed by this backend, or `None` where the backend leaves it
+    /// to the host's f64 code (the CPU backend). The GPU backend computes it on the device.
+    fn pressure_gradient(&self, _q: &GradientQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        None
+    }
+    /// Device memory this backend holds between calls (the corrector's arrays), bytes; the
+    /// pressure solver counts its own.
+    fn device_bytes(&self) -> usize {
+        0
     }
     /// The device this backend runs on, if it is a GPU backend: the pressure solve uses it
     /// to keep its vectors resident.

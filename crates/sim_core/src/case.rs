@@ -380,8 +380,11 @@ pub enum BackendChoice {
     Auto,
 }
 
-/// Settings of the GPU backend (the `gpu` key).
-#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+/// Settings of the GPU backend (the `gpu` key). A resource of the world, so that the
+/// systems that can run on the device read where they run.
+#[derive(
+    Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, bevy_ecs::prelude::Resource,
+)]
 #[serde(deny_unknown_fields)]
 pub struct GpuOptions {
     /// How the device stores the PPE matrix and each multigrid level's operator.
@@ -390,6 +393,21 @@ pub struct GpuOptions {
     /// How the device solve applies the particle-level PPE operator.
     #[serde(default)]
     pub operator: DeviceOperator,
+    /// Where the corrector's pressure gradient is computed under the GPU backend (ISPH; the
+    /// WCSPH corrector stays on the host).
+    #[serde(default)]
+    pub corrector: StagePlace,
+}
+
+/// Where a stage runs under the GPU backend (`gpu.corrector`).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub enum StagePlace {
+    /// On the device, in f32 with split positions and pressures (kernel
+    /// `pressure_gradient`); the host applies the result in f64.
+    #[default]
+    Device,
+    /// On the host in f64, as under the CPU backend.
+    Host,
 }
 
 /// The particle-level operator of the device solve (`gpu.operator`).

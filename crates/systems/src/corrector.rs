@@ -14,7 +14,9 @@ use crate::fault::{first_non_finite_vector, report};
 use crate::kick_drift_kick::CarriedPressure;
 use crate::ppe_assembly::{kick_fraction, wall_ghost_jump};
 use bevy_ecs::prelude::*;
+use gpu::Backend;
 use rayon::prelude::*;
+use sim_core::case::{GpuOptions, StagePlace};
 use sim_core::grid::Periodic;
 use sim_core::prelude::*;
 use std::time::Instant;
@@ -102,23 +104,15 @@ pub(crate) fn isph_pressure_gradient<V: Vector>(
     )
 }
 
-pub fn correct_velocity_and_position<V: Vector>(
-    carried: Res<CarriedPressure>,
-    mut arrays: ResMut<ParticleArrays<V>>,
-    list: Res<NeighbourList>,
-    params: Res<SimParams<V>>,
-    clock: Res<SimClock>,
-    mut fault: ResMut<RunFault>,
-    mut timers: ResMut<StageTimers>,
-) {
-    let start = Instant::now();
-    let dt = clock.dt_s;
-    let rho0 = params.rest_density_kg_m3;
-    // The fraction of the pressure kick this corrector applies (1, or 1/2 for KickDriftKick);
-    // the ghost pressures are those of that kick.
-    let kick = kick_fraction(&params);
-    let split = kick < 1.0;
-    let rho0_over_dt = rho0 / (kick * dt);
+/// The pressure gradient of every fluid particle on the host, in f64 (zero for boundary
+/// particles): the renormalised ISPH form with the walls' ghost pressures, or WCSPH's
+/// symmetric form.
+pub fn host_pressure_gradients<V: Vector>(
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    rho0_over_dt: f64,
+) -> Vec<V> {
     let kernel = params.kernel;
     let periodic = params.periodic;
     // WCSPH pairs the continuity equation's difference-form divergence with the symmetric
@@ -128,58 +122,169 @@ pub fn correct_velocity_and_position<V: Vector>(
     // adjoint to that divergence and lets acoustic modes grow (measured: still water blew
     // up within 0.1 s).
     let symmetric = matches!(params.scheme, Scheme::Wcsph { .. });
-    let a = &mut *arrays;
-    let new_velocity: Vec<V> = (0..a.len())
+    (0..a.len())
         .into_par_iter()
         .map(|i| {
             if !a.kind[i].is_fluid() {
-                return a.velocity[i];
+                return V::zero();
+            }
+            if !symmetric {
+                return isph_pressure_gradient(a, &kernel, &periodic, list.of(i), i, rho0_over_dt);
             }
             let (pi, usi) = (a.pressure[i], a.velocity_star[i]);
             let nbrs = list.of(i);
             let near_wall = nbrs.iter().any(|&j| !a.kind[j as usize].is_fluid());
             let fluid_jump = |j: usize, _r: V| a.pressure[j] - pi;
-            let grad = if symmetric {
-                let fluid_only = if near_wall {
-                    renormalised_gradient(
-                        a,
-                        &kernel,
-                        &periodic,
-                        nbrs,
-                        i,
-                        |j| a.kind[j].is_fluid(),
-                        fluid_jump,
-                    )
-                } else {
-                    V::zero()
-                };
-                let mut sum = V::zero();
-                for &j in nbrs {
-                    let j = j as usize;
-                    let rij = periodic.separation(a.position[i], a.position[j]);
-                    let pj = if a.kind[j].is_fluid() {
-                        a.pressure[j]
-                    } else {
-                        // The wall sees the same ghost pressure as under ISPH: the fluid
-                        // pressure extended by the normal gradient that stops the normal
-                        // velocity relative to the wall (its non-pressure acceleration, the
-                        // hydrostatic part, included). Measured on still water: the wall
-                        // pressure of Adami et al. (2012, eq. 27) without the velocity term
-                        // let the floor currents grow faster (0.078 against 0.053 m/s at 0.3 s).
-                        let (n, d) = (a.normal[j], -rij);
-                        let tangential = fluid_only.dot(d.tangential_to(n));
-                        pi + wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], n, d) + tangential
-                    };
-                    sum += rij * (a.volume[j] * (pi + pj) * kernel.dw_dr_over_r(rij.norm()));
-                }
-                sum
+            let fluid_only = if near_wall {
+                renormalised_gradient(
+                    a,
+                    &kernel,
+                    &periodic,
+                    nbrs,
+                    i,
+                    |j| a.kind[j].is_fluid(),
+                    fluid_jump,
+                )
             } else {
-                isph_pressure_gradient(a, &kernel, &periodic, nbrs, i, rho0_over_dt)
+                V::zero()
             };
-            usi - grad * (kick * dt / rho0)
+            let mut sum = V::zero();
+            for &j in nbrs {
+                let j = j as usize;
+                let rij = periodic.separation(a.position[i], a.position[j]);
+                let pj = if a.kind[j].is_fluid() {
+                    a.pressure[j]
+                } else {
+                    // The wall sees the same ghost pressure as under ISPH: the fluid
+                    // pressure extended by the normal gradient that stops the normal
+                    // velocity relative to the wall (its non-pressure acceleration, the
+                    // hydrostatic part, included). Measured on still water: the wall
+                    // pressure of Adami et al. (2012, eq. 27) without the velocity term
+                    // let the floor currents grow faster (0.078 against 0.053 m/s at 0.3 s).
+                    let (n, d) = (a.normal[j], -rij);
+                    let tangential = fluid_only.dot(d.tangential_to(n));
+                    pi + wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], n, d) + tangential
+                };
+                sum += rij * (a.volume[j] * (pi + pj) * kernel.dw_dr_over_r(rij.norm()));
+            }
+            sum
         })
-        .collect();
-    a.velocity = new_velocity;
+        .collect()
+}
+
+/// What the backend's gradient reads (see [`backend_pressure_gradients`]).
+pub fn gradient_query<'a, V: Vector>(
+    a: &'a ParticleArrays<V>,
+    list: &'a NeighbourList,
+    params: &SimParams<V>,
+    origin_m: [f64; 3],
+    rho0_over_dt: f64,
+) -> gpu::GradientQuery<'a> {
+    gpu::GradientQuery {
+        dim: V::DIM,
+        positions_m: V::flatten(&a.position),
+        origin_m,
+        pressure_pa: &a.pressure,
+        volume_m3: &a.volume,
+        kind: &a.kind,
+        velocity_star_m_s: V::flatten(&a.velocity_star),
+        velocity_m_s: V::flatten(&a.velocity),
+        normal: V::flatten(&a.normal),
+        neighbours: list,
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        rho0_over_dt,
+        min_det: min_renormalisation_det(V::DIM),
+        periodic: params.periodic,
+    }
+}
+
+/// The ISPH pressure gradient of every particle from the backend where it computes it (the
+/// GPU backend: kernel `pressure_gradient`, in f32 from split positions and pressures),
+/// flattened, `DIM` entries per particle; `None` leaves it to the host.
+pub fn backend_pressure_gradients<V: Vector>(
+    backend: &Backend,
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    origin_m: [f64; 3],
+    rho0_over_dt: f64,
+) -> Option<Result<Vec<f64>, gpu::GpuError>> {
+    backend.pressure_gradient(&gradient_query(a, list, params, origin_m, rho0_over_dt))
+}
+
+/// rho0 / dt of the corrector's kick: dt halved under KickDriftKick. The walls' ghost
+/// pressures are those of that kick.
+pub fn kick_rho0_over_dt<V: Vector>(params: &SimParams<V>, dt_s: f64) -> f64 {
+    params.rest_density_kg_m3 / (kick_fraction(params) * dt_s)
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn correct_velocity_and_position<V: Vector>(
+    carried: Res<CarriedPressure>,
+    mut arrays: ResMut<ParticleArrays<V>>,
+    list: Res<NeighbourList>,
+    params: Res<SimParams<V>>,
+    clock: Res<SimClock>,
+    backend: Res<Backend>,
+    gpu_options: Res<GpuOptions>,
+    grid: Res<GridIndex>,
+    mut fault: ResMut<RunFault>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let start = Instant::now();
+    let dt = clock.dt_s;
+    let rho0 = params.rest_density_kg_m3;
+    // The fraction of the pressure kick this corrector applies (1, or 1/2 for KickDriftKick).
+    let kick = kick_fraction(&params);
+    let split = kick < 1.0;
+    let rho0_over_dt = kick_rho0_over_dt(&params, dt);
+    let a = &mut *arrays;
+    // The GPU backend computes the ISPH gradient on the device (`gpu.corrector`); WCSPH's
+    // symmetric form stays on the host.
+    let isph = !matches!(params.scheme, Scheme::Wcsph { .. });
+    let from_device = if isph && gpu_options.corrector == StagePlace::Device {
+        backend_pressure_gradients(
+            &backend,
+            a,
+            &list,
+            &params,
+            grid.grid.origin_m,
+            rho0_over_dt,
+        )
+    } else {
+        None
+    };
+    // u^{n+1} = u* - dt / rho0 grad p, in f64 on either backend.
+    let scale = kick * dt / rho0;
+    let (vs, kind) = (&a.velocity_star, &a.kind);
+    match from_device {
+        Some(Ok(g)) => a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
+            if kind[i].is_fluid() {
+                *u = vs[i] - V::from_slice(&g[i * V::DIM..]) * scale;
+            }
+        }),
+        Some(Err(e)) => {
+            if fault.0.is_none() {
+                fault.0 = Some(Fault {
+                    step: clock.step + 1,
+                    stage: "corrector",
+                    message: format!("the device pressure gradient failed: {e}"),
+                });
+            }
+            timers.add(Stage::Corrector, start);
+            return;
+        }
+        None => {
+            let g = host_pressure_gradients(a, &list, &params, rho0_over_dt);
+            let (vs, kind) = (&a.velocity_star, &a.kind);
+            a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
+                if kind[i].is_fluid() {
+                    *u = vs[i] - g[i] * scale;
+                }
+            });
+        }
+    }
     if split {
         // The carried pressure p_c = (p^{n+1} + p_c_previous) / 2. With the solve's pressure
         // itself, the alternating mode that the approximate projection leaves (its discrete

@@ -141,6 +141,7 @@ impl Simulation {
             None => solver::solver_from_choice(&case.solver),
         };
         world.insert_resource(backend);
+        world.insert_resource(case.gpu);
         world.init_resource::<kick_drift_kick::CarriedPressure>();
         world.insert_resource(ppe_assembly::PpeDumpRequest::default());
         world.insert_resource(ppe_assembly::PpeSnapshot::default());

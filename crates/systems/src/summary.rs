@@ -25,7 +25,8 @@ pub struct Summary {
     pub solver: String,
     /// Where the kernels ran: "cpu", or "gpu: <adapter> (<driver>, <API>, <device type>)".
     pub backend: String,
-    /// Device memory held by the pressure solver at the end, bytes (0 on the CPU).
+    /// Device memory held at the end by the pressure solver and the backend (the corrector's
+    /// arrays), bytes (0 on the CPU).
     pub device_bytes: u64,
     /// GPU solves: where the pressure-solve time went (absent on the CPU).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -115,7 +116,8 @@ impl Summary {
                 Some(ctx) => format!("gpu: {}", ctx.describe()),
                 None => w.resource::<gpu::Backend>().name().to_string(),
             },
-            device_bytes: w.resource::<PressureSolverRes>().0.device_bytes() as u64,
+            device_bytes: (w.resource::<PressureSolverRes>().0.device_bytes()
+                + w.resource::<gpu::Backend>().device_bytes()) as u64,
             device_solve: (stats.refinement_passes > 0).then(|| DeviceSolveSummary {
                 upload_s: stats.device_upload_s,
                 iterate_s: stats.device_iterate_s,

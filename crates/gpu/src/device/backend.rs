@@ -22,6 +22,8 @@ pub struct WgpuBackend {
     pub max_block_words: Option<usize>,
     /// Layout of the matrix in [`ComputeBackend::spmv`] (the solve has its own setting).
     pub spmv_layout: super::SpmvLayout,
+    /// The corrector's device arrays, kept between steps.
+    gradient: std::sync::Mutex<super::gradient::PressureGradient>,
 }
 
 /// A buffer made for one call.
@@ -45,6 +47,7 @@ impl WgpuBackend {
             ctx,
             max_block_words: None,
             spmv_layout: super::SpmvLayout::Csr,
+            gradient: Default::default(),
         }
     }
 
@@ -164,6 +167,24 @@ impl ComputeBackend for WgpuBackend {
 
     fn device(&self) -> Option<Arc<GpuContext>> {
         Some(self.ctx.clone())
+    }
+
+    fn device_bytes(&self) -> usize {
+        match self.gradient.lock() {
+            Ok(g) => g.bytes(),
+            Err(poisoned) => poisoned.into_inner().bytes(),
+        }
+    }
+
+    fn pressure_gradient(
+        &self,
+        q: &crate::GradientQuery<'_>,
+    ) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut g = match self.gradient.lock() {
+            Ok(g) => g,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        Some(g.compute(&self.ctx, q))
     }
 
     fn dot(&self, a: &[f64], b: &[f64]) -> f64 {

@@ -8,6 +8,7 @@
 //! not n.
 
 pub mod backend;
+pub mod gradient;
 pub mod operator;
 pub mod pcg;
 pub mod shaders;

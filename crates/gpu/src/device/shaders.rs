@@ -541,7 +541,120 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 20] = [
+/// The corrector's pressure gradient of every fluid particle (`corrector.rs`,
+/// `isph_pressure_gradient`): the difference form sum_j V_j (p_j - p_i) grad_i W_ij,
+/// renormalised by M = sum_j V_j grad_i W_ij (x) (r_j - r_i) (Bonet & Lok 1999, eq. 36),
+/// with the walls' ghost pressures: the wall-normal jump of the PPE's Neumann condition,
+/// rho0/dt ((u*_i - u_b) . n_b)(n_b . (r_b - r_i)), plus the tangential part from a first,
+/// fluid-only estimate of the gradient. M is inverted by Cramer's rule when its determinant
+/// exceeds `min_det`, as on the host.
+///
+/// Precision: positions and pressures come split into two f32 (`hi` the f32 rounding, `lo`
+/// the rest), and every difference is taken as (hi_i - hi_j) + (lo_i - lo_j). The hi parts
+/// of two neighbours differ exactly (Sterbenz), so r_ij and p_j - p_i keep about 1e-7 of
+/// their own size, where single f32 values would keep 1e-7 of the tank size and of the
+/// pressure (1e-4 of a 15 Pa neighbour difference at 1e4 Pa).
+///
+/// `xhi`/`xlo`: position relative to the grid origin (xyz) and pressure (w); `uv`: u* of a
+/// fluid particle or the velocity of a wall particle (xyz) and volume (w); `nrm`: the wall
+/// normal (xyz) and 1 for fluid, 0 for wall (w). `op`: support radius, 20 alpha / R^2,
+/// rho0 / dt of the kick, min_det, the periods split hi (4..7) and lo (7..10), the
+/// periodic flags (10..13). `prm.b` is the dimension; a launch covers particles
+/// [`prm.c`, `prm.n`), whose neighbour entries `nindex` holds from entry `prm.a` of the
+/// whole list.
+pub const PRESSURE_GRADIENT: KernelSource = KernelSource {
+    name: "pressure_gradient",
+    body: r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> uv: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> nrm: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> nstart: array<u32>;
+@group(0) @binding(7) var<storage, read> nindex: array<u32>;
+@group(0) @binding(8) var<storage, read_write> grad: array<vec4<f32>>;
+
+// r_i - r_j from the split positions, the minimum image on periodic axes.
+fn separation(i: u32, j: u32) -> vec3<f32> {
+    var dh = xhi[i].xyz - xhi[j].xyz;
+    var dl = xlo[i].xyz - xlo[j].xyz;
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if (op[10u + a] != 0.0) {
+            let k = round((dh[a] + dl[a]) / (op[4u + a] + op[7u + a]));
+            dh[a] = dh[a] - k * op[4u + a];
+            dl[a] = dl[a] - k * op[7u + a];
+        }
+    }
+    return dh + dl;
+}
+
+// The renormalised gradient of particle i over entries [k0, k1): fluid neighbours only, or
+// all with the walls' ghost jumps (whose tangential part is `fo`).
+fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f32> {
+    let support = op[0];
+    let c20 = op[1];
+    let rho0_over_dt = op[2];
+    let p_hi = xhi[i].w;
+    let p_lo = xlo[i].w;
+    let usi = uv[i].xyz;
+    var m0 = vec3<f32>(0.0);
+    var m1 = vec3<f32>(0.0);
+    var m2 = vec3<f32>(0.0);
+    var s = vec3<f32>(0.0);
+    for (var k = k0; k < k1; k = k + 1u) {
+        let j = nindex[k];
+        let nj = nrm[j];
+        let fluid = nj.w != 0.0;
+        if (!walls && !fluid) { continue; }
+        let d = separation(i, j);
+        let q = length(d) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let gw = d * (uv[j].w * (-c20 * t * t * t));
+        m0 = m0 - gw.x * d;
+        m1 = m1 - gw.y * d;
+        m2 = m2 - gw.z * d;
+        var jump = (xhi[j].w - p_hi) + (xlo[j].w - p_lo);
+        if (!fluid) {
+            let n = nj.xyz;
+            let db = -d;
+            jump = rho0_over_dt * dot(usi - uv[j].xyz, n) * dot(n, db)
+                + dot(fo, db - n * dot(db, n));
+        }
+        s = s + gw * jump;
+    }
+    if (prm.b == 2u) {
+        let det2 = m0.x * m1.y - m0.y * m1.x;
+        if (!(det2 > op[3])) { return s; }
+        return vec3<f32>((m1.y * s.x - m0.y * s.y) / det2, (m0.x * s.y - m1.x * s.x) / det2, 0.0);
+    }
+    let c0 = cross(m1, m2);
+    let c1 = cross(m2, m0);
+    let c2 = cross(m0, m1);
+    let det3 = dot(m0, c0);
+    if (!(det3 > op[3])) { return s; }
+    return (c0 * s.x + c1 * s.y + c2 * s.z) / det3;
+}
+
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    if (nrm[i].w == 0.0) { grad[i] = vec4<f32>(0.0); return; }
+    let k0 = nstart[i] - prm.a;
+    let k1 = nstart[i + 1u] - prm.a;
+    var near_wall = false;
+    for (var k = k0; k < k1; k = k + 1u) {
+        if (nrm[nindex[k]].w == 0.0) { near_wall = true; break; }
+    }
+    var fo = vec3<f32>(0.0);
+    if (near_wall) { fo = renormalised(i, k0, k1, false, fo); }
+    grad[i] = vec4<f32>(renormalised(i, k0, k1, true, fo), 0.0);
+}
+"#,
+};
+
+pub const ALL: [&KernelSource; 21] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -562,6 +675,7 @@ pub const ALL: [&KernelSource; 20] = [
     &CELL_SCATTER,
     &SCAN,
     &PPE_MATRIX_FREE,
+    &PRESSURE_GRADIENT,
 ];
 
 pub fn source(k: &KernelSource) -> String {
