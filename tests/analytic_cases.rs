@@ -288,6 +288,7 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
     let mut reused = isph::sim_core::resources::NeighbourList {
         start: vec![7; 2 * positions.len()],
         index: vec![u32::MAX; 2 * list.index.len()],
+        device_tag: 0,
     };
     CpuBackend.neighbour_list_into(&query, &mut reused);
     assert_eq!((&reused.start, &reused.index), (&list.start, &list.index));

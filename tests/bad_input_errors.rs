@@ -264,6 +264,7 @@ fn bad_override_names_the_key() {
         ("gpu.spmv=Ell", "Ell"),
         ("gpu.operator=Implicit", "Implicit"),
         ("gpu.corrector=Cpu", "Cpu"),
+        ("gpu.viscosity=Gpu", "Gpu"),
         // The dam break has a free surface, where the split kick is not stable.
         ("time.integrator=KickDriftKick", "time.integrator"),
         ("time.integrator=Leapfrog", "Leapfrog"),

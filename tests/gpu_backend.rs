@@ -613,6 +613,7 @@ fn the_device_pressure_gradient_matches_the_host() {
 
 fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
     use isph::gpu::device::gradient::PressureGradient;
+    use isph::gpu::ComputeBackend;
     use isph::systems::corrector::{gradient_query, host_pressure_gradients, kick_rho0_over_dt};
     let mut sim = Simulation::new(&common::load_case(case, overrides));
     for _ in 0..steps {
@@ -627,18 +628,70 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     let host = host_pressure_gradients(a, list, params, rho0_over_dt);
     let q = gradient_query(a, list, params, origin_m, rho0_over_dt);
     let mut whole = PressureGradient::new();
-    let dev = whole.compute(ctx, &q).expect("device gradient");
+    let dev = whole.compute(ctx, &q, None).expect("device gradient");
     // With the neighbour index split into blocks of at most 5,000 entries (as past one
     // binding): the same gradients, bit for bit.
     let mut split = PressureGradient::new();
     split.max_block_pairs = Some(5000);
-    let dev_split = split.compute(ctx, &q).expect("device gradient, split");
+    let dev_split = split
+        .compute(ctx, &q, None)
+        .expect("device gradient, split");
     assert!(
         split.block_count() > 1,
         "{case}: {} blocks",
         split.block_count()
     );
     assert_eq!(dev_split, dev, "{case}: split neighbour index");
+    // Through a GPU backend whose latest neighbour build is this list: once a gradient has
+    // asked for it, the device reads its resident copy (no upload), with the same result;
+    // built in blocks of 5,000 too.
+    let mut backend = isph::gpu::WgpuBackend::new(ctx.clone());
+    for (round, cap) in [None, Some(5000), None].into_iter().enumerate() {
+        backend.max_block_words = cap;
+        let grid = &sim.world.resource::<GridIndex>();
+        let wants: Vec<bool> = a.kind.iter().map(|k| k.is_fluid()).collect();
+        let built = backend.neighbour_list(&isph::gpu::NeighbourQuery {
+            positions: V::flatten(&a.position),
+            dim: V::DIM,
+            cell_of: &a.cell,
+            wants: &wants,
+            grid: &grid.grid,
+            cell_range: &grid.cell_range,
+            radius_m: params.kernel.support_m,
+        });
+        if round == 0 {
+            // A backend that no device stage has read from yet keeps no list.
+            assert_eq!(built.device_tag, 0);
+            assert_eq!(backend.device_bytes(), 0);
+            backend
+                .pressure_gradient(&q)
+                .expect("computed")
+                .expect("device gradient");
+            continue;
+        }
+        assert_ne!(built.device_tag, 0);
+        let q = gradient_query(a, &built, params, origin_m, rho0_over_dt);
+        let mut uploaded = PressureGradient::new();
+        let expected = uploaded.compute(ctx, &q, None).expect("device gradient");
+        let resident = backend
+            .pressure_gradient(&q)
+            .expect("the GPU backend computes it")
+            .expect("device gradient");
+        assert!(backend.gradient_read_resident_list(), "{case}: uploaded");
+        assert_eq!(resident, expected, "{case}: resident list, blocks {cap:?}");
+        // A list that is not the backend's latest build is uploaded, not read stale.
+        let mut other = built.clone();
+        other.device_tag = 0;
+        let q = gradient_query(a, &other, params, origin_m, rho0_over_dt);
+        backend
+            .pressure_gradient(&q)
+            .expect("computed")
+            .expect("device gradient");
+        assert!(
+            !backend.gradient_read_resident_list(),
+            "{case}: read a list it does not hold"
+        );
+    }
     let scale = host.iter().fold(0.0f64, |m, g| m.max(g.norm()));
     assert!(scale > 0.0, "{case}: no pressure gradient to compare");
     let (mut worst, mut sum2, mut fluid, mut far) = (0.0f64, 0.0f64, 0usize, 0usize);
@@ -683,12 +736,12 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     );
 }
 
-/// Scheduled runs on the GPU backend with the corrector's gradient on the device and on the
-/// host, side by side: the same steps, positions within 1e-6 of a spacing and velocities
-/// within 1e-5 of the largest, every step (dam break 2D and 3D, the periodic Taylor-Green
-/// box); `gpu.corrector` reaches the system.
+/// Scheduled runs on the GPU backend with the corrector's gradient and the viscosity on the
+/// device and on the host, side by side: the same steps, positions within 1e-6 of a spacing
+/// and velocities within 1e-5 of the largest, every step (dam break 2D and 3D, the periodic
+/// Taylor-Green box); `gpu.corrector` and `gpu.viscosity` reach the systems.
 #[test]
-fn the_device_corrector_steps_like_the_host_corrector() {
+fn the_device_stages_step_like_the_host_stages() {
     if device().is_none() {
         return;
     }
@@ -701,6 +754,7 @@ fn the_device_corrector_steps_like_the_host_corrector() {
             let mut o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
             o.push("backend=Gpu".into());
             o.push(format!("gpu.corrector={place}"));
+            o.push(format!("gpu.viscosity={place}"));
             let o: Vec<&str> = o.iter().map(|s| s.as_str()).collect();
             Simulation::new(&common::load_case(case, &o))
         };
@@ -715,6 +769,21 @@ fn the_device_corrector_steps_like_the_host_corrector() {
         for step in 1..=steps {
             host.step().expect("step");
             dev.step().expect("step");
+            // From the second step on, the scheduled stages read the device copy of the
+            // step's neighbour list (the first step's build did not know a stage wanted it).
+            let backend = dev.world.resource::<isph::gpu::Backend>();
+            let wgpu = backend.0.as_any().downcast_ref::<isph::gpu::WgpuBackend>();
+            let wgpu = wgpu.expect("a GPU backend");
+            assert_eq!(
+                wgpu.gradient_read_resident_list(),
+                step > 1,
+                "{case} step {step}: where the corrector's neighbour list came from"
+            );
+            assert_eq!(
+                wgpu.viscosity_read_resident_list(),
+                step > 1,
+                "{case} step {step}: where the viscosity's neighbour list came from"
+            );
             let (sh, sd) = (
                 host.world.resource::<SolverStats>(),
                 dev.world.resource::<SolverStats>(),
@@ -767,4 +836,79 @@ fn the_device_corrector_steps_like_the_host_corrector() {
         );
         assert!(worst_u < 1e-5, "{case}: velocities differ by {worst_u:.2e}");
     }
+}
+
+/// The laminar viscosity on the device (kernel `viscosity`, f32 from split positions and
+/// velocities) against the host's f64 (`host_viscous_accelerations`, what the CPU backend's
+/// forces use): the dam break in 2D and 3D (wall particles with their own velocity), the
+/// periodic Taylor-Green box (the minimum image), and Poiseuille's channel with the
+/// extrapolated no-slip and the normalised Laplacian.
+#[test]
+fn the_device_viscosity_matches_the_host() {
+    let Some(ctx) = device() else { return };
+    viscosity_case::<DVec2>(&ctx, "dam_break_2d.ron", &[], 30);
+    viscosity_case::<DVec3>(&ctx, "dam_break_3d.ron", &[], 5);
+    viscosity_case::<DVec2>(&ctx, "taylor_green_2d.ron", &[], 3);
+    let walls = ["no_slip=Extrapolated", "viscous_laplacian=Normalised"];
+    viscosity_case::<DVec2>(&ctx, "poiseuille_2d.ron", &walls, 20);
+}
+
+fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
+    use isph::systems::forces::morris1997_viscosity::{
+        backend_viscous_accelerations, host_viscous_accelerations,
+    };
+    let mut sim = Simulation::new(&common::load_case(case, overrides));
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    let params = sim.world.resource::<SimParams<V>>();
+    let list = sim.world.resource::<NeighbourList>();
+    let origin_m = sim.world.resource::<GridIndex>().grid.origin_m;
+    let a = sim.arrays::<V>();
+    let host = host_viscous_accelerations(a, list, params);
+    let mut backend = isph::gpu::WgpuBackend::new(ctx.clone());
+    let dev =
+        backend_viscous_accelerations(&Backend(Box::new(CpuBackend)), a, list, params, origin_m);
+    assert!(dev.is_none(), "the CPU backend leaves it to the host");
+    let dev = {
+        let b = Backend(Box::new(isph::gpu::WgpuBackend::new(ctx.clone())));
+        backend_viscous_accelerations(&b, a, list, params, origin_m)
+            .expect("the GPU backend computes it")
+            .expect("device viscosity")
+    };
+    // The list split into blocks of at most 5,000 entries: the same, bit for bit.
+    backend.max_block_words = Some(5000);
+    let split = {
+        let b = Backend(Box::new(backend));
+        backend_viscous_accelerations(&b, a, list, params, origin_m)
+            .expect("computed")
+            .expect("device viscosity")
+    };
+    assert_eq!(split, dev, "{case}: split neighbour index");
+    let scale = host.iter().fold(0.0f64, |m, g| m.max(g.norm()));
+    assert!(scale > 0.0, "{case}: no viscous acceleration to compare");
+    let (mut worst, mut sum2, mut fluid) = (0.0f64, 0.0f64, 0usize);
+    for i in 0..a.len() {
+        let d = V::from_slice(&dev[i * V::DIM..]);
+        if !a.kind[i].is_fluid() {
+            assert_eq!(d.norm(), 0.0, "{case}: boundary particle {i} accelerates");
+            continue;
+        }
+        fluid += 1;
+        let e = (d - host[i]).norm() / scale;
+        sum2 += e * e;
+        worst = worst.max(e);
+    }
+    let rms = (sum2 / fluid as f64).sqrt();
+    println!(
+        "{case} {overrides:?}: {fluid} fluid particles, worst viscous acceleration error \
+         {worst:.2e} of the largest ({scale:.3e} m/s^2), rms {rms:.2e}"
+    );
+    // Measured 1.6e-7 to 5.4e-7, and 9.3e-6 on the Taylor-Green box: there the Laplacian of
+    // the smooth flow on a near-regular lattice is a small remainder of the first-order
+    // terms it sums (worst where u = 0 and grad u is largest), and f32 keeps 1e-7 of those.
+    assert!(
+        worst < 2e-5,
+        "{case}: device viscosity differs by {worst:.2e}"
+    );
 }

@@ -5,13 +5,14 @@
 //!
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
 //!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]
-//!  [--operator assembled|matrix-free] [--corrector device|host]`
+//!  [--operator assembled|matrix-free] [--stages device|host]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
-//! `--corrector host` computes the corrector's pressure gradient on the host under the GPU
-//! backend (`gpu.corrector: Host`; the default is the device).
+//! `--stages host` computes the corrector's pressure gradient and the viscosity on the host
+//! under the GPU backend (`gpu.corrector: Host`, `gpu.viscosity: Host`; the default is the
+//! device).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -29,7 +30,7 @@ use std::time::Instant;
 /// Fluid volume of dam_break_3d: a x 2a x a/2 with a = 0.146 m.
 const FLUID_VOLUME_M3: f64 = 0.146 * 0.292 * 0.073;
 
-fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, corrector: &str) -> Case {
+fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) -> Case {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_3d.ron");
     let solver = match solver {
         "cg" => "Cg(tol: 1.0e-8, max_iter: 20000)",
@@ -42,7 +43,8 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, corrector: &st
             format!("solver={solver}"),
             format!("gpu.spmv={spmv}"),
             format!("gpu.operator={operator}"),
-            format!("gpu.corrector={corrector}"),
+            format!("gpu.corrector={stages}"),
+            format!("gpu.viscosity={stages}"),
         ],
     )
     .expect("case")
@@ -169,11 +171,11 @@ fn main() {
             std::process::exit(2);
         }
     };
-    let corrector = match arg(&args, "--corrector").unwrap_or("device") {
+    let stages = match arg(&args, "--stages").unwrap_or("device") {
         "device" => "Device",
         "host" => "Host",
         other => {
-            eprintln!("error: --corrector {other}: expected device or host");
+            eprintln!("error: --stages {other}: expected device or host");
             std::process::exit(2);
         }
     };
@@ -217,7 +219,7 @@ fn main() {
         };
         let spacing_m = (FLUID_VOLUME_M3 / n).cbrt();
         for solver in &solvers {
-            let c = case(spacing_m, solver, spmv, operator, corrector);
+            let c = case(spacing_m, solver, spmv, operator, stages);
             for backend in &backends {
                 let label = format!("{backend} {solver}");
                 let b = match backend.as_str() {

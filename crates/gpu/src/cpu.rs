@@ -23,6 +23,10 @@ impl ComputeBackend for CpuBackend {
         "cpu"
     }
 
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+
     fn dot(&self, a: &[f64], b: &[f64]) -> f64 {
         debug_assert_eq!(a.len(), b.len());
         let chunk_dot = |(x, y): (&[f64], &[f64])| dot_unrolled(x, y);
@@ -118,6 +122,7 @@ impl ComputeBackend for CpuBackend {
         // Last step's arrays are reused (their pages are already mapped): only growth
         // allocates.
         let total: usize = parts.iter().map(|p| p.1.len()).sum();
+        out.device_tag = 0;
         let (start, index) = (&mut out.start, &mut out.index);
         start.clear();
         index.clear();

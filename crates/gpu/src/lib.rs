@@ -12,6 +12,7 @@ pub mod device;
 pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
 pub use device::gradient::GradientQuery;
+pub use device::viscosity::ViscosityQuery;
 pub use device::{GpuContext, GpuError};
 
 use bevy_ecs::prelude::*;
@@ -37,6 +38,8 @@ pub struct NeighbourQuery<'a> {
 /// with 1 and N threads agree bit for bit.
 pub trait ComputeBackend: Send + Sync {
     fn name(&self) -> &'static str;
+    /// The concrete backend, for callers that need its own methods (tests, benchmarks).
+    fn as_any(&self) -> &dyn std::any::Any;
     /// `a . b`
     fn dot(&self, a: &[f64], b: &[f64]) -> f64;
     /// `y += alpha x`
@@ -62,7 +65,12 @@ pub trait ComputeBackend: Send + Sync {
     fn pressure_gradient(&self, _q: &GradientQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
     }
-    /// Device memory this backend holds between calls (the corrector's arrays), bytes; the
+    /// The laminar viscous acceleration of every particle (`dim` entries each, zero for
+    /// boundary particles) computed by this backend, or `None` where the host computes it.
+    fn viscous_acceleration(&self, _q: &ViscosityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        None
+    }
+    /// Device memory this backend holds between calls (the device stages' arrays and the resident neighbour list), bytes; the
     /// pressure solver counts its own.
     fn device_bytes(&self) -> usize {
         0

@@ -397,13 +397,17 @@ pub struct GpuOptions {
     /// WCSPH corrector stays on the host).
     #[serde(default)]
     pub corrector: StagePlace,
+    /// Where the laminar viscosity (Morris et al. 1997; the `Morris` and `Normalised`
+    /// Laplacians) is computed under the GPU backend; `Corrected` stays on the host.
+    #[serde(default)]
+    pub viscosity: StagePlace,
 }
 
-/// Where a stage runs under the GPU backend (`gpu.corrector`).
+/// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum StagePlace {
-    /// On the device, in f32 with split positions and pressures (kernel
-    /// `pressure_gradient`); the host applies the result in f64.
+    /// On the device, in f32 with positions and the differenced fields split into two f32
+    /// (kernels `pressure_gradient`, `viscosity`); the host applies the result in f64.
     #[default]
     Device,
     /// On the host in f64, as under the CPU backend.

@@ -206,10 +206,22 @@ impl GridIndex {
 
 /// Neighbours within the support radius (self excluded), CSR by particle: the neighbours of
 /// particle i are `index[start[i]..start[i + 1]]`. Only fluid particles have neighbours listed.
-#[derive(Resource, Clone, Debug, Default, PartialEq)]
+#[derive(Resource, Clone, Debug, Default)]
 pub struct NeighbourList {
     pub start: Vec<u32>,
     pub index: Vec<u32>,
+    /// Which build of a GPU backend this list is, when that backend keeps the same list on
+    /// its device (0: no device copy). Device stages read the resident copy only while
+    /// their backend's latest build carries the same tag; a list built or changed anywhere
+    /// else must leave it 0.
+    pub device_tag: u64,
+}
+
+/// Lists are equal when their neighbours are: where a copy lives is not part of it.
+impl PartialEq for NeighbourList {
+    fn eq(&self, other: &Self) -> bool {
+        self.start == other.start && self.index == other.index
+    }
 }
 
 impl NeighbourList {

@@ -4,12 +4,14 @@
 //! The counting sort by cell ([`WgpuBackend::sort_by_cell`]) is the binning step of a
 //! device-resident neighbour search.
 
+use super::list::DeviceList;
 use super::{GpuContext, GpuError, Launch, Params, View};
 use crate::{ComputeBackend, NeighbourQuery};
 use sim_core::linalg::CsrMatrix;
 use sim_core::resources::NeighbourList;
 use std::num::NonZeroU64;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
 /// The particles listed cell by cell, and each cell's (first, end) range in that list.
@@ -23,7 +25,23 @@ pub struct WgpuBackend {
     /// Layout of the matrix in [`ComputeBackend::spmv`] (the solve has its own setting).
     pub spmv_layout: super::SpmvLayout,
     /// The corrector's device arrays, kept between steps.
-    gradient: std::sync::Mutex<super::gradient::PressureGradient>,
+    gradient: Mutex<super::gradient::PressureGradient>,
+    /// The viscosity's device arrays, kept between steps.
+    viscosity: Mutex<super::viscosity::Viscosity>,
+    /// The last neighbour list this backend built, kept on the device for the stages that
+    /// run there (the corrector's gradient reads it instead of an upload).
+    resident_list: Mutex<DeviceList>,
+    /// Set by the first device stage that reads the list: until then (a run whose corrector
+    /// is on the host) the build's device arrays are freed after each build.
+    keep_list: AtomicBool,
+}
+
+/// Tags of device-resident neighbour lists, unique in the process.
+static NEXT_LIST_TAG: AtomicU64 = AtomicU64::new(1);
+
+/// A lock that a panicked holder left poisoned still guards plain device arrays.
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 /// A buffer made for one call.
@@ -48,6 +66,9 @@ impl WgpuBackend {
             max_block_words: None,
             spmv_layout: super::SpmvLayout::Csr,
             gradient: Default::default(),
+            viscosity: Default::default(),
+            resident_list: Default::default(),
+            keep_list: AtomicBool::new(false),
         }
     }
 
@@ -58,6 +79,17 @@ impl WgpuBackend {
 
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
+    }
+
+    /// Whether the last pressure gradient read this backend's resident neighbour list (the
+    /// list of its latest build) instead of uploading one.
+    pub fn gradient_read_resident_list(&self) -> bool {
+        lock(&self.gradient).used_resident_list
+    }
+
+    /// As [`WgpuBackend::gradient_read_resident_list`], for the last viscosity.
+    pub fn viscosity_read_resident_list(&self) -> bool {
+        lock(&self.viscosity).used_resident_list
     }
 
     fn temp<T: bytemuck::Pod>(&self, what: &'static str, data: &[T]) -> Temp {
@@ -165,26 +197,37 @@ impl ComputeBackend for WgpuBackend {
         "gpu"
     }
 
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+
     fn device(&self) -> Option<Arc<GpuContext>> {
         Some(self.ctx.clone())
     }
 
     fn device_bytes(&self) -> usize {
-        match self.gradient.lock() {
-            Ok(g) => g.bytes(),
-            Err(poisoned) => poisoned.into_inner().bytes(),
-        }
+        lock(&self.gradient).bytes()
+            + lock(&self.viscosity).bytes()
+            + lock(&self.resident_list).bytes()
+    }
+
+    fn viscous_acceleration(
+        &self,
+        q: &crate::ViscosityQuery<'_>,
+    ) -> Option<Result<Vec<f64>, GpuError>> {
+        self.keep_list.store(true, Ordering::Relaxed);
+        let resident = lock(&self.resident_list);
+        Some(lock(&self.viscosity).compute(&self.ctx, q, Some(&*resident)))
     }
 
     fn pressure_gradient(
         &self,
         q: &crate::GradientQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
-        let mut g = match self.gradient.lock() {
-            Ok(g) => g,
-            Err(poisoned) => poisoned.into_inner(),
-        };
-        Some(g.compute(&self.ctx, q))
+        // From now on the builds stay on the device for this stage.
+        self.keep_list.store(true, Ordering::Relaxed);
+        let resident = lock(&self.resident_list);
+        Some(lock(&self.gradient).compute(&self.ctx, q, Some(&*resident)))
     }
 
     fn dot(&self, a: &[f64], b: &[f64]) -> f64 {
@@ -327,55 +370,68 @@ impl ComputeBackend for WgpuBackend {
             start.push(last + v);
         }
         let total = *start.last().expect("non-empty") as usize;
-        let ts = self.temp("neighbour starts", &start);
         // Fill in particle blocks whose lists fit one binding (a 30 M-particle 3D list is
-        // about 9 GB; Vulkan binds at most 4 GiB).
+        // about 9 GB; Vulkan binds at most 4 GiB), into the device list that stays resident
+        // for the stages on the device.
         let cap = self
             .max_block_words
             .unwrap_or(usize::MAX)
             .min((ctx.max_binding_bytes() / 4) as usize)
             .max(1);
+        let mut resident = lock(&self.resident_list);
+        resident
+            .nstart
+            .upload(ctx, &start)
+            .expect("neighbour starts fit the device");
+        resident
+            .plan(ctx, &start, cap)
+            .expect("neighbour list fits the device");
         let mut index: Vec<u32> = Vec::with_capacity(total);
-        let mut i0 = 0usize;
-        while i0 < n {
-            let mut i1 = i0 + 1;
-            while i1 < n && (start[i1 + 1] - start[i0]) as usize <= cap {
-                i1 += 1;
+        for b in resident.blocks() {
+            let words = (start[b.i1] - start[b.i0]) as usize;
+            if words == 0 {
+                continue;
             }
-            let words = (start[i1] - start[i0]) as usize;
-            assert!(
-                words <= cap || i1 == i0 + 1,
-                "one particle's neighbour list exceeds a device binding"
+            let (l, _u) = Launch::over(
+                ctx,
+                "neighbours",
+                Params::n(b.i1 - b.i0)
+                    .with_a(1)
+                    .with_b(dim as u32)
+                    .with_c(b.i0 as u32)
+                    .with_f0(r2),
+                &[
+                    tp.view(),
+                    tcell.view(),
+                    tw.view(),
+                    tr.view(),
+                    tg.view(),
+                    resident.nstart.view(),
+                    b.nindex.view(),
+                ],
+                b.i1 - b.i0,
             );
-            if words > 0 {
-                let out = self.temp("neighbour index", &vec![0u32; words]);
-                let (l, _u) = Launch::over(
-                    ctx,
-                    "neighbours",
-                    Params::n(i1 - i0)
-                        .with_a(1)
-                        .with_b(dim as u32)
-                        .with_c(i0 as u32)
-                        .with_f0(r2),
-                    &[
-                        tp.view(),
-                        tcell.view(),
-                        tw.view(),
-                        tr.view(),
-                        tg.view(),
-                        ts.view(),
-                        out.view(),
-                    ],
-                    i1 - i0,
-                );
-                self.run(&[l]);
-                index.extend(
-                    ctx.read_words::<u32>(&out.buffer, words)
-                        .expect("device readback"),
-                );
-            }
-            i0 = i1;
+            self.run(&[l]);
+            index.extend(
+                ctx.read_words::<u32>(b.nindex.buffer(), words)
+                    .expect("device readback"),
+            );
         }
-        NeighbourList { start, index }
+        if !self.keep_list.load(Ordering::Relaxed) {
+            // No stage on the device reads it: its memory is not held between steps.
+            *resident = DeviceList::default();
+            return NeighbourList {
+                start,
+                index,
+                device_tag: 0,
+            };
+        }
+        let device_tag = NEXT_LIST_TAG.fetch_add(1, Ordering::Relaxed);
+        resident.tag = device_tag;
+        NeighbourList {
+            start,
+            index,
+            device_tag,
+        }
     }
 }

@@ -7,7 +7,8 @@
 //! Positions and pressures are uploaded split into two f32 each (`hi` + `lo`), so that the
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
-use super::{DeviceArray, GpuContext, GpuError, Launch, Params};
+use super::list::{launch_blocks, resolve, split_f32, words, DeviceList};
+use super::{DeviceArray, GpuContext, GpuError, Launch};
 use rayon::prelude::*;
 use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
@@ -41,27 +42,6 @@ pub struct GradientQuery<'a> {
     pub periodic: Periodic,
 }
 
-/// A value split into its f32 rounding and the f32 of the remainder: hi + lo carries about
-/// 48 bits.
-#[inline]
-pub fn split_f32(x: f64) -> (f32, f32) {
-    let hi = x as f32;
-    (hi, (x - hi as f64) as f32)
-}
-
-/// Four-word records as the 32-bit words that a device upload counts.
-fn words(v: &[[f32; 4]]) -> &[f32] {
-    bytemuck::cast_slice(v)
-}
-
-/// Particles [i0, i1) and their neighbour entries, from entry `k0` of the whole list.
-struct IndexBlock {
-    i0: usize,
-    i1: usize,
-    k0: usize,
-    nindex: DeviceArray,
-}
-
 /// The device arrays of the gradient, kept between steps (they grow by half again when a
 /// step needs more).
 pub struct PressureGradient {
@@ -70,10 +50,11 @@ pub struct PressureGradient {
     xlo: DeviceArray,
     uv: DeviceArray,
     nrm: DeviceArray,
-    nstart: DeviceArray,
     grad: DeviceArray,
-    blocks: Vec<IndexBlock>,
-    block_count: usize,
+    /// The list uploaded here when the backend holds no device copy of it.
+    list: DeviceList,
+    /// Whether the last [`PressureGradient::compute`] read a resident list (no upload).
+    pub used_resident_list: bool,
     /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
     pub max_block_pairs: Option<usize>,
 }
@@ -92,39 +73,40 @@ impl PressureGradient {
             xlo: DeviceArray::new("positions and pressures (lo)"),
             uv: DeviceArray::new("velocities and volumes"),
             nrm: DeviceArray::new("normals and kinds"),
-            nstart: DeviceArray::new("neighbour starts"),
             grad: DeviceArray::new("pressure gradients"),
-            blocks: Vec::new(),
-            block_count: 0,
+            list: DeviceList::default(),
+            used_resident_list: false,
             max_block_pairs: None,
         }
     }
 
+    /// Blocks of the list uploaded by the last compute (0 when it read a resident list).
     pub fn block_count(&self) -> usize {
-        self.block_count
+        if self.used_resident_list {
+            0
+        } else {
+            self.list.block_count
+        }
     }
 
     pub fn bytes(&self) -> usize {
         [
-            &self.op,
-            &self.xhi,
-            &self.xlo,
-            &self.uv,
-            &self.nrm,
-            &self.nstart,
-            &self.grad,
+            &self.op, &self.xhi, &self.xlo, &self.uv, &self.nrm, &self.grad,
         ]
         .iter()
         .map(|a| a.bytes())
         .sum::<usize>()
-            + self.blocks.iter().map(|b| b.nindex.bytes()).sum::<usize>()
+            + self.list.bytes()
     }
 
     /// The gradient of every particle, `dim` entries each (zero for boundary particles).
+    /// `resident` is the backend's device copy of the neighbour list, read instead of an
+    /// upload when it holds `q.neighbours`.
     pub fn compute(
         &mut self,
         ctx: &GpuContext,
         q: &GradientQuery<'_>,
+        resident: Option<&DeviceList>,
     ) -> Result<Vec<f64>, GpuError> {
         let n = q.kind.len();
         let dim = q.dim;
@@ -179,66 +161,25 @@ impl PressureGradient {
         self.uv.upload(ctx, words(&uv))?;
         self.nrm.upload(ctx, words(&nrm))?;
         drop((xhi, xlo, uv, nrm));
-        self.nstart.upload(ctx, &list.start)?;
         self.grad.reserve(ctx, 4 * n)?;
-        // Blocks of particles whose neighbour entries fit one binding (a 30 M-particle 3D
-        // list is about 9 GB; Vulkan binds at most 4 GiB).
-        let limit = (ctx.max_binding_bytes() / 4) as usize;
-        let cap = self.max_block_pairs.unwrap_or(limit).min(limit).max(1);
-        let start = &list.start;
-        let (mut count, mut i0) = (0, 0);
-        while i0 < n {
-            let k0 = start[i0] as usize;
-            let mut i1 = i0;
-            while i1 < n && start[i1 + 1] as usize - k0 <= cap {
-                i1 += 1;
-            }
-            if i1 == i0 {
-                return Err(GpuError::TooLarge {
-                    what: "neighbour index of one particle",
-                    bytes: ((start[i0 + 1] as usize - k0) * 4) as u64,
-                    limit: (cap * 4) as u64,
-                });
-            }
-            if self.blocks.len() <= count {
-                self.blocks.push(IndexBlock {
-                    i0: 0,
-                    i1: 0,
-                    k0: 0,
-                    nindex: DeviceArray::new("neighbour index"),
-                });
-            }
-            let b = &mut self.blocks[count];
-            (b.i0, b.i1, b.k0) = (i0, i1, k0);
-            b.nindex.upload(ctx, &list.index[k0..start[i1] as usize])?;
-            count += 1;
-            i0 = i1;
-        }
-        self.block_count = count;
-        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = self.blocks[..count]
-            .iter()
-            .map(|b| {
-                Launch::over(
-                    ctx,
-                    "pressure_gradient",
-                    Params::n(b.i1)
-                        .with_a(b.k0 as u32)
-                        .with_b(dim as u32)
-                        .with_c(b.i0 as u32),
-                    &[
-                        self.op.view(),
-                        self.xhi.view(),
-                        self.xlo.view(),
-                        self.uv.view(),
-                        self.nrm.view(),
-                        self.nstart.view(),
-                        b.nindex.view(),
-                        self.grad.view(),
-                    ],
-                    b.i1 - b.i0,
-                )
-            })
-            .unzip();
+        let (dl, used) = resolve(ctx, &mut self.list, resident, list, self.max_block_pairs)?;
+        self.used_resident_list = used;
+        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
+            ctx,
+            "pressure_gradient",
+            dim,
+            dl,
+            &[
+                self.op.view(),
+                self.xhi.view(),
+                self.xlo.view(),
+                self.uv.view(),
+                self.nrm.view(),
+            ],
+            &[self.grad.view()],
+        )
+        .into_iter()
+        .unzip();
         super::time_launches(ctx, &launches, 1)?;
         let g: Vec<f32> = ctx.read_words(self.grad.buffer(), 4 * n)?;
         let mut out = vec![0.0; dim * n];

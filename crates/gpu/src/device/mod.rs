@@ -9,9 +9,11 @@
 
 pub mod backend;
 pub mod gradient;
+pub mod list;
 pub mod operator;
 pub mod pcg;
 pub mod shaders;
+pub mod viscosity;
 
 use shaders::{KernelSource, MAX_GROUPS_X, WORKGROUP};
 pub use sim_core::case::{DeviceOperator, SpmvLayout};

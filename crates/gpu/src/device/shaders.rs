@@ -541,6 +541,29 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// r_i - r_j from positions split into two f32 (`xhi`, `xlo`; see [`PRESSURE_GRADIENT`]),
+/// the minimum image on periodic axes: the periods split likewise in `op[4..7]` (hi) and
+/// `op[7..10]` (lo), the periodic flags in `op[10..13]`. Shared by the pair kernels.
+macro_rules! split_separation {
+    () => {
+        r#"
+// r_i - r_j from the split positions, the minimum image on periodic axes.
+fn separation(i: u32, j: u32) -> vec3<f32> {
+    var dh = xhi[i].xyz - xhi[j].xyz;
+    var dl = xlo[i].xyz - xlo[j].xyz;
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if (op[10u + a] != 0.0) {
+            let k = round((dh[a] + dl[a]) / (op[4u + a] + op[7u + a]));
+            dh[a] = dh[a] - k * op[4u + a];
+            dl[a] = dl[a] - k * op[7u + a];
+        }
+    }
+    return dh + dl;
+}
+"#
+    };
+}
+
 /// The corrector's pressure gradient of every fluid particle (`corrector.rs`,
 /// `isph_pressure_gradient`): the difference form sum_j V_j (p_j - p_i) grad_i W_ij,
 /// renormalised by M = sum_j V_j grad_i W_ij (x) (r_j - r_i) (Bonet & Lok 1999, eq. 36),
@@ -564,7 +587,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// whole list.
 pub const PRESSURE_GRADIENT: KernelSource = KernelSource {
     name: "pressure_gradient",
-    body: r#"
+    body: concat!(
+        r#"
 @group(0) @binding(1) var<storage, read> op: array<f32>;
 @group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
@@ -573,21 +597,9 @@ pub const PRESSURE_GRADIENT: KernelSource = KernelSource {
 @group(0) @binding(6) var<storage, read> nstart: array<u32>;
 @group(0) @binding(7) var<storage, read> nindex: array<u32>;
 @group(0) @binding(8) var<storage, read_write> grad: array<vec4<f32>>;
-
-// r_i - r_j from the split positions, the minimum image on periodic axes.
-fn separation(i: u32, j: u32) -> vec3<f32> {
-    var dh = xhi[i].xyz - xhi[j].xyz;
-    var dl = xlo[i].xyz - xlo[j].xyz;
-    for (var a = 0u; a < 3u; a = a + 1u) {
-        if (op[10u + a] != 0.0) {
-            let k = round((dh[a] + dl[a]) / (op[4u + a] + op[7u + a]));
-            dh[a] = dh[a] - k * op[4u + a];
-            dl[a] = dl[a] - k * op[7u + a];
-        }
-    }
-    return dh + dl;
-}
-
+"#,
+        split_separation!(),
+        r#"
 // The renormalised gradient of particle i over entries [k0, k1): fluid neighbours only, or
 // all with the walls' ghost jumps (whose tangential part is `fo`).
 fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f32> {
@@ -651,10 +663,85 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     if (near_wall) { fo = renormalised(i, k0, k1, false, fo); }
     grad[i] = vec4<f32>(renormalised(i, k0, k1, true, fo), 0.0);
 }
-"#,
+"#
+    ),
 };
 
-pub const ALL: [&KernelSource; 21] = [
+/// The laminar viscosity of Morris, Fox & Zhu (1997, eq. 8) for uniform nu and rest
+/// density, as `forces/morris1997_viscosity.rs` computes it on the host:
+///   a_i = sum_j 2 nu V_j F_ij u_ij,  F_ij = (dW/dr / r) r^2 / (r^2 + eta^2),
+/// boundary particles entering with their wall velocity; with the extrapolated no-slip a
+/// tank-wall particle b at depth d_b outside the tank enters with u_ab = beta (u_a - u_w),
+/// beta = min(1 + d_b / d_a, 2), d_a = |(r_b - r_a) . n_b| - d_b; with the normalised
+/// Laplacian the sum is divided by max(s_i / d, 1/2), s_i = -sum_j V_j F_ij r^2.
+/// Positions and velocities come split into two f32 (as for the pressure gradient), so
+/// r_ij and u_ij keep about 1e-7 of their own size.
+///
+/// `xhi`: position hi (xyz) and volume (w); `xlo`: position lo (xyz) and 1 for fluid, 0
+/// for boundary (w); `uhi`: velocity hi; `aux[2i]`: velocity lo, `aux[2i + 1]`: the wall
+/// normal (xyz) and d_b (w, 0 inside the tank or for fluid). `op`: support radius,
+/// 20 alpha / R^2, eta^2, 2 nu, the split periods and periodic flags (4..13), the
+/// extrapolated no-slip flag (13), the normalised flag (14). Launched as the gradient.
+pub const VISCOSITY: KernelSource = KernelSource {
+    name: "viscosity",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> uhi: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> aux: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> nstart: array<u32>;
+@group(0) @binding(7) var<storage, read> nindex: array<u32>;
+@group(0) @binding(8) var<storage, read_write> acc: array<vec4<f32>>;
+"#,
+        split_separation!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    if (xlo[i].w == 0.0) { acc[i] = vec4<f32>(0.0); return; }
+    let support = op[0];
+    let c20 = op[1];
+    let eta2 = op[2];
+    let two_nu = op[3];
+    let extrapolate = op[13] != 0.0;
+    let ui_hi = uhi[i].xyz;
+    let ui_lo = aux[2u * i].xyz;
+    var s = vec3<f32>(0.0);
+    var moment = 0.0;
+    for (var k = nstart[i] - prm.a; k < nstart[i + 1u] - prm.a; k = k + 1u) {
+        let j = nindex[k];
+        let d = separation(i, j);
+        let r2 = dot(d, d);
+        let q = sqrt(r2) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let f = -c20 * t * t * t * r2 / (r2 + eta2);
+        var uij = (ui_hi - uhi[j].xyz) + (ui_lo - aux[2u * j].xyz);
+        if (extrapolate && xlo[j].w == 0.0) {
+            let wall = aux[2u * j + 1u];
+            let d_b = wall.w;
+            if (d_b > 0.0) {
+                let d_a = abs(dot(-d, wall.xyz)) - d_b;
+                var beta = 2.0;
+                if (d_a > 0.0) { beta = min(1.0 + d_b / d_a, 2.0); }
+                uij = uij * beta;
+            }
+        }
+        let vj = xhi[j].w;
+        s = s + uij * (two_nu * vj * f);
+        moment = moment - vj * f * r2;
+    }
+    if (op[14] != 0.0) { s = s / max(moment / f32(prm.b), 0.5); }
+    acc[i] = vec4<f32>(s, 0.0);
+}
+"#
+    ),
+};
+
+pub const ALL: [&KernelSource; 22] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -676,6 +763,7 @@ pub const ALL: [&KernelSource; 21] = [
     &SCAN,
     &PPE_MATRIX_FREE,
     &PRESSURE_GRADIENT,
+    &VISCOSITY,
 ];
 
 pub fn source(k: &KernelSource) -> String {

@@ -11,95 +11,266 @@
 //! least-squares Hessian of LSMPS (Tamai & Koshizuka 2014) (see `ViscousLaplacian`).
 
 use bevy_ecs::prelude::*;
+use gpu::Backend;
 use rayon::prelude::*;
+use sim_core::case::{GpuOptions, StagePlace};
 use sim_core::prelude::*;
 use std::time::Instant;
 
+/// Distance of a point outside the tank interior to it (0 inside): the wall depth d_b of
+/// the extrapolated no-slip.
+#[inline]
+pub fn depth_outside<V: Vector>(params: &SimParams<V>, x: V) -> f64 {
+    let (size, periodic, closed_top) = (params.tank_size_m, params.periodic, params.closed_top);
+    let mut d2 = 0.0;
+    for k in 0..V::DIM {
+        if periodic.axes[k] {
+            continue;
+        }
+        let xk = x.axis(k);
+        let top_open = k == 1 && !closed_top;
+        let out = if xk < 0.0 {
+            -xk
+        } else if !top_open && xk > size.axis(k) {
+            xk - size.axis(k)
+        } else {
+            0.0
+        };
+        d2 += out * out;
+    }
+    d2.sqrt()
+}
+
+/// The viscous acceleration of one fluid particle on the host, in f64, from the arrays it
+/// reads (borrowed apart from the accelerations it is added to).
+pub struct ViscosityTerms<'a, V: Vector> {
+    pos: &'a [V],
+    vel: &'a [V],
+    vol: &'a [f64],
+    kind: &'a [ParticleKind],
+    normal: &'a [V],
+    list: &'a NeighbourList,
+    params: &'a SimParams<V>,
+}
+
+impl<'a, V: Vector> ViscosityTerms<'a, V> {
+    pub fn new(
+        a: &'a ParticleArrays<V>,
+        list: &'a NeighbourList,
+        params: &'a SimParams<V>,
+    ) -> Self {
+        Self::of_arrays(
+            &a.position,
+            &a.velocity,
+            &a.volume,
+            &a.kind,
+            &a.normal,
+            list,
+            params,
+        )
+    }
+
+    fn of_arrays(
+        pos: &'a [V],
+        vel: &'a [V],
+        vol: &'a [f64],
+        kind: &'a [ParticleKind],
+        normal: &'a [V],
+        list: &'a NeighbourList,
+        params: &'a SimParams<V>,
+    ) -> Self {
+        Self {
+            pos,
+            vel,
+            vol,
+            kind,
+            normal,
+            list,
+            params,
+        }
+    }
+
+    /// a_i of fluid particle i.
+    #[inline]
+    pub fn of(&self, i: usize) -> V {
+        let (pos, vel, vol, kind, a_normal) =
+            (self.pos, self.vel, self.vol, self.kind, self.normal);
+        let params = self.params;
+        let nu = params.kinematic_viscosity_m2_s;
+        let kernel = params.kernel;
+        let eta2 = 0.01 * params.spacing_m * params.spacing_m;
+        let normalised = params.viscous_laplacian != ViscousLaplacian::Morris;
+        let corrected = params.viscous_laplacian == ViscousLaplacian::Corrected;
+        let h = 0.5 * kernel.support_m;
+        let dim = V::DIM as f64;
+        let extrapolate = params.no_slip == NoSlip::Extrapolated;
+        let mut sum = V::zero();
+        let mut moment = 0.0;
+        let mut fit = corrected.then(|| QuadraticFit::new(V::DIM));
+        for &j in self.list.of(i) {
+            let j = j as usize;
+            let r = params.separation(pos[i], pos[j]);
+            let r2 = r.norm_squared();
+            // r_ij . grad_i W_ij = r^2 (dW/dr / r)
+            let f = kernel.dw_dr_over_r(r2.sqrt()) * r2 / (r2 + eta2);
+            let mut uij = vel[i] - vel[j];
+            if extrapolate && !kind[j].is_fluid() {
+                let d_b = depth_outside(params, pos[j]);
+                if d_b > 0.0 {
+                    // d_a: the fluid particle's distance to the face, along the wall normal.
+                    let d_a = (-r).dot(a_normal[j]).abs() - d_b;
+                    let beta = if d_a > 0.0 {
+                        (1.0 + d_b / d_a).min(2.0)
+                    } else {
+                        2.0
+                    };
+                    uij = uij * beta;
+                }
+            }
+            sum += uij * (2.0 * nu * vol[j] * f);
+            moment -= vol[j] * f * r2;
+            if let Some(fit) = fit.as_mut() {
+                // r_j - r_i over h, and u_j - u_i (the mirrored wall velocity included).
+                fit.add(-r * (1.0 / h), vol[j] * kernel.w(r2.sqrt()), -uij);
+            }
+        }
+        if let Some(laplacian) = fit.and_then(|fit| fit.laplacian::<V>()) {
+            return laplacian * (nu / (h * h));
+        }
+        if normalised {
+            // The Laplacian of |x|^2 by the sum above is 2 d s_i; the continuum's is 2 d.
+            sum = sum * (1.0 / (moment / dim).max(0.5));
+        }
+        sum
+    }
+}
+
+/// The viscous acceleration of every particle on the host (zero for boundary particles).
+pub fn host_viscous_accelerations<V: Vector>(
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+) -> Vec<V> {
+    let terms = ViscosityTerms::new(a, list, params);
+    (0..a.len())
+        .into_par_iter()
+        .map(|i| {
+            if a.kind[i].is_fluid() {
+                terms.of(i)
+            } else {
+                V::zero()
+            }
+        })
+        .collect()
+}
+
+/// The viscous acceleration of every particle from the backend where it computes it (the
+/// GPU backend, kernel `viscosity`; not the `Corrected` Laplacian), flattened; `None`
+/// leaves it to the host. The walls' depths outside the tank are taken here, in f64.
+pub fn backend_viscous_accelerations<V: Vector>(
+    backend: &Backend,
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    origin_m: [f64; 3],
+) -> Option<Result<Vec<f64>, gpu::GpuError>> {
+    if params.viscous_laplacian == ViscousLaplacian::Corrected {
+        return None;
+    }
+    let depth: Vec<f64> = if params.no_slip == NoSlip::Extrapolated {
+        (0..a.len())
+            .into_par_iter()
+            .map(|i| {
+                if a.kind[i].is_fluid() {
+                    0.0
+                } else {
+                    depth_outside(params, a.position[i])
+                }
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    backend.viscous_acceleration(&gpu::ViscosityQuery {
+        dim: V::DIM,
+        positions_m: V::flatten(&a.position),
+        origin_m,
+        velocity_m_s: V::flatten(&a.velocity),
+        volume_m3: &a.volume,
+        kind: &a.kind,
+        neighbours: list,
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
+        nu_m2_s: params.kinematic_viscosity_m2_s,
+        normalised: params.viscous_laplacian == ViscousLaplacian::Normalised,
+        extrapolated_walls: (params.no_slip == NoSlip::Extrapolated)
+            .then(|| (V::flatten(&a.normal), depth.as_slice())),
+        periodic: params.periodic,
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
 pub fn apply_viscosity<V: Vector>(
     mut arrays: ResMut<ParticleArrays<V>>,
     list: Res<NeighbourList>,
     params: Res<SimParams<V>>,
+    backend: Res<Backend>,
+    gpu_options: Res<GpuOptions>,
+    grid: Res<GridIndex>,
+    clock: Res<SimClock>,
+    mut fault: ResMut<RunFault>,
     mut timers: ResMut<StageTimers>,
 ) {
     let start = Instant::now();
-    let nu = params.kinematic_viscosity_m2_s;
-    let kernel = params.kernel;
-    let eta2 = 0.01 * params.spacing_m * params.spacing_m;
-    let normalised = params.viscous_laplacian != ViscousLaplacian::Morris;
-    let corrected = params.viscous_laplacian == ViscousLaplacian::Corrected;
-    let h = 0.5 * kernel.support_m;
-    let dim = V::DIM as f64;
-    let extrapolate = params.no_slip == NoSlip::Extrapolated;
-    let (size, periodic, closed_top) = (params.tank_size_m, params.periodic, params.closed_top);
-    // Distance of a point outside the tank interior to it (0 inside): the wall depth d_b.
-    let depth_outside = |x: V| -> f64 {
-        let mut d2 = 0.0;
-        for k in 0..V::DIM {
-            if periodic.axes[k] {
-                continue;
-            }
-            let xk = x.axis(k);
-            let top_open = k == 1 && !closed_top;
-            let out = if xk < 0.0 {
-                -xk
-            } else if !top_open && xk > size.axis(k) {
-                xk - size.axis(k)
-            } else {
-                0.0
-            };
-            d2 += out * out;
-        }
-        d2.sqrt()
-    };
     let a = &mut *arrays;
-    let (pos, vel, vol, kind, a_normal) = (&a.position, &a.velocity, &a.volume, &a.kind, &a.normal);
-    a.acceleration
-        .par_iter_mut()
-        .enumerate()
-        .for_each(|(i, acc)| {
-            if !kind[i].is_fluid() {
-                return;
-            }
-            let mut sum = V::zero();
-            let mut moment = 0.0;
-            let mut fit = corrected.then(|| QuadraticFit::new(V::DIM));
-            for &j in list.of(i) {
-                let j = j as usize;
-                let r = params.separation(pos[i], pos[j]);
-                let r2 = r.norm_squared();
-                // r_ij . grad_i W_ij = r^2 (dW/dr / r)
-                let f = kernel.dw_dr_over_r(r2.sqrt()) * r2 / (r2 + eta2);
-                let mut uij = vel[i] - vel[j];
-                if extrapolate && !kind[j].is_fluid() {
-                    let d_b = depth_outside(pos[j]);
-                    if d_b > 0.0 {
-                        // d_a: the fluid particle's distance to the face, along the wall normal.
-                        let d_a = (-r).dot(a_normal[j]).abs() - d_b;
-                        let beta = if d_a > 0.0 {
-                            (1.0 + d_b / d_a).min(2.0)
-                        } else {
-                            2.0
-                        };
-                        uij = uij * beta;
+    let from_device = if gpu_options.viscosity == StagePlace::Device {
+        backend_viscous_accelerations(&backend, a, &list, &params, grid.grid.origin_m)
+    } else {
+        None
+    };
+    match from_device {
+        Some(Ok(v)) => {
+            let kind = &a.kind;
+            a.acceleration
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(i, acc)| {
+                    if kind[i].is_fluid() {
+                        *acc += V::from_slice(&v[i * V::DIM..]);
                     }
-                }
-                sum += uij * (2.0 * nu * vol[j] * f);
-                moment -= vol[j] * f * r2;
-                if let Some(fit) = fit.as_mut() {
-                    // r_j - r_i over h, and u_j - u_i (the mirrored wall velocity included).
-                    fit.add(-r * (1.0 / h), vol[j] * kernel.w(r2.sqrt()), -uij);
-                }
+                });
+        }
+        Some(Err(e)) => {
+            if fault.0.is_none() {
+                fault.0 = Some(Fault {
+                    step: clock.step + 1,
+                    stage: "forces",
+                    message: format!("the device viscosity failed: {e}"),
+                });
             }
-            if let Some(laplacian) = fit.and_then(|fit| fit.laplacian::<V>()) {
-                *acc += laplacian * (nu / (h * h));
-                return;
-            }
-            if normalised {
-                // The Laplacian of |x|^2 by the sum above is 2 d s_i; the continuum's is 2 d.
-                sum = sum * (1.0 / (moment / dim).max(0.5));
-            }
-            *acc += sum;
-        });
+        }
+        None => {
+            let terms = ViscosityTerms::of_arrays(
+                &a.position,
+                &a.velocity,
+                &a.volume,
+                &a.kind,
+                &a.normal,
+                &list,
+                &params,
+            );
+            let kind = &a.kind;
+            a.acceleration
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(i, acc)| {
+                    if kind[i].is_fluid() {
+                        *acc += terms.of(i);
+                    }
+                });
+        }
+    }
     timers.add(Stage::Forces, start);
 }
 
