@@ -5,7 +5,9 @@
 #   2. the gpu_bench report on the GPU with MGCG at 1 M, 4 M and the largest count that fits
 #      (us per particle-step, per-stage time, device bytes per particle, and every SpMV
 #      layout's product time at each count);
-#   3. the GPU with CG at 4 M (the MGCG-against-CG ratio on the device);
+#   3. the GPU with MGCG at 1 M with the corrector's gradient and the viscosity on the host
+#      (`--stages host`: what those device stages save), then CG at 4 M (the MGCG-against-CG
+#      ratio on the device);
 #   4. the a/50 dam break on both backends (compare the front in the two probes.csv);
 #   5. the CPU rows at 1 M, the same machine's baseline.
 # With the default time limits the whole script stays under 10 minutes (one device call).
@@ -16,10 +18,12 @@
 #       target/release/device_kernels
 # then on the GPU machine run `bash scripts/device_check.sh [OUT_DIR]` with
 # target/release/{isph,gpu_bench,device_kernels} carried along (about 41 MB). Every part
-# writes to OUT_DIR as it goes. Environment: PARTICLES, CG_PARTICLES and CPU_PARTICLES (the
-# counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the solve's layout),
-# OPERATOR=assembled|matrix-free (the solve's particle operator, `gpu.operator`), and time
-# limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
+# writes to OUT_DIR as it goes. Environment: PARTICLES, HOST_STAGES_PARTICLES, CG_PARTICLES
+# and CPU_PARTICLES (the counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the
+# solve's layout), OPERATOR=assembled|matrix-free (the solve's particle operator),
+# STAGES=device|host (where parts 2 and 3's CG run compute the gradient and the viscosity),
+# and time limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, HOST_STAGES_TIMEOUT_S,
+# CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-${OUT:-out/device_check}}"
@@ -28,6 +32,7 @@ bin=target/release
 steps="${STEPS:-3}"
 spmv="${SPMV:-csr}"
 operator="${OPERATOR:-assembled}"
+stages="${STAGES:-device}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 command -v nvidia-smi >/dev/null && nvidia-smi | tee "$out/nvidia-smi.txt"
 # 1. The kernels against the CPU on random data, on this device (ISPH_REQUIRE_GPU: fail,
@@ -43,15 +48,19 @@ fi
 # 2. MGCG on the GPU at the issue's counts and the largest that fits.
 timeout "${GPU_TIMEOUT_S:-240}" "$bin/gpu_bench" --particles "${PARTICLES:-1e6,4e6,max}" \
     --backends gpu --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" \
-    --operator "$operator" 2>&1 \
+    --operator "$operator" --stages "$stages" 2>&1 \
     | tee "$out/gpu_bench_gpu_mgcg.txt"
-# 3. CG on the GPU at 4 M.
-timeout "${CG_TIMEOUT_S:-90}" "$bin/gpu_bench" --particles "${CG_PARTICLES:-4e6}" --backends gpu --solvers cg \
-    --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" 2>&1 \
+# 3. The device stages' saving at 1 M (compare forces and corrector with part 2's 1 M row),
+#    then CG on the GPU at 4 M.
+timeout "${HOST_STAGES_TIMEOUT_S:-45}" "$bin/gpu_bench" --particles "${HOST_STAGES_PARTICLES:-1e6}" --backends gpu \
+    --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" \
+    --stages host 2>&1 | tee "$out/gpu_bench_gpu_host_stages.txt"
+timeout "${CG_TIMEOUT_S:-80}" "$bin/gpu_bench" --particles "${CG_PARTICLES:-4e6}" --backends gpu --solvers cg \
+    --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" --stages "$stages" 2>&1 \
     | tee "$out/gpu_bench_gpu_cg.txt"
 # 4. Correctness of a whole run on the real device: a/50 dam break on both backends.
 for backend in gpu cpu; do
-    timeout "${DAM_TIMEOUT_S:-60}" "$bin/isph" run assets/cases/dam_break_2d.ron \
+    timeout "${DAM_TIMEOUT_S:-50}" "$bin/isph" run assets/cases/dam_break_2d.ron \
         --backend "$backend" --out "$out/dam_break_$backend" --no-vtk --no-pictures --no-rrd \
         2>&1 | tail -3 | tee "$out/dam_break_$backend.txt"
 done
