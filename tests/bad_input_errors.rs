@@ -265,6 +265,7 @@ fn bad_override_names_the_key() {
         ("gpu.operator=Implicit", "Implicit"),
         ("gpu.corrector=Cpu", "Cpu"),
         ("gpu.viscosity=Gpu", "Gpu"),
+        ("gpu.shifting=Yes", "Yes"),
         // The dam break has a free surface, where the split kick is not stable.
         ("time.integrator=KickDriftKick", "time.integrator"),
         ("time.integrator=Leapfrog", "Leapfrog"),

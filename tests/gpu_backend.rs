@@ -736,10 +736,11 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     );
 }
 
-/// Scheduled runs on the GPU backend with the corrector's gradient and the viscosity on the
-/// device and on the host, side by side: the same steps, positions within 1e-6 of a spacing
-/// and velocities within 1e-5 of the largest, every step (dam break 2D and 3D, the periodic
-/// Taylor-Green box); `gpu.corrector` and `gpu.viscosity` reach the systems.
+/// Scheduled runs on the GPU backend with the corrector's gradient, the viscosity and the
+/// shifting on the device and on the host, side by side: the same steps, positions within
+/// 1e-6 of a spacing and velocities within 1e-5 of the largest, every step (dam break 2D
+/// and 3D, the periodic Taylor-Green box); `gpu.corrector`, `gpu.viscosity` and
+/// `gpu.shifting` reach the systems.
 #[test]
 fn the_device_stages_step_like_the_host_stages() {
     if device().is_none() {
@@ -755,6 +756,7 @@ fn the_device_stages_step_like_the_host_stages() {
             o.push("backend=Gpu".into());
             o.push(format!("gpu.corrector={place}"));
             o.push(format!("gpu.viscosity={place}"));
+            o.push(format!("gpu.shifting={place}"));
             let o: Vec<&str> = o.iter().map(|s| s.as_str()).collect();
             Simulation::new(&common::load_case(case, &o))
         };
@@ -783,6 +785,11 @@ fn the_device_stages_step_like_the_host_stages() {
                 wgpu.viscosity_read_resident_list(),
                 step > 1,
                 "{case} step {step}: where the viscosity's neighbour list came from"
+            );
+            assert_eq!(
+                wgpu.shifting_read_resident_list(),
+                step > 1,
+                "{case} step {step}: where the shifting's neighbour list came from"
             );
             let (sh, sd) = (
                 host.world.resource::<SolverStats>(),
@@ -910,5 +917,102 @@ fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&st
     assert!(
         worst < 2e-5,
         "{case}: device viscosity differs by {worst:.2e}"
+    );
+}
+
+/// Particle shifting on the device (kernel `shifting`) against the host's f64
+/// (`host_shifts`, what the CPU backend uses): the plain shifting of the 2D dam break (the
+/// surface's tangential projection), with the tensile term (the walls' impermeability), in
+/// 3D, and the Taylor-Green box's shifting with the velocity correction (periodic).
+#[test]
+fn the_device_shifting_matches_the_host() {
+    let Some(ctx) = device() else { return };
+    shifting_case::<DVec2>(&ctx, "dam_break_2d.ron", &[], 30);
+    let tensile = ["shifting=Some(Lind(coefficient: 2.0, tensile_correction: 0.2))"];
+    shifting_case::<DVec2>(&ctx, "dam_break_2d.ron", &tensile, 30);
+    shifting_case::<DVec3>(&ctx, "dam_break_3d.ron", &[], 5);
+    shifting_case::<DVec2>(&ctx, "taylor_green_2d.ron", &[], 3);
+}
+
+fn shifting_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
+    use isph::systems::lind2012_shifting::{backend_shifts, host_shifts, ShiftSettings};
+    let mut sim = Simulation::new(&common::load_case(case, overrides));
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    let params = sim.world.resource::<SimParams<V>>();
+    let list = sim.world.resource::<NeighbourList>();
+    let origin_m = sim.world.resource::<GridIndex>().grid.origin_m;
+    let dt_s = sim.world.resource::<SimClock>().dt_s;
+    let a = sim.arrays::<V>();
+    let st = ShiftSettings::of(a, params, dt_s).expect("the case shifts");
+    let (shifts, corrected) = host_shifts(a, list, params, &st);
+    let cpu = Backend(Box::new(CpuBackend));
+    assert!(backend_shifts(&cpu, a, list, params, &st, origin_m).is_none());
+    let run = |cap: Option<usize>| {
+        let mut b = isph::gpu::WgpuBackend::new(ctx.clone());
+        b.max_block_words = cap;
+        backend_shifts(&Backend(Box::new(b)), a, list, params, &st, origin_m)
+            .expect("the GPU backend computes it")
+            .expect("device shifting")
+    };
+    let (dr, du) = run(None);
+    // The list split into blocks of at most 5,000 entries: the same, bit for bit.
+    assert_eq!(
+        run(Some(5000)),
+        (dr.clone(), du.clone()),
+        "{case}: split list"
+    );
+    let host_du: Vec<V> = match &corrected {
+        Some(v) => v.iter().zip(&a.velocity).map(|(c, u)| *c - *u).collect(),
+        None => vec![V::zero(); a.len()],
+    };
+    let largest = |v: &[V]| v.iter().fold(0.0f64, |m, x| m.max(x.norm()));
+    let (dr_scale, du_scale) = (largest(&shifts), largest(&host_du));
+    assert!(dr_scale > 0.0, "{case}: nothing shifted");
+    // The shifts are sums of first-order terms that nearly cancel in the bulk (grad C of a
+    // near-regular lattice), so f32 keeps them to a few 1e-7 of those terms: measured
+    // against the spacing and the largest speed, the scales they move positions and
+    // velocities on.
+    let speed = a.velocity.iter().fold(0.0f64, |m, u| m.max(u.norm()));
+    let (mut worst_dr, mut worst_du, mut moved) = (0.0f64, 0.0f64, 0usize);
+    let mut worst_dr_rel = 0.0f64;
+    for i in 0..a.len() {
+        let (d, u) = (
+            V::from_slice(&dr[i * V::DIM..]),
+            V::from_slice(&du[i * V::DIM..]),
+        );
+        if !a.kind[i].is_fluid() {
+            assert_eq!(
+                (d.norm(), u.norm()),
+                (0.0, 0.0),
+                "{case}: boundary particle {i}"
+            );
+            continue;
+        }
+        moved += (shifts[i] != V::zero()) as usize;
+        worst_dr = worst_dr.max((d - shifts[i]).norm() / params.spacing_m);
+        worst_dr_rel = worst_dr_rel.max((d - shifts[i]).norm() / dr_scale);
+        worst_du = worst_du.max((u - host_du[i]).norm() / speed);
+    }
+    println!(
+        "{case} {overrides:?}: {moved} particles shifted (largest {dr_scale:.3e} m), worst shift \
+         error {worst_dr:.2e} of a spacing ({worst_dr_rel:.2e} of the largest shift), velocity \
+         correction {worst_du:.2e} of the largest speed (largest correction {du_scale:.3e} m/s)"
+    );
+    // Measured 3e-9 to 1.6e-8 of a spacing on the dam breaks, 1.2e-7 on the Taylor-Green
+    // box (its near-perfect lattice and 40 times larger coefficient D: dt 2e-3 s, A = 4).
+    assert!(
+        worst_dr < 1e-6,
+        "{case}: device shifts differ by {worst_dr:.2e} spacings"
+    );
+    assert!(
+        worst_du < 1e-7,
+        "{case}: velocity corrections differ by {worst_du:.2e}"
+    );
+    assert_eq!(
+        corrected.is_some(),
+        du_scale > 0.0,
+        "{case}: velocity correction"
     );
 }

@@ -10,9 +10,9 @@
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
-//! `--stages host` computes the corrector's pressure gradient and the viscosity on the host
-//! under the GPU backend (`gpu.corrector: Host`, `gpu.viscosity: Host`; the default is the
-//! device).
+//! `--stages host` computes the corrector's pressure gradient, the viscosity and the
+//! shifting on the host under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
+//! `gpu.shifting: Host`; the default is the device).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -45,6 +45,7 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) 
             format!("gpu.operator={operator}"),
             format!("gpu.corrector={stages}"),
             format!("gpu.viscosity={stages}"),
+            format!("gpu.shifting={stages}"),
         ],
     )
     .expect("case")

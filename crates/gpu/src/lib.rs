@@ -12,6 +12,7 @@ pub mod device;
 pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
 pub use device::gradient::GradientQuery;
+pub use device::shifting::{ShiftQuery, Shifts};
 pub use device::viscosity::ViscosityQuery;
 pub use device::{GpuContext, GpuError};
 
@@ -68,6 +69,12 @@ pub trait ComputeBackend: Send + Sync {
     /// The laminar viscous acceleration of every particle (`dim` entries each, zero for
     /// boundary particles) computed by this backend, or `None` where the host computes it.
     fn viscous_acceleration(&self, _q: &ViscosityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        None
+    }
+    /// Each particle's shift and velocity correction (particle shifting; `dim` entries each,
+    /// zero for boundary particles) computed by this backend, or `None` where the host
+    /// computes them.
+    fn shift(&self, _q: &ShiftQuery<'_>) -> Option<Result<Shifts, GpuError>> {
         None
     }
     /// Device memory this backend holds between calls (the device stages' arrays and the resident neighbour list), bytes; the

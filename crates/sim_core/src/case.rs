@@ -401,13 +401,18 @@ pub struct GpuOptions {
     /// Laplacians) is computed under the GPU backend; `Corrected` stays on the host.
     #[serde(default)]
     pub viscosity: StagePlace,
+    /// Where the particle shifting (Lind et al. 2012) is computed under the GPU backend.
+    #[serde(default)]
+    pub shifting: StagePlace,
 }
 
-/// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`).
+/// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
+/// `gpu.shifting`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum StagePlace {
     /// On the device, in f32 with positions and the differenced fields split into two f32
-    /// (kernels `pressure_gradient`, `viscosity`); the host applies the result in f64.
+    /// (kernels `pressure_gradient`, `viscosity`, `shifting`); the host applies the result
+    /// in f64.
     #[default]
     Device,
     /// On the host in f64, as under the CPU backend.

@@ -13,32 +13,91 @@
 
 use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
+use gpu::Backend;
 use rayon::prelude::*;
+use sim_core::case::{GpuOptions, StagePlace};
 use sim_core::prelude::*;
 use std::time::Instant;
 
-pub fn shift_particles<V: Vector>(
-    mut arrays: ResMut<ParticleArrays<V>>,
-    list: Res<NeighbourList>,
-    params: Res<SimParams<V>>,
-    clock: Res<SimClock>,
-    mut timers: ResMut<StageTimers>,
-) {
-    let Some(Shifting::Lind {
-        coefficient,
-        max_fraction_of_spacing,
-        correct_velocity,
-        speed,
-        tensile_correction,
-    }) = params.shifting.clone()
-    else {
-        return;
-    };
-    let start = Instant::now();
+/// The shifting's settings for one step: the case's `Shifting::Lind` and the step's dt.
+pub struct ShiftSettings {
+    pub coefficient: f64,
+    pub h_m: f64,
+    pub dt_s: f64,
+    pub max_shift_m: f64,
+    pub tensile_correction: f64,
+    pub correct_velocity: bool,
+    /// Density below which a particle is treated as near-surface (tangential shift only).
+    pub near_surface_kg_m3: f64,
+    /// The largest fluid speed (`speed: Largest`) or 0 (`Particle`).
+    pub largest_speed_m_s: f64,
+}
+
+impl ShiftSettings {
+    /// `None` when the case has no shifting.
+    pub fn of<V: Vector>(a: &ParticleArrays<V>, params: &SimParams<V>, dt_s: f64) -> Option<Self> {
+        let Some(Shifting::Lind {
+            coefficient,
+            max_fraction_of_spacing,
+            correct_velocity,
+            speed,
+            tensile_correction,
+        }) = params.shifting.clone()
+        else {
+            return None;
+        };
+        // Particles below this density ratio are treated as near-surface (tangential shift
+        // only). A fluid that fills a closed domain has no surface: every particle shifts
+        // fully (a stretched lattice near a stagnation point thins the kernel sum below this
+        // ratio too).
+        let near_surface_kg_m3 = if params.fills_closed_domain {
+            f64::NEG_INFINITY
+        } else {
+            0.98 * params.lattice_density_kg_m3
+        };
+        let largest_speed_m_s = match speed {
+            ShiftSpeed::Particle => 0.0,
+            ShiftSpeed::Largest => (0..a.len())
+                .into_par_iter()
+                .filter(|&i| a.kind[i].is_fluid())
+                .map(|i| a.velocity[i].norm())
+                .reduce(|| 0.0, f64::max),
+        };
+        Some(Self {
+            coefficient,
+            h_m: 0.5 * params.kernel.support_m,
+            dt_s,
+            max_shift_m: max_fraction_of_spacing * params.spacing_m,
+            tensile_correction,
+            correct_velocity,
+            near_surface_kg_m3,
+            largest_speed_m_s,
+        })
+    }
+
+    /// D_i = A h max(|u_i|, u_max) dt (Skillen et al. 2013, eq. 21).
+    #[inline]
+    pub fn coefficient_of<V: Vector>(&self, a: &ParticleArrays<V>, i: usize) -> f64 {
+        self.coefficient * self.h_m * a.velocity[i].norm().max(self.largest_speed_m_s) * self.dt_s
+    }
+
+    #[inline]
+    pub fn near_surface<V: Vector>(&self, a: &ParticleArrays<V>, i: usize) -> bool {
+        a.free_surface[i] || a.density[i] < self.near_surface_kg_m3
+    }
+}
+
+/// Each particle's shift and, with the velocity correction, its corrected velocity, on the
+/// host in f64 (zero shift for boundary particles).
+pub fn host_shifts<V: Vector>(
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    st: &ShiftSettings,
+) -> (Vec<V>, Option<Vec<V>>) {
     let kernel = params.kernel;
-    let h = 0.5 * kernel.support_m;
-    let dt = clock.dt_s;
-    let max_shift = max_fraction_of_spacing * params.spacing_m;
+    let max_shift = st.max_shift_m;
+    let tensile_correction = st.tensile_correction;
     // Lind et al. 2012, eqs. 21-24: grad C_i = sum_j V_j (1 + R (W_ij / W(dx))^4) grad_i W_ij.
     let w_at_spacing = kernel.w(params.spacing_m);
     let tensile_weight = |r_m: f64| {
@@ -47,23 +106,6 @@ pub fn shift_particles<V: Vector>(
         } else {
             1.0
         }
-    };
-    // Particles below this density ratio are treated as near-surface (tangential shift only).
-    // A fluid that fills a closed domain has no surface: every particle shifts fully (a
-    // stretched lattice near a stagnation point thins the kernel sum below this ratio too).
-    let near_surface = if params.fills_closed_domain {
-        f64::NEG_INFINITY
-    } else {
-        0.98 * params.lattice_density_kg_m3
-    };
-    let a = &*arrays;
-    let largest_speed = match speed {
-        ShiftSpeed::Particle => 0.0,
-        ShiftSpeed::Largest => (0..a.len())
-            .into_par_iter()
-            .filter(|&i| a.kind[i].is_fluid())
-            .map(|i| a.velocity[i].norm())
-            .reduce(|| 0.0, f64::max),
     };
     let shifts: Vec<V> = (0..a.len())
         .into_par_iter()
@@ -85,9 +127,9 @@ pub fn shift_particles<V: Vector>(
                 grad_c += g;
                 grad_shift += g * tensile_weight(r);
             }
-            let d = coefficient * h * a.velocity[i].norm().max(largest_speed) * dt;
+            let d = st.coefficient_of(a, i);
             let mut dr = grad_shift * (-d);
-            if a.free_surface[i] || a.density[i] < near_surface {
+            if st.near_surface(a, i) {
                 let g = grad_c.norm();
                 if g > 0.0 {
                     dr = dr.tangential_to(grad_c * (1.0 / g));
@@ -121,13 +163,13 @@ pub fn shift_particles<V: Vector>(
             dr
         })
         .collect();
-    if correct_velocity {
+    let corrected = st.correct_velocity.then(|| {
         // u_i += (dr_i . grad) u_i, with grad u_i the renormalised difference form of the
         // corrector (Bonet & Lok 1999): column c solves M g_c = sum_j V_j (u_j - u_i)_c
         // grad_i W_ij, M = sum_j V_j grad_i W_ij (x) (r_j - r_i). The plain sum's error on
         // the disordered particles that shifting acts on is of the order of the disorder.
         let min_det = min_renormalisation_det(V::DIM);
-        let corrected: Vec<V> = (0..a.len())
+        (0..a.len())
             .into_par_iter()
             .map(|i| {
                 let dr = shifts[i];
@@ -153,13 +195,112 @@ pub fn shift_particles<V: Vector>(
                 }
                 a.velocity[i] + V::from_slice(&du[..V::DIM])
             })
-            .collect();
-        arrays.velocity = corrected;
-    }
+            .collect()
+    });
+    (shifts, corrected)
+}
+
+/// The shifts and velocity corrections from the backend where it computes them (the GPU
+/// backend, kernel `shifting`), flattened; `None` leaves them to the host.
+pub fn backend_shifts<V: Vector>(
+    backend: &Backend,
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    st: &ShiftSettings,
+    origin_m: [f64; 3],
+) -> Option<Result<gpu::Shifts, gpu::GpuError>> {
+    let (coefficient_m2, near_surface): (Vec<f64>, Vec<bool>) = (0..a.len())
+        .into_par_iter()
+        .map(|i| {
+            if a.kind[i].is_fluid() {
+                (st.coefficient_of(a, i), st.near_surface(a, i))
+            } else {
+                (0.0, false)
+            }
+        })
+        .unzip();
+    backend.shift(&gpu::ShiftQuery {
+        dim: V::DIM,
+        positions_m: V::flatten(&a.position),
+        origin_m,
+        velocity_m_s: V::flatten(&a.velocity),
+        volume_m3: &a.volume,
+        kind: &a.kind,
+        normal: V::flatten(&a.normal),
+        coefficient_m2: &coefficient_m2,
+        near_surface: &near_surface,
+        neighbours: list,
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        spacing_m: params.spacing_m,
+        max_shift_m: st.max_shift_m,
+        tensile_correction: st.tensile_correction,
+        correct_velocity: st.correct_velocity,
+        min_det: min_renormalisation_det(V::DIM),
+        periodic: params.periodic,
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn shift_particles<V: Vector>(
+    mut arrays: ResMut<ParticleArrays<V>>,
+    list: Res<NeighbourList>,
+    params: Res<SimParams<V>>,
+    clock: Res<SimClock>,
+    backend: Res<Backend>,
+    gpu_options: Res<GpuOptions>,
+    grid: Res<GridIndex>,
+    mut fault: ResMut<RunFault>,
+    mut timers: ResMut<StageTimers>,
+) {
+    let Some(st) = ShiftSettings::of(&arrays, &params, clock.dt_s) else {
+        return;
+    };
+    let start = Instant::now();
+    let from_device = if gpu_options.shifting == StagePlace::Device {
+        backend_shifts(&backend, &arrays, &list, &params, &st, grid.grid.origin_m)
+    } else {
+        None
+    };
     let a = &mut *arrays;
-    a.position
-        .par_iter_mut()
-        .zip(shifts.par_iter())
-        .for_each(|(x, dr)| *x += *dr);
+    match from_device {
+        Some(Ok((dr, du))) => {
+            // The f64 positions and velocities take the device's f32 shifts and corrections.
+            let d = V::DIM;
+            let kind = &a.kind;
+            if st.correct_velocity {
+                a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
+                    if kind[i].is_fluid() {
+                        *u += V::from_slice(&du[i * d..]);
+                    }
+                });
+            }
+            a.position.par_iter_mut().enumerate().for_each(|(i, x)| {
+                if kind[i].is_fluid() {
+                    *x += V::from_slice(&dr[i * d..]);
+                }
+            });
+        }
+        Some(Err(e)) => {
+            if fault.0.is_none() {
+                fault.0 = Some(Fault {
+                    step: clock.step + 1,
+                    stage: "shifting",
+                    message: format!("the device shifting failed: {e}"),
+                });
+            }
+        }
+        None => {
+            let (shifts, corrected) = host_shifts(a, &list, &params, &st);
+            if let Some(v) = corrected {
+                a.velocity = v;
+            }
+            a.position
+                .par_iter_mut()
+                .zip(shifts.par_iter())
+                .for_each(|(x, dr)| *x += *dr);
+        }
+    }
     timers.add(Stage::Corrector, start);
 }

@@ -28,6 +28,8 @@ pub struct WgpuBackend {
     gradient: Mutex<super::gradient::PressureGradient>,
     /// The viscosity's device arrays, kept between steps.
     viscosity: Mutex<super::viscosity::Viscosity>,
+    /// The shifting's device arrays, kept between steps.
+    shifting: Mutex<super::shifting::Shifting>,
     /// The last neighbour list this backend built, kept on the device for the stages that
     /// run there (the corrector's gradient reads it instead of an upload).
     resident_list: Mutex<DeviceList>,
@@ -67,6 +69,7 @@ impl WgpuBackend {
             spmv_layout: super::SpmvLayout::Csr,
             gradient: Default::default(),
             viscosity: Default::default(),
+            shifting: Default::default(),
             resident_list: Default::default(),
             keep_list: AtomicBool::new(false),
         }
@@ -90,6 +93,11 @@ impl WgpuBackend {
     /// As [`WgpuBackend::gradient_read_resident_list`], for the last viscosity.
     pub fn viscosity_read_resident_list(&self) -> bool {
         lock(&self.viscosity).used_resident_list
+    }
+
+    /// As [`WgpuBackend::gradient_read_resident_list`], for the last shifting.
+    pub fn shifting_read_resident_list(&self) -> bool {
+        lock(&self.shifting).used_resident_list
     }
 
     fn temp<T: bytemuck::Pod>(&self, what: &'static str, data: &[T]) -> Temp {
@@ -208,6 +216,7 @@ impl ComputeBackend for WgpuBackend {
     fn device_bytes(&self) -> usize {
         lock(&self.gradient).bytes()
             + lock(&self.viscosity).bytes()
+            + lock(&self.shifting).bytes()
             + lock(&self.resident_list).bytes()
     }
 
@@ -218,6 +227,12 @@ impl ComputeBackend for WgpuBackend {
         self.keep_list.store(true, Ordering::Relaxed);
         let resident = lock(&self.resident_list);
         Some(lock(&self.viscosity).compute(&self.ctx, q, Some(&*resident)))
+    }
+
+    fn shift(&self, q: &crate::ShiftQuery<'_>) -> Option<Result<(Vec<f64>, Vec<f64>), GpuError>> {
+        self.keep_list.store(true, Ordering::Relaxed);
+        let resident = lock(&self.resident_list);
+        Some(lock(&self.shifting).compute(&self.ctx, q, Some(&*resident)))
     }
 
     fn pressure_gradient(

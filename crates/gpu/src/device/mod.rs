@@ -13,6 +13,7 @@ pub mod list;
 pub mod operator;
 pub mod pcg;
 pub mod shaders;
+pub mod shifting;
 pub mod viscosity;
 
 use shaders::{KernelSource, MAX_GROUPS_X, WORKGROUP};

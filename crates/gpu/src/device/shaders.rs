@@ -547,18 +547,49 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 macro_rules! split_separation {
     () => {
         r#"
-// r_i - r_j from the split positions, the minimum image on periodic axes.
+// r_i - r_j from the split positions, the minimum image on periodic axes. Across a
+// periodic boundary the hi parts are far apart (0.01 and 0.99) and their difference is not
+// exact, so the period is first taken off the one near it (exact by Sterbenz: 0.99 - 1.0),
+// and the two hi parts then differ by about r_ij.
 fn separation(i: u32, j: u32) -> vec3<f32> {
-    var dh = xhi[i].xyz - xhi[j].xyz;
+    var hi_i = xhi[i].xyz;
+    var hi_j = xhi[j].xyz;
     var dl = xlo[i].xyz - xlo[j].xyz;
     for (var a = 0u; a < 3u; a = a + 1u) {
         if (op[10u + a] != 0.0) {
-            let k = round((dh[a] + dl[a]) / (op[4u + a] + op[7u + a]));
-            dh[a] = dh[a] - k * op[4u + a];
+            let k = round(((hi_i[a] - hi_j[a]) + dl[a]) / (op[4u + a] + op[7u + a]));
+            if (k > 0.5) {
+                hi_i[a] = hi_i[a] - k * op[4u + a];
+            } else if (k < -0.5) {
+                hi_j[a] = hi_j[a] + k * op[4u + a];
+            }
             dl[a] = dl[a] - k * op[7u + a];
         }
     }
-    return dh + dl;
+    return (hi_i - hi_j) + dl;
+}
+"#
+    };
+}
+
+/// The renormalised gradient's solve M x = s for M's rows m0, m1, m2 by Cramer's rule,
+/// in `prm.b` dimensions; the plain sum s where det M is not above `min_det` (as
+/// `sim_core::vector::solve_small`). Shared by the pair kernels.
+macro_rules! renormalised_solve {
+    () => {
+        r#"
+fn solve_renormalised(m0: vec3<f32>, m1: vec3<f32>, m2: vec3<f32>, s: vec3<f32>, min_det: f32) -> vec3<f32> {
+    if (prm.b == 2u) {
+        let det2 = m0.x * m1.y - m0.y * m1.x;
+        if (!(det2 > min_det)) { return s; }
+        return vec3<f32>((m1.y * s.x - m0.y * s.y) / det2, (m0.x * s.y - m1.x * s.x) / det2, 0.0);
+    }
+    let c0 = cross(m1, m2);
+    let c1 = cross(m2, m0);
+    let c2 = cross(m0, m1);
+    let det3 = dot(m0, c0);
+    if (!(det3 > min_det)) { return s; }
+    return (c0 * s.x + c1 * s.y + c2 * s.z) / det3;
 }
 "#
     };
@@ -599,6 +630,7 @@ pub const PRESSURE_GRADIENT: KernelSource = KernelSource {
 @group(0) @binding(8) var<storage, read_write> grad: array<vec4<f32>>;
 "#,
         split_separation!(),
+        renormalised_solve!(),
         r#"
 // The renormalised gradient of particle i over entries [k0, k1): fluid neighbours only, or
 // all with the walls' ghost jumps (whose tangential part is `fo`).
@@ -635,17 +667,7 @@ fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f3
         }
         s = s + gw * jump;
     }
-    if (prm.b == 2u) {
-        let det2 = m0.x * m1.y - m0.y * m1.x;
-        if (!(det2 > op[3])) { return s; }
-        return vec3<f32>((m1.y * s.x - m0.y * s.y) / det2, (m0.x * s.y - m1.x * s.x) / det2, 0.0);
-    }
-    let c0 = cross(m1, m2);
-    let c1 = cross(m2, m0);
-    let c2 = cross(m0, m1);
-    let det3 = dot(m0, c0);
-    if (!(det3 > op[3])) { return s; }
-    return (c0 * s.x + c1 * s.y + c2 * s.z) / det3;
+    return solve_renormalised(m0, m1, m2, s, op[3]);
 }
 
 @compute @workgroup_size(256)
@@ -741,7 +763,126 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 22] = [
+/// Particle shifting (Lind, Xu, Stansby & Rogers 2012, eqs. 13-16 and 21-24), as
+/// `lind2012_shifting.rs` computes it on the host: dr_i = -D_i grad_shift_i, with
+/// grad C_i = sum_j V_j grad_i W_ij and grad_shift_i the same sum with the tensile weight
+/// 1 + R (W_ij / W(dx))^4; near the surface only the part tangential to grad C; with the
+/// tensile term, no part against a wall's normal within one spacing of it; capped at
+/// `max_shift`. With the velocity correction, du_i = (dr_i . grad) u_i with grad u_i the
+/// renormalised difference form. D_i = A h max(|u_i|, u_max) dt comes from the host.
+///
+/// `xhi`: position hi and volume; `xlo`: position lo and 1 for fluid (w); `uhi`: velocity
+/// hi and D_i (w); `aux[2i]`: velocity lo and 1 near the surface (w), `aux[2i + 1]`: the
+/// wall normal; `out[2i]` = dr, `out[2i + 1]` = du. `op`: support radius, 20 alpha / R^2,
+/// the spacing, the cap, the split periods and flags (4..13), R (13),
+/// (1 - q_dx)^4 (1 + 4 q_dx) (14), min_det (15), the velocity-correction flag (16).
+pub const SHIFTING: KernelSource = KernelSource {
+    name: "shifting",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> uhi: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> aux: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> nstart: array<u32>;
+@group(0) @binding(7) var<storage, read> nindex: array<u32>;
+@group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
+"#,
+        split_separation!(),
+        renormalised_solve!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    out[2u * i] = vec4<f32>(0.0);
+    out[2u * i + 1u] = vec4<f32>(0.0);
+    if (xlo[i].w == 0.0) { return; }
+    let support = op[0];
+    let c20 = op[1];
+    let tensile = op[13];
+    let k0 = nstart[i] - prm.a;
+    let k1 = nstart[i + 1u] - prm.a;
+    var grad_c = vec3<f32>(0.0);
+    var grad_shift = vec3<f32>(0.0);
+    for (var k = k0; k < k1; k = k + 1u) {
+        let j = nindex[k];
+        let d = separation(i, j);
+        let q = length(d) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let gw = d * (xhi[j].w * (-c20 * t * t * t));
+        grad_c = grad_c + gw;
+        var weight = 1.0;
+        if (tensile > 0.0) {
+            let t2 = t * t;
+            let ratio = t2 * t2 * (1.0 + 4.0 * q) / op[14];
+            let r2 = ratio * ratio;
+            weight = 1.0 + tensile * r2 * r2;
+        }
+        grad_shift = grad_shift + gw * weight;
+    }
+    var dr = grad_shift * (-uhi[i].w);
+    if (aux[2u * i].w != 0.0) {
+        let gn = length(grad_c);
+        if (gn > 0.0) {
+            let nn = grad_c * (1.0 / gn);
+            dr = dr - nn * dot(dr, nn);
+        }
+    }
+    if (tensile > 0.0) {
+        for (var k = k0; k < k1; k = k + 1u) {
+            let j = nindex[k];
+            if (xlo[j].w != 0.0) { continue; }
+            let r = length(separation(i, j));
+            let n = aux[2u * j + 1u].xyz;
+            let into_wall = dot(dr, n);
+            if (r < op[2] && into_wall < 0.0) { dr = dr - n * into_wall; }
+        }
+    }
+    let len = length(dr);
+    if (len > op[3]) { dr = dr * (op[3] / len); }
+    out[2u * i] = vec4<f32>(dr, 0.0);
+    if (op[16] == 0.0 || all(dr == vec3<f32>(0.0))) { return; }
+    // The velocity correction: column c of grad u solves M g_c = sum_j V_j (u_j - u_i)_c grad_i W_ij.
+    let ui_hi = uhi[i].xyz;
+    let ui_lo = aux[2u * i].xyz;
+    var m0 = vec3<f32>(0.0);
+    var m1 = vec3<f32>(0.0);
+    var m2 = vec3<f32>(0.0);
+    var col0 = vec3<f32>(0.0);
+    var col1 = vec3<f32>(0.0);
+    var col2 = vec3<f32>(0.0);
+    for (var k = k0; k < k1; k = k + 1u) {
+        let j = nindex[k];
+        let d = separation(i, j);
+        let q = length(d) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let gw = d * (xhi[j].w * (-c20 * t * t * t));
+        m0 = m0 - gw.x * d;
+        m1 = m1 - gw.y * d;
+        m2 = m2 - gw.z * d;
+        let du = (uhi[j].xyz - ui_hi) + (aux[2u * j].xyz - ui_lo);
+        col0 = col0 + gw * du.x;
+        col1 = col1 + gw * du.y;
+        col2 = col2 + gw * du.z;
+    }
+    let min_det = op[15];
+    var du = vec3<f32>(
+        dot(dr, solve_renormalised(m0, m1, m2, col0, min_det)),
+        dot(dr, solve_renormalised(m0, m1, m2, col1, min_det)),
+        0.0
+    );
+    if (prm.b == 3u) { du.z = dot(dr, solve_renormalised(m0, m1, m2, col2, min_det)); }
+    out[2u * i + 1u] = vec4<f32>(du, 0.0);
+}
+"#
+    ),
+};
+
+pub const ALL: [&KernelSource; 23] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -764,6 +905,7 @@ pub const ALL: [&KernelSource; 22] = [
     &PPE_MATRIX_FREE,
     &PRESSURE_GRADIENT,
     &VISCOSITY,
+    &SHIFTING,
 ];
 
 pub fn source(k: &KernelSource) -> String {
