@@ -612,7 +612,8 @@ fn the_device_pressure_gradient_matches_the_host() {
 }
 
 fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
-    use isph::gpu::device::gradient::PressureGradient;
+    use isph::gpu::device::gradient;
+    use isph::gpu::device::list::PairArrays;
     use isph::gpu::ComputeBackend;
     use isph::systems::corrector::{gradient_query, host_pressure_gradients, kick_rho0_over_dt};
     let mut sim = Simulation::new(&common::load_case(case, overrides));
@@ -627,20 +628,14 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     let rho0_over_dt = kick_rho0_over_dt(params, dt_s);
     let host = host_pressure_gradients(a, list, params, rho0_over_dt);
     let q = gradient_query(a, list, params, origin_m, rho0_over_dt);
-    let mut whole = PressureGradient::new();
-    let dev = whole.compute(ctx, &q, None).expect("device gradient");
+    let mut arrays = PairArrays::default();
+    let (dev, _) = gradient::compute(ctx, &mut arrays, &q, None, None).expect("device gradient");
     // With the neighbour index split into blocks of at most 5,000 entries (as past one
     // binding): the same gradients, bit for bit.
-    let mut split = PressureGradient::new();
-    split.max_block_pairs = Some(5000);
-    let dev_split = split
-        .compute(ctx, &q, None)
-        .expect("device gradient, split");
-    assert!(
-        split.block_count() > 1,
-        "{case}: {} blocks",
-        split.block_count()
-    );
+    let (dev_split, _) =
+        gradient::compute(ctx, &mut arrays, &q, None, Some(5000)).expect("device gradient, split");
+    let blocks = arrays.uploaded_blocks();
+    assert!(blocks > 1, "{case}: {blocks} blocks");
     assert_eq!(dev_split, dev, "{case}: split neighbour index");
     // Through a GPU backend whose latest neighbour build is this list: once a gradient has
     // asked for it, the device reads its resident copy (no upload), with the same result;
@@ -671,8 +666,9 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         }
         assert_ne!(built.device_tag, 0);
         let q = gradient_query(a, &built, params, origin_m, rho0_over_dt);
-        let mut uploaded = PressureGradient::new();
-        let expected = uploaded.compute(ctx, &q, None).expect("device gradient");
+        let (expected, read) = gradient::compute(ctx, &mut PairArrays::default(), &q, None, None)
+            .expect("device gradient");
+        assert!(!read);
         let resident = backend
             .pressure_gradient(&q)
             .expect("the GPU backend computes it")
@@ -718,10 +714,9 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     }
     let rms = (sum2 / fluid as f64).sqrt();
     println!(
-        "{case} {overrides:?}: {fluid} fluid particles, {} blocks split, worst gradient \
+        "{case} {overrides:?}: {fluid} fluid particles, {blocks} blocks split, worst gradient \
          error {worst:.2e} of the largest gradient ({scale:.3e} Pa/m), rms {rms:.2e}, \
-         {far} beyond 1e-3",
-        split.block_count()
+         {far} beyond 1e-3"
     );
     // Measured 2e-7 to 6e-7. With single f32 positions and pressures (no lo parts) the 2D
     // dam break's worst was 2.9e-6: the neighbour differences of ~60 Pa at ~3e3 Pa lose

@@ -4,7 +4,7 @@
 //! The counting sort by cell ([`WgpuBackend::sort_by_cell`]) is the binning step of a
 //! device-resident neighbour search.
 
-use super::list::DeviceList;
+use super::list::{DeviceList, PairArrays};
 use super::{GpuContext, GpuError, Launch, Params, View};
 use crate::{ComputeBackend, NeighbourQuery};
 use sim_core::linalg::CsrMatrix;
@@ -24,12 +24,11 @@ pub struct WgpuBackend {
     pub max_block_words: Option<usize>,
     /// Layout of the matrix in [`ComputeBackend::spmv`] (the solve has its own setting).
     pub spmv_layout: super::SpmvLayout,
-    /// The corrector's device arrays, kept between steps.
-    gradient: Mutex<super::gradient::PressureGradient>,
-    /// The viscosity's device arrays, kept between steps.
-    viscosity: Mutex<super::viscosity::Viscosity>,
-    /// The shifting's device arrays, kept between steps.
-    shifting: Mutex<super::shifting::Shifting>,
+    /// The pair stages' device arrays (the corrector's gradient, the viscosity, the
+    /// shifting: one set for all, kept between steps).
+    pair_arrays: Mutex<PairArrays>,
+    /// Whether the last gradient, viscosity and shifting read the resident list.
+    read_resident: [AtomicBool; 3],
     /// The last neighbour list this backend built, kept on the device for the stages that
     /// run there (the corrector's gradient reads it instead of an upload).
     resident_list: Mutex<DeviceList>,
@@ -67,9 +66,8 @@ impl WgpuBackend {
             ctx,
             max_block_words: None,
             spmv_layout: super::SpmvLayout::Csr,
-            gradient: Default::default(),
-            viscosity: Default::default(),
-            shifting: Default::default(),
+            pair_arrays: Default::default(),
+            read_resident: Default::default(),
             resident_list: Default::default(),
             keep_list: AtomicBool::new(false),
         }
@@ -87,17 +85,32 @@ impl WgpuBackend {
     /// Whether the last pressure gradient read this backend's resident neighbour list (the
     /// list of its latest build) instead of uploading one.
     pub fn gradient_read_resident_list(&self) -> bool {
-        lock(&self.gradient).used_resident_list
+        self.read_resident[0].load(Ordering::Relaxed)
     }
 
     /// As [`WgpuBackend::gradient_read_resident_list`], for the last viscosity.
     pub fn viscosity_read_resident_list(&self) -> bool {
-        lock(&self.viscosity).used_resident_list
+        self.read_resident[1].load(Ordering::Relaxed)
     }
 
     /// As [`WgpuBackend::gradient_read_resident_list`], for the last shifting.
     pub fn shifting_read_resident_list(&self) -> bool {
-        lock(&self.shifting).used_resident_list
+        self.read_resident[2].load(Ordering::Relaxed)
+    }
+
+    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting) on the shared arrays with
+    /// the resident list; from the first call on, neighbour builds stay on the device.
+    fn pair_stage<T>(
+        &self,
+        k: usize,
+        run: impl FnOnce(&mut PairArrays, &DeviceList, Option<usize>) -> Result<(T, bool), GpuError>,
+    ) -> Result<T, GpuError> {
+        self.keep_list.store(true, Ordering::Relaxed);
+        let resident = lock(&self.resident_list);
+        let mut arrays = lock(&self.pair_arrays);
+        let (out, used) = run(&mut arrays, &resident, self.max_block_words)?;
+        self.read_resident[k].store(used, Ordering::Relaxed);
+        Ok(out)
     }
 
     fn temp<T: bytemuck::Pod>(&self, what: &'static str, data: &[T]) -> Temp {
@@ -214,35 +227,31 @@ impl ComputeBackend for WgpuBackend {
     }
 
     fn device_bytes(&self) -> usize {
-        lock(&self.gradient).bytes()
-            + lock(&self.viscosity).bytes()
-            + lock(&self.shifting).bytes()
-            + lock(&self.resident_list).bytes()
+        lock(&self.pair_arrays).bytes() + lock(&self.resident_list).bytes()
     }
 
     fn viscous_acceleration(
         &self,
         q: &crate::ViscosityQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
-        self.keep_list.store(true, Ordering::Relaxed);
-        let resident = lock(&self.resident_list);
-        Some(lock(&self.viscosity).compute(&self.ctx, q, Some(&*resident)))
+        Some(self.pair_stage(1, |a, r, cap| {
+            super::viscosity::compute(&self.ctx, a, q, Some(r), cap)
+        }))
     }
 
     fn shift(&self, q: &crate::ShiftQuery<'_>) -> Option<Result<(Vec<f64>, Vec<f64>), GpuError>> {
-        self.keep_list.store(true, Ordering::Relaxed);
-        let resident = lock(&self.resident_list);
-        Some(lock(&self.shifting).compute(&self.ctx, q, Some(&*resident)))
+        Some(self.pair_stage(2, |a, r, cap| {
+            super::shifting::compute(&self.ctx, a, q, Some(r), cap)
+        }))
     }
 
     fn pressure_gradient(
         &self,
         q: &crate::GradientQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
-        // From now on the builds stay on the device for this stage.
-        self.keep_list.store(true, Ordering::Relaxed);
-        let resident = lock(&self.resident_list);
-        Some(lock(&self.gradient).compute(&self.ctx, q, Some(&*resident)))
+        Some(self.pair_stage(0, |a, r, cap| {
+            super::gradient::compute(&self.ctx, a, q, Some(r), cap)
+        }))
     }
 
     fn dot(&self, a: &[f64], b: &[f64]) -> f64 {

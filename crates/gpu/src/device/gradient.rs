@@ -7,8 +7,8 @@
 //! Positions and pressures are uploaded split into two f32 each (`hi` + `lo`), so that the
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
-use super::list::{launch_blocks, resolve, split_f32, words, DeviceList};
-use super::{DeviceArray, GpuContext, GpuError, Launch};
+use super::list::{launch_blocks, resolve, split_f32, words, DeviceList, PairArrays};
+use super::{GpuContext, GpuError, Launch};
 use rayon::prelude::*;
 use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
@@ -42,154 +42,97 @@ pub struct GradientQuery<'a> {
     pub periodic: Periodic,
 }
 
-/// The device arrays of the gradient, kept between steps (they grow by half again when a
-/// step needs more).
-pub struct PressureGradient {
-    op: DeviceArray,
-    xhi: DeviceArray,
-    xlo: DeviceArray,
-    uv: DeviceArray,
-    nrm: DeviceArray,
-    grad: DeviceArray,
-    /// The list uploaded here when the backend holds no device copy of it.
-    list: DeviceList,
-    /// Whether the last [`PressureGradient::compute`] read a resident list (no upload).
-    pub used_resident_list: bool,
-    /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
-    pub max_block_pairs: Option<usize>,
-}
-
-impl Default for PressureGradient {
-    fn default() -> Self {
-        Self::new()
+/// The gradient of every particle, `dim` entries each (zero for boundary particles).
+/// `resident` is the backend's device copy of the neighbour list: it is read when it holds
+/// `q.neighbours`, and otherwise the list is uploaded into `arrays.list` in blocks of at
+/// most `max_block_pairs` entries; the flag says whether the resident copy was read.
+pub fn compute(
+    ctx: &GpuContext,
+    arrays: &mut PairArrays,
+    q: &GradientQuery<'_>,
+    resident: Option<&DeviceList>,
+    max_block_pairs: Option<usize>,
+) -> Result<(Vec<f64>, bool), GpuError> {
+    let n = q.kind.len();
+    let dim = q.dim;
+    let list = q.neighbours;
+    if list.start.len() != n + 1 {
+        return Err(GpuError::Device(format!(
+            "pressure gradient: a neighbour list of {} particles for {n}",
+            list.start.len().saturating_sub(1)
+        )));
     }
-}
-
-impl PressureGradient {
-    pub fn new() -> Self {
-        Self {
-            op: DeviceArray::new("gradient constants"),
-            xhi: DeviceArray::new("positions and pressures (hi)"),
-            xlo: DeviceArray::new("positions and pressures (lo)"),
-            uv: DeviceArray::new("velocities and volumes"),
-            nrm: DeviceArray::new("normals and kinds"),
-            grad: DeviceArray::new("pressure gradients"),
-            list: DeviceList::default(),
-            used_resident_list: false,
-            max_block_pairs: None,
-        }
+    let mut op = [0f32; 13];
+    op[0] = q.support_m as f32;
+    op[1] = q.kernel_c20 as f32;
+    op[2] = q.rho0_over_dt as f32;
+    op[3] = q.min_det as f32;
+    for k in 0..3 {
+        let (hi, lo) = split_f32(q.periodic.period_m[k]);
+        op[4 + k] = hi;
+        op[7 + k] = lo;
+        op[10 + k] = if q.periodic.axes[k] { 1.0 } else { 0.0 };
     }
-
-    /// Blocks of the list uploaded by the last compute (0 when it read a resident list).
-    pub fn block_count(&self) -> usize {
-        if self.used_resident_list {
-            0
-        } else {
-            self.list.block_count
-        }
-    }
-
-    pub fn bytes(&self) -> usize {
-        [
-            &self.op, &self.xhi, &self.xlo, &self.uv, &self.nrm, &self.grad,
-        ]
-        .iter()
-        .map(|a| a.bytes())
-        .sum::<usize>()
-            + self.list.bytes()
-    }
-
-    /// The gradient of every particle, `dim` entries each (zero for boundary particles).
-    /// `resident` is the backend's device copy of the neighbour list, read instead of an
-    /// upload when it holds `q.neighbours`.
-    pub fn compute(
-        &mut self,
-        ctx: &GpuContext,
-        q: &GradientQuery<'_>,
-        resident: Option<&DeviceList>,
-    ) -> Result<Vec<f64>, GpuError> {
-        let n = q.kind.len();
-        let dim = q.dim;
-        let list = q.neighbours;
-        if list.start.len() != n + 1 {
-            return Err(GpuError::Device(format!(
-                "pressure gradient: a neighbour list of {} particles for {n}",
-                list.start.len().saturating_sub(1)
-            )));
-        }
-        let mut op = [0f32; 13];
-        op[0] = q.support_m as f32;
-        op[1] = q.kernel_c20 as f32;
-        op[2] = q.rho0_over_dt as f32;
-        op[3] = q.min_det as f32;
-        for k in 0..3 {
-            let (hi, lo) = split_f32(q.periodic.period_m[k]);
-            op[4 + k] = hi;
-            op[7 + k] = lo;
-            op[10 + k] = if q.periodic.axes[k] { 1.0 } else { 0.0 };
-        }
-        let mut xhi = vec![[0f32; 4]; n];
-        let mut xlo = vec![[0f32; 4]; n];
-        let mut uv = vec![[0f32; 4]; n];
-        let mut nrm = vec![[0f32; 4]; n];
-        (&mut xhi, &mut xlo, &mut uv, &mut nrm)
-            .into_par_iter()
-            .enumerate()
-            .for_each(|(i, (h, l, u, m))| {
-                for k in 0..dim {
-                    (h[k], l[k]) = split_f32(q.positions_m[i * dim + k] - q.origin_m[k]);
+    let mut xhi = vec![[0f32; 4]; n];
+    let mut xlo = vec![[0f32; 4]; n];
+    let mut uv = vec![[0f32; 4]; n];
+    let mut nrm = vec![[0f32; 4]; n];
+    (&mut xhi, &mut xlo, &mut uv, &mut nrm)
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(i, (h, l, u, m))| {
+            for k in 0..dim {
+                (h[k], l[k]) = split_f32(q.positions_m[i * dim + k] - q.origin_m[k]);
+            }
+            (h[3], l[3]) = split_f32(q.pressure_pa[i]);
+            let fluid = q.kind[i].is_fluid();
+            let v = if fluid {
+                q.velocity_star_m_s
+            } else {
+                q.velocity_m_s
+            };
+            for k in 0..dim {
+                u[k] = v[i * dim + k] as f32;
+                if !fluid {
+                    m[k] = q.normal[i * dim + k] as f32;
                 }
-                (h[3], l[3]) = split_f32(q.pressure_pa[i]);
-                let fluid = q.kind[i].is_fluid();
-                let v = if fluid {
-                    q.velocity_star_m_s
-                } else {
-                    q.velocity_m_s
-                };
-                for k in 0..dim {
-                    u[k] = v[i * dim + k] as f32;
-                    if !fluid {
-                        m[k] = q.normal[i * dim + k] as f32;
-                    }
-                }
-                u[3] = q.volume_m3[i] as f32;
-                m[3] = if fluid { 1.0 } else { 0.0 };
-            });
-        self.op.upload(ctx, &op)?;
-        self.xhi.upload(ctx, words(&xhi))?;
-        self.xlo.upload(ctx, words(&xlo))?;
-        self.uv.upload(ctx, words(&uv))?;
-        self.nrm.upload(ctx, words(&nrm))?;
-        drop((xhi, xlo, uv, nrm));
-        self.grad.reserve(ctx, 4 * n)?;
-        let (dl, used) = resolve(ctx, &mut self.list, resident, list, self.max_block_pairs)?;
-        self.used_resident_list = used;
-        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
-            ctx,
-            "pressure_gradient",
-            dim,
-            dl,
-            &[
-                self.op.view(),
-                self.xhi.view(),
-                self.xlo.view(),
-                self.uv.view(),
-                self.nrm.view(),
-            ],
-            &[self.grad.view()],
-        )
-        .into_iter()
-        .unzip();
-        super::time_launches(ctx, &launches, 1)?;
-        let g: Vec<f32> = ctx.read_words(self.grad.buffer(), 4 * n)?;
-        let mut out = vec![0.0; dim * n];
-        out.par_chunks_mut(dim)
-            .zip(g.par_chunks(4))
-            .for_each(|(o, v)| {
-                for k in 0..dim {
-                    o[k] = v[k] as f64;
-                }
-            });
-        Ok(out)
-    }
+            }
+            u[3] = q.volume_m3[i] as f32;
+            m[3] = if fluid { 1.0 } else { 0.0 };
+        });
+    arrays.op.upload(ctx, &op)?;
+    arrays.xhi.upload(ctx, words(&xhi))?;
+    arrays.xlo.upload(ctx, words(&xlo))?;
+    arrays.uhi.upload(ctx, words(&uv))?;
+    arrays.aux.upload(ctx, words(&nrm))?;
+    drop((xhi, xlo, uv, nrm));
+    arrays.out.reserve(ctx, 4 * n)?;
+    let (dl, used) = resolve(ctx, &mut arrays.list, resident, list, max_block_pairs)?;
+    let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
+        ctx,
+        "pressure_gradient",
+        dim,
+        dl,
+        &[
+            arrays.op.view(),
+            arrays.xhi.view(),
+            arrays.xlo.view(),
+            arrays.uhi.view(),
+            arrays.aux.view(),
+        ],
+        &[arrays.out.view()],
+    )
+    .into_iter()
+    .unzip();
+    super::time_launches(ctx, &launches, 1)?;
+    let g: Vec<f32> = ctx.read_words(arrays.out.buffer(), 4 * n)?;
+    let mut out = vec![0.0; dim * n];
+    out.par_chunks_mut(dim)
+        .zip(g.par_chunks(4))
+        .for_each(|(o, v)| {
+            for k in 0..dim {
+                o[k] = v[k] as f64;
+            }
+        });
+    Ok((out, used))
 }

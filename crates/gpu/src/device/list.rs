@@ -129,6 +129,51 @@ impl DeviceList {
     }
 }
 
+/// The arrays a pair stage uploads (constants, four per-particle inputs) and its output,
+/// and the list it uploads when the backend holds none. The stages run one after another,
+/// so the backend keeps one set for all of them: the device holds the largest stage's
+/// arrays, not their sum.
+pub struct PairArrays {
+    pub op: DeviceArray,
+    pub xhi: DeviceArray,
+    pub xlo: DeviceArray,
+    pub uhi: DeviceArray,
+    pub aux: DeviceArray,
+    pub out: DeviceArray,
+    pub list: DeviceList,
+}
+
+impl Default for PairArrays {
+    fn default() -> Self {
+        Self {
+            op: DeviceArray::new("pair stage constants"),
+            xhi: DeviceArray::new("positions (hi) and a per-particle field"),
+            xlo: DeviceArray::new("positions (lo) and a per-particle field"),
+            uhi: DeviceArray::new("velocities (hi) and a per-particle field"),
+            aux: DeviceArray::new("velocities (lo), normals and flags"),
+            out: DeviceArray::new("pair stage results"),
+            list: DeviceList::default(),
+        }
+    }
+}
+
+impl PairArrays {
+    pub fn bytes(&self) -> usize {
+        [
+            &self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux, &self.out,
+        ]
+        .iter()
+        .map(|a| a.bytes())
+        .sum::<usize>()
+            + self.list.bytes()
+    }
+
+    /// Blocks of the list the last stage uploaded here (0 when it read a resident list).
+    pub fn uploaded_blocks(&self) -> usize {
+        self.list.block_count
+    }
+}
+
 /// The list a pair stage reads: `resident` where it holds `list`, else `own` with `list`
 /// uploaded into blocks of at most `max_block_pairs` entries (default: one binding). The
 /// flag says whether the resident copy was read. `own` is freed when the resident copy

@@ -3,8 +3,8 @@
 //! tensile term and the velocity correction). The device returns each particle's shift and
 //! velocity correction; the host adds them to the f64 positions and velocities.
 
-use super::list::{launch_blocks, resolve, split_f32, words, DeviceList};
-use super::{DeviceArray, GpuContext, GpuError, Launch};
+use super::list::{launch_blocks, resolve, split_f32, words, DeviceList, PairArrays};
+use super::{GpuContext, GpuError, Launch};
 use rayon::prelude::*;
 use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
@@ -44,152 +44,105 @@ pub struct ShiftQuery<'a> {
     pub periodic: Periodic,
 }
 
-/// The device arrays of the shifting, kept between steps.
-pub struct Shifting {
-    op: DeviceArray,
-    xhi: DeviceArray,
-    xlo: DeviceArray,
-    uhi: DeviceArray,
-    aux: DeviceArray,
-    out: DeviceArray,
-    list: DeviceList,
-    /// Whether the last [`Shifting::compute`] read a resident list (no upload).
-    pub used_resident_list: bool,
-    /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
-    pub max_block_pairs: Option<usize>,
-}
-
-impl Default for Shifting {
-    fn default() -> Self {
-        Self::new()
+/// Each particle's shift and velocity correction, `dim` entries each (zero for boundary
+/// particles, and the correction zero when it is not wanted). `resident` as for the
+/// pressure gradient.
+pub fn compute(
+    ctx: &GpuContext,
+    arrays: &mut PairArrays,
+    q: &ShiftQuery<'_>,
+    resident: Option<&DeviceList>,
+    max_block_pairs: Option<usize>,
+) -> Result<(Shifts, bool), GpuError> {
+    let n = q.kind.len();
+    let dim = q.dim;
+    let list = q.neighbours;
+    if list.start.len() != n + 1 {
+        return Err(GpuError::Device(format!(
+            "shifting: a neighbour list of {} particles for {n}",
+            list.start.len().saturating_sub(1)
+        )));
     }
-}
-
-impl Shifting {
-    pub fn new() -> Self {
-        Self {
-            op: DeviceArray::new("shifting constants"),
-            xhi: DeviceArray::new("positions (hi) and volumes"),
-            xlo: DeviceArray::new("positions (lo) and kinds"),
-            uhi: DeviceArray::new("velocities (hi) and coefficients"),
-            aux: DeviceArray::new("velocities (lo), surface flags and wall normals"),
-            out: DeviceArray::new("shifts and velocity corrections"),
-            list: DeviceList::default(),
-            used_resident_list: false,
-            max_block_pairs: None,
-        }
+    let q_dx = q.spacing_m / q.support_m;
+    let t_dx = (1.0 - q_dx).max(0.0);
+    let mut op = [0f32; 17];
+    op[0] = q.support_m as f32;
+    op[1] = q.kernel_c20 as f32;
+    op[2] = q.spacing_m as f32;
+    op[3] = q.max_shift_m as f32;
+    for k in 0..3 {
+        let (hi, lo) = split_f32(q.periodic.period_m[k]);
+        op[4 + k] = hi;
+        op[7 + k] = lo;
+        op[10 + k] = if q.periodic.axes[k] { 1.0 } else { 0.0 };
     }
-
-    pub fn bytes(&self) -> usize {
-        [
-            &self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux, &self.out,
-        ]
-        .iter()
-        .map(|a| a.bytes())
-        .sum::<usize>()
-            + self.list.bytes()
-    }
-
-    /// Each particle's shift and velocity correction, `dim` entries each (zero for boundary
-    /// particles, and the correction zero when it is not wanted). `resident` as for the
-    /// pressure gradient.
-    pub fn compute(
-        &mut self,
-        ctx: &GpuContext,
-        q: &ShiftQuery<'_>,
-        resident: Option<&DeviceList>,
-    ) -> Result<Shifts, GpuError> {
-        let n = q.kind.len();
-        let dim = q.dim;
-        let list = q.neighbours;
-        if list.start.len() != n + 1 {
-            return Err(GpuError::Device(format!(
-                "shifting: a neighbour list of {} particles for {n}",
-                list.start.len().saturating_sub(1)
-            )));
-        }
-        let q_dx = q.spacing_m / q.support_m;
-        let t_dx = (1.0 - q_dx).max(0.0);
-        let mut op = [0f32; 17];
-        op[0] = q.support_m as f32;
-        op[1] = q.kernel_c20 as f32;
-        op[2] = q.spacing_m as f32;
-        op[3] = q.max_shift_m as f32;
-        for k in 0..3 {
-            let (hi, lo) = split_f32(q.periodic.period_m[k]);
-            op[4 + k] = hi;
-            op[7 + k] = lo;
-            op[10 + k] = if q.periodic.axes[k] { 1.0 } else { 0.0 };
-        }
-        op[13] = q.tensile_correction as f32;
-        op[14] = (t_dx.powi(4) * (1.0 + 4.0 * q_dx)) as f32;
-        op[15] = q.min_det as f32;
-        op[16] = if q.correct_velocity { 1.0 } else { 0.0 };
-        let mut xhi = vec![[0f32; 4]; n];
-        let mut xlo = vec![[0f32; 4]; n];
-        let mut uhi = vec![[0f32; 4]; n];
-        let mut aux = vec![[0f32; 4]; 2 * n];
-        (&mut xhi, &mut xlo, &mut uhi, aux.par_chunks_mut(2))
-            .into_par_iter()
-            .enumerate()
-            .for_each(|(i, (h, l, u, w))| {
+    op[13] = q.tensile_correction as f32;
+    op[14] = (t_dx.powi(4) * (1.0 + 4.0 * q_dx)) as f32;
+    op[15] = q.min_det as f32;
+    op[16] = if q.correct_velocity { 1.0 } else { 0.0 };
+    let mut xhi = vec![[0f32; 4]; n];
+    let mut xlo = vec![[0f32; 4]; n];
+    let mut uhi = vec![[0f32; 4]; n];
+    let mut aux = vec![[0f32; 4]; 2 * n];
+    (&mut xhi, &mut xlo, &mut uhi, aux.par_chunks_mut(2))
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(i, (h, l, u, w))| {
+            for k in 0..dim {
+                (h[k], l[k]) = split_f32(q.positions_m[i * dim + k] - q.origin_m[k]);
+                (u[k], w[0][k]) = split_f32(q.velocity_m_s[i * dim + k]);
+            }
+            h[3] = q.volume_m3[i] as f32;
+            let fluid = q.kind[i].is_fluid();
+            l[3] = if fluid { 1.0 } else { 0.0 };
+            if fluid {
+                u[3] = q.coefficient_m2[i] as f32;
+                w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
+            } else {
                 for k in 0..dim {
-                    (h[k], l[k]) = split_f32(q.positions_m[i * dim + k] - q.origin_m[k]);
-                    (u[k], w[0][k]) = split_f32(q.velocity_m_s[i * dim + k]);
+                    w[1][k] = q.normal[i * dim + k] as f32;
                 }
-                h[3] = q.volume_m3[i] as f32;
-                let fluid = q.kind[i].is_fluid();
-                l[3] = if fluid { 1.0 } else { 0.0 };
-                if fluid {
-                    u[3] = q.coefficient_m2[i] as f32;
-                    w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
-                } else {
-                    for k in 0..dim {
-                        w[1][k] = q.normal[i * dim + k] as f32;
-                    }
-                }
-            });
-        self.op.upload(ctx, &op)?;
-        self.xhi.upload(ctx, words(&xhi))?;
-        self.xlo.upload(ctx, words(&xlo))?;
-        self.uhi.upload(ctx, words(&uhi))?;
-        self.aux.upload(ctx, words(&aux))?;
-        drop((xhi, xlo, uhi, aux));
-        self.out.reserve(ctx, 8 * n)?;
-        let (dl, used) = resolve(ctx, &mut self.list, resident, list, self.max_block_pairs)?;
-        self.used_resident_list = used;
-        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
-            ctx,
-            "shifting",
-            dim,
-            dl,
-            &[
-                self.op.view(),
-                self.xhi.view(),
-                self.xlo.view(),
-                self.uhi.view(),
-                self.aux.view(),
-            ],
-            &[self.out.view()],
-        )
-        .into_iter()
-        .unzip();
-        super::time_launches(ctx, &launches, 1)?;
-        let v: Vec<f32> = ctx.read_words(self.out.buffer(), 8 * n)?;
-        let mut dr = vec![0.0; dim * n];
-        let mut du = vec![0.0; dim * n];
-        (
-            dr.par_chunks_mut(dim),
-            du.par_chunks_mut(dim),
-            v.par_chunks(8),
-        )
-            .into_par_iter()
-            .for_each(|(r, u, w)| {
-                for k in 0..dim {
-                    r[k] = w[k] as f64;
-                    u[k] = w[4 + k] as f64;
-                }
-            });
-        Ok((dr, du))
-    }
+            }
+        });
+    arrays.op.upload(ctx, &op)?;
+    arrays.xhi.upload(ctx, words(&xhi))?;
+    arrays.xlo.upload(ctx, words(&xlo))?;
+    arrays.uhi.upload(ctx, words(&uhi))?;
+    arrays.aux.upload(ctx, words(&aux))?;
+    drop((xhi, xlo, uhi, aux));
+    arrays.out.reserve(ctx, 8 * n)?;
+    let (dl, used) = resolve(ctx, &mut arrays.list, resident, list, max_block_pairs)?;
+    let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
+        ctx,
+        "shifting",
+        dim,
+        dl,
+        &[
+            arrays.op.view(),
+            arrays.xhi.view(),
+            arrays.xlo.view(),
+            arrays.uhi.view(),
+            arrays.aux.view(),
+        ],
+        &[arrays.out.view()],
+    )
+    .into_iter()
+    .unzip();
+    super::time_launches(ctx, &launches, 1)?;
+    let v: Vec<f32> = ctx.read_words(arrays.out.buffer(), 8 * n)?;
+    let mut dr = vec![0.0; dim * n];
+    let mut du = vec![0.0; dim * n];
+    (
+        dr.par_chunks_mut(dim),
+        du.par_chunks_mut(dim),
+        v.par_chunks(8),
+    )
+        .into_par_iter()
+        .for_each(|(r, u, w)| {
+            for k in 0..dim {
+                r[k] = w[k] as f64;
+                u[k] = w[4 + k] as f64;
+            }
+        });
+    Ok(((dr, du), used))
 }

@@ -3,8 +3,8 @@
 //! for the `Morris` and `Normalised` Laplacians. The device returns the viscous
 //! acceleration only; the host adds it to the particles' f64 accelerations.
 
-use super::list::{launch_blocks, resolve, split_f32, words, DeviceList};
-use super::{DeviceArray, GpuContext, GpuError, Launch};
+use super::list::{launch_blocks, resolve, split_f32, words, DeviceList, PairArrays};
+use super::{GpuContext, GpuError, Launch};
 use rayon::prelude::*;
 use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
@@ -37,152 +37,96 @@ pub struct ViscosityQuery<'a> {
     pub periodic: Periodic,
 }
 
-/// The device arrays of the viscosity, kept between steps.
-pub struct Viscosity {
-    op: DeviceArray,
-    xhi: DeviceArray,
-    xlo: DeviceArray,
-    uhi: DeviceArray,
-    aux: DeviceArray,
-    acc: DeviceArray,
-    list: DeviceList,
-    /// Whether the last [`Viscosity::compute`] read a resident list (no upload).
-    pub used_resident_list: bool,
-    /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
-    pub max_block_pairs: Option<usize>,
-}
-
-impl Default for Viscosity {
-    fn default() -> Self {
-        Self::new()
+/// The viscous acceleration of every particle, `dim` entries each (zero for boundary
+/// particles). `resident` as for the pressure gradient.
+pub fn compute(
+    ctx: &GpuContext,
+    arrays: &mut PairArrays,
+    q: &ViscosityQuery<'_>,
+    resident: Option<&DeviceList>,
+    max_block_pairs: Option<usize>,
+) -> Result<(Vec<f64>, bool), GpuError> {
+    let n = q.kind.len();
+    let dim = q.dim;
+    let list = q.neighbours;
+    if list.start.len() != n + 1 {
+        return Err(GpuError::Device(format!(
+            "viscosity: a neighbour list of {} particles for {n}",
+            list.start.len().saturating_sub(1)
+        )));
     }
-}
-
-impl Viscosity {
-    pub fn new() -> Self {
-        Self {
-            op: DeviceArray::new("viscosity constants"),
-            xhi: DeviceArray::new("positions (hi) and volumes"),
-            xlo: DeviceArray::new("positions (lo) and kinds"),
-            uhi: DeviceArray::new("velocities (hi)"),
-            aux: DeviceArray::new("velocities (lo), wall normals and depths"),
-            acc: DeviceArray::new("viscous accelerations"),
-            list: DeviceList::default(),
-            used_resident_list: false,
-            max_block_pairs: None,
-        }
+    let mut op = [0f32; 15];
+    op[0] = q.support_m as f32;
+    op[1] = q.kernel_c20 as f32;
+    op[2] = q.eta2_m2 as f32;
+    op[3] = (2.0 * q.nu_m2_s) as f32;
+    for k in 0..3 {
+        let (hi, lo) = split_f32(q.periodic.period_m[k]);
+        op[4 + k] = hi;
+        op[7 + k] = lo;
+        op[10 + k] = if q.periodic.axes[k] { 1.0 } else { 0.0 };
     }
-
-    /// Blocks of the list uploaded by the last compute (0 when it read a resident list).
-    pub fn block_count(&self) -> usize {
-        if self.used_resident_list {
-            0
-        } else {
-            self.list.block_count
-        }
-    }
-
-    pub fn bytes(&self) -> usize {
-        [
-            &self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux, &self.acc,
-        ]
-        .iter()
-        .map(|a| a.bytes())
-        .sum::<usize>()
-            + self.list.bytes()
-    }
-
-    /// The viscous acceleration of every particle, `dim` entries each (zero for boundary
-    /// particles). `resident` as for the pressure gradient.
-    pub fn compute(
-        &mut self,
-        ctx: &GpuContext,
-        q: &ViscosityQuery<'_>,
-        resident: Option<&DeviceList>,
-    ) -> Result<Vec<f64>, GpuError> {
-        let n = q.kind.len();
-        let dim = q.dim;
-        let list = q.neighbours;
-        if list.start.len() != n + 1 {
-            return Err(GpuError::Device(format!(
-                "viscosity: a neighbour list of {} particles for {n}",
-                list.start.len().saturating_sub(1)
-            )));
-        }
-        let mut op = [0f32; 15];
-        op[0] = q.support_m as f32;
-        op[1] = q.kernel_c20 as f32;
-        op[2] = q.eta2_m2 as f32;
-        op[3] = (2.0 * q.nu_m2_s) as f32;
-        for k in 0..3 {
-            let (hi, lo) = split_f32(q.periodic.period_m[k]);
-            op[4 + k] = hi;
-            op[7 + k] = lo;
-            op[10 + k] = if q.periodic.axes[k] { 1.0 } else { 0.0 };
-        }
-        op[13] = if q.extrapolated_walls.is_some() {
-            1.0
-        } else {
-            0.0
-        };
-        op[14] = if q.normalised { 1.0 } else { 0.0 };
-        let mut xhi = vec![[0f32; 4]; n];
-        let mut xlo = vec![[0f32; 4]; n];
-        let mut uhi = vec![[0f32; 4]; n];
-        let mut aux = vec![[0f32; 4]; 2 * n];
-        (&mut xhi, &mut xlo, &mut uhi, aux.par_chunks_mut(2))
-            .into_par_iter()
-            .enumerate()
-            .for_each(|(i, (h, l, u, w))| {
+    op[13] = if q.extrapolated_walls.is_some() {
+        1.0
+    } else {
+        0.0
+    };
+    op[14] = if q.normalised { 1.0 } else { 0.0 };
+    let mut xhi = vec![[0f32; 4]; n];
+    let mut xlo = vec![[0f32; 4]; n];
+    let mut uhi = vec![[0f32; 4]; n];
+    let mut aux = vec![[0f32; 4]; 2 * n];
+    (&mut xhi, &mut xlo, &mut uhi, aux.par_chunks_mut(2))
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(i, (h, l, u, w))| {
+            for k in 0..dim {
+                (h[k], l[k]) = split_f32(q.positions_m[i * dim + k] - q.origin_m[k]);
+                (u[k], w[0][k]) = split_f32(q.velocity_m_s[i * dim + k]);
+            }
+            h[3] = q.volume_m3[i] as f32;
+            let fluid = q.kind[i].is_fluid();
+            l[3] = if fluid { 1.0 } else { 0.0 };
+            if let (false, Some((normal, depth))) = (fluid, q.extrapolated_walls) {
                 for k in 0..dim {
-                    (h[k], l[k]) = split_f32(q.positions_m[i * dim + k] - q.origin_m[k]);
-                    (u[k], w[0][k]) = split_f32(q.velocity_m_s[i * dim + k]);
+                    w[1][k] = normal[i * dim + k] as f32;
                 }
-                h[3] = q.volume_m3[i] as f32;
-                let fluid = q.kind[i].is_fluid();
-                l[3] = if fluid { 1.0 } else { 0.0 };
-                if let (false, Some((normal, depth))) = (fluid, q.extrapolated_walls) {
-                    for k in 0..dim {
-                        w[1][k] = normal[i * dim + k] as f32;
-                    }
-                    w[1][3] = depth[i] as f32;
-                }
-            });
-        self.op.upload(ctx, &op)?;
-        self.xhi.upload(ctx, words(&xhi))?;
-        self.xlo.upload(ctx, words(&xlo))?;
-        self.uhi.upload(ctx, words(&uhi))?;
-        self.aux.upload(ctx, words(&aux))?;
-        drop((xhi, xlo, uhi, aux));
-        self.acc.reserve(ctx, 4 * n)?;
-        let (dl, used) = resolve(ctx, &mut self.list, resident, list, self.max_block_pairs)?;
-        self.used_resident_list = used;
-        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
-            ctx,
-            "viscosity",
-            dim,
-            dl,
-            &[
-                self.op.view(),
-                self.xhi.view(),
-                self.xlo.view(),
-                self.uhi.view(),
-                self.aux.view(),
-            ],
-            &[self.acc.view()],
-        )
-        .into_iter()
-        .unzip();
-        super::time_launches(ctx, &launches, 1)?;
-        let a: Vec<f32> = ctx.read_words(self.acc.buffer(), 4 * n)?;
-        let mut out = vec![0.0; dim * n];
-        out.par_chunks_mut(dim)
-            .zip(a.par_chunks(4))
-            .for_each(|(o, v)| {
-                for k in 0..dim {
-                    o[k] = v[k] as f64;
-                }
-            });
-        Ok(out)
-    }
+                w[1][3] = depth[i] as f32;
+            }
+        });
+    arrays.op.upload(ctx, &op)?;
+    arrays.xhi.upload(ctx, words(&xhi))?;
+    arrays.xlo.upload(ctx, words(&xlo))?;
+    arrays.uhi.upload(ctx, words(&uhi))?;
+    arrays.aux.upload(ctx, words(&aux))?;
+    drop((xhi, xlo, uhi, aux));
+    arrays.out.reserve(ctx, 4 * n)?;
+    let (dl, used) = resolve(ctx, &mut arrays.list, resident, list, max_block_pairs)?;
+    let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
+        ctx,
+        "viscosity",
+        dim,
+        dl,
+        &[
+            arrays.op.view(),
+            arrays.xhi.view(),
+            arrays.xlo.view(),
+            arrays.uhi.view(),
+            arrays.aux.view(),
+        ],
+        &[arrays.out.view()],
+    )
+    .into_iter()
+    .unzip();
+    super::time_launches(ctx, &launches, 1)?;
+    let a: Vec<f32> = ctx.read_words(arrays.out.buffer(), 4 * n)?;
+    let mut out = vec![0.0; dim * n];
+    out.par_chunks_mut(dim)
+        .zip(a.par_chunks(4))
+        .for_each(|(o, v)| {
+            for k in 0..dim {
+                o[k] = v[k] as f64;
+            }
+        });
+    Ok((out, used))
 }
