@@ -12,6 +12,7 @@ pub mod device;
 pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
 pub use device::gradient::GradientQuery;
+pub use device::list::PairParticles;
 pub use device::shifting::{ShiftQuery, Shifts};
 pub use device::viscosity::ViscosityQuery;
 pub use device::{GpuContext, GpuError};

@@ -181,21 +181,11 @@ pub fn gradient_query<'a, V: Vector>(
     rho0_over_dt: f64,
 ) -> gpu::GradientQuery<'a> {
     gpu::GradientQuery {
-        dim: V::DIM,
-        positions_m: V::flatten(&a.position),
-        origin_m,
+        particles: crate::device_stages::pair_particles(a, list, params, origin_m),
         pressure_pa: &a.pressure,
-        volume_m3: &a.volume,
-        kind: &a.kind,
         velocity_star_m_s: V::flatten(&a.velocity_star),
-        velocity_m_s: V::flatten(&a.velocity),
-        normal: V::flatten(&a.normal),
-        neighbours: list,
-        support_m: params.kernel.support_m,
-        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         rho0_over_dt,
         min_det: min_renormalisation_det(V::DIM),
-        periodic: params.periodic,
     }
 }
 
@@ -265,13 +255,7 @@ pub fn correct_velocity_and_position<V: Vector>(
             }
         }),
         Some(Err(e)) => {
-            if fault.0.is_none() {
-                fault.0 = Some(Fault {
-                    step: clock.step + 1,
-                    stage: "corrector",
-                    message: format!("the device pressure gradient failed: {e}"),
-                });
-            }
+            crate::fault::report_device(&mut fault, &clock, "corrector", "pressure gradient", &e);
             timers.add(Stage::Corrector, start);
             return;
         }

@@ -33,6 +33,24 @@ pub fn report<V: Vector>(
     });
 }
 
+/// Record a device stage's failure as the run's fault (the first one only): the run stops
+/// with its last good output, and the message names the stage and the device's error.
+pub fn report_device(
+    fault: &mut RunFault,
+    clock: &SimClock,
+    stage: &'static str,
+    what: &str,
+    error: &dyn std::fmt::Display,
+) {
+    if fault.0.is_none() {
+        fault.0 = Some(Fault {
+            step: clock.step + 1,
+            stage,
+            message: format!("the device {what} failed: {error}"),
+        });
+    }
+}
+
 /// Run condition: no fault so far.
 pub fn no_fault(fault: bevy_ecs::prelude::Res<RunFault>) -> bool {
     fault.0.is_none()

@@ -14,6 +14,7 @@
 
 pub mod analytic;
 pub mod corrector;
+pub mod device_stages;
 pub mod fault;
 pub mod forces;
 pub mod free_surface;

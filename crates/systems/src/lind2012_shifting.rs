@@ -221,24 +221,14 @@ pub fn backend_shifts<V: Vector>(
         })
         .unzip();
     backend.shift(&gpu::ShiftQuery {
-        dim: V::DIM,
-        positions_m: V::flatten(&a.position),
-        origin_m,
-        velocity_m_s: V::flatten(&a.velocity),
-        volume_m3: &a.volume,
-        kind: &a.kind,
-        normal: V::flatten(&a.normal),
+        particles: crate::device_stages::pair_particles(a, list, params, origin_m),
         coefficient_m2: &coefficient_m2,
         near_surface: &near_surface,
-        neighbours: list,
-        support_m: params.kernel.support_m,
-        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         spacing_m: params.spacing_m,
         max_shift_m: st.max_shift_m,
         tensile_correction: st.tensile_correction,
         correct_velocity: st.correct_velocity,
         min_det: min_renormalisation_det(V::DIM),
-        periodic: params.periodic,
     })
 }
 
@@ -283,13 +273,7 @@ pub fn shift_particles<V: Vector>(
             });
         }
         Some(Err(e)) => {
-            if fault.0.is_none() {
-                fault.0 = Some(Fault {
-                    step: clock.step + 1,
-                    stage: "shifting",
-                    message: format!("the device shifting failed: {e}"),
-                });
-            }
+            crate::fault::report_device(&mut fault, &clock, "shifting", "shifting", &e);
         }
         None => {
             let (shifts, corrected) = host_shifts(a, &list, &params, &st);

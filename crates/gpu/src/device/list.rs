@@ -1,10 +1,14 @@
-//! A neighbour list on the device, as the stages that run there read it: the particles'
-//! starts and the index in blocks that fit one binding. The backend keeps the list of its
-//! latest neighbour build resident ([`super::backend::WgpuBackend`]); a stage given a list
-//! the backend does not hold uploads its own copy ([`DeviceList::resolve`]). Also the
-//! splitting of f64 values into two f32 that the pair stages use for their differences.
+//! What the pair stages on the device (the corrector's gradient, the viscosity, the
+//! shifting) have in common: the neighbour list on the device (the particles' starts and
+//! the index in blocks that fit one binding; the backend keeps its latest build resident,
+//! [`super::backend::WgpuBackend`], and a stage given a list the backend does not hold
+//! uploads its own copy, [`resolve`]), the one set of arrays they share ([`PairArrays`]),
+//! their constants' layout, and the splitting of f64 values into two f32 that they use for
+//! their differences.
 
 use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
+use sim_core::components::ParticleKind;
+use sim_core::grid::Periodic;
 use sim_core::resources::NeighbourList;
 
 /// A value split into its f32 rounding and the f32 of the remainder: hi + lo carries about
@@ -129,6 +133,28 @@ impl DeviceList {
     }
 }
 
+/// What every pair stage reads of the particles (all of them, in the neighbour list's
+/// order). Vectors are flattened, `dim` entries per particle.
+#[derive(Clone, Copy)]
+pub struct PairParticles<'a> {
+    pub dim: usize,
+    pub positions_m: &'a [f64],
+    /// Subtracted from the positions before the split (the grid origin), so that a tank far
+    /// from the origin keeps its digits.
+    pub origin_m: [f64; 3],
+    /// Velocities, m/s: the walls' own for boundary particles.
+    pub velocity_m_s: &'a [f64],
+    pub volume_m3: &'a [f64],
+    pub kind: &'a [ParticleKind],
+    /// The walls' normals into the fluid (read for boundary particles only).
+    pub normal: &'a [f64],
+    pub neighbours: &'a NeighbourList,
+    pub support_m: f64,
+    /// -dW/dr / r of the kernel at r = 0 (20 alpha / R^2 for Wendland C2), 1/m^(D+2).
+    pub kernel_c20: f64,
+    pub periodic: Periodic,
+}
+
 /// The arrays a pair stage uploads (constants, four per-particle inputs) and its output,
 /// and the list it uploads when the backend holds none. The stages run one after another,
 /// so the backend keeps one set for all of them: the device holds the largest stage's
@@ -158,6 +184,84 @@ impl Default for PairArrays {
 }
 
 impl PairArrays {
+    /// Pack and upload one stage's inputs: `op` (its constants; see [`pair_constants`]), the
+    /// positions (relative to the origin) split into `xhi`/`xlo` for every particle, and
+    /// what `fill(i, xhi, xlo, uhi, aux)` sets of particle i's records (the w slots, `uhi`,
+    /// and `aux_per` records of `aux`).
+    pub fn upload_inputs(
+        &mut self,
+        ctx: &GpuContext,
+        op: &[f32],
+        p: &PairParticles<'_>,
+        aux_per: usize,
+        fill: impl Fn(usize, &mut [f32; 4], &mut [f32; 4], &mut [f32; 4], &mut [[f32; 4]]) + Sync,
+    ) -> Result<(), GpuError> {
+        use rayon::prelude::*;
+        let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
+        let n = p.kind.len();
+        let mut xhi = vec![[0f32; 4]; n];
+        let mut xlo = vec![[0f32; 4]; n];
+        let mut uhi = vec![[0f32; 4]; n];
+        let mut aux = vec![[0f32; 4]; aux_per.max(1) * n];
+        (
+            &mut xhi,
+            &mut xlo,
+            &mut uhi,
+            aux.par_chunks_mut(aux_per.max(1)),
+        )
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(i, (h, l, u, w))| {
+                for k in 0..dim {
+                    (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
+                }
+                fill(i, h, l, u, w);
+            });
+        self.op.upload(ctx, op)?;
+        self.xhi.upload(ctx, words(&xhi))?;
+        self.xlo.upload(ctx, words(&xlo))?;
+        self.uhi.upload(ctx, words(&uhi))?;
+        self.aux.upload(ctx, words(&aux))?;
+        Ok(())
+    }
+
+    /// Launch pair kernel `kernel` over every block of the list (the resident copy where it
+    /// holds `list`, else an upload into `self.list`) and read back `out_per` four-word
+    /// records per particle; the flag says whether the resident copy was read.
+    pub fn run(
+        &mut self,
+        ctx: &GpuContext,
+        kernel: &'static str,
+        p: &PairParticles<'_>,
+        out_per: usize,
+        resident: Option<&DeviceList>,
+        max_block_pairs: Option<usize>,
+    ) -> Result<(Vec<f32>, bool), GpuError> {
+        let (dim, list) = (p.dim, p.neighbours);
+        let n = p.kind.len();
+        check_list(kernel, list, n)?;
+        self.out.reserve(ctx, 4 * out_per * n)?;
+        let (dl, used) = resolve(ctx, &mut self.list, resident, list, max_block_pairs)?;
+        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
+            ctx,
+            kernel,
+            dim,
+            dl,
+            &[
+                self.op.view(),
+                self.xhi.view(),
+                self.xlo.view(),
+                self.uhi.view(),
+                self.aux.view(),
+            ],
+            &[self.out.view()],
+        )
+        .into_iter()
+        .unzip();
+        super::time_launches(ctx, &launches, 1)?;
+        Ok((ctx.read_words(self.out.buffer(), 4 * out_per * n)?, used))
+    }
+
     pub fn bytes(&self) -> usize {
         [
             &self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux, &self.out,
@@ -172,6 +276,48 @@ impl PairArrays {
     pub fn uploaded_blocks(&self) -> usize {
         self.list.block_count
     }
+}
+
+/// A pair kernel's constants: the support radius, -dW/dr / r at 0, two of the stage's
+/// own, the periods split hi (4..7) and lo (7..10) and the periodic flags (10..13), then
+/// `len - 13` of the stage's own, zero until the caller sets them.
+pub fn pair_constants(p: &PairParticles<'_>, len: usize) -> Vec<f32> {
+    let mut op = vec![0f32; len.max(13)];
+    op[0] = p.support_m as f32;
+    op[1] = p.kernel_c20 as f32;
+    let periodic = &p.periodic;
+    for k in 0..3 {
+        let (hi, lo) = split_f32(periodic.period_m[k]);
+        op[4 + k] = hi;
+        op[7 + k] = lo;
+        op[10 + k] = if periodic.axes[k] { 1.0 } else { 0.0 };
+    }
+    op
+}
+
+/// An error unless `list` is a list of `n` particles' neighbours.
+fn check_list(stage: &str, list: &NeighbourList, n: usize) -> Result<(), GpuError> {
+    if list.start.len() != n + 1 {
+        return Err(GpuError::Device(format!(
+            "{stage}: a neighbour list of {} particles for {n}",
+            list.start.len().saturating_sub(1)
+        )));
+    }
+    Ok(())
+}
+
+/// Record `record` of each particle's `per` four-word records, as `dim` f64 per particle.
+pub fn unpack(v: &[f32], dim: usize, per: usize, record: usize) -> Vec<f64> {
+    use rayon::prelude::*;
+    let mut out = vec![0.0; dim * (v.len() / (4 * per).max(1))];
+    out.par_chunks_mut(dim.max(1))
+        .zip(v.par_chunks(4 * per))
+        .for_each(|(o, w)| {
+            for k in 0..o.len() {
+                o[k] = w[4 * record + k] as f64;
+            }
+        });
+    out
 }
 
 /// The list a pair stage reads: `resident` where it holds `list`, else `own` with `list`

@@ -192,21 +192,11 @@ pub fn backend_viscous_accelerations<V: Vector>(
         Vec::new()
     };
     backend.viscous_acceleration(&gpu::ViscosityQuery {
-        dim: V::DIM,
-        positions_m: V::flatten(&a.position),
-        origin_m,
-        velocity_m_s: V::flatten(&a.velocity),
-        volume_m3: &a.volume,
-        kind: &a.kind,
-        neighbours: list,
-        support_m: params.kernel.support_m,
-        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        particles: crate::device_stages::pair_particles(a, list, params, origin_m),
         eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
         nu_m2_s: params.kinematic_viscosity_m2_s,
         normalised: params.viscous_laplacian == ViscousLaplacian::Normalised,
-        extrapolated_walls: (params.no_slip == NoSlip::Extrapolated)
-            .then(|| (V::flatten(&a.normal), depth.as_slice())),
-        periodic: params.periodic,
+        wall_depth_m: (params.no_slip == NoSlip::Extrapolated).then_some(depth.as_slice()),
     })
 }
 
@@ -242,13 +232,7 @@ pub fn apply_viscosity<V: Vector>(
                 });
         }
         Some(Err(e)) => {
-            if fault.0.is_none() {
-                fault.0 = Some(Fault {
-                    step: clock.step + 1,
-                    stage: "forces",
-                    message: format!("the device viscosity failed: {e}"),
-                });
-            }
+            crate::fault::report_device(&mut fault, &clock, "forces", "viscosity", &e);
         }
         None => {
             let terms = ViscosityTerms::of_arrays(
