@@ -42,7 +42,7 @@ pub fn depth_outside<V: Vector>(params: &SimParams<V>, x: V) -> f64 {
 }
 
 /// The viscous acceleration of one fluid particle on the host, in f64, from the arrays it
-/// reads (borrowed apart from the accelerations it is added to).
+/// reads.
 pub struct ViscosityTerms<'a, V: Vector> {
     pos: &'a [V],
     vel: &'a [V],
@@ -59,32 +59,12 @@ impl<'a, V: Vector> ViscosityTerms<'a, V> {
         list: &'a NeighbourList,
         params: &'a SimParams<V>,
     ) -> Self {
-        Self::of_arrays(
-            &a.position,
-            &a.velocity,
-            &a.volume,
-            &a.kind,
-            &a.normal,
-            list,
-            params,
-        )
-    }
-
-    fn of_arrays(
-        pos: &'a [V],
-        vel: &'a [V],
-        vol: &'a [f64],
-        kind: &'a [ParticleKind],
-        normal: &'a [V],
-        list: &'a NeighbourList,
-        params: &'a SimParams<V>,
-    ) -> Self {
         Self {
-            pos,
-            vel,
-            vol,
-            kind,
-            normal,
+            pos: &a.position,
+            vel: &a.velocity,
+            vol: &a.volume,
+            kind: &a.kind,
+            normal: &a.normal,
             list,
             params,
         }
@@ -235,24 +215,18 @@ pub fn apply_viscosity<V: Vector>(
             crate::fault::report_device(&mut fault, &clock, "forces", "viscosity", &e);
         }
         None => {
-            let terms = ViscosityTerms::of_arrays(
-                &a.position,
-                &a.velocity,
-                &a.volume,
-                &a.kind,
-                &a.normal,
-                &list,
-                &params,
-            );
-            let kind = &a.kind;
-            a.acceleration
+            // The accelerations are taken out while the terms borrow the other arrays.
+            let mut acceleration = std::mem::take(&mut a.acceleration);
+            let terms = ViscosityTerms::new(a, &list, &params);
+            acceleration
                 .par_iter_mut()
                 .enumerate()
                 .for_each(|(i, acc)| {
-                    if kind[i].is_fluid() {
+                    if a.kind[i].is_fluid() {
                         *acc += terms.of(i);
                     }
                 });
+            a.acceleration = acceleration;
         }
     }
     timers.add(Stage::Forces, start);
