@@ -290,6 +290,11 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
                 .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
             worst_pressure = worst_pressure.max(diff / scale);
         }
+        // Only the first step's operator uploads a list: from then on the backend keeps
+        // each build on the device and the operator reads it.
+        let uploads = |sim: &Simulation| sim.world.resource::<SolverStats>().operator_list_uploads;
+        assert_eq!(uploads(&free), 1, "{case}: matrix-free list uploads");
+        assert_eq!(uploads(&assembled), 0, "{case}: assembled list uploads");
         let (bytes_assembled, bytes_free) = (solver_of(&assembled).2, solver_of(&free).2);
         println!(
             "{case}: {steps} steps, iterations {it_free} (matrix-free) against {it_assembled}, \
@@ -538,6 +543,7 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         unknown_of_particle: &snap.unknown_of_particle,
         particle_of_unknown: &particle_of_unknown,
         neighbours: list,
+        resident_list: None,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: ppe.eta2_m2,
@@ -575,6 +581,52 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     let y = run(&op);
     let y_split = run(&split);
     assert_eq!(y_split, y, "{case}: split neighbour index");
+    // Reading a device copy of the list (as the backend's resident one, here in blocks of
+    // 5,000 entries) instead of uploading its own: the same products, bit for bit. A copy
+    // of another list (another tag) is not read: the operator uploads the list instead.
+    let mut tagged = list.clone();
+    tagged.device_tag = u64::MAX;
+    let mut resident = isph::gpu::device::list::DeviceList::default();
+    resident.upload_list(ctx, &tagged, 5000).expect("list");
+    assert!(
+        resident.block_count > 1,
+        "{case}: {} blocks",
+        resident.block_count
+    );
+    let mut on_resident = MatrixFreeOperator::new();
+    on_resident
+        .upload(
+            ctx,
+            &PpeParticles {
+                neighbours: &tagged,
+                resident_list: Some(&resident),
+                ..particles
+            },
+        )
+        .expect("upload");
+    assert!(on_resident.reads_resident_list(), "{case}");
+    let differ = |z: Vec<f32>| z.iter().zip(&y).filter(|(a, b)| a != b).count();
+    let n_resident = differ(run(&on_resident));
+    assert_eq!(
+        n_resident, 0,
+        "{case}: resident neighbour list, rows that differ"
+    );
+    let mut other = tagged.clone();
+    other.device_tag = u64::MAX - 1;
+    let mut not_resident = MatrixFreeOperator::new();
+    not_resident
+        .upload(
+            ctx,
+            &PpeParticles {
+                neighbours: &other,
+                resident_list: Some(&resident),
+                ..particles
+            },
+        )
+        .expect("upload");
+    assert!(!not_resident.reads_resident_list(), "{case}");
+    let n_other = differ(run(&not_resident));
+    assert_eq!(n_other, 0, "{case}: another list's copy, rows that differ");
     let mut worst = 0.0f64;
     for r in 0..a.rows {
         let scale: f64 = (a.row_start[r]..a.row_start[r + 1])

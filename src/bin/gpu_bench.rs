@@ -68,12 +68,17 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         sim.step().expect("warm-up step");
     }
     let t0 = sim.world.resource::<StageTimers>().clone();
+    let device = sim.world.resource::<isph::gpu::Backend>().device();
+    let moved0 = device.as_ref().map(|d| d.transferred()).unwrap_or_default();
     let it0 = sim.world.resource::<SolverStats>().iterations_total;
     let wall = Instant::now();
     for _ in 0..steps {
         sim.step().expect("step");
     }
     let wall_s = wall.elapsed().as_secs_f64();
+    // What crossed the host link in the timed steps: device-independent, so lavapipe's
+    // count is a GPU's (a floor on the step's time at the link's bandwidth).
+    let moved = device.as_ref().map(|d| d.transferred()).unwrap_or_default() - moved0;
     let t1 = sim.world.resource::<StageTimers>().clone();
     let its = sim.world.resource::<SolverStats>().iterations_total - it0;
     let fluid = sim.particle_counts.fluid as f64;
@@ -102,6 +107,14 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         host_bytes / fluid,
         peak_rss / fluid,
     );
+    if on_gpu {
+        let per = fluid * steps as f64;
+        print!(
+            " to device B/particle-step {:.0}  to host B/particle-step {:.0} |",
+            moved.to_device_bytes as f64 / per,
+            moved.to_host_bytes as f64 / per
+        );
+    }
     if stats.refinement_passes > 0 {
         // Over warm-up and timed steps alike.
         let solves = stats.solves.max(1) as f64;
@@ -305,6 +318,7 @@ fn operator_comparison(sim: &Simulation) {
         unknown_of_particle: &snap.unknown_of_particle,
         particle_of_unknown: &particle_of_unknown,
         neighbours: sim.world.resource::<NeighbourList>(),
+        resident_list: None,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: sim.world.resource::<PpeSystem>().eta2_m2,

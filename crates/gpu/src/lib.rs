@@ -78,6 +78,13 @@ pub trait ComputeBackend: Send + Sync {
     fn shift(&self, _q: &ShiftQuery<'_>) -> Option<Result<Shifts, GpuError>> {
         None
     }
+    /// Handles on this backend's device copy of `list` (its latest neighbour build, kept on
+    /// the device), for a reader on the same device that would otherwise upload the list
+    /// (the solve's matrix-free operator); `None` where it holds no copy of this list. The
+    /// request itself keeps the builds from now on resident, as a device stage does.
+    fn resident_list(&self, _list: &NeighbourList) -> Option<device::list::DeviceList> {
+        None
+    }
     /// Device memory this backend holds between calls (the device stages' arrays and the resident neighbour list), bytes; the
     /// pressure solver counts its own.
     fn device_bytes(&self) -> usize {

@@ -410,3 +410,47 @@ fn device_cg_reaches_an_f64_tolerance_by_refinement() {
         );
     }
 }
+
+/// The host-link count (`GpuContext::transferred`, what `gpu_bench` reports per
+/// particle-step) counts every byte written and read back, and nothing else: on a context
+/// of its own (the shared one counts the other tests' traffic too), an array upload, a
+/// readback and a backend call whose buffers are made with their contents.
+#[test]
+fn the_transfer_count_is_every_byte_that_crossed() {
+    use gpu::device::{DeviceArray, GpuContext, Params, Transferred};
+    if device().is_none() {
+        return;
+    }
+    let ctx = std::sync::Arc::new(GpuContext::open().expect("a second context"));
+    assert_eq!(ctx.transferred(), Transferred::default());
+    let data: Vec<u32> = (0..1000).collect();
+    let mut a = DeviceArray::new("counted");
+    a.upload(&ctx, &data).expect("upload");
+    let after_upload = ctx.transferred();
+    assert_eq!(after_upload.to_device_bytes, 4000);
+    assert_eq!(after_upload.to_host_bytes, 0);
+    let back: Vec<u32> = ctx.read_words(a.buffer(), 1000).expect("read");
+    assert_eq!(back, data);
+    assert_eq!(
+        ctx.transferred() - after_upload,
+        Transferred {
+            to_device_bytes: 0,
+            to_host_bytes: 4000
+        }
+    );
+    // A dot product of 1000 entries: both vectors, 256 partials and 8 scalars are made
+    // with their contents, each of the two launches uploads its parameters, and one f32
+    // comes back.
+    let before = ctx.transferred();
+    let backend = WgpuBackend::new(ctx.clone());
+    let x = vec![0.5; 1000];
+    assert_eq!(backend.dot(&x, &x), 250.0);
+    let params = std::mem::size_of::<Params>() as u64;
+    assert_eq!(
+        ctx.transferred() - before,
+        Transferred {
+            to_device_bytes: 4000 + 4000 + 256 * 4 + 8 * 4 + 2 * params,
+            to_host_bytes: 4
+        }
+    );
+}

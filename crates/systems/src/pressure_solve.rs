@@ -43,9 +43,18 @@ pub fn solve_pressure<V: Vector>(
     // The positions are still those the system was assembled from (the corrector moves
     // them later), so a matrix-free operator sees the same pairs as the matrix.
     let result = if solver.0.wants_particles() {
-        with_ppe_particles(a, ppe, &list, &grid_index.grid, &params, |p| {
-            solver.0.set_particles(p)
-        })
+        // The backend's device copy of the list, where it keeps one: the operator reads it
+        // instead of uploading the list again.
+        let resident = backend.resident_list(&list);
+        with_ppe_particles(
+            a,
+            ppe,
+            &list,
+            resident.as_ref(),
+            &grid_index.grid,
+            &params,
+            |p| solver.0.set_particles(p),
+        )
     } else {
         Ok(())
     };
@@ -62,6 +71,7 @@ pub fn solve_pressure<V: Vector>(
         stats.device_iterate_s += info.device_iterate_s;
         stats.host_refinement_s += info.host_refinement_s;
         stats.refinement_passes += info.refinement_passes as u64;
+        stats.operator_list_uploads += info.operator_list_uploaded as u64;
         if info.fell_back_to_jacobi {
             stats.preconditioner_fallbacks += 1;
             eprintln!(
@@ -131,6 +141,7 @@ pub fn with_ppe_particles<V: Vector, R>(
     a: &ParticleArrays<V>,
     ppe: &PpeSystem,
     list: &NeighbourList,
+    resident_list: Option<&gpu::device::list::DeviceList>,
     grid: &CellGrid,
     params: &SimParams<V>,
     f: impl FnOnce(&gpu::device::operator::PpeParticles<'_>) -> R,
@@ -145,6 +156,7 @@ pub fn with_ppe_particles<V: Vector, R>(
         unknown_of_particle: &ppe.unknown_of_particle,
         particle_of_unknown: &ppe.particle_of_unknown,
         neighbours: list,
+        resident_list,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: ppe.eta2_m2,

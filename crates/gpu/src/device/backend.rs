@@ -131,6 +131,7 @@ impl WgpuBackend {
                 mapped_at_creation: false,
             })
         } else {
+            self.ctx.count_upload(std::mem::size_of_val(data));
             self.ctx
                 .device
                 .create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -224,6 +225,12 @@ impl ComputeBackend for WgpuBackend {
 
     fn device(&self) -> Option<Arc<GpuContext>> {
         Some(self.ctx.clone())
+    }
+
+    fn resident_list(&self, list: &NeighbourList) -> Option<DeviceList> {
+        self.keep_list.store(true, Ordering::Relaxed);
+        let resident = lock(&self.resident_list);
+        resident.holds(list).then(|| resident.share())
     }
 
     fn device_bytes(&self) -> usize {

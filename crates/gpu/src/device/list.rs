@@ -128,6 +128,25 @@ impl DeviceList {
         &self.blocks[..self.block_count]
     }
 
+    /// Handles on the same device arrays ([`DeviceArray::share`]): the list is not copied.
+    pub fn share(&self) -> DeviceList {
+        DeviceList {
+            nstart: self.nstart.share(),
+            blocks: self
+                .blocks()
+                .iter()
+                .map(|b| ListBlock {
+                    i0: b.i0,
+                    i1: b.i1,
+                    k0: b.k0,
+                    nindex: b.nindex.share(),
+                })
+                .collect(),
+            block_count: self.block_count,
+            tag: self.tag,
+        }
+    }
+
     pub fn bytes(&self) -> usize {
         self.nstart.bytes() + self.blocks.iter().map(|b| b.nindex.bytes()).sum::<usize>()
     }

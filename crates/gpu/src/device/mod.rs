@@ -85,6 +85,27 @@ pub struct GpuContext {
     pub adapter_info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     pipelines: HashMap<&'static str, wgpu::ComputePipeline>,
+    /// Bytes written to the device and read back from it since it opened: every upload
+    /// (kernel parameters included) and every readback, the traffic of the host link that
+    /// a step pays whatever the device's own speed ([`GpuContext::transferred`]).
+    transferred_bytes: [std::sync::atomic::AtomicU64; 2],
+}
+
+/// Bytes that crossed between host and device ([`GpuContext::transferred`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Transferred {
+    pub to_device_bytes: u64,
+    pub to_host_bytes: u64,
+}
+
+impl std::ops::Sub for Transferred {
+    type Output = Transferred;
+    fn sub(self, earlier: Transferred) -> Transferred {
+        Transferred {
+            to_device_bytes: self.to_device_bytes - earlier.to_device_bytes,
+            to_host_bytes: self.to_host_bytes - earlier.to_host_bytes,
+        }
+    }
 }
 
 /// One device per process: adapters are slow to open (lavapipe compiles every pipeline with
@@ -131,7 +152,31 @@ impl GpuContext {
             adapter_info,
             limits,
             pipelines,
+            transferred_bytes: Default::default(),
         })
+    }
+
+    /// Bytes written to the device and read back since it opened (one count for the whole
+    /// process's device: take differences around what is measured).
+    pub fn transferred(&self) -> Transferred {
+        use std::sync::atomic::Ordering::Relaxed;
+        Transferred {
+            to_device_bytes: self.transferred_bytes[0].load(Relaxed),
+            to_host_bytes: self.transferred_bytes[1].load(Relaxed),
+        }
+    }
+
+    /// Count `bytes` written to the device by a path that does not go through
+    /// [`GpuContext::write`] (a buffer created with its contents).
+    pub fn count_upload(&self, bytes: usize) {
+        self.transferred_bytes[0].fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Write `data` at the start of `buffer`, counted in [`GpuContext::transferred`].
+    pub fn write<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, data: &[T]) {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        self.count_upload(bytes.len());
+        self.queue.write_buffer(buffer, 0, bytes);
     }
 
     /// "name (driver, backend)" of the adapter, for logs and benchmark records.
@@ -165,6 +210,7 @@ impl GpuContext {
 
     pub fn uniform(&self, p: Params) -> wgpu::Buffer {
         use wgpu::util::DeviceExt;
+        self.count_upload(std::mem::size_of::<Params>());
         self.device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some("params"),
@@ -209,6 +255,7 @@ impl GpuContext {
         len: usize,
     ) -> Result<Vec<T>, GpuError> {
         let bytes = (len.max(1) * 4) as u64;
+        self.transferred_bytes[1].fetch_add(bytes, std::sync::atomic::Ordering::Relaxed);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes,
@@ -330,8 +377,7 @@ impl DeviceArray {
     ) -> Result<(), GpuError> {
         self.reserve(ctx, data.len())?;
         if !data.is_empty() {
-            ctx.queue
-                .write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
+            ctx.write(self.buffer(), data);
         }
         Ok(())
     }
@@ -353,6 +399,19 @@ impl DeviceArray {
 
     pub fn buffer(&self) -> &wgpu::Buffer {
         self.buffer.as_ref().expect("reserved before use")
+    }
+
+    /// A second handle on the same device buffer, for a reader that must not copy it (the
+    /// solve's operator reading the backend's resident neighbour list). It holds the buffer
+    /// alive; a write or a reallocation through the owner is what the reader then sees, so
+    /// a reader takes a fresh handle for each use.
+    pub fn share(&self) -> DeviceArray {
+        DeviceArray {
+            what: self.what,
+            buffer: self.buffer.clone(),
+            capacity_words: self.capacity_words,
+            len_words: self.len_words,
+        }
     }
 
     pub fn view(&self) -> View<'_> {

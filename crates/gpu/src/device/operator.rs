@@ -2,7 +2,11 @@
 //! `ppe_matrix_free` in `shaders.rs`). It reads the neighbour list and the particles'
 //! positions and volumes: 4 bytes per pair plus the particles, against 8 bytes per nonzero
 //! for the assembled f32 matrix, at the cost of evaluating the kernel in every product.
+//! Where the backend keeps the step's neighbour list on the device
+//! ([`crate::ComputeBackend::resident_list`]) the operator reads that copy and uploads no
+//! list of its own.
 
+use super::list::DeviceList;
 use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
 use sim_core::grid::Periodic;
 use sim_core::resources::NeighbourList;
@@ -24,6 +28,9 @@ pub struct PpeParticles<'a> {
     pub unknown_of_particle: &'a [u32],
     pub particle_of_unknown: &'a [u32],
     pub neighbours: &'a NeighbourList,
+    /// The backend's device copy of `neighbours`, where it holds one: read instead of an
+    /// upload (a copy that is not of `neighbours` is ignored and the list uploaded).
+    pub resident_list: Option<&'a DeviceList>,
     pub support_m: f64,
     /// -dW/dr / r of the kernel at r = 0 (20 alpha / R^2 for Wendland C2), 1/m^(D+2).
     pub kernel_c20: f64,
@@ -44,6 +51,10 @@ pub struct MatrixFreeOperator {
     nstart: DeviceArray,
     blocks: Vec<IndexBlock>,
     block_count: usize,
+    /// Handles on the backend's resident list when the last upload found one, with the
+    /// unknowns [u0, u1) of each of its particle blocks; the own `nstart` and `blocks` are
+    /// then empty.
+    resident: Option<(DeviceList, Vec<(usize, usize)>)>,
     rows: usize,
     /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
     pub max_block_pairs: Option<usize>,
@@ -74,6 +85,7 @@ impl MatrixFreeOperator {
             nstart: DeviceArray::new("neighbour starts"),
             blocks: Vec::new(),
             block_count: 0,
+            resident: None,
             rows: 0,
             max_block_pairs: None,
         }
@@ -85,6 +97,11 @@ impl MatrixFreeOperator {
 
     pub fn block_count(&self) -> usize {
         self.block_count
+    }
+
+    /// Whether the last upload read the backend's resident neighbour list.
+    pub fn reads_resident_list(&self) -> bool {
+        self.resident.is_some()
     }
 
     pub fn upload(&mut self, ctx: &GpuContext, p: &PpeParticles<'_>) -> Result<(), GpuError> {
@@ -120,6 +137,27 @@ impl MatrixFreeOperator {
         self.pv.upload(ctx, &pv)?;
         self.code.upload(ctx, &code)?;
         self.part_of.upload(ctx, p.particle_of_unknown)?;
+        self.rows = p.particle_of_unknown.len();
+        if let Some(list) = p.resident_list.filter(|r| r.holds(p.neighbours)) {
+            // The unknowns are in particle order, so each particle block of the list holds
+            // one stretch of them. No second copy of the list is kept.
+            let part_of = p.particle_of_unknown;
+            let ranges = list
+                .blocks()
+                .iter()
+                .map(|b| {
+                    let u0 = part_of.partition_point(|&q| (q as usize) < b.i0);
+                    let u1 = part_of.partition_point(|&q| (q as usize) < b.i1);
+                    (u0, u1)
+                })
+                .collect();
+            self.resident = Some((list.share(), ranges));
+            self.nstart = DeviceArray::new("neighbour starts");
+            self.blocks.clear();
+            self.block_count = 0;
+            return Ok(());
+        }
+        self.resident = None;
         self.nstart.upload(ctx, &p.neighbours.start)?;
         // Blocks of unknowns whose particles' neighbour entries fit the cap. The unknowns
         // are in particle order, so each block's entries are one stretch of the list.
@@ -162,35 +200,45 @@ impl MatrixFreeOperator {
             }
         }
         self.block_count = count;
-        self.rows = rows;
         Ok(())
     }
 
     /// y = A x: one launch per block of unknowns.
     pub fn apply(&self, ctx: &GpuContext, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
-        self.blocks[..self.block_count]
-            .iter()
-            .map(|b| {
-                Launch::over(
-                    ctx,
-                    "ppe_matrix_free",
-                    Params::n(b.u1).with_b(b.k0 as u32).with_c(b.u0 as u32),
-                    &[
-                        self.op.view(),
-                        self.pv.view(),
-                        self.code.view(),
-                        self.part_of.view(),
-                        self.nstart.view(),
-                        b.nindex.view(),
-                        x,
-                        y,
-                    ],
-                    b.u1 - b.u0,
-                )
-            })
-            .collect()
+        let launch = |u0: usize, u1: usize, k0: usize, nstart: View<'_>, nindex: View<'_>| {
+            Launch::over(
+                ctx,
+                "ppe_matrix_free",
+                Params::n(u1).with_b(k0 as u32).with_c(u0 as u32),
+                &[
+                    self.op.view(),
+                    self.pv.view(),
+                    self.code.view(),
+                    self.part_of.view(),
+                    nstart,
+                    nindex,
+                    x,
+                    y,
+                ],
+                u1 - u0,
+            )
+        };
+        match &self.resident {
+            Some((list, ranges)) => list
+                .blocks()
+                .iter()
+                .zip(ranges)
+                .filter(|(_, (u0, u1))| u1 > u0)
+                .map(|(b, &(u0, u1))| launch(u0, u1, b.k0, list.nstart.view(), b.nindex.view()))
+                .collect(),
+            None => self.blocks[..self.block_count]
+                .iter()
+                .map(|b| launch(b.u0, b.u1, b.k0, self.nstart.view(), b.nindex.view()))
+                .collect(),
+        }
     }
 
+    /// Device memory of the operator's own arrays (a resident list is the backend's).
     pub fn bytes(&self) -> usize {
         [&self.op, &self.pv, &self.code, &self.part_of, &self.nstart]
             .iter()

@@ -92,6 +92,9 @@ pub struct DeviceSolveInfo {
     pub device_s: f64,
     /// The multigrid lost positive definiteness (r.z <= 0) and Jacobi finished the solve.
     pub fell_back_to_jacobi: bool,
+    /// The matrix-free operator uploaded its own neighbour list for this solve (it found
+    /// no resident copy of the system's list on the device).
+    pub operator_list_uploaded: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -177,6 +180,8 @@ pub struct DevicePcg {
     particles_fresh: bool,
     /// Time of that upload, s, reported with the solve's uploads.
     particles_upload_s: f64,
+    /// That upload included the neighbour list (no resident copy was given).
+    particles_list_uploaded: bool,
     d0: DeviceArray,
     parent0: DeviceArray,
     cs0: DeviceArray,
@@ -207,6 +212,7 @@ impl DevicePcg {
             matrix_free: MatrixFreeOperator::new(),
             particles_fresh: false,
             particles_upload_s: 0.0,
+            particles_list_uploaded: false,
             d0: DeviceArray::new("inverse diagonal"),
             parent0: DeviceArray::new("particle cells"),
             cs0: DeviceArray::new("cell particle starts"),
@@ -237,6 +243,7 @@ impl DevicePcg {
             self.matrix_free.upload(&self.ctx, p)?;
             self.particles_fresh = true;
             self.particles_upload_s = t.elapsed().as_secs_f64();
+            self.particles_list_uploaded = !self.matrix_free.reads_resident_list();
         }
         Ok(())
     }
@@ -304,6 +311,7 @@ impl DevicePcg {
         let t = Instant::now();
         self.upload(a, pre, max_iter)?;
         info.upload_s = t.elapsed().as_secs_f64() + std::mem::take(&mut self.particles_upload_s);
+        info.operator_list_uploaded = std::mem::take(&mut self.particles_list_uploaded);
         let mut use_jacobi = matches!(pre, DevicePreconditioner::Jacobi);
         let mut launches = self.record(n, pre, use_jacobi);
         let mut r = vec![0.0; n];
@@ -396,10 +404,8 @@ impl DevicePcg {
         let rec = self.record(n, pre, false);
         let r32: Vec<f32> = r.iter().map(|&v| v as f32).collect();
         let ctx = self.ctx.clone();
-        ctx.queue
-            .write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(&r32));
-        ctx.queue
-            .write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
+        ctx.write(self.r.buffer(), &r32);
+        ctx.write(self.sc.buffer(), &[0f32; SC_LEN]);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
@@ -877,13 +883,11 @@ impl DevicePcg {
     ) -> Result<PassOutcome, DeviceSolveError> {
         let ctx = self.ctx.clone();
         let n = r_hat.len();
-        ctx.queue
-            .write_buffer(self.r.buffer(), 0, bytemuck::cast_slice(r_hat));
-        ctx.queue
-            .write_buffer(self.x.buffer(), 0, bytemuck::cast_slice(&vec![0f32; n]));
-        ctx.queue
-            .write_buffer(self.sc.buffer(), 0, bytemuck::cast_slice(&[0f32; SC_LEN]));
+        ctx.write(self.r.buffer(), r_hat);
+        ctx.write(self.sc.buffer(), &[0f32; SC_LEN]);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
+        // Each pass starts its correction from zero, cleared on the device (not uploaded).
+        enc.clear_buffer(self.x.buffer(), 0, Some((n.max(1) * 4) as u64));
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
             encode(&ctx, &mut pass, &rec.start);

@@ -53,6 +53,9 @@ pub struct SolveInfo {
     pub device_iterate_s: f64,
     pub host_refinement_s: f64,
     pub refinement_passes: usize,
+    /// GPU solves with the matrix-free operator: it uploaded its own neighbour list (no
+    /// resident copy of the step's list was on the device).
+    pub operator_list_uploaded: bool,
 }
 
 /// What the background-cell multigrid needs to know of the particles: the level-1
