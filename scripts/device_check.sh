@@ -20,7 +20,7 @@
 # target/release/{isph,gpu_bench,device_kernels} carried along (about 41 MB). Every part
 # writes to OUT_DIR as it goes. Environment: PARTICLES, HOST_STAGES_PARTICLES, CG_PARTICLES
 # and CPU_PARTICLES (the counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the
-# solve's layout), OPERATOR=assembled|matrix-free (the solve's particle operator),
+# solve's layout), OPERATOR=assembled|matrix-free|device-assembled (the solve's particle operator),
 # STAGES=device|host (where parts 2 and 3's CG run compute the gradient and the viscosity),
 # and time limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, HOST_STAGES_TIMEOUT_S,
 # CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.

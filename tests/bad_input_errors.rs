@@ -278,6 +278,20 @@ fn bad_override_names_the_key() {
         assert_ne!(code, 0, "{set}: {out}");
         assert!(out.contains(key), "{set}: {out}");
     }
+    // A matrix formed on the device is CSR: the sliced layout with it is refused.
+    let (code, out) = isph(&[
+        "check",
+        case.to_str().expect("utf8"),
+        "--set",
+        "gpu.operator=DeviceAssembled",
+        "--set",
+        "gpu.spmv=SlicedEll",
+    ]);
+    assert_ne!(code, 0, "{out}");
+    assert!(
+        out.contains("gpu.operator") && out.contains("SlicedEll"),
+        "{out}"
+    );
     let (code, out) = isph(&[
         "check",
         case.to_str().expect("utf8"),

@@ -214,12 +214,14 @@ fn every_spmv_layout_solves_the_dam_break_ppe_like_csr() {
 }
 
 /// `gpu.operator: MatrixFree` solves every step's PPE with products evaluated from the
-/// particles (no matrix on the device) as the uploaded matrix does: in the 2D and 3D dam
-/// break and the closed Taylor-Green box (its diagonal shift included), run side by side
-/// from the same start, each step's solve meets the case's f64 tolerance, the iterations
-/// match to within a sync batch per step, and the pressures agree to f32 rounding; the
-/// device holds less. Without the particles of the system, the solve is
-/// an error, not a stale operator.
+/// particles (no matrix on the device) as the uploaded matrix does, and `DeviceAssembled`
+/// (the same operator formed as a CSR matrix on the device, no matrix upload) likewise: in
+/// the 2D and 3D dam break and the closed Taylor-Green box (its diagonal shift included),
+/// run side by side from the same start, each step's solve meets the case's f64 tolerance,
+/// the iterations match to within a sync batch per step, and the pressures agree to f32
+/// rounding; the matrix-free device holds less. Only the first step's operator uploads a
+/// neighbour list. Without the particles of the system, the solve is an error, not a stale
+/// operator.
 #[test]
 fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
     let Some(ctx) = device() else { return };
@@ -237,6 +239,7 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
         };
         let mut assembled = sim_with("Assembled");
         let mut free = sim_with("MatrixFree");
+        let mut formed = sim_with("DeviceAssembled");
         let solver_of = |sim: &Simulation| {
             let s = &sim
                 .world
@@ -246,65 +249,75 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
         };
         let (name, tol, _) = solver_of(&free);
         assert!(name.contains("operator=matrix-free"), "{case}: {name}");
-        assert!(!solver_of(&assembled).0.contains("matrix-free"));
-        let mut worst_pressure = 0.0f64;
-        let (mut it_assembled, mut it_free) = (0u64, 0u64);
+        assert!(solver_of(&formed).0.contains("operator=device-assembled"));
+        assert!(!solver_of(&assembled).0.contains("operator="));
+        let pressure = |sim: &Simulation| {
+            if case.contains("3d") {
+                sim.arrays::<DVec3>().pressure.clone()
+            } else {
+                sim.arrays::<DVec2>().pressure.clone()
+            }
+        };
+        let mut worst_pressure = [0.0f64; 2];
+        let mut iterations = [0u64; 3];
         for step in 1..=steps {
             assembled.step().expect("step");
             free.step().expect("step");
-            let (sa, sf) = (
-                assembled.world.resource::<SolverStats>(),
-                free.world.resource::<SolverStats>(),
-            );
-            assert_eq!(sf.failures, 0, "{case} step {step}");
-            assert!(
-                sf.last_relative_residual <= tol,
-                "{case} step {step}: f64 residual {:.2e}",
-                sf.last_relative_residual
-            );
-            assert!(
-                sf.last_iterations.abs_diff(sa.last_iterations) <= 4,
-                "{case} step {step}: {} iterations against {}",
-                sf.last_iterations,
-                sa.last_iterations
-            );
-            it_assembled += sa.last_iterations;
-            it_free += sf.last_iterations;
-            // Pressures relative to the largest: the two runs drift apart only by what the
-            // solves leave (1e-8) and f32 rounding of the operator.
-            let (pa, pf) = if case.contains("3d") {
-                (
-                    assembled.arrays::<DVec3>().pressure.clone(),
-                    free.arrays::<DVec3>().pressure.clone(),
-                )
-            } else {
-                (
-                    assembled.arrays::<DVec2>().pressure.clone(),
-                    free.arrays::<DVec2>().pressure.clone(),
-                )
-            };
+            formed.step().expect("step");
+            let sa = assembled.world.resource::<SolverStats>();
+            let pa = pressure(&assembled);
             let scale = pa.iter().fold(0.0f64, |m, p| m.max(p.abs()));
-            let diff = pa
-                .iter()
-                .zip(&pf)
-                .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
-            worst_pressure = worst_pressure.max(diff / scale);
+            iterations[0] += sa.last_iterations;
+            for (k, sim) in [&free, &formed].into_iter().enumerate() {
+                let sf = sim.world.resource::<SolverStats>();
+                assert_eq!(sf.failures, 0, "{case} step {step}");
+                assert!(
+                    sf.last_relative_residual <= tol,
+                    "{case} step {step}: f64 residual {:.2e}",
+                    sf.last_relative_residual
+                );
+                assert!(
+                    sf.last_iterations.abs_diff(sa.last_iterations) <= 4,
+                    "{case} step {step}: {} iterations against {}",
+                    sf.last_iterations,
+                    sa.last_iterations
+                );
+                iterations[k + 1] += sf.last_iterations;
+                // Pressures relative to the largest: the runs drift apart only by what the
+                // solves leave (1e-8) and f32 rounding of the operator.
+                let diff = pa
+                    .iter()
+                    .zip(&pressure(sim))
+                    .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+                worst_pressure[k] = worst_pressure[k].max(diff / scale);
+            }
         }
         // Only the first step's operator uploads a list: from then on the backend keeps
         // each build on the device and the operator reads it.
         let uploads = |sim: &Simulation| sim.world.resource::<SolverStats>().operator_list_uploads;
         assert_eq!(uploads(&free), 1, "{case}: matrix-free list uploads");
+        assert_eq!(uploads(&formed), 1, "{case}: device-assembled list uploads");
         assert_eq!(uploads(&assembled), 0, "{case}: assembled list uploads");
         let (bytes_assembled, bytes_free) = (solver_of(&assembled).2, solver_of(&free).2);
         println!(
-            "{case}: {steps} steps, iterations {it_free} (matrix-free) against {it_assembled}, \
-             largest pressure difference {worst_pressure:.2e} of the largest pressure, \
-             device bytes {bytes_free} against {bytes_assembled}"
+            "{case}: {steps} steps, iterations {} (matrix-free) and {} (device-assembled) \
+             against {}, largest pressure difference {:.2e} and {:.2e} of the largest \
+             pressure, device bytes {bytes_free} (matrix-free) and {} (device-assembled) \
+             against {bytes_assembled}",
+            iterations[1],
+            iterations[2],
+            iterations[0],
+            worst_pressure[0],
+            worst_pressure[1],
+            solver_of(&formed).2
         );
-        assert!(
-            worst_pressure < 1e-5,
-            "{case}: pressures differ by {worst_pressure:.2e}"
-        );
+        for (k, what) in ["matrix-free", "device-assembled"].iter().enumerate() {
+            assert!(
+                worst_pressure[k] < 1e-5,
+                "{case}: {what} pressures differ by {:.2e}",
+                worst_pressure[k]
+            );
+        }
         assert!(
             bytes_free < bytes_assembled,
             "{case}: {bytes_free} >= {bytes_assembled}"
@@ -627,6 +640,59 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     assert!(!not_resident.reads_resident_list(), "{case}");
     let n_other = differ(run(&not_resident));
     assert_eq!(n_other, 0, "{case}: another list's copy, rows that differ");
+    // The same operator formed as a CSR matrix on the device (`DeviceAssembled`), from its
+    // own list and from the resident one in blocks, into whole and split matrix blocks
+    // (blocks of rows that cross the list's blocks): the host's nonzeros, and from split
+    // positions a product as close to the host's f64 one as an uploaded f32 matrix is
+    // (single f32 positions, as the matrix-free product, leave 2e-6 to 9e-6).
+    let product = |m: &isph::gpu::device::DeviceMatrix| {
+        let (launches, _u): (Vec<_>, Vec<_>) =
+            m.spmv(ctx, xd.view(), yd.view()).into_iter().unzip();
+        time_launches(ctx, &launches, 1).expect("run");
+        ctx.read_words::<f32>(yd.buffer(), a.rows).expect("read")
+    };
+    let tagged_particles = PpeParticles {
+        neighbours: &tagged,
+        resident_list: Some(&resident),
+        ..particles
+    };
+    for (from, p, cap) in [
+        (&mut op, &particles, None),
+        (&mut on_resident, &tagged_particles, Some(3000)),
+    ] {
+        let mut m = isph::gpu::device::DeviceMatrix::new();
+        m.max_block_nonzeros = cap;
+        from.assemble(ctx, p, &mut m).expect("assemble");
+        assert_eq!(
+            m.stored_entries(),
+            a.col.len(),
+            "{case}: the host's nonzeros"
+        );
+        if cap.is_some() {
+            assert!(
+                m.block_count() > 1,
+                "{case}: {} matrix blocks",
+                m.block_count()
+            );
+        }
+        let z = product(&m);
+        let worst = (0..a.rows)
+            .map(|r| {
+                let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
+                    .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
+                    .sum();
+                (z[r] as f64 - y_cpu[r]).abs() / scale
+            })
+            .fold(0.0f64, f64::max);
+        println!(
+            "{case}: device-assembled ({} matrix blocks): worst row error {worst:.2e} of the row's absolute sum",
+            m.block_count()
+        );
+        assert!(
+            worst < 1.5e-6,
+            "{case}: device-assembled row differs by {worst:.2e}"
+        );
+    }
     let mut worst = 0.0f64;
     for r in 0..a.rows {
         let scale: f64 = (a.row_start[r]..a.row_start[r + 1])

@@ -5,7 +5,7 @@
 //!
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
 //!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]
-//!  [--operator assembled|matrix-free] [--stages device|host]`
+//!  [--operator assembled|matrix-free|device-assembled] [--stages device|host]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
@@ -135,6 +135,21 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     }
     println!("  (wall {wall_s:.1} s, {steps} steps)");
     if on_gpu {
+        let per = fluid * steps as f64;
+        print!("  host link, B per particle-step to device / to host:");
+        for s in Stage::ALL {
+            let i = s as usize;
+            let [up, down] = [0, 1].map(|k| t1.link_bytes[i][k] - t0.link_bytes[i][k]);
+            print!(
+                " {} {:.0}/{:.0}",
+                s.name(),
+                up as f64 / per,
+                down as f64 / per
+            );
+        }
+        println!();
+    }
+    if on_gpu {
         operator_comparison(&sim);
     }
     Row {
@@ -180,8 +195,11 @@ fn main() {
     let operator = match arg(&args, "--operator").unwrap_or("assembled") {
         "assembled" => "Assembled",
         "matrix-free" => "MatrixFree",
+        "device-assembled" => "DeviceAssembled",
         other => {
-            eprintln!("error: --operator {other}: expected assembled or matrix-free");
+            eprintln!(
+                "error: --operator {other}: expected assembled, matrix-free or device-assembled"
+            );
             std::process::exit(2);
         }
     };
@@ -357,7 +375,7 @@ fn operator_comparison(sim: &Simulation) {
         a.rows,
         a.col.len()
     );
-    match free_ready {
+    match &free_ready {
         Ok(()) => {
             let (free, _u2): (Vec<_>, Vec<_>) =
                 op.apply(&ctx, x.view(), y.view()).into_iter().unzip();
@@ -372,6 +390,23 @@ fn operator_comparison(sim: &Simulation) {
             );
         }
         Err(e) => println!("matrix-free not timed: {e}"),
+    }
+    if free_ready.is_ok() {
+        // The same matrix formed on the device from the particles and the list (what
+        // `gpu.operator: DeviceAssembled` does each step instead of the CSR upload below).
+        let mut formed = DeviceMatrix::new();
+        let t = Instant::now();
+        let done = op
+            .assemble(&ctx, &particles, &mut formed)
+            .and_then(|()| time_launches(&ctx, &[], 1).map(|_| ()));
+        match done {
+            Ok(()) => println!(
+                "    device-assembled CSR formed in {:.1} ms ({} nonzeros stored)",
+                1e3 * t.elapsed().as_secs_f64(),
+                formed.stored_entries()
+            ),
+            Err(e) => println!("    device-assembled not formed: {e}"),
+        }
     }
     for ((m, layout), up_ms) in matrices.iter().zip(layouts).zip(upload_ms) {
         let (launches, _u): (Vec<_>, Vec<_>) = m.spmv(&ctx, x.view(), y.view()).into_iter().unzip();

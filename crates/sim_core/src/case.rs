@@ -431,6 +431,11 @@ pub enum DeviceOperator {
     /// `ppe_matrix_free`). The multigrid levels and the host's f64 refinement still use the
     /// assembled matrix.
     MatrixFree,
+    /// The matrix of `MatrixFree`'s operator formed on the device (kernel `ppe_assemble`,
+    /// CSR) from the particles and the neighbour list the backend keeps there: the
+    /// assembled product without the matrix's upload (8 bytes per nonzero). Needs
+    /// `gpu.spmv` `Csr` or `VectorCsr`.
+    DeviceAssembled,
 }
 
 /// Device storage of a sparse matrix, and so the kernel of its product (`gpu.spmv`).
@@ -884,6 +889,16 @@ impl Case {
             return bad(
                 "dimension",
                 format!("must be 2 or 3, got {}", self.dimension),
+            );
+        }
+        if self.gpu.operator == DeviceOperator::DeviceAssembled
+            && self.gpu.spmv == SpmvLayout::SlicedEll
+        {
+            return bad(
+                "gpu.operator",
+                "DeviceAssembled forms a CSR matrix on the device: it needs gpu.spmv Csr or \
+                 VectorCsr, not SlicedEll (the sliced layout is built on the host)"
+                    .into(),
             );
         }
         let d = self.dimension;

@@ -331,15 +331,52 @@ impl Stage {
 
 /// Wall time per stage in s, plus the ECS bookkeeping (gather, scatter, cell-entity sync)
 /// measured on its own so its share of a step can be reported.
+///
+/// With a GPU backend they also count what crossed the host link in each stage
+/// (`link_bytes`): the bytes that crossed since the previous [`StageTimers::add`] are the
+/// stage's that adds now (the stages run one after another, and each ends with an add).
 #[derive(Resource, Clone, Debug, Default)]
 pub struct StageTimers {
     pub seconds: [f64; 7],
     pub ecs_sync_s: f64,
+    /// Bytes written to the device and read back from it, per stage ([to device, to
+    /// host]; zero without a device).
+    pub link_bytes: [[u64; 2]; 7],
+    link: Option<LinkCounter>,
+    link_last: [u64; 2],
+}
+
+/// The device's running count of the bytes that crossed the host link, [to device, to
+/// host] (the GPU backend's `GpuContext::transferred`).
+#[derive(Clone)]
+pub struct LinkCounter(pub std::sync::Arc<dyn Fn() -> [u64; 2] + Send + Sync>);
+
+impl std::fmt::Debug for LinkCounter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "LinkCounter({:?})", (self.0)())
+    }
 }
 
 impl StageTimers {
+    /// Timers that also attribute the device's link traffic to the stages.
+    pub fn with_link(link: LinkCounter) -> Self {
+        let link_last = (link.0)();
+        Self {
+            link: Some(link),
+            link_last,
+            ..Default::default()
+        }
+    }
+
     pub fn add(&mut self, stage: Stage, since: Instant) {
         self.seconds[stage as usize] += since.elapsed().as_secs_f64();
+        if let Some(link) = &self.link {
+            let now = (link.0)();
+            for k in 0..2 {
+                self.link_bytes[stage as usize][k] += now[k] - self.link_last[k];
+            }
+            self.link_last = now;
+        }
     }
     pub fn total_s(&self) -> f64 {
         self.seconds.iter().sum()

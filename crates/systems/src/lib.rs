@@ -141,6 +141,15 @@ impl Simulation {
             }
             None => solver::solver_from_choice(&case.solver),
         };
+        if let Some(ctx) = backend.device() {
+            // Each stage's share of what crosses the host link (gpu_bench reports it).
+            world.insert_resource(StageTimers::with_link(LinkCounter(std::sync::Arc::new(
+                move || {
+                    let t = ctx.transferred();
+                    [t.to_device_bytes, t.to_host_bytes]
+                },
+            ))));
+        }
         world.insert_resource(backend);
         world.insert_resource(case.gpu);
         world.init_resource::<kick_drift_kick::CarriedPressure>();

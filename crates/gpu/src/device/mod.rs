@@ -443,6 +443,16 @@ pub struct DeviceMatrix {
     stored_entries: usize,
 }
 
+/// One row block of a CSR matrix for a kernel to fill: rows [row0, row0 + rows), their
+/// starts (relative to the block's first entry), and the columns and values to write.
+pub struct CsrBlockViews<'a> {
+    pub row0: usize,
+    pub rows: usize,
+    pub rs: View<'a>,
+    pub col: View<'a>,
+    pub val: View<'a>,
+}
+
 struct MatrixBlock {
     row0: usize,
     rows: usize,
@@ -509,11 +519,15 @@ impl DeviceMatrix {
         }
     }
 
-    pub fn upload(
-        &mut self,
+    /// Row blocks [r0, r1) of a matrix of `rows` rows, grown a unit of rows at a time
+    /// while their stored entries (`entries(r0, r1)` for one unit) fit the cap and their
+    /// row starts one binding: (r0, r1, stored entries). An empty matrix is one empty block.
+    fn plan_blocks(
+        &self,
         ctx: &GpuContext,
-        a: &sim_core::linalg::CsrMatrix,
-    ) -> Result<(), GpuError> {
+        rows: usize,
+        entries: impl Fn(usize, usize) -> usize,
+    ) -> Result<Vec<(usize, usize, usize)>, GpuError> {
         let limit_words = (ctx.max_binding_bytes() / 4) as usize;
         let cap = self
             .max_block_nonzeros
@@ -521,43 +535,64 @@ impl DeviceMatrix {
             .min(limit_words)
             .max(1);
         let unit = self.row_unit();
-        let mut count = 0;
-        let mut stored = 0;
+        let mut plan = Vec::new();
         let mut r0 = 0;
-        while r0 < a.rows || (a.rows == 0 && count == 0) {
-            // Rows [r0, r1), a unit at a time, while the stored entries fit the cap (and the
-            // row starts one binding).
-            let (mut r1, mut entries) = (r0, 0);
-            while r1 < a.rows {
-                let next = (r1 + unit).min(a.rows);
-                let more = self.unit_entries(a, r1, next);
-                if entries + more > cap || next - r0 + 2 > limit_words {
+        while r0 < rows || (rows == 0 && plan.is_empty()) {
+            let (mut r1, mut stored) = (r0, 0);
+            while r1 < rows {
+                let next = (r1 + unit).min(rows);
+                let more = entries(r1, next);
+                if stored + more > cap || next - r0 + 2 > limit_words {
                     break;
                 }
-                entries += more;
+                stored += more;
                 r1 = next;
             }
-            if r1 == r0 && a.rows > 0 {
-                let next = (r0 + unit).min(a.rows);
+            if r1 == r0 && rows > 0 {
+                let next = (r0 + unit).min(rows);
                 return Err(GpuError::TooLarge {
                     what: "matrix row",
-                    bytes: (self.unit_entries(a, r0, next) * 4) as u64,
+                    bytes: (entries(r0, next) * 4) as u64,
                     limit: (cap * 4) as u64,
                 });
             }
-            if self.blocks.len() <= count {
-                self.blocks.push(MatrixBlock {
-                    row0: 0,
-                    rows: 0,
-                    rs: DeviceArray::new("matrix row starts"),
-                    col: DeviceArray::new("matrix columns"),
-                    val: DeviceArray::new("matrix values"),
-                });
+            plan.push((r0, r1, stored));
+            r0 = r1;
+            if rows == 0 {
+                break;
             }
-            let b = &mut self.blocks[count];
-            b.row0 = r0;
-            b.rows = r1 - r0;
-            match self.layout {
+        }
+        Ok(plan)
+    }
+
+    /// Block `k` of the matrix, made if the matrix has had fewer, set to rows [r0, r1).
+    fn block_mut(&mut self, k: usize, r0: usize, r1: usize) -> &mut MatrixBlock {
+        if self.blocks.len() <= k {
+            self.blocks.push(MatrixBlock {
+                row0: 0,
+                rows: 0,
+                rs: DeviceArray::new("matrix row starts"),
+                col: DeviceArray::new("matrix columns"),
+                val: DeviceArray::new("matrix values"),
+            });
+        }
+        let b = &mut self.blocks[k];
+        b.row0 = r0;
+        b.rows = r1 - r0;
+        b
+    }
+
+    pub fn upload(
+        &mut self,
+        ctx: &GpuContext,
+        a: &sim_core::linalg::CsrMatrix,
+    ) -> Result<(), GpuError> {
+        let plan = self.plan_blocks(ctx, a.rows, |r0, r1| self.unit_entries(a, r0, r1))?;
+        let layout = self.layout;
+        let mut stored = 0;
+        for (k, &(r0, r1, entries)) in plan.iter().enumerate() {
+            let b = self.block_mut(k, r0, r1);
+            match layout {
                 SpmvLayout::Csr | SpmvLayout::VectorCsr => {
                     use rayon::prelude::*;
                     let (k0, k1) = (a.row_start[r0], a.row_start[r1]);
@@ -578,15 +613,46 @@ impl DeviceMatrix {
                 }
             }
             stored += entries;
-            count += 1;
-            r0 = r1;
-            if a.rows == 0 {
-                break;
-            }
         }
-        self.block_count = count;
+        self.block_count = plan.len();
         self.stored_entries = stored;
         Ok(())
+    }
+
+    /// Make room for a CSR matrix whose rows start at `row_start` (rows + 1 entries) and
+    /// upload its row starts, for a kernel that writes the columns and values on the
+    /// device ([`operator::MatrixFreeOperator::assemble`]): the row blocks to fill.
+    pub fn reserve_csr(
+        &mut self,
+        ctx: &GpuContext,
+        row_start: &[u32],
+    ) -> Result<Vec<CsrBlockViews<'_>>, GpuError> {
+        self.layout = SpmvLayout::Csr;
+        let rows = row_start.len().saturating_sub(1);
+        let entries = |r0: usize, r1: usize| (row_start[r1] - row_start[r0]) as usize;
+        let plan = self.plan_blocks(ctx, rows, entries)?;
+        let mut stored = 0;
+        for (k, &(r0, r1, n)) in plan.iter().enumerate() {
+            let b = self.block_mut(k, r0, r1);
+            let k0 = row_start[r0];
+            let rs: Vec<u32> = row_start[r0..=r1].iter().map(|&s| s - k0).collect();
+            b.rs.upload(ctx, &rs)?;
+            b.col.reserve(ctx, n)?;
+            b.val.reserve(ctx, n)?;
+            stored += n;
+        }
+        self.block_count = plan.len();
+        self.stored_entries = stored;
+        Ok(self.blocks[..self.block_count]
+            .iter()
+            .map(|b| CsrBlockViews {
+                row0: b.row0,
+                rows: b.rows,
+                rs: b.rs.view(),
+                col: b.col.view(),
+                val: b.val.view(),
+            })
+            .collect())
     }
 
     /// y = A x: one launch per block.

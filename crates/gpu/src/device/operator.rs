@@ -46,6 +46,10 @@ pub struct PpeParticles<'a> {
 pub struct MatrixFreeOperator {
     op: DeviceArray,
     pv: DeviceArray,
+    /// For the device assembly only: the constants in the pair stages' layout and the lo
+    /// parts of the split positions (`pv` holds the hi parts).
+    assembly_op: DeviceArray,
+    xlo: DeviceArray,
     code: DeviceArray,
     part_of: DeviceArray,
     nstart: DeviceArray,
@@ -80,6 +84,8 @@ impl MatrixFreeOperator {
         Self {
             op: DeviceArray::new("operator constants"),
             pv: DeviceArray::new("positions and volumes"),
+            assembly_op: DeviceArray::new("assembly constants"),
+            xlo: DeviceArray::new("positions (lo)"),
             code: DeviceArray::new("particle codes"),
             part_of: DeviceArray::new("particle of unknown"),
             nstart: DeviceArray::new("neighbour starts"),
@@ -238,12 +244,150 @@ impl MatrixFreeOperator {
         }
     }
 
+    /// Form the operator's matrix on the device (kernel `ppe_assemble`) into `m`, in CSR,
+    /// from what the last [`MatrixFreeOperator::upload`] of `p` put there: the particles and
+    /// the list (its own or the backend's resident copy). Only the row starts cross the
+    /// host link (4 bytes per row, counted on the host) and the lo parts of the positions
+    /// (16 bytes per particle), not the 8 bytes per nonzero of an uploaded matrix. The
+    /// values are the matrix-free operator's coefficients, from split positions.
+    pub fn assemble(
+        &mut self,
+        ctx: &GpuContext,
+        p: &PpeParticles<'_>,
+        m: &mut super::DeviceMatrix,
+    ) -> Result<(), GpuError> {
+        use rayon::prelude::*;
+        let part_of = p.particle_of_unknown;
+        let rows = part_of.len();
+        if rows != self.rows {
+            return Err(GpuError::Device(format!(
+                "ppe_assemble: the operator holds {} unknowns, the particles {rows}",
+                self.rows
+            )));
+        }
+        // Each row: its diagonal and one entry per unknown neighbour.
+        let unknown =
+            |j: u32| p.is_fluid[j as usize] && p.unknown_of_particle[j as usize] != u32::MAX;
+        let lengths: Vec<u32> = part_of
+            .par_iter()
+            .map(|&i| {
+                1 + p
+                    .neighbours
+                    .of(i as usize)
+                    .iter()
+                    .filter(|&&j| unknown(j))
+                    .count() as u32
+            })
+            .collect();
+        let mut row_start = Vec::with_capacity(rows + 1);
+        row_start.push(0u32);
+        for l in &lengths {
+            let last = *row_start.last().expect("non-empty");
+            row_start.push(last.checked_add(*l).ok_or(GpuError::TooLarge {
+                what: "PPE matrix",
+                bytes: 4 * (last as u64 + *l as u64),
+                limit: 4 * u32::MAX as u64,
+            })?);
+        }
+        // The lo parts of the positions (pv holds their f32 roundings, the hi parts) and
+        // the constants with the periods split likewise.
+        let mut xlo = vec![[0f32; 4]; p.volumes_m3.len()];
+        xlo.par_iter_mut().enumerate().for_each(|(i, l)| {
+            for k in 0..p.dim {
+                l[k] = super::list::split_f32(p.positions_m[i * p.dim + k] - p.origin_m[k]).1;
+            }
+        });
+        let mut op = vec![0f32; 13];
+        op[0] = p.support_m as f32;
+        op[1] = p.kernel_c20 as f32;
+        op[2] = p.eta2_m2 as f32;
+        op[3] = p.diagonal_shift as f32;
+        for k in 0..3 {
+            (op[4 + k], op[7 + k]) = super::list::split_f32(p.periodic.period_m[k]);
+            op[10 + k] = if p.periodic.axes[k] { 1.0 } else { 0.0 };
+        }
+        self.xlo.upload(ctx, super::list::words(&xlo))?;
+        self.assembly_op.upload(ctx, &op)?;
+        // The list's blocks, as particle ranges and their first entries.
+        let segments: Vec<(usize, usize, usize, View<'_>, View<'_>)> = match &self.resident {
+            Some((list, _)) => list
+                .blocks()
+                .iter()
+                .map(|b| (b.i0, b.i1, b.k0, list.nstart.view(), b.nindex.view()))
+                .collect(),
+            None => self.blocks[..self.block_count]
+                .iter()
+                .filter(|b| b.u1 > b.u0)
+                .map(|b| {
+                    let (i0, i1) = (part_of[b.u0] as usize, part_of[b.u1 - 1] as usize + 1);
+                    (i0, i1, b.k0, self.nstart.view(), b.nindex.view())
+                })
+                .collect(),
+        };
+        let blocks = m.reserve_csr(ctx, &row_start)?;
+        let mut launches = Vec::new();
+        for blk in &blocks {
+            let (row0, block_rows) = (blk.row0, blk.rows);
+            if block_rows == 0 {
+                continue;
+            }
+            // The particles whose rows this matrix block holds.
+            let (p0, p1) = (
+                part_of[row0] as usize,
+                part_of[row0 + block_rows - 1] as usize + 1,
+            );
+            for &(i0, i1, k0, nstart, nindex) in &segments {
+                let (a, b) = (i0.max(p0), i1.min(p1));
+                if a >= b {
+                    continue;
+                }
+                launches.push(Launch::over(
+                    ctx,
+                    "ppe_assemble",
+                    Params::n(b)
+                        .with_a(row0 as u32)
+                        .with_b(k0 as u32)
+                        .with_c(a as u32),
+                    &[
+                        self.assembly_op.view(),
+                        self.pv.view(),
+                        self.xlo.view(),
+                        self.code.view(),
+                        nstart,
+                        nindex,
+                        blk.rs,
+                        blk.col,
+                        blk.val,
+                    ],
+                    b - a,
+                ));
+            }
+        }
+        // Submitted, not waited for: the solve's launches follow on the same queue.
+        let (recorded, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            super::encode(ctx, &mut pass, &recorded);
+        }
+        ctx.queue.submit([enc.finish()]);
+        Ok(())
+    }
+
     /// Device memory of the operator's own arrays (a resident list is the backend's).
     pub fn bytes(&self) -> usize {
-        [&self.op, &self.pv, &self.code, &self.part_of, &self.nstart]
-            .iter()
-            .map(|a| a.bytes())
-            .sum::<usize>()
+        [
+            &self.op,
+            &self.pv,
+            &self.assembly_op,
+            &self.xlo,
+            &self.code,
+            &self.part_of,
+            &self.nstart,
+        ]
+        .iter()
+        .map(|a| a.bytes())
+        .sum::<usize>()
             + self.blocks.iter().map(|b| b.nindex.bytes()).sum::<usize>()
     }
 }

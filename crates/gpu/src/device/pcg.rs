@@ -238,9 +238,19 @@ impl DevicePcg {
     /// Upload the particles, positions and neighbour list of the next solve's PPE, for the
     /// matrix-free operator (`DeviceOperator::MatrixFree`; a no-op otherwise).
     pub fn set_particles(&mut self, p: &PpeParticles<'_>) -> Result<(), GpuError> {
-        if self.operator == DeviceOperator::MatrixFree {
+        if self.operator != DeviceOperator::Assembled {
             let t = Instant::now();
             self.matrix_free.upload(&self.ctx, p)?;
+            if self.operator == DeviceOperator::DeviceAssembled {
+                if self.spmv_layout == SpmvLayout::SlicedEll {
+                    return Err(GpuError::Device(
+                        "gpu.operator DeviceAssembled forms a CSR matrix: gpu.spmv must be Csr or VectorCsr, not SlicedEll".into(),
+                    ));
+                }
+                self.matrix_free.assemble(&self.ctx, p, &mut self.a0)?;
+                // The CSR arrays serve the vector kernel as they are.
+                self.a0.layout = self.spmv_layout;
+            }
             self.particles_fresh = true;
             self.particles_upload_s = t.elapsed().as_secs_f64();
             self.particles_list_uploaded = !self.matrix_free.reads_resident_list();
@@ -251,7 +261,9 @@ impl DevicePcg {
     /// y = A x on the particles, with the operator the solve uses.
     fn particle_spmv(&self, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
         match self.operator {
-            DeviceOperator::Assembled => self.a0.spmv(&self.ctx, x, y),
+            DeviceOperator::Assembled | DeviceOperator::DeviceAssembled => {
+                self.a0.spmv(&self.ctx, x, y)
+            }
             DeviceOperator::MatrixFree => self.matrix_free.apply(&self.ctx, x, y),
         }
     }
@@ -429,7 +441,7 @@ impl DevicePcg {
                 self.a0.layout = self.spmv_layout;
                 self.a0.upload(&ctx, a)?;
             }
-            DeviceOperator::MatrixFree => {
+            DeviceOperator::MatrixFree | DeviceOperator::DeviceAssembled => {
                 if !self.particles_fresh || self.matrix_free.rows() != n {
                     return Err(GpuError::Device(format!(
                         "the matrix-free operator holds {} unknowns for a system of {n}: \

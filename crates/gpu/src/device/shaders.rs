@@ -484,6 +484,24 @@ fn main(@builtin(local_invocation_index) l: u32) {
 "#,
 };
 
+/// F_ij of the PPE operator (see [`PPE_MATRIX_FREE`]) from the separation r_ij, the two
+/// volumes, the support radius, 20 alpha / R^2 of the kernel and eta^2; 0 at and past the
+/// support radius. Shared by the matrix-free product and the device assembly.
+macro_rules! ppe_coefficient {
+    () => {
+        r#"
+fn ppe_coefficient(d: vec3<f32>, vi: f32, vj: f32, support: f32, c20: f32, eta2: f32) -> f32 {
+    let r2 = dot(d, d);
+    let q = sqrt(r2) / support;
+    if (q >= 1.0) { return 0.0; }
+    let t = 1.0 - q;
+    let dwr = -c20 * t * t * t;
+    return -(vi + vj) * dwr * r2 / (r2 + eta2);
+}
+"#
+    };
+}
+
 /// The PPE operator without a matrix: y = A x from the particles, for the unknowns
 /// (Cummins & Rudman 1999 eq. 13 / Shao & Lo 2003, as `ppe_assembly.rs` assembles it):
 ///   (A x)_u = sum_j F_ij (x_u - x_j),  F_ij = -(V_i + V_j) (dW/dr / r) r^2 / (r^2 + eta^2),
@@ -496,7 +514,8 @@ fn main(@builtin(local_invocation_index) l: u32) {
 /// the whole list (`nstart` counts from the list's start).
 pub const PPE_MATRIX_FREE: KernelSource = KernelSource {
     name: "ppe_matrix_free",
-    body: r#"
+    body: concat!(
+        r#"
 @group(0) @binding(1) var<storage, read> op: array<f32>;
 @group(0) @binding(2) var<storage, read> pv: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> code: array<u32>;
@@ -505,15 +524,15 @@ pub const PPE_MATRIX_FREE: KernelSource = KernelSource {
 @group(0) @binding(6) var<storage, read> nindex: array<u32>;
 @group(0) @binding(7) var<storage, read> x: array<f32>;
 @group(0) @binding(8) var<storage, read_write> y: array<f32>;
+"#,
+        ppe_coefficient!(),
+        r#"
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
     let u = index(g, nw) + prm.c;
     if (u >= prm.n) { return; }
     let i = part_of[u];
     let pi = pv[i];
-    let eta2 = op[0];
-    let support = op[2];
-    let c20 = op[3];
     let period = vec3<f32>(op[4], op[5], op[6]);
     let per = vec3<bool>(op[7] != 0.0, op[8] != 0.0, op[9] != 0.0);
     var diag = 0.0;
@@ -527,18 +546,15 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
         for (var a = 0u; a < 3u; a = a + 1u) {
             if (per[a]) { d[a] = d[a] - period[a] * round(d[a] / period[a]); }
         }
-        let r2 = dot(d, d);
-        let q = sqrt(r2) / support;
-        if (q >= 1.0) { continue; }
-        let t = 1.0 - q;
-        let dwr = -c20 * t * t * t;
-        let f = -(pi.w + pj.w) * dwr * r2 / (r2 + eta2);
+        let f = ppe_coefficient(d, pi.w, pj.w, op[2], op[3], op[0]);
+        if (f == 0.0) { continue; }
         diag = diag + f;
         if (c != 0xFFFFFFFFu) { off = off - f * x[c]; }
     }
     y[u] = (diag + op[1]) * x[u] + off;
 }
-"#,
+"#
+    ),
 };
 
 /// r_i - r_j from positions split into two f32 (`xhi`, `xlo`; see [`PRESSURE_GRADIENT`]),
@@ -568,9 +584,68 @@ fn separation(i: u32, j: u32) -> vec3<f32> {
     }
     return (hi_i - hi_j) + dl;
 }
+
+
 "#
     };
 }
+
+/// The PPE matrix of [`PPE_MATRIX_FREE`]'s operator, formed on the device in CSR: the row
+/// of each unknown holds its diagonal first, then one entry per unknown neighbour in the
+/// neighbour list's order (zero where the pair is past the support), as many as the host
+/// counted into the row starts `rs` (relative to the matrix block's first entry; the block
+/// starts at row `prm.a`). The separations come from positions split into two f32 (`xhi`
+/// with the volume in w, `xlo`; see [`split_separation!`]), so each coefficient keeps about
+/// 1e-7 of itself, as an uploaded f32 copy of the host's f64 matrix does. `op` is in the
+/// pair stages' layout (0 the support radius, 1 20 alpha / R^2, 2 eta^2, 3 the diagonal
+/// shift, 4..13 the split periods and the periodic flags). A launch covers the particles
+/// [`prm.c`, `prm.n`) of one block of the list (entries from `prm.b`); walls and
+/// free-surface particles own no row.
+pub const PPE_ASSEMBLE: KernelSource = KernelSource {
+    name: "ppe_assemble",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> code: array<u32>;
+@group(0) @binding(5) var<storage, read> nstart: array<u32>;
+@group(0) @binding(6) var<storage, read> nindex: array<u32>;
+@group(0) @binding(7) var<storage, read> rs: array<u32>;
+@group(0) @binding(8) var<storage, read_write> col: array<u32>;
+@group(0) @binding(9) var<storage, read_write> val: array<f32>;
+"#,
+        ppe_coefficient!(),
+        split_separation!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    let u = code[i];
+    if (u >= 0xFFFFFFFEu) { return; }
+    let first = rs[u - prm.a];
+    let vi = xhi[i].w;
+    var diag = 0.0;
+    var e = first + 1u;
+    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
+        let j = nindex[k];
+        let c = code[j];
+        if (c == 0xFFFFFFFEu) { continue; }
+        let f = ppe_coefficient(separation(i, j), vi, xhi[j].w, op[0], op[1], op[2]);
+        diag = diag + f;
+        if (c != 0xFFFFFFFFu) {
+            col[e] = c;
+            val[e] = -f;
+            e = e + 1u;
+        }
+    }
+    col[first] = u;
+    val[first] = diag + op[3];
+}
+"#
+    ),
+};
 
 /// The renormalised gradient's solve M x = s for M's rows m0, m1, m2 by Cramer's rule,
 /// in `prm.b` dimensions; the plain sum s where det M is not above `min_det` (as
@@ -882,7 +957,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 23] = [
+pub const ALL: [&KernelSource; 24] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -903,6 +978,7 @@ pub const ALL: [&KernelSource; 23] = [
     &CELL_SCATTER,
     &SCAN,
     &PPE_MATRIX_FREE,
+    &PPE_ASSEMBLE,
     &PRESSURE_GRADIENT,
     &VISCOSITY,
     &SHIFTING,

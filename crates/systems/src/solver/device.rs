@@ -64,8 +64,10 @@ impl PressureSolver for DeviceSolver {
         if self.pcg.spmv_layout != gpu::device::SpmvLayout::Csr {
             name += &format!(", spmv={:?}", self.pcg.spmv_layout);
         }
-        if self.pcg.operator == gpu::device::DeviceOperator::MatrixFree {
-            name += ", operator=matrix-free";
+        match self.pcg.operator {
+            gpu::device::DeviceOperator::Assembled => {}
+            gpu::device::DeviceOperator::MatrixFree => name += ", operator=matrix-free",
+            gpu::device::DeviceOperator::DeviceAssembled => name += ", operator=device-assembled",
         }
         name + ")"
     }
@@ -157,7 +159,7 @@ impl PressureSolver for DeviceSolver {
     }
 
     fn wants_particles(&self) -> bool {
-        self.pcg.operator == gpu::device::DeviceOperator::MatrixFree
+        self.pcg.operator != gpu::device::DeviceOperator::Assembled
     }
 
     fn set_particles(
