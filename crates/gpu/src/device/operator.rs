@@ -50,6 +50,7 @@ pub struct MatrixFreeOperator {
     /// parts of the split positions (`pv` holds the hi parts).
     assembly_op: DeviceArray,
     xlo: DeviceArray,
+    lengths: DeviceArray,
     code: DeviceArray,
     part_of: DeviceArray,
     nstart: DeviceArray,
@@ -86,6 +87,7 @@ impl MatrixFreeOperator {
             pv: DeviceArray::new("positions and volumes"),
             assembly_op: DeviceArray::new("assembly constants"),
             xlo: DeviceArray::new("positions (lo)"),
+            lengths: DeviceArray::new("matrix row lengths"),
             code: DeviceArray::new("particle codes"),
             part_of: DeviceArray::new("particle of unknown"),
             nstart: DeviceArray::new("neighbour starts"),
@@ -247,7 +249,8 @@ impl MatrixFreeOperator {
     /// Form the operator's matrix on the device (kernel `ppe_assemble`) into `m`, in CSR,
     /// from what the last [`MatrixFreeOperator::upload`] of `p` put there: the particles and
     /// the list (its own or the backend's resident copy). Only the row starts cross the
-    /// host link (4 bytes per row, counted on the host) and the lo parts of the positions
+    /// host link (4 bytes per row each way: the lengths counted on the device come back,
+    /// the row starts go down) and the lo parts of the positions
     /// (16 bytes per particle), not the 8 bytes per nonzero of an uploaded matrix. The
     /// values are the matrix-free operator's coefficients, from split positions.
     pub fn assemble(
@@ -264,30 +267,6 @@ impl MatrixFreeOperator {
                 "ppe_assemble: the operator holds {} unknowns, the particles {rows}",
                 self.rows
             )));
-        }
-        // Each row: its diagonal and one entry per unknown neighbour.
-        let unknown =
-            |j: u32| p.is_fluid[j as usize] && p.unknown_of_particle[j as usize] != u32::MAX;
-        let lengths: Vec<u32> = part_of
-            .par_iter()
-            .map(|&i| {
-                1 + p
-                    .neighbours
-                    .of(i as usize)
-                    .iter()
-                    .filter(|&&j| unknown(j))
-                    .count() as u32
-            })
-            .collect();
-        let mut row_start = Vec::with_capacity(rows + 1);
-        row_start.push(0u32);
-        for l in &lengths {
-            let last = *row_start.last().expect("non-empty");
-            row_start.push(last.checked_add(*l).ok_or(GpuError::TooLarge {
-                what: "PPE matrix",
-                bytes: 4 * (last as u64 + *l as u64),
-                limit: 4 * u32::MAX as u64,
-            })?);
         }
         // The lo parts of the positions (pv holds their f32 roundings, the hi parts) and
         // the constants with the periods split likewise.
@@ -324,6 +303,33 @@ impl MatrixFreeOperator {
                 })
                 .collect(),
         };
+        // Each row's length (its diagonal and one entry per unknown neighbour) counted on
+        // the device; only the lengths come back, for the row starts and the blocks.
+        self.lengths.reserve(ctx, rows)?;
+        let counts: Vec<(Launch, wgpu::Buffer)> = segments
+            .iter()
+            .map(|&(i0, i1, k0, nstart, nindex)| {
+                Launch::over(
+                    ctx,
+                    "ppe_row_lengths",
+                    Params::n(i1).with_b(k0 as u32).with_c(i0 as u32),
+                    &[self.code.view(), nstart, nindex, self.lengths.view()],
+                    i1 - i0,
+                )
+            })
+            .collect();
+        submit(ctx, counts);
+        let lengths: Vec<u32> = ctx.read_words(self.lengths.buffer(), rows)?;
+        let mut row_start = Vec::with_capacity(rows + 1);
+        row_start.push(0u32);
+        for l in &lengths {
+            let last = *row_start.last().expect("non-empty");
+            row_start.push(last.checked_add(*l).ok_or(GpuError::TooLarge {
+                what: "PPE matrix",
+                bytes: 4 * (last as u64 + *l as u64),
+                limit: 4 * u32::MAX as u64,
+            })?);
+        }
         let blocks = m.reserve_csr(ctx, &row_start)?;
         let mut launches = Vec::new();
         for blk in &blocks {
@@ -364,13 +370,7 @@ impl MatrixFreeOperator {
             }
         }
         // Submitted, not waited for: the solve's launches follow on the same queue.
-        let (recorded, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_compute_pass(&Default::default());
-            super::encode(ctx, &mut pass, &recorded);
-        }
-        ctx.queue.submit([enc.finish()]);
+        submit(ctx, launches);
         Ok(())
     }
 
@@ -381,6 +381,7 @@ impl MatrixFreeOperator {
             &self.pv,
             &self.assembly_op,
             &self.xlo,
+            &self.lengths,
             &self.code,
             &self.part_of,
             &self.nstart,
@@ -390,4 +391,15 @@ impl MatrixFreeOperator {
         .sum::<usize>()
             + self.blocks.iter().map(|b| b.nindex.bytes()).sum::<usize>()
     }
+}
+
+/// Record `launches` into one compute pass and submit it, without waiting.
+fn submit(ctx: &GpuContext, launches: Vec<(Launch, wgpu::Buffer)>) {
+    let (recorded, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        super::encode(ctx, &mut pass, &recorded);
+    }
+    ctx.queue.submit([enc.finish()]);
 }

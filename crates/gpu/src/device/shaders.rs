@@ -590,10 +590,35 @@ fn separation(i: u32, j: u32) -> vec3<f32> {
     };
 }
 
+/// The length of each PPE matrix row that [`PPE_ASSEMBLE`] writes: 1 (the diagonal) plus
+/// the particle's unknown neighbours, into `lengths[u]` for the unknown u of each particle
+/// in [`prm.c`, `prm.n`) (list entries from `prm.b`, as in the assembly).
+pub const PPE_ROW_LENGTHS: KernelSource = KernelSource {
+    name: "ppe_row_lengths",
+    body: r#"
+@group(0) @binding(1) var<storage, read> code: array<u32>;
+@group(0) @binding(2) var<storage, read> nstart: array<u32>;
+@group(0) @binding(3) var<storage, read> nindex: array<u32>;
+@group(0) @binding(4) var<storage, read_write> lengths: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    let u = code[i];
+    if (u >= 0xFFFFFFFEu) { return; }
+    var n = 1u;
+    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
+        if (code[nindex[k]] < 0xFFFFFFFEu) { n = n + 1u; }
+    }
+    lengths[u] = n;
+}
+"#,
+};
+
 /// The PPE matrix of [`PPE_MATRIX_FREE`]'s operator, formed on the device in CSR: the row
 /// of each unknown holds its diagonal first, then one entry per unknown neighbour in the
-/// neighbour list's order (zero where the pair is past the support), as many as the host
-/// counted into the row starts `rs` (relative to the matrix block's first entry; the block
+/// neighbour list's order (zero where the pair is past the support), as many as
+/// [`PPE_ROW_LENGTHS`] counted into the row starts `rs` (relative to the matrix block's first entry; the block
 /// starts at row `prm.a`). The separations come from positions split into two f32 (`xhi`
 /// with the volume in w, `xlo`; see [`split_separation!`]), so each coefficient keeps about
 /// 1e-7 of itself, as an uploaded f32 copy of the host's f64 matrix does. `op` is in the
@@ -957,7 +982,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 24] = [
+pub const ALL: [&KernelSource; 25] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -978,6 +1003,7 @@ pub const ALL: [&KernelSource; 24] = [
     &CELL_SCATTER,
     &SCAN,
     &PPE_MATRIX_FREE,
+    &PPE_ROW_LENGTHS,
     &PPE_ASSEMBLE,
     &PRESSURE_GRADIENT,
     &VISCOSITY,
