@@ -419,6 +419,23 @@ fn short_dam_break_on_the_gpu_matches_the_cpu() {
     assert!(gpu.backend.starts_with("gpu: "), "{}", gpu.backend);
     assert!(gpu.solver.starts_with("device-cg"), "{}", gpu.solver);
     assert!(gpu.device_bytes > 0);
+    // What crossed the host link, by stage: at least the right-hand side of each step's
+    // solve went down and each step's neighbour counts came back (4 B per particle). The
+    // count is the process's, so other tests' traffic may add to any stage: lower bounds.
+    assert!(cpu.host_link_bytes.is_none());
+    let link = gpu
+        .host_link_bytes
+        .as_ref()
+        .expect("a GPU run counts its host link");
+    let per_step = 4 * gpu.particles.total() as u64 * gpu.steps;
+    assert!(
+        link["neighbour_search"].to_host >= per_step,
+        "{link:?}, {per_step}"
+    );
+    assert!(
+        link["pressure_solve"].to_device >= 4 * gpu.particles.fluid as u64 / 2 * gpu.steps,
+        "{link:?}"
+    );
     assert_eq!(gpu.status, "completed");
     assert_eq!(gpu.particles.total(), cpu.particles.total());
     assert_eq!(gpu.particles.fluid, cpu.particles.fluid);

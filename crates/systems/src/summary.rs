@@ -31,6 +31,11 @@ pub struct Summary {
     /// GPU solves: where the pressure-solve time went (absent on the CPU).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub device_solve: Option<DeviceSolveSummary>,
+    /// GPU backends: the bytes each stage wrote to the device and read back over the run
+    /// (absent on the CPU). The device's count is one per process, so a process that runs
+    /// other device work at the same time adds its bytes too.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_link_bytes: Option<BTreeMap<String, LinkBytes>>,
     pub solver_iterations_mean: f64,
     pub solver_iterations_max: u64,
     pub solver_failures: u64,
@@ -63,6 +68,13 @@ pub struct Summary {
     /// Scalars that systems logged (`ParticleFields::set_scalar`), after the last step: the
     /// errors against closed forms among them.
     pub scalars: BTreeMap<String, f64>,
+}
+
+/// Bytes that crossed between host and device in one stage, summed over the run.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct LinkBytes {
+    pub to_device: u64,
+    pub to_host: u64,
 }
 
 /// Where a GPU pressure solve spends its time, summed over the run, s.
@@ -118,6 +130,15 @@ impl Summary {
             },
             device_bytes: (w.resource::<PressureSolverRes>().0.device_bytes()
                 + w.resource::<gpu::Backend>().device_bytes()) as u64,
+            host_link_bytes: w.resource::<gpu::Backend>().device().map(|_| {
+                Stage::ALL
+                    .iter()
+                    .map(|s| {
+                        let [to_device, to_host] = timers.link_bytes[*s as usize];
+                        (s.name().to_string(), LinkBytes { to_device, to_host })
+                    })
+                    .collect()
+            }),
             device_solve: (stats.refinement_passes > 0).then(|| DeviceSolveSummary {
                 upload_s: stats.device_upload_s,
                 iterate_s: stats.device_iterate_s,
