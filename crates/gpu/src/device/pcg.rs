@@ -244,7 +244,9 @@ impl DevicePcg {
             if self.operator == DeviceOperator::DeviceAssembled {
                 if self.spmv_layout == SpmvLayout::SlicedEll {
                     return Err(GpuError::Device(
-                        "gpu.operator DeviceAssembled forms a CSR matrix: gpu.spmv must be Csr or VectorCsr, not SlicedEll".into(),
+                        "gpu.operator DeviceAssembled forms a CSR matrix: gpu.spmv must be \
+                         Csr or VectorCsr, not SlicedEll"
+                            .into(),
                     ));
                 }
                 self.matrix_free.assemble(&self.ctx, p, &mut self.a0)?;

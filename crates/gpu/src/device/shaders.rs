@@ -618,14 +618,14 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// The PPE matrix of [`PPE_MATRIX_FREE`]'s operator, formed on the device in CSR: the row
 /// of each unknown holds its diagonal first, then one entry per unknown neighbour in the
 /// neighbour list's order (zero where the pair is past the support), as many as
-/// [`PPE_ROW_LENGTHS`] counted into the row starts `rs` (relative to the matrix block's first entry; the block
-/// starts at row `prm.a`). The separations come from positions split into two f32 (`xhi`
-/// with the volume in w, `xlo`; see [`split_separation!`]), so each coefficient keeps about
-/// 1e-7 of itself, as an uploaded f32 copy of the host's f64 matrix does. `op` is in the
-/// pair stages' layout (0 the support radius, 1 20 alpha / R^2, 2 eta^2, 3 the diagonal
-/// shift, 4..13 the split periods and the periodic flags). A launch covers the particles
-/// [`prm.c`, `prm.n`) of one block of the list (entries from `prm.b`); walls and
-/// free-surface particles own no row.
+/// [`PPE_ROW_LENGTHS`] counted into the row starts `rs` (relative to the matrix block's
+/// first entry; the block starts at row `prm.a`). The separations come from positions
+/// split into two f32 (`xhi` with the volume in w, `xlo`; see [`split_separation!`]), so
+/// each coefficient keeps about 1e-7 of itself, as an uploaded f32 copy of the host's f64
+/// matrix does. `op` is in the pair stages' layout (0 the support radius, 1 20 alpha / R^2,
+/// 2 eta^2, 3 the diagonal shift, 4..13 the split periods and the periodic flags). A
+/// launch covers the particles [`prm.c`, `prm.n`) of one block of the list (entries from
+/// `prm.b`); walls and free-surface particles own no row.
 pub const PPE_ASSEMBLE: KernelSource = KernelSource {
     name: "ppe_assemble",
     body: concat!(
