@@ -3,8 +3,10 @@
 # in the order of what only a GPU can tell, so that a session cut short keeps the most:
 #   1. the device kernels' tests on the real device (about a minute);
 #   2. the gpu_bench report on the GPU with MGCG at 1 M, 4 M and the largest count that fits
-#      (us per particle-step, per-stage time, device bytes per particle, and every SpMV
-#      layout's product time at each count);
+#      (us per particle-step, per-stage time, device bytes per particle, the host-link bytes
+#      per particle-step by stage, every SpMV layout's product time at each count, the
+#      matrix-free product's, and the time to form the matrix on the device beside the CSR
+#      upload's: what ranks gpu.operator);
 #   3. the GPU with MGCG at 1 M with the corrector's gradient and the viscosity on the host
 #      (`--stages host`: what those device stages save), then CG at 4 M (the MGCG-against-CG
 #      ratio on the device);

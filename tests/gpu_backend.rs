@@ -692,23 +692,29 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
                 m.block_count()
             );
         }
-        let z = product(&m);
-        let worst = (0..a.rows)
-            .map(|r| {
-                let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
-                    .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
-                    .sum();
-                (z[r] as f64 - y_cpu[r]).abs() / scale
-            })
-            .fold(0.0f64, f64::max);
-        println!(
-            "{case}: device-assembled ({} matrix blocks): worst row error {worst:.2e} of the row's absolute sum",
-            m.block_count()
-        );
-        assert!(
-            worst < 1.5e-6,
-            "{case}: device-assembled row differs by {worst:.2e}"
-        );
+        // Read by the scalar CSR kernel and by the vector one (8 threads per row), which
+        // take the same arrays.
+        for layout in [SpmvLayout::Csr, SpmvLayout::VectorCsr] {
+            m.layout = layout;
+            let z = product(&m);
+            let worst = (0..a.rows)
+                .map(|r| {
+                    let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
+                        .map(|k| (a.val[k] * x[a.col[k] as usize]).abs())
+                        .sum();
+                    (z[r] as f64 - y_cpu[r]).abs() / scale
+                })
+                .fold(0.0f64, f64::max);
+            println!(
+                "{case}: device-assembled ({} matrix blocks, {layout:?}): worst row error \
+                 {worst:.2e} of the row's absolute sum",
+                m.block_count()
+            );
+            assert!(
+                worst < 1.5e-6,
+                "{case}: device-assembled ({layout:?}) row differs by {worst:.2e}"
+            );
+        }
     }
     let mut worst = 0.0f64;
     for r in 0..a.rows {
