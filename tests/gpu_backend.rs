@@ -1152,3 +1152,49 @@ fn shifting_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         "{case}: velocity correction"
     );
 }
+
+/// Appends an entry to the neighbour list's starts: the host stages still read each
+/// particle's list, the device stages refuse a list that is not of the particles'.
+fn break_the_list_at_step_2(mut list: ResMut<NeighbourList>, clock: Res<SimClock>) {
+    if clock.step + 1 == 2 {
+        let last = *list.start.last().expect("a list");
+        list.start.push(last);
+    }
+}
+
+/// A device stage that fails (the corrector's gradient, given a neighbour list that is not
+/// of the particles', as a faulty user system could leave it) stops the run with a fault
+/// that names the step, the stage and the device's error, not a panic; the components keep
+/// the last good step, and the simulation stays stopped.
+#[test]
+fn a_failing_device_stage_stops_the_run_naming_the_stage() {
+    if device().is_none() {
+        return;
+    }
+    let case = common::load_case("dam_break_2d.ron", &["backend=Gpu", "spacing_m=0.00584"]);
+    let mut sim = Simulation::new(&case);
+    // A force system: after the viscosity, before the corrector.
+    sim.add_force_system(break_the_list_at_step_2);
+    sim.step().expect("a good step");
+    let fluid_positions = |sim: &mut Simulation| -> Vec<DVec2> {
+        let mut q = sim.world.query::<(&ParticleKind, &Position<DVec2>)>();
+        q.iter(&sim.world)
+            .filter(|(k, _)| k.is_fluid())
+            .map(|(_, p)| p.0)
+            .collect()
+    };
+    let before = fluid_positions(&mut sim);
+    let fault = sim
+        .step()
+        .expect_err("the device gradient refuses the list");
+    assert_eq!(fault.step, 2);
+    assert_eq!(fault.stage, "corrector");
+    assert!(
+        fault.message.contains("pressure gradient") && fault.message.contains("neighbour list"),
+        "{}",
+        fault.message
+    );
+    assert_eq!(fluid_positions(&mut sim), before);
+    assert_eq!(sim.steps(), 1);
+    assert!(sim.step().is_err(), "a faulted simulation stays stopped");
+}
