@@ -454,3 +454,32 @@ fn the_transfer_count_is_every_byte_that_crossed() {
         }
     );
 }
+
+/// Every kernel but the device assembly binds at most 8 storage buffers (the least an
+/// adapter may allow), so the GPU backend runs on any adapter; the device assembly (9) is
+/// compiled only where the adapter allows it, and its absence is an error that says so.
+/// lavapipe allows more: every kernel is compiled there.
+#[test]
+fn kernels_fit_the_smallest_storage_buffer_limit() {
+    use gpu::device::shaders::ALL;
+    let over: Vec<(&str, u32)> = ALL
+        .iter()
+        .filter(|k| k.storage_buffers() > 8)
+        .map(|k| (k.name, k.storage_buffers()))
+        .collect();
+    assert_eq!(over, vec![("ppe_assemble", 9)]);
+    let Some(gpu) = device() else { return };
+    let ctx = gpu.context();
+    for k in ALL {
+        assert_eq!(
+            ctx.has_kernel(k.name),
+            k.storage_buffers() <= ctx.limits.max_storage_buffers_per_shader_stage,
+            "{}",
+            k.name
+        );
+    }
+    assert!(
+        ctx.has_kernel("ppe_assemble"),
+        "lavapipe and GPUs bind more than 8"
+    );
+}

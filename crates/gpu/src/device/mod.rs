@@ -142,9 +142,14 @@ impl GpuContext {
             adapter: adapter_info.name.clone(),
             reason: e.to_string(),
         })?;
+        // A kernel that binds more storage buffers than the adapter allows is left out (the
+        // device assembly binds 9; the WebGPU minimum, and some DX12 hardware, is 8): the
+        // code that needs it reports that instead ([`GpuContext::has_kernel`]).
         let mut pipelines = HashMap::new();
         for k in shaders::ALL {
-            pipelines.insert(k.name, compile(&device, k));
+            if k.storage_buffers() <= limits.max_storage_buffers_per_shader_stage {
+                pipelines.insert(k.name, compile(&device, k));
+            }
         }
         Ok(Self {
             device,
@@ -199,6 +204,11 @@ impl GpuContext {
 
     pub fn pipeline(&self, name: &str) -> &wgpu::ComputePipeline {
         &self.pipelines[name]
+    }
+
+    /// Whether kernel `name` was compiled for this adapter (see [`GpuContext::open`]).
+    pub fn has_kernel(&self, name: &str) -> bool {
+        self.pipelines.contains_key(name)
     }
 
     /// Largest storage buffer one binding may hold, bytes.

@@ -268,6 +268,14 @@ impl MatrixFreeOperator {
                 self.rows
             )));
         }
+        if !ctx.has_kernel("ppe_assemble") {
+            return Err(GpuError::Device(format!(
+                "this adapter binds at most {} storage buffers per kernel and the device \
+                 assembly needs {}: use gpu.operator Assembled or MatrixFree",
+                ctx.limits.max_storage_buffers_per_shader_stage,
+                super::shaders::PPE_ASSEMBLE.storage_buffers()
+            )));
+        }
         // The lo parts of the positions (pv holds their f32 roundings, the hi parts) and
         // the constants with the periods split likewise.
         let mut xlo = vec![[0f32; 4]; p.volumes_m3.len()];

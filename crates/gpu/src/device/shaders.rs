@@ -36,6 +36,13 @@ pub struct KernelSource {
     pub body: &'static str,
 }
 
+impl KernelSource {
+    /// Storage buffers the kernel binds (an adapter may bind as few as 8 per kernel).
+    pub fn storage_buffers(&self) -> u32 {
+        self.body.matches("var<storage").count() as u32
+    }
+}
+
 /// y = A x for a CSR matrix, one thread per row. A matrix larger than one storage binding is
 /// split into row blocks: `prm.c` is the block's first row, its `row_start` counts from the
 /// block's first nonzero, and `col`/`vals` hold only the block.
