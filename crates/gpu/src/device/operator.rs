@@ -248,11 +248,12 @@ impl MatrixFreeOperator {
 
     /// Form the operator's matrix on the device (kernel `ppe_assemble`) into `m`, in CSR,
     /// from what the last [`MatrixFreeOperator::upload`] of `p` put there: the particles and
-    /// the list (its own or the backend's resident copy). Only the row starts cross the
-    /// host link (4 bytes per row each way: the lengths counted on the device come back,
-    /// the row starts go down) and the lo parts of the positions
-    /// (16 bytes per particle), not the 8 bytes per nonzero of an uploaded matrix. The
-    /// values are the matrix-free operator's coefficients, from split positions.
+    /// the list (its own or the backend's resident copy). Besides what `upload` sent, only
+    /// the row lengths and starts cross the host link (4 bytes per row each way: the
+    /// lengths counted on the device come back, the starts go down) and the lo parts of
+    /// the positions (16 bytes per particle), not the 8 bytes per nonzero of an uploaded
+    /// matrix. The values are the matrix-free operator's coefficients, from split
+    /// positions.
     pub fn assemble(
         &mut self,
         ctx: &GpuContext,

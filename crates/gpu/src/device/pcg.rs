@@ -168,10 +168,12 @@ pub struct DevicePcg {
     /// Ones, for the sums of the mean removal.
     ones: DeviceArray,
     /// How the particle-level products are taken (the case's `gpu.operator`). With
-    /// `MatrixFree`, [`DevicePcg::set_particles`] must be called before each solve.
+    /// `MatrixFree` or `DeviceAssembled`, [`DevicePcg::set_particles`] must be called
+    /// before each solve.
     pub operator: DeviceOperator,
     /// The particle matrix (split into row blocks when it exceeds one binding); not
-    /// uploaded under `DeviceOperator::MatrixFree`.
+    /// used under `DeviceOperator::MatrixFree`, formed on the device under
+    /// `DeviceAssembled`.
     pub a0: DeviceMatrix,
     /// The matrix-free operator of the particles of the next solve.
     matrix_free: MatrixFreeOperator,
@@ -235,8 +237,10 @@ impl DevicePcg {
         &self.ctx
     }
 
-    /// Upload the particles, positions and neighbour list of the next solve's PPE, for the
-    /// matrix-free operator (`DeviceOperator::MatrixFree`; a no-op otherwise).
+    /// Upload the particles, positions and neighbour list of the next solve's PPE (unless
+    /// the backend's resident list is given), for the matrix-free operator
+    /// (`DeviceOperator::MatrixFree`), or to form the matrix from them on the device
+    /// (`DeviceOperator::DeviceAssembled`); a no-op for `Assembled`.
     pub fn set_particles(&mut self, p: &PpeParticles<'_>) -> Result<(), GpuError> {
         if self.operator != DeviceOperator::Assembled {
             let t = Instant::now();
