@@ -68,17 +68,12 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         sim.step().expect("warm-up step");
     }
     let t0 = sim.world.resource::<StageTimers>().clone();
-    let device = sim.world.resource::<isph::gpu::Backend>().device();
-    let moved0 = device.as_ref().map(|d| d.transferred()).unwrap_or_default();
     let it0 = sim.world.resource::<SolverStats>().iterations_total;
     let wall = Instant::now();
     for _ in 0..steps {
         sim.step().expect("step");
     }
     let wall_s = wall.elapsed().as_secs_f64();
-    // What crossed the host link in the timed steps: device-independent, so lavapipe's
-    // count is a GPU's (a floor on the step's time at the link's bandwidth).
-    let moved = device.as_ref().map(|d| d.transferred()).unwrap_or_default() - moved0;
     let t1 = sim.world.resource::<StageTimers>().clone();
     let its = sim.world.resource::<SolverStats>().iterations_total - it0;
     let fluid = sim.particle_counts.fluid as f64;
@@ -107,12 +102,21 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         host_bytes / fluid,
         peak_rss / fluid,
     );
+    // What crossed the host link in the timed steps, by stage: device-independent, so
+    // lavapipe's count is a GPU's (a floor on the step's time at the link's bandwidth).
+    let per = fluid * steps as f64;
+    let link: Vec<[f64; 2]> = Stage::ALL
+        .iter()
+        .map(|&s| {
+            [0, 1]
+                .map(|k| (t1.link_bytes[s as usize][k] - t0.link_bytes[s as usize][k]) as f64 / per)
+        })
+        .collect();
     if on_gpu {
-        let per = fluid * steps as f64;
         print!(
             " to device B/particle-step {:.0}  to host B/particle-step {:.0} |",
-            moved.to_device_bytes as f64 / per,
-            moved.to_host_bytes as f64 / per
+            link.iter().map(|l| l[0]).sum::<f64>(),
+            link.iter().map(|l| l[1]).sum::<f64>()
         );
     }
     if stats.refinement_passes > 0 {
@@ -135,21 +139,11 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     }
     println!("  (wall {wall_s:.1} s, {steps} steps)");
     if on_gpu {
-        let per = fluid * steps as f64;
         print!("  host link, B per particle-step to device / to host:");
-        for s in Stage::ALL {
-            let i = s as usize;
-            let [up, down] = [0, 1].map(|k| t1.link_bytes[i][k] - t0.link_bytes[i][k]);
-            print!(
-                " {} {:.0}/{:.0}",
-                s.name(),
-                up as f64 / per,
-                down as f64 / per
-            );
+        for (s, [up, down]) in Stage::ALL.iter().zip(&link) {
+            print!(" {} {up:.0}/{down:.0}", s.name());
         }
         println!();
-    }
-    if on_gpu {
         operator_comparison(&sim);
     }
     Row {

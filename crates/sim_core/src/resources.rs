@@ -289,8 +289,9 @@ pub struct SolverStats {
     pub host_refinement_s: f64,
     /// GPU solves only: refinement passes over all solves.
     pub refinement_passes: u64,
-    /// GPU solves with the matrix-free operator that uploaded their own neighbour list; the
-    /// others read the backend's resident copy (from the second step on).
+    /// GPU solves with the matrix-free or device-assembled operator that uploaded their own
+    /// neighbour list; the others read the backend's resident copy (from the second step
+    /// on).
     pub operator_list_uploads: u64,
 }
 

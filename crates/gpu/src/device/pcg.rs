@@ -92,8 +92,8 @@ pub struct DeviceSolveInfo {
     pub device_s: f64,
     /// The multigrid lost positive definiteness (r.z <= 0) and Jacobi finished the solve.
     pub fell_back_to_jacobi: bool,
-    /// The matrix-free operator uploaded its own neighbour list for this solve (it found
-    /// no resident copy of the system's list on the device).
+    /// The matrix-free or device-assembled operator uploaded its own neighbour list for
+    /// this solve (it found no resident copy of the system's list on the device).
     pub operator_list_uploaded: bool,
 }
 
@@ -242,17 +242,18 @@ impl DevicePcg {
     /// (`DeviceOperator::MatrixFree`), or to form the matrix from them on the device
     /// (`DeviceOperator::DeviceAssembled`); a no-op for `Assembled`.
     pub fn set_particles(&mut self, p: &PpeParticles<'_>) -> Result<(), GpuError> {
+        let assemble = self.operator == DeviceOperator::DeviceAssembled;
+        if assemble && self.spmv_layout == SpmvLayout::SlicedEll {
+            return Err(GpuError::Device(
+                "gpu.operator DeviceAssembled forms a CSR matrix: gpu.spmv must be Csr or \
+                 VectorCsr, not SlicedEll"
+                    .into(),
+            ));
+        }
         if self.operator != DeviceOperator::Assembled {
             let t = Instant::now();
             self.matrix_free.upload(&self.ctx, p)?;
-            if self.operator == DeviceOperator::DeviceAssembled {
-                if self.spmv_layout == SpmvLayout::SlicedEll {
-                    return Err(GpuError::Device(
-                        "gpu.operator DeviceAssembled forms a CSR matrix: gpu.spmv must be \
-                         Csr or VectorCsr, not SlicedEll"
-                            .into(),
-                    ));
-                }
+            if assemble {
                 self.matrix_free.assemble(&self.ctx, p, &mut self.a0)?;
                 // The CSR arrays serve the vector kernel as they are.
                 self.a0.layout = self.spmv_layout;
