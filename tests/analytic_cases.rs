@@ -292,6 +292,11 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
     };
     CpuBackend.neighbour_list_into(&query, &mut reused);
     assert_eq!((&reused.start, &reused.index), (&list.start, &list.index));
+    // And into a shorter one (the list grew since the last step).
+    reused.start.truncate(3);
+    reused.index.truncate(5);
+    CpuBackend.neighbour_list_into(&query, &mut reused);
+    assert_eq!((&reused.start, &reused.index), (&list.start, &list.index));
     let image = |d: f64| d - d.round();
     let mut across = 0;
     for i in 0..positions.len() {

@@ -119,23 +119,39 @@ impl ComputeBackend for CpuBackend {
         };
         let parts: Vec<(Vec<u32>, Vec<u32>)> =
             (0..n.div_ceil(chunk)).into_par_iter().map(scan).collect();
-        // Last step's arrays are reused (their pages are already mapped): only growth
-        // allocates.
-        let total: usize = parts.iter().map(|p| p.1.len()).sum();
+        // Last step's arrays are reused (their pages are already mapped): only growth is
+        // zero-filled. Each chunk's counts and neighbours are then copied into their own
+        // stretch on all threads (a serial copy of the list was 0.06 s per step at 1 M).
         out.device_tag = 0;
-        let (start, index) = (&mut out.start, &mut out.index);
-        start.clear();
-        index.clear();
-        start.reserve(n + 1);
-        index.reserve(total);
-        start.push(0u32);
-        for (counts, idx) in parts {
-            for c in counts {
-                let last = *start.last().expect("non-empty");
-                start.push(last + c);
-            }
-            index.extend_from_slice(&idx);
+        let mut first_pair = Vec::with_capacity(parts.len() + 1);
+        first_pair.push(0usize);
+        for p in &parts {
+            first_pair.push(first_pair.last().expect("non-empty") + p.1.len());
         }
+        let total = *first_pair.last().expect("non-empty");
+        let (start, index) = (&mut out.start, &mut out.index);
+        start.resize(n + 1, 0);
+        index.resize(total, 0);
+        start[0] = 0;
+        let mut start_rest = &mut start[1..];
+        let mut index_rest = &mut index[..];
+        let mut pieces = Vec::with_capacity(parts.len());
+        for (p, &offset) in parts.iter().zip(&first_pair) {
+            let (s, sr) = std::mem::take(&mut start_rest).split_at_mut(p.0.len());
+            let (x, xr) = std::mem::take(&mut index_rest).split_at_mut(p.1.len());
+            pieces.push((p, offset, s, x));
+            (start_rest, index_rest) = (sr, xr);
+        }
+        pieces
+            .into_par_iter()
+            .for_each(|((counts, idx), offset, s, x)| {
+                let mut end = offset as u32;
+                for (s, &c) in s.iter_mut().zip(counts) {
+                    end += c;
+                    *s = end;
+                }
+                x.copy_from_slice(idx);
+            });
     }
 }
 

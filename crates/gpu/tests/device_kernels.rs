@@ -271,6 +271,17 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         let blocks = split.neighbour_list(&query);
         assert_eq!(blocks.start, dev.start);
         assert_eq!(blocks.index, dev.index);
+        // Read back into a used list (as every step builds into the last one), longer and
+        // holding other values, or shorter: the same list, nothing of the old one left.
+        for (starts, indices) in [(2 * (n + 1), 2 * dev.index.len()), (3, 5)] {
+            let mut reused = sim_core::resources::NeighbourList {
+                start: vec![7; starts],
+                index: vec![u32::MAX; indices],
+                device_tag: 0,
+            };
+            split.neighbour_list_into(&query, &mut reused);
+            assert_eq!((&reused.start, &reused.index), (&dev.start, &dev.index));
+        }
         let mut pairs = 0;
         let mut borderline = 0;
         for i in 0..n {

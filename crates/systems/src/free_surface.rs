@@ -62,32 +62,42 @@ pub fn detect_free_surface<V: Vector>(
 
 /// Breadth-first search from the free-surface particles through fluid neighbours; every fluid
 /// particle it does not reach is marked free surface. Returns how many were marked.
+///
+/// The search goes level by level, each level's frontier on all threads (a particle is
+/// claimed by whichever thread first swaps its flag): the set reached, and so the result,
+/// does not depend on the order, and no serial pass over the neighbour list is left.
 pub fn anchor_detached_groups<V: Vector>(a: &mut ParticleArrays<V>, list: &NeighbourList) -> usize {
+    use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
     let n = a.len();
-    let mut reached: Vec<bool> = (0..n)
-        .map(|i| a.kind[i].is_fluid() && a.free_surface[i])
+    let kind = &a.kind;
+    let reached: Vec<AtomicBool> = (0..n)
+        .into_par_iter()
+        .map(|i| AtomicBool::new(kind[i].is_fluid() && a.free_surface[i]))
         .collect();
-    let mut queue: std::collections::VecDeque<usize> = (0..n).filter(|&i| reached[i]).collect();
-    if queue.is_empty() {
+    let mut frontier: Vec<u32> = (0..n as u32)
+        .into_par_iter()
+        .filter(|&i| reached[i as usize].load(Relaxed))
+        .collect();
+    if frontier.is_empty() {
         // No free surface anywhere: a closed domain (periodic box, filled tank). The PPE
         // then has no Dirichlet condition and is solved up to a constant (see ppe_assembly).
         return 0;
     }
-    while let Some(i) = queue.pop_front() {
-        for &j in list.of(i) {
-            let j = j as usize;
-            if !reached[j] && a.kind[j].is_fluid() {
-                reached[j] = true;
-                queue.push_back(j);
-            }
-        }
+    while !frontier.is_empty() {
+        frontier = frontier
+            .par_iter()
+            .flat_map_iter(|&i| {
+                list.of(i as usize).iter().copied().filter(|&j| {
+                    let r = &reached[j as usize];
+                    kind[j as usize].is_fluid() && !r.load(Relaxed) && !r.swap(true, Relaxed)
+                })
+            })
+            .collect();
     }
-    let mut marked = 0;
-    for i in 0..n {
-        if a.kind[i].is_fluid() && !reached[i] {
-            a.free_surface[i] = true;
-            marked += 1;
-        }
-    }
-    marked
+    a.free_surface
+        .par_iter_mut()
+        .enumerate()
+        .filter(|(i, fs)| kind[*i].is_fluid() && !**fs && !reached[*i].load(Relaxed))
+        .map(|(_, fs)| *fs = true)
+        .count()
 }

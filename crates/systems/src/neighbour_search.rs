@@ -22,59 +22,89 @@ type ParticleQuery<'w, 's, V> = Query<
     ),
 >;
 
+/// The gather's per-step buffers, kept between steps: the sort keys and one spare array of
+/// each component type. Fresh arrays of this size cost more than their copy here (the
+/// pages are faulted in one by one: about 0.5 s per step at 1 M particles, serially), and
+/// these are about a third of the size of a copy of every component.
+#[derive(Default)]
+pub struct GatherScratch<V: Vector> {
+    keys: Vec<(u64, u64, u32)>,
+    entity: Vec<Entity>,
+    kind: Vec<ParticleKind>,
+    vector: Vec<V>,
+    scalar: Vec<f64>,
+    cell: Vec<u32>,
+}
+
+/// `field[r] = field[keys[r].2]` for every r, on all threads: the gather into the spare
+/// array, which then takes the field's place (the field's buffer becomes the spare).
+fn permute<T: Copy + Send + Sync>(
+    field: &mut Vec<T>,
+    spare: &mut Vec<T>,
+    keys: &[(u64, u64, u32)],
+) {
+    spare.clear();
+    spare.par_extend(keys.par_iter().map(|k| field[k.2 as usize]));
+    std::mem::swap(field, spare);
+}
+
 /// ECS -> packed arrays, renumbered along the Z-order curve of the cells (research item B of
 /// the source report: space-filling-curve renumbering for memory locality).
+///
+/// The components are copied in query order into the arrays (the only serial part: bevy's
+/// query is iterated on one thread), then each array is permuted into Morton order on all
+/// threads. Every buffer is last step's, so no step faults in fresh pages.
 pub fn gather_particles<V: Vector>(
     particles: ParticleQuery<V>,
     mut grid_index: ResMut<GridIndex>,
     mut arrays: ResMut<ParticleArrays<V>>,
+    mut scratch: Local<GatherScratch<V>>,
     mut timers: ResMut<StageTimers>,
 ) {
     let start = Instant::now();
     let grid = grid_index.grid.clone();
-    let n = particles.iter().len();
+    let a = &mut *arrays;
+    let s = &mut *scratch;
     // (morton code, entity bits, query order) is unique, so the order is the same on any
     // number of threads.
-    let mut records = Vec::with_capacity(n);
-    let mut keys: Vec<(u64, u64, u32)> = Vec::with_capacity(n);
+    s.keys.clear();
+    a.entity.clear();
+    a.kind.clear();
+    a.position.clear();
+    a.velocity.clear();
+    a.pressure.clear();
+    a.volume.clear();
+    a.normal.clear();
+    a.cell.clear();
+    a.density.clear();
     for (k, (entity, kind, pos, vel, p, rho, vol, normal)) in particles.iter().enumerate() {
         let c = grid.cell_of(pos.0);
-        keys.push((grid.morton(c), entity.to_bits(), k as u32));
-        records.push((
-            entity,
-            *kind,
-            pos.0,
-            vel.0,
-            p.0,
-            vol.0,
-            normal.map_or(V::zero(), |n| n.0),
-            grid.linear(c) as u32,
-            rho.0,
-        ));
+        s.keys.push((grid.morton(c), entity.to_bits(), k as u32));
+        a.entity.push(entity);
+        a.kind.push(*kind);
+        a.position.push(pos.0);
+        a.velocity.push(vel.0);
+        a.pressure.push(p.0);
+        a.volume.push(vol.0);
+        a.normal.push(normal.map_or(V::zero(), |n| n.0));
+        a.cell.push(grid.linear(c) as u32);
+        // The density is state under WCSPH (continuity equation); ISPH recomputes it.
+        a.density.push(rho.0);
     }
-    keys.par_sort_unstable();
-    let a = &mut *arrays;
-    // Each array is a gather in Morton order, filled on all threads (in place, so last
-    // step's allocation is reused).
-    macro_rules! fill {
-        ($field:ident, $idx:tt) => {
-            a.$field.clear();
-            a.$field
-                .par_extend(keys.par_iter().map(|k| records[k.2 as usize].$idx));
-        };
-    }
-    fill!(entity, 0);
-    fill!(kind, 1);
-    fill!(position, 2);
-    fill!(velocity, 3);
-    fill!(pressure, 4);
-    fill!(volume, 5);
-    fill!(normal, 6);
-    fill!(cell, 7);
-    // The density is state under WCSPH (continuity equation); ISPH recomputes it every step.
-    fill!(density, 8);
+    let n = s.keys.len();
+    s.keys.par_sort_unstable();
+    let keys = &s.keys;
+    permute(&mut a.entity, &mut s.entity, keys);
+    permute(&mut a.kind, &mut s.kind, keys);
+    permute(&mut a.position, &mut s.vector, keys);
+    permute(&mut a.velocity, &mut s.vector, keys);
+    permute(&mut a.normal, &mut s.vector, keys);
+    permute(&mut a.pressure, &mut s.scalar, keys);
+    permute(&mut a.volume, &mut s.scalar, keys);
+    permute(&mut a.density, &mut s.scalar, keys);
+    permute(&mut a.cell, &mut s.cell, keys);
     a.velocity_star.clear();
-    a.velocity_star.extend_from_slice(&a.velocity);
+    a.velocity_star.par_extend(a.velocity.par_iter().copied());
     a.acceleration.clear();
     a.acceleration.resize(n, V::zero());
     a.free_surface.resize(n, false);

@@ -95,20 +95,27 @@ pub fn assemble_ppe<V: Vector>(
     let min_det = min_renormalisation_det(V::DIM);
     // Count pass: each row holds its unknown neighbours and the diagonal, so the matrix's
     // arrays are sized once and each chunk of rows fills its own stretch of them in
-    // parallel (no per-chunk buffers to merge).
+    // parallel (no per-chunk buffers to merge). The rows are counted on all threads (a
+    // serial pass over the whole list cost 0.14 s per step at 1 M particles); only the
+    // prefix sum over the rows is serial.
     let mat = &mut ppe.matrix;
     mat.rows = m;
     mat.row_start.clear();
-    mat.row_start.push(0);
-    let mut total = 0usize;
-    for &i in rows.iter() {
-        total += 1 + list
-            .of(i as usize)
-            .iter()
-            .filter(|&&j| unknown_of[j as usize] != NOT_UNKNOWN)
-            .count();
-        mat.row_start.push(total);
+    mat.row_start.resize(m + 1, 0);
+    mat.row_start[1..]
+        .par_iter_mut()
+        .zip(rows.par_iter())
+        .for_each(|(len, &i)| {
+            *len = 1 + list
+                .of(i as usize)
+                .iter()
+                .filter(|&&j| unknown_of[j as usize] != NOT_UNKNOWN)
+                .count();
+        });
+    for r in 1..=m {
+        mat.row_start[r] += mat.row_start[r - 1];
     }
+    let total = mat.row_start[m];
     // Only the growth past last step's length is zero-filled; every entry is written below.
     mat.col.resize(total, 0);
     mat.val.resize(total, 0.0);

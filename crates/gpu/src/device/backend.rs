@@ -336,6 +336,14 @@ impl ComputeBackend for WgpuBackend {
     }
 
     fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList {
+        let mut out = NeighbourList::default();
+        self.neighbour_list_into(q, &mut out);
+        out
+    }
+
+    /// The count and fill passes on the device; the counts and the list are read back into
+    /// `out`'s arrays (last step's, so no step allocates the list afresh).
+    fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
         let NeighbourQuery {
             positions,
             dim,
@@ -393,14 +401,15 @@ impl ComputeBackend for WgpuBackend {
             n,
         );
         self.run(&[l]);
-        let c: Vec<u32> = ctx.read_words(&counts.buffer, n).expect("device readback");
-        let mut start = Vec::with_capacity(n + 1);
-        start.push(0u32);
-        for v in &c {
-            let last = *start.last().expect("non-empty");
-            start.push(last + v);
+        let start = &mut out.start;
+        start.resize(n + 1, 0);
+        start[0] = 0;
+        ctx.read_words_into(&counts.buffer, &mut start[1..])
+            .expect("device readback");
+        for i in 1..=n {
+            start[i] += start[i - 1];
         }
-        let total = *start.last().expect("non-empty") as usize;
+        let total = start[n] as usize;
         // Fill in particle blocks whose lists fit one binding (a 30 M-particle 3D list is
         // about 9 GB; Vulkan binds at most 4 GiB), into the device list that stays resident
         // for the stages on the device.
@@ -412,12 +421,12 @@ impl ComputeBackend for WgpuBackend {
         let mut resident = lock(&self.resident_list);
         resident
             .nstart
-            .upload(ctx, &start)
+            .upload(ctx, start)
             .expect("neighbour starts fit the device");
         resident
-            .plan(ctx, &start, cap)
+            .plan(ctx, start, cap)
             .expect("neighbour list fits the device");
-        let mut index: Vec<u32> = Vec::with_capacity(total);
+        out.index.resize(total, 0);
         for b in resident.blocks() {
             let words = (start[b.i1] - start[b.i0]) as usize;
             if words == 0 {
@@ -443,26 +452,18 @@ impl ComputeBackend for WgpuBackend {
                 b.i1 - b.i0,
             );
             self.run(&[l]);
-            index.extend(
-                ctx.read_words::<u32>(b.nindex.buffer(), words)
-                    .expect("device readback"),
-            );
+            let first = start[b.i0] as usize;
+            ctx.read_words_into(b.nindex.buffer(), &mut out.index[first..first + words])
+                .expect("device readback");
         }
         if !self.keep_list.load(Ordering::Relaxed) {
             // No stage on the device reads it: its memory is not held between steps.
             *resident = DeviceList::default();
-            return NeighbourList {
-                start,
-                index,
-                device_tag: 0,
-            };
+            out.device_tag = 0;
+            return;
         }
         let device_tag = NEXT_LIST_TAG.fetch_add(1, Ordering::Relaxed);
         resident.tag = device_tag;
-        NeighbourList {
-            start,
-            index,
-            device_tag,
-        }
+        out.device_tag = device_tag;
     }
 }

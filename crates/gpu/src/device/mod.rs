@@ -264,6 +264,31 @@ impl GpuContext {
         src: &wgpu::Buffer,
         len: usize,
     ) -> Result<Vec<T>, GpuError> {
+        self.map_read(src, len, |words| {
+            bytemuck::cast_slice::<u8, T>(words)[..len].to_vec()
+        })
+    }
+
+    /// Copy the first `out.len()` 32-bit words of `src` into `out`: a caller that keeps its
+    /// array between steps (the neighbour list) reads back without a fresh allocation.
+    pub fn read_words_into<T: bytemuck::Pod>(
+        &self,
+        src: &wgpu::Buffer,
+        out: &mut [T],
+    ) -> Result<(), GpuError> {
+        let len = out.len();
+        self.map_read(src, len, |words| {
+            out.copy_from_slice(&bytemuck::cast_slice::<u8, T>(words)[..len])
+        })
+    }
+
+    /// Map `len` words of `src` (at least one) through a staging buffer and hand them to `f`.
+    fn map_read<R>(
+        &self,
+        src: &wgpu::Buffer,
+        len: usize,
+        f: impl FnOnce(&[u8]) -> R,
+    ) -> Result<R, GpuError> {
         let bytes = (len.max(1) * 4) as u64;
         self.transferred_bytes[1].fetch_add(bytes, std::sync::atomic::Ordering::Relaxed);
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -289,7 +314,7 @@ impl GpuContext {
         rx.recv()
             .map_err(|e| GpuError::Device(e.to_string()))?
             .map_err(|e| GpuError::Device(e.to_string()))?;
-        let out = bytemuck::cast_slice::<u8, T>(&slice.get_mapped_range())[..len].to_vec();
+        let out = f(&slice.get_mapped_range());
         staging.unmap();
         Ok(out)
     }

@@ -275,7 +275,7 @@ impl MultigridPreconditioner {
 
 fn inverse_diagonal(a: &CsrMatrix) -> Vec<f64> {
     a.diagonal()
-        .iter()
+        .par_iter()
         .map(|d| if *d > 0.0 { 1.0 / d } else { 0.0 })
         .collect()
 }
