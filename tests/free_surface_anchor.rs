@@ -15,19 +15,21 @@ fn particles(
     radius: f64,
 ) -> (ParticleArrays<DVec2>, NeighbourList) {
     let n = points.len();
-    let mut a = ParticleArrays::<DVec2>::default();
-    a.position = points.iter().map(|p| DVec2::new(p[0], p[1])).collect();
-    a.kind = wall
-        .iter()
-        .map(|&w| {
-            if w {
-                ParticleKind::Wall
-            } else {
-                ParticleKind::Fluid
-            }
-        })
-        .collect();
-    a.free_surface = vec![false; n];
+    let a = ParticleArrays::<DVec2> {
+        position: points.iter().map(|p| DVec2::new(p[0], p[1])).collect(),
+        kind: wall
+            .iter()
+            .map(|&w| {
+                if w {
+                    ParticleKind::Wall
+                } else {
+                    ParticleKind::Fluid
+                }
+            })
+            .collect(),
+        free_surface: vec![false; n],
+        ..Default::default()
+    };
     let mut list = NeighbourList {
         start: vec![0],
         index: Vec::new(),
