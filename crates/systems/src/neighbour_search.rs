@@ -24,8 +24,8 @@ type ParticleQuery<'w, 's, V> = Query<
 
 /// The gather's per-step buffers, kept between steps: the sort keys and one spare array of
 /// each component type. Fresh arrays of this size cost more than their copy here (the
-/// pages are faulted in one by one: about 0.5 s per step at 1 M particles, serially), and
-/// these are about a third of the size of a copy of every component.
+/// pages are faulted in one by one: about 0.5 s per step at 1 M particles), and these are
+/// about a third of the size of a copy of every component.
 #[derive(Default)]
 pub struct GatherScratch<V: Vector> {
     keys: Vec<(u64, u64, u32)>,
@@ -48,12 +48,19 @@ fn permute<T: Copy + Send + Sync>(
     std::mem::swap(field, spare);
 }
 
+/// Copy `src` (one table's components) into `dst` on all threads.
+fn copy_in<T: Send + Sync, U: Send>(dst: &mut [U], src: &[T], f: impl Fn(&T) -> U + Sync) {
+    dst.par_iter_mut()
+        .zip(src.par_iter())
+        .for_each(|(d, s)| *d = f(s));
+}
+
 /// ECS -> packed arrays, renumbered along the Z-order curve of the cells (research item B of
 /// the source report: space-filling-curve renumbering for memory locality).
 ///
-/// The components are copied in query order into the arrays (the only serial part: bevy's
-/// query is iterated on one thread), then each array is permuted into Morton order on all
-/// threads. Every buffer is last step's, so no step faults in fresh pages.
+/// The components are copied table by table (bevy's contiguous access: each table's
+/// components as slices) into last step's arrays, then each array is permuted into Morton
+/// order, both on all threads. No step faults in fresh pages.
 pub fn gather_particles<V: Vector>(
     particles: ParticleQuery<V>,
     mut grid_index: ResMut<GridIndex>,
@@ -65,31 +72,51 @@ pub fn gather_particles<V: Vector>(
     let grid = grid_index.grid.clone();
     let a = &mut *arrays;
     let s = &mut *scratch;
-    // (morton code, entity bits, query order) is unique, so the order is the same on any
-    // number of threads.
-    s.keys.clear();
-    a.entity.clear();
-    a.kind.clear();
-    a.position.clear();
-    a.velocity.clear();
-    a.pressure.clear();
-    a.volume.clear();
-    a.normal.clear();
-    a.cell.clear();
-    a.density.clear();
-    for (k, (entity, kind, pos, vel, p, rho, vol, normal)) in particles.iter().enumerate() {
-        let c = grid.cell_of(pos.0);
-        s.keys.push((grid.morton(c), entity.to_bits(), k as u32));
-        a.entity.push(entity);
-        a.kind.push(*kind);
-        a.position.push(pos.0);
-        a.velocity.push(vel.0);
-        a.pressure.push(p.0);
-        a.volume.push(vol.0);
-        a.normal.push(normal.map_or(V::zero(), |n| n.0));
-        a.cell.push(grid.linear(c) as u32);
+    let tables: Vec<_> = particles
+        .contiguous_iter()
+        .expect("the particle components are table components (dense queries)")
+        .collect();
+    let n: usize = tables.iter().map(|t| t.0.len()).sum();
+    // Only growth past last step's length is filled here; every entry is written below.
+    s.keys.resize(n, (0, 0, 0));
+    a.entity.resize(n, Entity::PLACEHOLDER);
+    a.kind.resize(n, ParticleKind::Fluid);
+    a.position.resize(n, V::zero());
+    a.velocity.resize(n, V::zero());
+    a.pressure.resize(n, 0.0);
+    a.volume.resize(n, 0.0);
+    a.normal.resize(n, V::zero());
+    a.cell.resize(n, 0);
+    a.density.resize(n, 0.0);
+    let mut first = 0;
+    for (entity, kind, pos, vel, p, rho, vol, normal) in tables {
+        let r = first..first + entity.len();
+        // (morton code, entity bits, query order) is unique, so the order is the same on
+        // any number of threads.
+        s.keys[r.clone()]
+            .par_iter_mut()
+            .zip(a.cell[r.clone()].par_iter_mut())
+            .enumerate()
+            .for_each(|(k, (key, cell))| {
+                let c = grid.cell_of(pos[k].0);
+                *key = (grid.morton(c), entity[k].to_bits(), (first + k) as u32);
+                *cell = grid.linear(c) as u32;
+            });
+        copy_in(&mut a.entity[r.clone()], entity, |e| *e);
+        copy_in(&mut a.kind[r.clone()], kind, |k| *k);
+        copy_in(&mut a.position[r.clone()], pos, |x| x.0);
+        copy_in(&mut a.velocity[r.clone()], vel, |u| u.0);
+        copy_in(&mut a.pressure[r.clone()], p, |p| p.0);
+        copy_in(&mut a.volume[r.clone()], vol, |v| v.0);
+        match normal {
+            Some(normal) => copy_in(&mut a.normal[r.clone()], normal, |n| n.0),
+            None => a.normal[r.clone()]
+                .par_iter_mut()
+                .for_each(|n| *n = V::zero()),
+        }
         // The density is state under WCSPH (continuity equation); ISPH recomputes it.
-        a.density.push(rho.0);
+        copy_in(&mut a.density[r.clone()], rho, |d| d.0);
+        first = r.end;
     }
     let n = s.keys.len();
     s.keys.par_sort_unstable();

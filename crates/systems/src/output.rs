@@ -4,6 +4,7 @@
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
 use sim_core::prelude::*;
+use std::sync::atomic::{AtomicU32, Ordering::Relaxed};
 use std::time::Instant;
 
 pub fn advance_clock(mut clock: ResMut<SimClock>, mut timers: ResMut<StageTimers>) {
@@ -139,6 +140,7 @@ type ScatterQuery<'w, 's, V> = Query<
     'w,
     's,
     (
+        Entity,
         &'static mut Position<V>,
         &'static mut Velocity<V>,
         &'static mut Pressure,
@@ -148,22 +150,67 @@ type ScatterQuery<'w, 's, V> = Query<
 >;
 
 /// Packed arrays -> ECS components of the fluid particles (boundary particles do not move).
+///
+/// Table by table (bevy's contiguous access) and on all threads: each entity finds its
+/// place in the arrays through `slot` (the arrays' index by entity index, rebuilt each
+/// step and kept), where a lookup of each entity's table row was one thread's work
+/// (about 90 ms per step at 1 M particles).
 pub fn scatter_particles<V: Vector>(
     arrays: Res<ParticleArrays<V>>,
     mut particles: ScatterQuery<V>,
+    mut slot: Local<Vec<AtomicU32>>,
     mut timers: ResMut<StageTimers>,
 ) {
     let start = Instant::now();
-    for i in 0..arrays.len() {
-        if !arrays.kind[i].is_fluid() {
-            continue;
-        }
-        if let Ok((mut x, mut u, mut p, mut rho, mut fs)) = particles.get_mut(arrays.entity[i]) {
-            x.0 = arrays.position[i];
-            u.0 = arrays.velocity[i];
-            p.0 = arrays.pressure[i];
-            rho.0 = arrays.density[i];
-            fs.0 = arrays.free_surface[i];
+    let a = &*arrays;
+    let slots = a
+        .entity
+        .par_iter()
+        .map(|e| e.index_u32() as usize + 1)
+        .max()
+        .unwrap_or(0);
+    if slot.len() < slots {
+        slot.resize_with(slots, || AtomicU32::new(u32::MAX));
+    }
+    slot.par_iter().for_each(|s| s.store(u32::MAX, Relaxed));
+    a.entity
+        .par_iter()
+        .enumerate()
+        .filter(|(i, _)| a.kind[*i].is_fluid())
+        .for_each(|(i, e)| slot[e.index_u32() as usize].store(i as u32, Relaxed));
+    // The arrays' particle of each table row, if it is one of the fluid's.
+    let index_of = |e: &Entity| -> Option<usize> {
+        let i = slot.get(e.index_u32() as usize)?.load(Relaxed);
+        (i != u32::MAX && a.entity[i as usize] == *e).then_some(i as usize)
+    };
+    let tables = particles
+        .contiguous_iter_mut()
+        .expect("the particle components are table components (dense queries)");
+    for (entity, mut x, mut u, mut p, mut rho, mut fs) in tables {
+        x.bypass_change_detection()
+            .par_iter_mut()
+            .zip(u.bypass_change_detection().par_iter_mut())
+            .zip(p.bypass_change_detection().par_iter_mut())
+            .zip(rho.bypass_change_detection().par_iter_mut())
+            .zip(fs.bypass_change_detection().par_iter_mut())
+            .zip(entity.par_iter())
+            .for_each(|(((((x, u), p), rho), fs), e)| {
+                if let Some(i) = index_of(e) {
+                    x.0 = a.position[i];
+                    u.0 = a.velocity[i];
+                    p.0 = a.pressure[i];
+                    rho.0 = a.density[i];
+                    fs.0 = a.free_surface[i];
+                }
+            });
+        // bevy marks contiguous writes a table at a time: a table holding a fluid particle
+        // is marked changed as a whole (walls that share it included).
+        if entity.par_iter().any(|e| index_of(e).is_some()) {
+            x.mark_all_as_changed();
+            u.mark_all_as_changed();
+            p.mark_all_as_changed();
+            rho.mark_all_as_changed();
+            fs.mark_all_as_changed();
         }
     }
     let elapsed = start.elapsed().as_secs_f64();
