@@ -339,3 +339,26 @@ fn failed_run_keeps_its_outputs() {
     let (header, _) = common::read_probes(&dir.join("probes.csv"));
     assert_eq!(header[0], "t");
 }
+
+#[test]
+fn the_gpu_benchmark_refuses_bad_options_before_running() {
+    for (args, names) in [
+        (&["--steps", "x"][..], "--steps"),
+        (&["--particles", "1e6,abc"][..], "--particles"),
+        (&["--particles", "0"][..], "--particles"),
+        (&["--backends", "tpu"][..], "--backends"),
+        (&["--operator", "dense"][..], "--operator"),
+        (&["--bogus", "3"][..], "--bogus"),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_gpu_bench"))
+            .args(args)
+            .output()
+            .expect("gpu_bench runs");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(names), "{args:?} names {names}: {stderr}");
+        // Refused before the device is opened or a case is built.
+        assert!(out.stdout.is_empty(), "{args:?} printed a report");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+}

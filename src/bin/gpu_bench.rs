@@ -152,58 +152,70 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     }
 }
 
-fn arg<'a>(args: &'a [String], key: &str) -> Option<&'a str> {
-    args.iter()
-        .position(|a| a == key)
-        .and_then(|i| args.get(i + 1))
-        .map(|s| s.as_str())
+/// The report's options: every value is checked before anything runs, and a bad one stops
+/// with clap's message naming the option and a non-zero exit.
+#[derive(clap::Parser)]
+#[command(
+    about = "GPU benchmark report: dam_break_3d with CG and MGCG on the GPU and CPU backends"
+)]
+struct Args {
+    /// Fluid-particle counts, comma-separated numbers, or `max` (the largest that fits,
+    /// from the bytes per particle of a GPU MGCG count before it).
+    #[arg(long, value_delimiter = ',', default_value = "1e6,4e6,max", value_parser = parse_count)]
+    particles: Vec<String>,
+    /// Timed steps per row.
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Untimed steps before them.
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
+    #[arg(long, value_delimiter = ',', default_value = "gpu,cpu", value_parser = ["gpu", "cpu"])]
+    backends: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "mgcg,cg", value_parser = ["mgcg", "cg"])]
+    solvers: Vec<String>,
+    /// The device solve's matrix layout (`gpu.spmv`; every layout's product is timed anyway).
+    #[arg(long, default_value = "csr", value_parser = ["csr", "sell", "vector"])]
+    spmv: String,
+    /// The device solve's particle-level operator (`gpu.operator`).
+    #[arg(long, default_value = "assembled", value_parser = ["assembled", "matrix-free", "device-assembled"])]
+    operator: String,
+    /// Where the corrector's gradient, the viscosity and the shifting run under the GPU
+    /// backend (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`).
+    #[arg(long, default_value = "device", value_parser = ["device", "host"])]
+    stages: String,
+    /// Device memory for `max`, GB (else what nvidia-smi reports).
+    #[arg(long, value_name = "GB")]
+    device_memory_gb: Option<f64>,
+}
+
+/// A count: `max` or a positive number of fluid particles.
+fn parse_count(s: &str) -> Result<String, String> {
+    match s.parse::<f64>() {
+        _ if s == "max" => Ok(s.to_string()),
+        Ok(n) if n >= 1.0 && n.is_finite() => Ok(s.to_string()),
+        _ => Err(format!(
+            "`{s}` is neither a positive number of particles nor `max`"
+        )),
+    }
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let counts = arg(&args, "--particles")
-        .unwrap_or("1e6,4e6,max")
-        .to_string();
-    let steps: usize = arg(&args, "--steps").map_or(5, |s| s.parse().expect("--steps N"));
-    let warmup: usize = arg(&args, "--warmup").map_or(2, |s| s.parse().expect("--warmup N"));
-    let backends: Vec<String> = arg(&args, "--backends")
-        .unwrap_or("gpu,cpu")
-        .split(',')
-        .map(String::from)
-        .collect();
-    let solvers: Vec<String> = arg(&args, "--solvers")
-        .unwrap_or("mgcg,cg")
-        .split(',')
-        .map(String::from)
-        .collect();
-    // The layout of the device solve's matrices (every layout's product is timed anyway).
-    let spmv = match arg(&args, "--spmv").unwrap_or("csr") {
-        "csr" => "Csr",
+    let args = <Args as clap::Parser>::parse();
+    let (steps, warmup) = (args.steps, args.warmup);
+    let (backends, solvers) = (&args.backends, &args.solvers);
+    let spmv = match args.spmv.as_str() {
         "sell" => "SlicedEll",
         "vector" => "VectorCsr",
-        other => {
-            eprintln!("error: --spmv {other}: expected csr, sell or vector");
-            std::process::exit(2);
-        }
+        _ => "Csr",
     };
-    let operator = match arg(&args, "--operator").unwrap_or("assembled") {
-        "assembled" => "Assembled",
+    let operator = match args.operator.as_str() {
         "matrix-free" => "MatrixFree",
         "device-assembled" => "DeviceAssembled",
-        other => {
-            eprintln!(
-                "error: --operator {other}: expected assembled, matrix-free or device-assembled"
-            );
-            std::process::exit(2);
-        }
+        _ => "Assembled",
     };
-    let stages = match arg(&args, "--stages").unwrap_or("device") {
-        "device" => "Device",
+    let stages = match args.stages.as_str() {
         "host" => "Host",
-        other => {
-            eprintln!("error: --stages {other}: expected device or host");
-            std::process::exit(2);
-        }
+        _ => "Device",
     };
     let gpu = WgpuBackend::shared();
     match &gpu {
@@ -223,11 +235,9 @@ fn main() {
         Err(e) => println!("device: none ({e}); CPU rows only"),
     }
     println!("CPU threads: {}", rayon::current_num_threads());
-    let device_memory_gb: Option<f64> = arg(&args, "--device-memory-gb")
-        .map(|s| s.parse().expect("--device-memory-gb G"))
-        .or_else(nvidia_smi_memory_gb);
+    let device_memory_gb: Option<f64> = args.device_memory_gb.or_else(nvidia_smi_memory_gb);
     let mut measured: Option<Row> = None;
-    for count in counts.split(',') {
+    for count in &args.particles {
         let n = if count == "max" {
             let (Some(row), Some(gb)) = (&measured, device_memory_gb) else {
                 println!("max: needs a measured GPU MGCG count before it and the device memory (--device-memory-gb G)");
@@ -241,12 +251,12 @@ fn main() {
             );
             n
         } else {
-            count.parse::<f64>().expect("--particles: numbers or max")
+            count.parse::<f64>().expect("checked by parse_count")
         };
         let spacing_m = (FLUID_VOLUME_M3 / n).cbrt();
-        for solver in &solvers {
+        for solver in solvers {
             let c = case(spacing_m, solver, spmv, operator, stages);
-            for backend in &backends {
+            for backend in backends {
                 let label = format!("{backend} {solver}");
                 let b = match backend.as_str() {
                     "gpu" => match &gpu {
