@@ -55,21 +55,33 @@ fn report(label: &str, case: Case, warmup: usize, steps: usize) {
     println!("  (wall {wall_s:.1} s for {steps} steps)");
 }
 
+/// The report's options (a bad value stops with clap's message and exit 2).
+#[derive(clap::Parser)]
+#[command(about = "Per-stage benchmark report of the dam breaks on the CPU")]
+struct Args {
+    /// Timed steps per scene.
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// The pressure solver of every scene, as in a case file (`Mgcg(levels: 3)`).
+    #[arg(long, value_name = "RON")]
+    solver: Option<String>,
+    /// Also run dam_break_2d at about 20k fluid particles to T = 3.5.
+    #[arg(long)]
+    time_to_solution: bool,
+}
+
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let steps = args
-        .iter()
-        .position(|a| a == "--steps")
-        .and_then(|k| args.get(k + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5usize);
+    let args = <Args as clap::Parser>::parse();
+    let steps = args.steps;
     let mut extra: Vec<String> = vec![];
-    if let Some(solver) = args
-        .iter()
-        .position(|a| a == "--solver")
-        .and_then(|k| args.get(k + 1))
-    {
+    if let Some(solver) = &args.solver {
         extra.push(format!("solver={solver}"));
+        // A solver that does not parse or validate stops here, named, before any scene.
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron");
+        if let Err(e) = Case::load_with_overrides(&path, &extra) {
+            eprintln!("error: --solver {solver}: {e}");
+            std::process::exit(2);
+        }
     }
     let with = |mut v: Vec<String>| {
         v.extend(extra.iter().cloned());
@@ -99,7 +111,7 @@ fn main() {
         3,
         steps,
     );
-    if args.iter().any(|a| a == "--time-to-solution") {
+    if args.time_to_solution {
         let c = case(
             "dam_break_2d.ron",
             &with(vec![format!("spacing_m={}", a / 100.0)]),

@@ -351,38 +351,72 @@ fn run(f: &Frozen, m: Method, bandwidth_b_s: f64, opts: &Options) -> Row {
     }
 }
 
+/// The study's options (a bad value stops with clap's message and exit 2).
+#[derive(clap::Parser)]
+#[command(about = "MGCG level study: iterations, time and memory against CG and Jacobi-PCG")]
+struct Args {
+    /// Smaller scenes only (up to 70,000 fluid particles unless --max-fluid).
+    #[arg(long)]
+    quick: bool,
+    /// Largest fluid-particle count studied.
+    #[arg(long)]
+    max_fluid: Option<usize>,
+    /// Time of the late (fragmented) dam-break state, s.
+    #[arg(long, default_value_t = 1.0)]
+    late_time: f64,
+    /// Least fill of a cell to be a fluid unknown of the re-discretised levels.
+    #[arg(long, default_value_t = 0.25)]
+    min_fill: f64,
+    #[arg(long, default_value = "galerkin", value_parser = ["galerkin", "rediscretised"])]
+    operator: String,
+    /// Jacobi sweeps before and after each coarse correction.
+    #[arg(long, default_value_t = 2)]
+    smooth: usize,
+    /// Coarse corrections per level (1: V-cycle, 2: W-cycle).
+    #[arg(long, default_value_t = 2)]
+    gamma: usize,
+    /// Only the MGCG rows (no CG, no Jacobi-PCG).
+    #[arg(long)]
+    only_mgcg: bool,
+    /// Folder of the csv and the chart.
+    #[arg(long, default_value = "docs")]
+    out: PathBuf,
+    /// Only redraw the chart from this csv.
+    #[arg(long, value_name = "CSV")]
+    chart_from: Option<PathBuf>,
+    /// Comma-separated scenes: 2d_early, 2d_late, 3d_early.
+    #[arg(long, default_value = "2d_early,2d_late,3d_early")]
+    scenes: String,
+    /// Rebuild the late state instead of reading the cached one.
+    #[arg(long)]
+    fresh: bool,
+}
+
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|k| args.get(k + 1))
-            .cloned()
-    };
-    let quick = args.iter().any(|a| a == "--quick");
-    let max_fluid: usize = value("--max-fluid")
-        .and_then(|s| s.parse().ok())
+    let args = <Args as clap::Parser>::parse();
+    let quick = args.quick;
+    let max_fluid: usize = args
+        .max_fluid
         .unwrap_or(if quick { 70_000 } else { 1_100_000 });
-    let late_time_s: f64 = value("--late-time")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1.0);
-    let min_fill: f64 = value("--min-fill")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0.25);
+    let late_time_s = args.late_time;
+    let min_fill = args.min_fill;
     let opts = Options {
-        operator: match value("--operator").as_deref() {
-            Some("rediscretised") => CellOperator::Rediscretised,
+        operator: match args.operator.as_str() {
+            "rediscretised" => CellOperator::Rediscretised,
             _ => CellOperator::Galerkin,
         },
-        smooth: value("--smooth").and_then(|s| s.parse().ok()).unwrap_or(2),
-        gamma: value("--gamma").and_then(|s| s.parse().ok()).unwrap_or(2),
+        smooth: args.smooth,
+        gamma: args.gamma,
         min_fill,
     };
-    let only_mg = args.iter().any(|a| a == "--only-mgcg");
-    let out = PathBuf::from(value("--out").unwrap_or_else(|| "docs".into()));
-    std::fs::create_dir_all(&out).expect("output folder");
-    if let Some(csv) = value("--chart-from") {
-        match read_points(std::path::Path::new(&csv)) {
+    let only_mg = args.only_mgcg;
+    let out = args.out.clone();
+    if let Err(e) = std::fs::create_dir_all(&out) {
+        eprintln!("error: --out {}: {e}", out.display());
+        std::process::exit(1);
+    }
+    if let Some(csv) = &args.chart_from {
+        match read_points(csv) {
             Ok(points) => write_chart(&points, &out),
             Err(e) => {
                 eprintln!("error: {e}");
@@ -468,7 +502,7 @@ fn main() {
             rows.push(r);
         }
     };
-    let scenes = value("--scenes").unwrap_or_else(|| "2d_early,2d_late,3d_early".into());
+    let scenes = args.scenes.clone();
     for per_a in [90.0, 180.0, 360.0, 720.0] {
         if 2.0 * per_a * per_a > max_fluid as f64 || !scenes.contains("2d_early") {
             continue;
@@ -479,7 +513,7 @@ fn main() {
         );
     }
     let base = if scenes.contains("2d_late") {
-        late_base(late_time_s, args.iter().any(|a| a == "--fresh"))
+        late_base(late_time_s, args.fresh)
     } else {
         (vec![], vec![])
     };

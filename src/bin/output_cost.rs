@@ -26,26 +26,36 @@ fn dir_bytes(dir: &Path) -> u64 {
         .sum()
 }
 
+/// The report's options (a bad value stops with clap's message and exit 2).
+#[derive(clap::Parser)]
+#[command(about = "What writing the outputs costs a run of the default dam break")]
+struct Args {
+    /// Simulated time of each run, s.
+    #[arg(long, value_name = "T", default_value_t = 0.1)]
+    until: f64,
+    /// Runs of each configuration (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Case overrides, as `isph run --set KEY=VALUE`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|k| args.get(k + 1))
-            .cloned()
-    };
-    let until: f64 = value("--until").map_or(0.1, |s| s.parse().expect("--until T"));
-    let repeats: usize = value("--repeats").map_or(3, |s| s.parse().expect("--repeats N"));
-    let overrides: Vec<String> = args
-        .windows(2)
-        .filter(|w| w[0] == "--set")
-        .map(|w| w[1].clone())
-        .collect();
+    let args = <Args as clap::Parser>::parse();
+    let (until, repeats, overrides) = (args.until, args.repeats, args.overrides);
+    if !(until > 0.0) || repeats == 0 {
+        eprintln!("error: --until must be a positive time and --repeats at least 1");
+        std::process::exit(2);
+    }
     let case_path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron");
-    let frame_interval_s = Case::load_with_overrides(&case_path, &overrides)
-        .expect("case")
-        .output
-        .frame_interval_s;
+    let frame_interval_s = match Case::load_with_overrides(&case_path, &overrides) {
+        Ok(case) => case.output.frame_interval_s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    };
     let root = std::env::temp_dir().join(format!("isph-output-cost-{}", std::process::id()));
     // (label, rrd, vtk, pictures, checkpoint every frame interval)
     let configs = [

@@ -8,16 +8,21 @@
 use isph::prelude::*;
 use std::time::Instant;
 
+/// The report's options (a bad value stops with clap's message and exit 2).
+#[derive(clap::Parser)]
+#[command(about = "What each optional physics system costs a step of the default dam break")]
+struct Args {
+    /// Steps of each run.
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    /// Runs of each variant (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+}
+
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let arg = |name: &str, default: usize| {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(default)
-    };
-    let (steps, repeats) = (arg("--steps", 100), arg("--repeats", 3));
+    let args = <Args as clap::Parser>::parse();
+    let (steps, repeats) = (args.steps, args.repeats);
     let variants: [(&str, &[&str]); 4] = [
         ("default (gravity, viscosity, shifting)", &[]),
         ("no viscosity", &["viscosity=false"]),
