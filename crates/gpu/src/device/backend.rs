@@ -7,6 +7,7 @@
 use super::list::{DeviceList, PairArrays};
 use super::{GpuContext, GpuError, Launch, Params, View};
 use crate::{ComputeBackend, NeighbourQuery};
+use rayon::prelude::*;
 use sim_core::linalg::CsrMatrix;
 use sim_core::resources::NeighbourList;
 use std::num::NonZeroU64;
@@ -358,14 +359,18 @@ impl ComputeBackend for WgpuBackend {
         // Coordinates relative to the grid origin keep f32's relative precision for the
         // pair distances (a tank far from the origin would lose digits otherwise).
         let rel: Vec<f32> = positions
-            .chunks(dim)
-            .flat_map(|p| (0..dim).map(move |k| (p[k] - grid.origin_m[k]) as f32))
+            .par_iter()
+            .enumerate()
+            .map(|(i, &x)| (x - grid.origin_m[i % dim]) as f32)
             .collect();
         let tp = self.temp("positions", &rel);
         let tcell = self.temp("cells", cell_of);
-        let w: Vec<u32> = wants.iter().map(|&b| b as u32).collect();
+        let w: Vec<u32> = wants.par_iter().map(|&b| b as u32).collect();
         let tw = self.temp("wants", &w);
-        let ranges: Vec<u32> = cell_range.iter().flat_map(|&(a, b)| [a, b]).collect();
+        let ranges: Vec<u32> = cell_range
+            .par_iter()
+            .flat_map_iter(|&(a, b)| [a, b])
+            .collect();
         let tr = self.temp("cell ranges", &ranges);
         let per = grid.periodic;
         let g: Vec<u32> = vec![

@@ -21,6 +21,7 @@ use super::{
 };
 use crate::cpu::CpuBackend;
 use crate::ComputeBackend;
+use rayon::prelude::*;
 use sim_core::linalg::CsrMatrix;
 use std::sync::Arc;
 use std::time::Instant;
@@ -373,7 +374,7 @@ impl DevicePcg {
             } else {
                 0.0
             };
-            let scaled: Vec<f32> = r.iter().map(|v| ((v - mean) / r_norm) as f32).collect();
+            let scaled: Vec<f32> = r.par_iter().map(|v| ((v - mean) / r_norm) as f32).collect();
             let td = Instant::now();
             let outcome = self.run_pass(
                 &launches,
@@ -421,7 +422,7 @@ impl DevicePcg {
         let n = a.rows;
         self.upload(a, pre, 1)?;
         let rec = self.record(n, pre, false);
-        let r32: Vec<f32> = r.iter().map(|&v| v as f32).collect();
+        let r32: Vec<f32> = r.par_iter().map(|&v| v as f32).collect();
         let ctx = self.ctx.clone();
         ctx.write(self.r.buffer(), &r32);
         ctx.write(self.sc.buffer(), &[0f32; SC_LEN]);

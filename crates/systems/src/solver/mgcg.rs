@@ -603,12 +603,14 @@ impl MultigridPreconditioner {
         };
         let mut cell_size = g.cell_size_m;
         // Occupied non-fluid level-1 cells.
+        // The cell lists hold one entry per particle in Morton order, so a cell's particles
+        // are one run: one map operation per run (about 0.9 M wall particles at 1 M fluid).
         let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::default();
-        for &c in &g.wall_cells {
-            occupied.insert(c, CellClass::Wall);
+        for run in g.wall_cells.chunk_by(|a, b| a == b) {
+            occupied.insert(run[0], CellClass::Wall);
         }
-        for &c in &g.free_surface_cells {
-            occupied.insert(c, CellClass::FreeSurface); // fluid wins over wall
+        for run in g.free_surface_cells.chunk_by(|a, b| a == b) {
+            occupied.insert(run[0], CellClass::FreeSurface); // fluid wins over wall
         }
         // Level 1: the cells holding unknowns, and the fill of every occupied cell (unknown
         // and boundary particles: a corner cell that is mostly wall is still a full cell).
@@ -619,8 +621,11 @@ impl MultigridPreconditioner {
         for (k, c) in agg_coords.iter().enumerate() {
             fills.insert(*c, (agg_start[k + 1] - agg_start[k]) as f64 / full);
         }
-        for c in &g.wall_cells {
-            *fills.entry(*c).or_insert(0.0) += 1.0 / full;
+        for run in g.wall_cells.chunk_by(|a, b| a == b) {
+            let fill = fills.entry(run[0]).or_insert(0.0);
+            for _ in run {
+                *fill += 1.0 / full; // one particle at a time, as the sum was always taken
+            }
         }
         let (keep, mut coords) = keep_filled(&agg_coords, &fills, theta, &mut occupied);
         let parent0: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
