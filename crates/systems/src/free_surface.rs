@@ -83,16 +83,31 @@ pub fn anchor_detached_groups<V: Vector>(a: &mut ParticleArrays<V>, list: &Neigh
         // then has no Dirichlet condition and is solved up to a constant (see ppe_assembly).
         return 0;
     }
+    // Each chunk of the frontier collects what it claims; the chunks' lists are then joined
+    // in order (a flat parallel collect was a fifth slower).
+    let mut next: Vec<u32> = Vec::new();
     while !frontier.is_empty() {
-        frontier = frontier
-            .par_iter()
-            .flat_map_iter(|&i| {
-                list.of(i as usize).iter().copied().filter(|&j| {
-                    let r = &reached[j as usize];
-                    kind[j as usize].is_fluid() && !r.load(Relaxed) && !r.swap(true, Relaxed)
-                })
+        let parts: Vec<Vec<u32>> = frontier
+            .par_chunks(1024)
+            .map(|chunk| {
+                let mut out = Vec::new();
+                for &i in chunk {
+                    for &j in list.of(i as usize) {
+                        let r = &reached[j as usize];
+                        if kind[j as usize].is_fluid() && !r.load(Relaxed) && !r.swap(true, Relaxed)
+                        {
+                            out.push(j);
+                        }
+                    }
+                }
+                out
             })
             .collect();
+        next.clear();
+        for p in &parts {
+            next.extend_from_slice(p);
+        }
+        std::mem::swap(&mut frontier, &mut next);
     }
     a.free_surface
         .par_iter_mut()
