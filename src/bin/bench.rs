@@ -14,7 +14,11 @@ fn case(name: &str, overrides: &[String]) -> Case {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("assets/cases")
         .join(name);
-    Case::load_with_overrides(&path, overrides).expect("case")
+    // A bad `--solver` stops here, before the scene runs, with the case's error.
+    Case::load_with_overrides(&path, overrides).unwrap_or_else(|e| {
+        eprintln!("error: {e}");
+        std::process::exit(2)
+    })
 }
 
 fn report(label: &str, case: Case, warmup: usize, steps: usize) {
@@ -76,12 +80,6 @@ fn main() {
     let mut extra: Vec<String> = vec![];
     if let Some(solver) = &args.solver {
         extra.push(format!("solver={solver}"));
-        // A solver that does not parse or validate stops here, named, before any scene.
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_2d.ron");
-        if let Err(e) = Case::load_with_overrides(&path, &extra) {
-            eprintln!("error: --solver {solver}: {e}");
-            std::process::exit(2);
-        }
     }
     let with = |mut v: Vec<String>| {
         v.extend(extra.iter().cloned());

@@ -48,7 +48,11 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) 
             format!("gpu.shifting={stages}"),
         ],
     )
-    .expect("case")
+    .unwrap_or_else(|e| {
+        // A count too small for the tank's geometry, say.
+        eprintln!("error: {e}");
+        std::process::exit(2)
+    })
 }
 
 struct Row {
