@@ -141,6 +141,7 @@ pub fn assemble_ppe<V: Vector>(
         .for_each(|(lo, hi, cols, vals, rhs)| {
             let base = row_start[lo];
             let mut row: Vec<(u32, f64)> = Vec::with_capacity(64);
+            let mut runs: Vec<Run> = Vec::with_capacity(32);
             for u in lo..hi {
                 let i = rows[u] as usize;
                 let (ri, usi, vi) = (a.position[i], a.velocity_star[i], a.volume[i]);
@@ -152,6 +153,8 @@ pub fn assemble_ppe<V: Vector>(
                 let mut grad_u = [V::zero(); 3];
                 let mut wall_neighbour = false;
                 row.clear();
+                runs.clear();
+                let mut run_cell = u32::MAX;
                 for &j in list.of(i) {
                     let j = j as usize;
                     let rij = params.separation(ri, a.position[j]);
@@ -172,6 +175,15 @@ pub fn assemble_ppe<V: Vector>(
                         diag += coeff;
                         let uj = unknown_of[j];
                         if uj != NOT_UNKNOWN {
+                            // A neighbour cell's particles come in one ascending run.
+                            if a.cell[j] != run_cell {
+                                run_cell = a.cell[j];
+                                runs.push(Run {
+                                    first_col: uj,
+                                    start: row.len(),
+                                    end: row.len(),
+                                });
+                            }
                             row.push((uj, -coeff));
                         }
                     } else {
@@ -192,13 +204,16 @@ pub fn assemble_ppe<V: Vector>(
                     }
                 }
                 b += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
-                row.push((u as u32, diag));
-                row.sort_unstable_by_key(|e| e.0);
-                let k0 = row_start[u] - base;
-                debug_assert_eq!(row.len(), row_start[u + 1] - row_start[u]);
-                for (k, &(col, v)) in row.iter().enumerate() {
-                    cols[k0 + k] = col;
-                    vals[k0 + k] = v;
+                let (k0, k1) = (row_start[u] - base, row_start[u + 1] - base);
+                debug_assert_eq!(row.len() + 1, k1 - k0);
+                let (row_cols, row_vals) = (&mut cols[k0..k1], &mut vals[k0..k1]);
+                if !merge_runs(&row, &mut runs, (u as u32, diag), row_cols, row_vals) {
+                    row.push((u as u32, diag));
+                    row.sort_unstable_by_key(|e| e.0);
+                    for (k, &(col, v)) in row.iter().enumerate() {
+                        row_cols[k] = col;
+                        row_vals[k] = v;
+                    }
                 }
                 rhs[u - lo] = b;
             }
@@ -209,6 +224,73 @@ pub fn assemble_ppe<V: Vector>(
         make_closed_system_solvable(ppe);
     }
     timers.add(Stage::PpeAssembly, start);
+}
+
+/// One neighbour cell's stretch of a matrix row, in the neighbour list's order.
+struct Run {
+    first_col: u32,
+    start: usize,
+    end: usize,
+}
+
+/// Writes the row (its off-diagonal entries `row`, in neighbour-list order, and `diag`)
+/// sorted by column into `cols`/`vals`, by ordering its runs instead of sorting its entries.
+///
+/// The neighbour list takes each neighbour cell's particles in one ascending run, and the
+/// cells' particles are contiguous in the sorted (Morton) order, so the runs' column ranges
+/// do not interleave: ordering the runs by their first column orders the row (a sort of up
+/// to 27 runs instead of about 75 entries in 3D; the sort was a quarter of the assembly).
+/// The order is checked as it is written; where it does not hold (a list not built that
+/// way) the function returns false and the caller sorts the entries. The columns of a row
+/// are distinct, so both give the same row.
+fn merge_runs(
+    row: &[(u32, f64)],
+    runs: &mut [Run],
+    diag: (u32, f64),
+    cols: &mut [u32],
+    vals: &mut [f64],
+) -> bool {
+    for r in 0..runs.len() {
+        runs[r].end = runs.get(r + 1).map_or(row.len(), |next| next.start);
+    }
+    // Insertion sort: a handful of runs, often nearly in order already.
+    for r in 1..runs.len() {
+        let mut k = r;
+        while k > 0 && runs[k - 1].first_col > runs[k].first_col {
+            runs.swap(k - 1, k);
+            k -= 1;
+        }
+    }
+    let mut k = 0;
+    let mut last: Option<u32> = None;
+    let mut diag_written = false;
+    let mut put = |col: u32, v: f64, k: &mut usize, last: &mut Option<u32>| -> bool {
+        if last.is_some_and(|l| col <= l) {
+            return false;
+        }
+        cols[*k] = col;
+        vals[*k] = v;
+        *k += 1;
+        *last = Some(col);
+        true
+    };
+    for run in runs.iter() {
+        for &(col, v) in &row[run.start..run.end] {
+            if !diag_written && col > diag.0 {
+                if !put(diag.0, diag.1, &mut k, &mut last) {
+                    return false;
+                }
+                diag_written = true;
+            }
+            if !put(col, v, &mut k, &mut last) {
+                return false;
+            }
+        }
+    }
+    if !diag_written && !put(diag.0, diag.1, &mut k, &mut last) {
+        return false;
+    }
+    true
 }
 
 /// A closed domain's A is singular: its rows sum to zero (A 1 = 0), and A is symmetric, so
@@ -281,4 +363,69 @@ pub fn snapshot_ppe<V: Vector>(
         matrix: ppe.matrix.clone(),
         rhs: ppe.rhs.clone(),
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{merge_runs, Run};
+
+    /// Splits `row` into runs at the given starts, as the assembly does at each new cell.
+    fn runs_at(starts: &[usize]) -> Vec<Run> {
+        starts
+            .iter()
+            .map(|&start| Run {
+                first_col: 0,
+                start,
+                end: 0,
+            })
+            .collect()
+    }
+
+    fn merged(row: &[(u32, f64)], starts: &[usize], diag: (u32, f64)) -> Option<Vec<(u32, f64)>> {
+        let mut runs = runs_at(starts);
+        for r in runs.iter_mut() {
+            r.first_col = row[r.start].0;
+        }
+        let n = row.len() + 1;
+        let (mut cols, mut vals) = (vec![u32::MAX; n], vec![f64::NAN; n]);
+        merge_runs(row, &mut runs, diag, &mut cols, &mut vals)
+            .then(|| cols.into_iter().zip(vals).collect())
+    }
+
+    #[test]
+    fn runs_of_disjoint_ranges_are_merged_into_the_sorted_row() {
+        // Three cells' runs out of order, the diagonal (column 7) inside the second range.
+        let row = [
+            (20, 2.0),
+            (21, 2.1),
+            (5, 0.5),
+            (9, 0.9),
+            (30, 3.0),
+            (1, 0.1),
+        ];
+        let got = merged(&row, &[0, 2, 4, 5], (7, 7.0)).expect("disjoint runs merge");
+        let mut want = row.to_vec();
+        want.push((7, 7.0));
+        want.sort_unstable_by_key(|e| e.0);
+        assert_eq!(got, want);
+        // The diagonal first and last.
+        let got = merged(&row, &[0, 2, 4, 5], (0, -1.0)).unwrap();
+        assert_eq!(got[0], (0, -1.0));
+        let got = merged(&row, &[0, 2, 4, 5], (99, 9.9)).unwrap();
+        assert_eq!(*got.last().unwrap(), (99, 9.9));
+        // A row with no off-diagonal entries.
+        assert_eq!(merged(&[], &[], (3, 1.0)).unwrap(), vec![(3, 1.0)]);
+    }
+
+    #[test]
+    fn interleaved_or_repeated_columns_are_refused() {
+        // Runs whose ranges interleave: ordering the runs does not order the row.
+        let row = [(10, 1.0), (30, 3.0), (20, 2.0), (40, 4.0)];
+        assert!(merged(&row, &[0, 2], (0, 0.0)).is_none());
+        // A run that is not ascending.
+        assert!(merged(&[(5, 0.0), (4, 0.0)], &[0], (9, 0.0)).is_none());
+        // A column equal to the diagonal's, or repeated.
+        assert!(merged(&[(4, 0.0)], &[0], (4, 0.0)).is_none());
+        assert!(merged(&[(4, 0.0), (4, 0.0)], &[0, 1], (9, 0.0)).is_none());
+    }
 }
