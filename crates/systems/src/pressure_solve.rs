@@ -4,6 +4,7 @@
 use crate::solver::{CellGeometry, PressureSolver, SolveError};
 use bevy_ecs::prelude::*;
 use gpu::Backend;
+use rayon::prelude::*;
 use sim_core::prelude::*;
 use std::time::Instant;
 
@@ -115,20 +116,23 @@ pub fn solve_pressure<V: Vector>(
     stats.iterations_max = stats.iterations_max.max(info.iterations as u64);
     stats.last_iterations = info.iterations as u64;
     stats.last_relative_residual = info.relative_residual;
-    for (i, p) in a.pressure.iter_mut().enumerate() {
-        if a.kind[i].is_fluid() {
-            *p = 0.0; // free surface: Dirichlet p = 0
-        }
-    }
     let offset = if ppe.closed_domain {
         // Pressure up to a constant: report the zero-mean one.
         ppe.solution.iter().sum::<f64>() / ppe.solution.len().max(1) as f64
     } else {
         0.0
     };
-    for (u, &i) in ppe.particle_of_unknown.iter().enumerate() {
-        a.pressure[i as usize] = ppe.solution[u] - offset;
-    }
+    // Each fluid particle takes its unknown's pressure, or the free surface's Dirichlet
+    // p = 0, on all threads (one pass over every particle: 4 ms per step at 1 M serially).
+    let (kind, unknown_of, solution) = (&a.kind, &ppe.unknown_of_particle, &ppe.solution);
+    a.pressure.par_iter_mut().enumerate().for_each(|(i, p)| {
+        if kind[i].is_fluid() {
+            *p = match unknown_of[i] {
+                crate::ppe_assembly::NOT_UNKNOWN => 0.0,
+                u => solution[u as usize] - offset,
+            };
+        }
+    });
     if let Some(i) = crate::fault::first_non_finite(&a.pressure) {
         crate::fault::report(&mut fault, &clock, "pressure_solve", a, i, "pressure");
     }
