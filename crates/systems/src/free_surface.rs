@@ -60,12 +60,25 @@ pub fn detect_free_surface<V: Vector>(
     timers.add(Stage::PpeAssembly, start);
 }
 
-/// Breadth-first search from the free-surface particles through fluid neighbours; every fluid
-/// particle it does not reach is marked free surface. Returns how many were marked.
+/// The fluid particles joined to a free-surface particle by a path of fluid neighbours are
+/// found; every fluid particle that is not is marked free surface. Returns how many were
+/// marked.
 ///
-/// The search goes level by level, each level's frontier on all threads (a particle is
-/// claimed by whichever thread first swaps its flag): the set reached, and so the result,
-/// does not depend on the order, and no serial pass over the neighbour list is left.
+/// The set reached is the closure of the free surface, so any order of search gives the
+/// same one. It is found in two parts:
+/// - a sweep against the Morton order, on all threads in chunks: a particle is reached
+///   when a neighbour already is, and its list is read backwards (the neighbour cells
+///   above it first), so it stops at the first reached neighbour. The Morton code grows
+///   with each coordinate, so the sweep carries the surface down any path that does not
+///   rise again: the whole of a water column in one pass, a few entries read per particle
+///   (a breadth-first search reads every reached particle's whole list);
+/// - what the sweep missed (paths that rise again, chunks swept before the chunk above
+///   them was done, detached groups): every particle still unreached that has a reached
+///   neighbour seeds a breadth-first search, level by level, each level's frontier on all
+///   threads (a particle is claimed by whichever thread first swaps its flag). A particle
+///   next to a reached one is then reached: either it had the neighbour when it was
+///   checked, or the neighbour was reached after that, as a seed or in the search, and
+///   read its list.
 pub fn anchor_detached_groups<V: Vector>(a: &mut ParticleArrays<V>, list: &NeighbourList) -> usize {
     use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
     let n = a.len();
@@ -74,15 +87,36 @@ pub fn anchor_detached_groups<V: Vector>(a: &mut ParticleArrays<V>, list: &Neigh
         .into_par_iter()
         .map(|i| AtomicBool::new(kind[i].is_fluid() && a.free_surface[i]))
         .collect();
-    let mut frontier: Vec<u32> = (0..n as u32)
-        .into_par_iter()
-        .filter(|&i| reached[i as usize].load(Relaxed))
-        .collect();
-    if frontier.is_empty() {
+    if !reached.par_iter().any(|r| r.load(Relaxed)) {
         // No free surface anywhere: a closed domain (periodic box, filled tank). The PPE
         // then has no Dirichlet condition and is solved up to a constant (see ppe_assembly).
         return 0;
     }
+    let fluid_reached = |j: u32| kind[j as usize].is_fluid() && reached[j as usize].load(Relaxed);
+    (0..n)
+        .into_par_iter()
+        .rev()
+        .with_min_len(4096)
+        .for_each(|i| {
+            if kind[i].is_fluid()
+                && !reached[i].load(Relaxed)
+                && list.of(i).iter().rev().any(|&j| fluid_reached(j))
+            {
+                reached[i].store(true, Relaxed);
+            }
+        });
+    let mut frontier: Vec<u32> = (0..n as u32)
+        .into_par_iter()
+        .filter(|&i| {
+            let i = i as usize;
+            kind[i].is_fluid()
+                && !reached[i].load(Relaxed)
+                && list.of(i).iter().any(|&j| fluid_reached(j))
+        })
+        .collect();
+    frontier
+        .iter()
+        .for_each(|&i| reached[i as usize].store(true, Relaxed));
     // Each chunk of the frontier collects what it claims; the chunks' lists are then joined
     // in order (a flat parallel collect was a fifth slower).
     let mut next: Vec<u32> = Vec::new();
