@@ -69,9 +69,9 @@ pub fn detect_free_surface<V: Vector>(
 /// - a sweep against the Morton order, on all threads in chunks: a particle is reached
 ///   when a neighbour already is, and its list is read backwards (the neighbour cells
 ///   above it first), so it stops at the first reached neighbour. The Morton code grows
-///   with each coordinate, so the sweep carries the surface down any path that does not
-///   rise again: the whole of a water column in one pass, a few entries read per particle
-///   (a breadth-first search reads every reached particle's whole list);
+///   with each coordinate, so the sweep carries the surface down paths along which no
+///   coordinate grows from cell to cell: a water column in one pass, a few entries read
+///   per particle (a breadth-first search reads every reached particle's whole list);
 /// - what the sweep missed (paths that rise again, chunks swept before the chunk above
 ///   them was done, detached groups): every particle still unreached that has a reached
 ///   neighbour seeds a breadth-first search, level by level, each level's frontier on all
