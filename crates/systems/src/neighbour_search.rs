@@ -22,13 +22,14 @@ type ParticleQuery<'w, 's, V> = Query<
     ),
 >;
 
-/// The gather's per-step buffers, kept between steps: the sort keys and one spare array of
-/// each component type. Fresh arrays of this size cost more than their copy here (the
+/// The gather's per-step buffers, kept between steps: the sort keys (this step's in the ECS
+/// tables' order, and last step's sorted ones) and one spare array of each component type. Fresh arrays of this size cost more than their copy here (the
 /// pages are faulted in one by one: about 0.5 s per step at 1 M particles), and these are
 /// about a third of the size of a copy of every component.
 #[derive(Default)]
 pub struct GatherScratch<V: Vector> {
     keys: Vec<(u64, u64, u32)>,
+    table_keys: Vec<(u64, u64, u32)>,
     entity: Vec<Entity>,
     kind: Vec<ParticleKind>,
     vector: Vec<V>,
@@ -78,7 +79,7 @@ pub fn gather_particles<V: Vector>(
         .collect();
     let n: usize = tables.iter().map(|t| t.0.len()).sum();
     // Only growth past last step's length is filled here; every entry is written below.
-    s.keys.resize(n, (0, 0, 0));
+    s.table_keys.resize(n, (0, 0, 0));
     a.entity.resize(n, Entity::PLACEHOLDER);
     a.kind.resize(n, ParticleKind::Fluid);
     a.position.resize(n, V::zero());
@@ -93,7 +94,7 @@ pub fn gather_particles<V: Vector>(
         let r = first..first + entity.len();
         // (morton code, entity bits, query order) is unique, so the order is the same on
         // any number of threads.
-        s.keys[r.clone()]
+        s.table_keys[r.clone()]
             .par_iter_mut()
             .zip(a.cell[r.clone()].par_iter_mut())
             .enumerate()
@@ -118,8 +119,20 @@ pub fn gather_particles<V: Vector>(
         copy_in(&mut a.density[r.clone()], rho, |d| d.0);
         first = r.end;
     }
-    let n = s.keys.len();
-    s.keys.par_sort_unstable();
+    // The keys are put in last step's sorted order before they are sorted: particles move
+    // little in a step, so that order is nearly this step's, and a merge sort of it takes
+    // 9 ms where a sort from the tables' order took 60 (1 M particles, 2 threads). Any
+    // permutation of the keys sorts to the same order, as they are unique.
+    if s.keys.len() == n {
+        let table_keys = &s.table_keys;
+        s.keys
+            .par_iter_mut()
+            .for_each(|k| *k = table_keys[k.2 as usize]);
+    } else {
+        s.keys.clear();
+        s.keys.extend_from_slice(&s.table_keys);
+    }
+    s.keys.par_sort();
     let keys = &s.keys;
     permute(&mut a.entity, &mut s.entity, keys);
     permute(&mut a.kind, &mut s.kind, keys);
