@@ -23,9 +23,10 @@ type ParticleQuery<'w, 's, V> = Query<
 >;
 
 /// The gather's per-step buffers, kept between steps: the sort keys (this step's in the ECS
-/// tables' order, and last step's sorted ones) and one spare array of each component type. Fresh arrays of this size cost more than their copy here (the
-/// pages are faulted in one by one: about 0.5 s per step at 1 M particles), and these are
-/// about a third of the size of a copy of every component.
+/// tables' order, and last step's sorted ones) and one spare array of each component type.
+/// Fresh arrays of this size cost more than their copy here (the pages are faulted in one
+/// by one: about 0.5 s per step at 1 M particles), and these are about a third of the size
+/// of a copy of every component.
 #[derive(Default)]
 pub struct GatherScratch<V: Vector> {
     keys: Vec<(u64, u64, u32)>,
