@@ -7,8 +7,9 @@
 #      per particle-step by stage, every SpMV layout's product time at each count, the
 #      matrix-free product's, and the time to form the matrix on the device beside the CSR
 #      upload's: what ranks gpu.operator);
-#   3. the GPU with MGCG at 1 M with the corrector's gradient and the viscosity on the host
-#      (`--stages host`: what those device stages save), then CG at 4 M (the MGCG-against-CG
+#   3. the GPU with MGCG at 1 M with the pair stages (the corrector's gradient, the
+#      viscosity, the shifting, the kernel-sum density) on the host (`--stages host`: what
+#      those device stages save), then CG at 4 M (the MGCG-against-CG
 #      ratio on the device);
 #   4. the a/50 dam break on both backends (compare the front in the two probes.csv);
 #   5. the CPU rows at 1 M, the same machine's baseline.
@@ -23,7 +24,7 @@
 # writes to OUT_DIR as it goes. Environment: PARTICLES, HOST_STAGES_PARTICLES, CG_PARTICLES
 # and CPU_PARTICLES (the counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the
 # solve's layout), OPERATOR=assembled|matrix-free|device-assembled (the solve's particle operator),
-# STAGES=device|host (where parts 2 and 3's CG run compute the gradient and the viscosity),
+# STAGES=device|host (where parts 2 and 3's CG run compute the pair stages),
 # and time limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, HOST_STAGES_TIMEOUT_S,
 # CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
 set -uo pipefail

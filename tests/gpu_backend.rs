@@ -876,7 +876,12 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
 /// shifting on the device and on the host, side by side: the same steps, positions within
 /// 1e-6 of a spacing and velocities within 1e-5 of the largest, every step (dam break 2D
 /// and 3D, the periodic Taylor-Green box); `gpu.corrector`, `gpu.viscosity` and
-/// `gpu.shifting` reach the systems.
+/// `gpu.shifting` reach the systems. A third run also takes the free-surface detection's
+/// kernel-sum density from the device (`gpu.free_surface`): the same free-surface counts,
+/// positions within 1e-6 of a spacing and velocities within 1e-4 of the largest of the run
+/// with it on the host. Its bound is wider because the density's f32 rounding (about 2e-7
+/// of itself) enters the pressure through the density-invariance term, which divides it by
+/// dt^2: a velocity of about alpha 2e-7 h / dt, against the 1e-2 m/s of the first steps.
 #[test]
 fn the_device_stages_step_like_the_host_stages() {
     if device().is_none() {
@@ -887,98 +892,198 @@ fn the_device_stages_step_like_the_host_stages() {
         ("dam_break_3d.ron", vec![], 4),
         ("taylor_green_2d.ron", vec!["spacing_m=0.04"], 4),
     ] {
-        let sim_with = |place: &str| {
+        let sim_with = |place: &str, density: &str| {
             let mut o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
             o.push("backend=Gpu".into());
             o.push(format!("gpu.corrector={place}"));
             o.push(format!("gpu.viscosity={place}"));
             o.push(format!("gpu.shifting={place}"));
+            o.push(format!("gpu.free_surface={density}"));
             let o: Vec<&str> = o.iter().map(|s| s.as_str()).collect();
             Simulation::new(&common::load_case(case, &o))
         };
-        let mut host = sim_with("Host");
-        let mut dev = sim_with("Device");
+        let mut host = sim_with("Host", "Host");
+        let mut dev = sim_with("Device", "Host");
+        let mut dens = sim_with("Device", "Device");
         let spacing = if case.contains("3d") {
             host.world.resource::<SimParams<DVec3>>().spacing_m
         } else {
             host.world.resource::<SimParams<DVec2>>().spacing_m
         };
+        let flat = |sim: &Simulation| -> (Vec<f64>, Vec<f64>) {
+            if case.contains("3d") {
+                let a = sim.arrays::<DVec3>();
+                (
+                    DVec3::flatten(&a.position).to_vec(),
+                    DVec3::flatten(&a.velocity).to_vec(),
+                )
+            } else {
+                let a = sim.arrays::<DVec2>();
+                (
+                    DVec2::flatten(&a.position).to_vec(),
+                    DVec2::flatten(&a.velocity).to_vec(),
+                )
+            }
+        };
+        // (positions in spacings, velocities in the largest) of run `b` against run `a`.
+        let differ = |a: &Simulation, b: &Simulation, step: u64| -> (f64, f64) {
+            let (sa, sb) = (
+                a.world.resource::<SolverStats>(),
+                b.world.resource::<SolverStats>(),
+            );
+            assert!(
+                sb.last_iterations.abs_diff(sa.last_iterations) <= 4,
+                "{case} step {step}: {} iterations against {}",
+                sb.last_iterations,
+                sa.last_iterations
+            );
+            let ((xa, ua), (xb, ub)) = (flat(a), flat(b));
+            assert_eq!(xa.len(), xb.len(), "{case}: particle counts");
+            let max_diff = |p: &[f64], q: &[f64]| {
+                p.iter()
+                    .zip(q)
+                    .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()))
+            };
+            let u_scale = ua.iter().fold(0.0f64, |m, u| m.max(u.abs()));
+            (max_diff(&xa, &xb) / spacing, max_diff(&ua, &ub) / u_scale)
+        };
         let (mut worst_x, mut worst_u) = (0.0f64, 0.0f64);
+        let (mut density_x, mut density_u) = (0.0f64, 0.0f64);
         for step in 1..=steps {
             host.step().expect("step");
             dev.step().expect("step");
+            dens.step().expect("step");
             // From the second step on, the scheduled stages read the device copy of the
             // step's neighbour list (the first step's build did not know a stage wanted it).
-            let backend = dev.world.resource::<isph::gpu::Backend>();
-            let wgpu = backend.0.as_any().downcast_ref::<isph::gpu::WgpuBackend>();
-            let wgpu = wgpu.expect("a GPU backend");
-            assert_eq!(
-                wgpu.gradient_read_resident_list(),
-                step > 1,
-                "{case} step {step}: where the corrector's neighbour list came from"
-            );
-            assert_eq!(
-                wgpu.viscosity_read_resident_list(),
-                step > 1,
-                "{case} step {step}: where the viscosity's neighbour list came from"
-            );
-            assert_eq!(
-                wgpu.shifting_read_resident_list(),
-                step > 1,
-                "{case} step {step}: where the shifting's neighbour list came from"
-            );
-            let (sh, sd) = (
-                host.world.resource::<SolverStats>(),
-                dev.world.resource::<SolverStats>(),
-            );
-            assert!(
-                sd.last_iterations.abs_diff(sh.last_iterations) <= 4,
-                "{case} step {step}: {} iterations against {}",
-                sd.last_iterations,
-                sh.last_iterations
-            );
-            let flat = |sim: &Simulation| -> (Vec<f64>, Vec<f64>) {
-                if case.contains("3d") {
-                    let a = sim.arrays::<DVec3>();
-                    (
-                        DVec3::flatten(&a.position).to_vec(),
-                        DVec3::flatten(&a.velocity).to_vec(),
-                    )
-                } else {
-                    let a = sim.arrays::<DVec2>();
-                    (
-                        DVec2::flatten(&a.position).to_vec(),
-                        DVec2::flatten(&a.velocity).to_vec(),
-                    )
-                }
+            let wgpu_of = |sim: &Simulation| {
+                let backend = sim.world.resource::<isph::gpu::Backend>();
+                let wgpu = backend.0.as_any().downcast_ref::<isph::gpu::WgpuBackend>();
+                let wgpu = wgpu.expect("a GPU backend");
+                (
+                    wgpu.gradient_read_resident_list(),
+                    wgpu.viscosity_read_resident_list(),
+                    wgpu.shifting_read_resident_list(),
+                    wgpu.density_read_resident_list(),
+                )
             };
-            let ((xh, uh), (xd, ud)) = (flat(&host), flat(&dev));
-            assert_eq!(xh.len(), xd.len(), "{case}: particle counts");
-            let max_diff = |a: &[f64], b: &[f64]| {
-                a.iter()
-                    .zip(b)
-                    .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()))
+            let resident = step > 1;
+            assert_eq!(
+                wgpu_of(&dev),
+                (resident, resident, resident, false),
+                "{case} step {step}: where the gradient's, the viscosity's, the shifting's and \
+                 the kernel sum's neighbour lists came from"
+            );
+            assert_eq!(wgpu_of(&dens), (resident, resident, resident, resident));
+            let surface = |sim: &Simulation| {
+                sim.world
+                    .resource::<StepDiagnostics>()
+                    .free_surface_particles
             };
-            let u_scale = uh.iter().fold(0.0f64, |m, u| m.max(u.abs()));
-            worst_x = worst_x.max(max_diff(&xh, &xd) / spacing);
-            worst_u = worst_u.max(max_diff(&uh, &ud) / u_scale);
+            assert_eq!(
+                surface(&dens),
+                surface(&dev),
+                "{case} step {step}: free-surface particles"
+            );
+            let (x, u) = differ(&host, &dev, step);
+            (worst_x, worst_u) = (worst_x.max(x), worst_u.max(u));
+            let (x, u) = differ(&dev, &dens, step);
+            (density_x, density_u) = (density_x.max(x), density_u.max(u));
         }
         println!(
             "{case}: {steps} steps, positions within {worst_x:.2e} of a spacing, velocities \
-             within {worst_u:.2e} of the largest"
+             within {worst_u:.2e} of the largest; with the device's kernel sum, within \
+             {density_x:.2e} and {density_u:.2e} of that"
         );
         // The f32 gradient differs from the f64 one somewhere: identical runs would mean
-        // both corrected on the host (the runs are deterministic).
+        // both corrected on the host (the runs are deterministic); and so for the density.
         assert!(
             worst_u > 0.0,
             "{case}: gpu.corrector=Device ran on the host"
+        );
+        assert!(
+            density_u > 0.0,
+            "{case}: gpu.free_surface=Device ran on the host"
         );
         assert!(
             worst_x < 1e-6,
             "{case}: positions differ by {worst_x:.2e} spacings"
         );
         assert!(worst_u < 1e-5, "{case}: velocities differ by {worst_u:.2e}");
+        assert!(
+            density_x < 1e-6,
+            "{case}: with the device's kernel sum, positions differ by {density_x:.2e} spacings"
+        );
+        assert!(
+            density_u < 1e-4,
+            "{case}: with the device's kernel sum, velocities differ by {density_u:.2e}"
+        );
     }
+}
+
+/// The kernel-sum density of the free-surface detection on the device (kernel
+/// `kernel_density`: the pair sum in f32 from split positions; the host adds W(0) and forms
+/// rho in f64) against the host's f64 sum on the states of the 2D and 3D dam breaks and the
+/// periodic Taylor-Green box; and the free-surface flags that the threshold gives from each.
+#[test]
+fn the_device_kernel_density_matches_the_host() {
+    let Some(ctx) = device() else { return };
+    density_case::<DVec2>(&ctx, "dam_break_2d.ron", 30);
+    density_case::<DVec3>(&ctx, "dam_break_3d.ron", 5);
+    density_case::<DVec2>(&ctx, "taylor_green_2d.ron", 3);
+}
+
+fn density_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, steps: u64) {
+    use isph::systems::free_surface::backend_kernel_sums;
+    let mut sim = Simulation::new(&common::load_case(case, &[]));
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    let params = sim.world.resource::<SimParams<V>>();
+    let list = sim.world.resource::<NeighbourList>();
+    let origin_m = sim.world.resource::<GridIndex>().grid.origin_m;
+    let a = sim.arrays::<V>();
+    let cpu = Backend(Box::new(CpuBackend));
+    assert!(backend_kernel_sums(&cpu, a, list, params, origin_m).is_none());
+    let dev = Backend(Box::new(isph::gpu::WgpuBackend::new(ctx.clone())));
+    let sums = backend_kernel_sums(&dev, a, list, params, origin_m)
+        .expect("the GPU backend computes it")
+        .expect("device kernel sums");
+    let (kernel, w0) = (params.kernel, params.kernel.w(0.0));
+    let mass_term = params.rest_density_kg_m3 * params.particle_volume_m;
+    let threshold = params.free_surface_threshold * params.lattice_density_kg_m3;
+    let (mut worst, mut flips, mut fluid) = (0.0f64, 0usize, 0usize);
+    let mut nearest = f64::INFINITY;
+    for i in 0..a.len() {
+        if !a.kind[i].is_fluid() {
+            assert_eq!(sums[i], 0.0, "{case}: boundary particle {i}");
+            continue;
+        }
+        fluid += 1;
+        let mut host = w0;
+        for &j in list.of(i) {
+            host += kernel.w(params
+                .separation(a.position[i], a.position[j as usize])
+                .norm());
+        }
+        let (rho_host, rho_dev) = (mass_term * host, mass_term * (w0 + w0 * sums[i]));
+        worst = worst.max((rho_dev - rho_host).abs() / rho_host);
+        flips += ((rho_host < threshold) != (rho_dev < threshold)) as usize;
+        nearest = nearest.min((rho_host - threshold).abs() / threshold);
+    }
+    println!(
+        "{case}: {fluid} fluid particles, worst density error {worst:.2e} of itself, {flips} \
+         free-surface flags differ (the nearest density is {nearest:.2e} of the threshold \
+         from it)"
+    );
+    assert!(
+        worst < 2e-6,
+        "{case}: device density differs by {worst:.2e}"
+    );
+    // A flag can only differ where the density is within the error of the threshold.
+    assert!(
+        flips == 0 || nearest < 2e-6,
+        "{case}: {flips} flags differ, none near the threshold"
+    );
 }
 
 /// The laminar viscosity on the device (kernel `viscosity`, f32 from split positions and
@@ -1162,39 +1267,48 @@ fn break_the_list_at_step_2(mut list: ResMut<NeighbourList>, clock: Res<SimClock
     }
 }
 
-/// A device stage that fails (the corrector's gradient, given a neighbour list that is not
-/// of the particles', as a faulty user system could leave it) stops the run with a fault
-/// that names the step, the stage and the device's error, not a panic; the components keep
-/// the last good step, and the simulation stays stopped.
+/// A device stage that fails (given a neighbour list that is not of the particles', as a
+/// faulty user system could leave it) stops the run with a fault that names the step, the
+/// stage and the device's error, not a panic; the components keep the last good step, and
+/// the simulation stays stopped. The first device stage after the force systems fails:
+/// the free-surface detection's kernel sum, or with it on the host the corrector's
+/// gradient.
 #[test]
 fn a_failing_device_stage_stops_the_run_naming_the_stage() {
     if device().is_none() {
         return;
     }
-    let case = common::load_case("dam_break_2d.ron", &["backend=Gpu", "spacing_m=0.00584"]);
-    let mut sim = Simulation::new(&case);
-    // A force system: after the viscosity, before the corrector.
-    sim.add_force_system(break_the_list_at_step_2);
-    sim.step().expect("a good step");
-    let fluid_positions = |sim: &mut Simulation| -> Vec<DVec2> {
-        let mut q = sim.world.query::<(&ParticleKind, &Position<DVec2>)>();
-        q.iter(&sim.world)
-            .filter(|(k, _)| k.is_fluid())
-            .map(|(_, p)| p.0)
-            .collect()
-    };
-    let before = fluid_positions(&mut sim);
-    let fault = sim
-        .step()
-        .expect_err("the device gradient refuses the list");
-    assert_eq!(fault.step, 2);
-    assert_eq!(fault.stage, "corrector");
-    assert!(
-        fault.message.contains("pressure gradient") && fault.message.contains("neighbour list"),
-        "{}",
-        fault.message
-    );
-    assert_eq!(fluid_positions(&mut sim), before);
-    assert_eq!(sim.steps(), 1);
-    assert!(sim.step().is_err(), "a faulted simulation stays stopped");
+    for (place, stage, what) in [
+        ("Device", "free surface", "kernel-sum density"),
+        ("Host", "corrector", "pressure gradient"),
+    ] {
+        let free_surface = format!("gpu.free_surface={place}");
+        let case = common::load_case(
+            "dam_break_2d.ron",
+            &["backend=Gpu", "spacing_m=0.00584", &free_surface],
+        );
+        let mut sim = Simulation::new(&case);
+        // A force system: after the viscosity, before the free surface and the corrector.
+        sim.add_force_system(break_the_list_at_step_2);
+        sim.step().expect("a good step");
+        let fluid_positions = |sim: &mut Simulation| -> Vec<DVec2> {
+            let mut q = sim.world.query::<(&ParticleKind, &Position<DVec2>)>();
+            q.iter(&sim.world)
+                .filter(|(k, _)| k.is_fluid())
+                .map(|(_, p)| p.0)
+                .collect()
+        };
+        let before = fluid_positions(&mut sim);
+        let fault = sim.step().expect_err("the device stage refuses the list");
+        assert_eq!(fault.step, 2);
+        assert_eq!(fault.stage, stage);
+        assert!(
+            fault.message.contains(what) && fault.message.contains("neighbour list"),
+            "{}",
+            fault.message
+        );
+        assert_eq!(fluid_positions(&mut sim), before);
+        assert_eq!(sim.steps(), 1);
+        assert!(sim.step().is_err(), "a faulted simulation stays stopped");
+    }
 }

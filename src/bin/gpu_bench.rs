@@ -10,9 +10,10 @@
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
-//! `--stages host` computes the corrector's pressure gradient, the viscosity and the
-//! shifting on the host under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
-//! `gpu.shifting: Host`; the default is the device).
+//! `--stages host` computes the corrector's pressure gradient, the viscosity, the
+//! shifting and the free-surface detection's kernel-sum density on the host under the GPU
+//! backend (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`, `gpu.free_surface: Host`; the
+//! default is the device).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -46,6 +47,7 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) 
             format!("gpu.corrector={stages}"),
             format!("gpu.viscosity={stages}"),
             format!("gpu.shifting={stages}"),
+            format!("gpu.free_surface={stages}"),
         ],
     )
     .unwrap_or_else(|e| {

@@ -11,6 +11,7 @@ pub mod device;
 
 pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
+pub use device::density::DensityQuery;
 pub use device::gradient::GradientQuery;
 pub use device::list::PairParticles;
 pub use device::shifting::{ShiftQuery, Shifts};
@@ -60,6 +61,12 @@ pub trait ComputeBackend: Send + Sync {
     fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
         *out = NeighbourList::default();
         *out = self.neighbour_list(q);
+    }
+    /// The kernel-sum density's pair sum of every particle (sum_j (1 - q_ij)^4 (1 + 4 q_ij),
+    /// zero for boundary particles) computed by this backend, or `None` where the host
+    /// computes the density (the CPU backend). The GPU backend computes it on the device.
+    fn kernel_sums(&self, _q: &DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        None
     }
     /// The corrector's pressure gradient of every particle (`dim` entries each, zero for
     /// boundary particles) computed by this backend, or `None` where the backend leaves it

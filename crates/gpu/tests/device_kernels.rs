@@ -323,6 +323,107 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
     }
 }
 
+/// The kernel-sum density's pair sum (kernel `kernel_density`) against f64 on random
+/// particles, a fifth of them walls (whose sums are 0): 2D periodic in x with the grid far
+/// from the origin, and 3D. Every term is positive, so f32 keeps about 1e-7 of the sum.
+#[test]
+fn kernel_sums_match_the_cpu_in_f64() {
+    use gpu::{DensityQuery, PairParticles};
+    use sim_core::components::ParticleKind;
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(11);
+    let h = 0.1;
+    let cases = [
+        (
+            CellGrid::new(2, &[0.0, 100.0], &[1.0, 101.0], h).with_periodic([true, false, false]),
+            5000,
+            [1.0, 1.0, 0.0],
+        ),
+        (
+            CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.4], h),
+            8000,
+            [0.6, 0.5, 0.4],
+        ),
+    ];
+    for (grid, n, size) in cases {
+        let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
+        let dim = grid.dim;
+        let list = CpuBackend.neighbour_list(&NeighbourQuery {
+            positions: &pos,
+            dim,
+            cell_of: &cells,
+            wants: &vec![true; n],
+            grid: &grid,
+            cell_range: &ranges,
+            radius_m: h,
+        });
+        let kind: Vec<ParticleKind> = (0..n)
+            .map(|i| {
+                if i % 5 == 2 {
+                    ParticleKind::Wall
+                } else {
+                    ParticleKind::Fluid
+                }
+            })
+            .collect();
+        let zeros = vec![0.0; dim * n];
+        let volume = vec![1.0; n];
+        let query = |list| DensityQuery {
+            particles: PairParticles {
+                dim,
+                positions_m: &pos,
+                origin_m: grid.origin_m,
+                velocity_m_s: &zeros,
+                volume_m3: &volume,
+                kind: &kind,
+                normal: &zeros,
+                neighbours: list,
+                support_m: h,
+                kernel_c20: 1.0,
+                periodic: grid.periodic,
+            },
+        };
+        assert!(CpuBackend.kernel_sums(&query(&list)).is_none());
+        let dev = gpu
+            .kernel_sums(&query(&list))
+            .expect("the GPU backend computes it")
+            .expect("device kernel sums");
+        // The list in blocks of at most 3,000 entries: the same sums, bit for bit.
+        let mut split = WgpuBackend::new(gpu.context().clone());
+        split.max_block_words = Some(3000);
+        let blocks = split.kernel_sums(&query(&list)).unwrap().unwrap();
+        assert_eq!(blocks, dev);
+        let (mut worst, mut terms) = (0.0f64, 0usize);
+        for i in 0..n {
+            if !kind[i].is_fluid() {
+                assert_eq!(dev[i], 0.0, "wall particle {i}");
+                continue;
+            }
+            let mut sum = 0.0;
+            for &j in list.of(i) {
+                let mut d2 = 0.0;
+                for k in 0..dim {
+                    let mut d = pos[i * dim + k] - pos[j as usize * dim + k];
+                    if grid.periodic.axes[k] {
+                        let l = grid.periodic.period_m[k];
+                        d -= l * (d / l).round();
+                    }
+                    d2 += d * d;
+                }
+                let q = d2.sqrt() / h;
+                if q < 1.0 {
+                    sum += (1.0 - q).powi(4) * (1.0 + 4.0 * q);
+                    terms += 1;
+                }
+            }
+            worst = worst.max((dev[i] - sum).abs() / sum.max(1e-30));
+        }
+        println!("{dim}D: {n} particles, {terms} terms, worst relative error {worst:.2e}");
+        assert!(terms > 10 * n, "{terms} terms: the test should have many");
+        assert!(worst < 2e-6, "{dim}D: kernel sums differ by {worst:.2e}");
+    }
+}
+
 #[test]
 fn counting_sort_by_cell_matches_a_stable_sort() {
     let Some(gpu) = device() else { return };

@@ -404,15 +404,20 @@ pub struct GpuOptions {
     /// Where the particle shifting (Lind et al. 2012) is computed under the GPU backend.
     #[serde(default)]
     pub shifting: StagePlace,
+    /// Where the kernel-sum density of the free-surface detection is computed under the GPU
+    /// backend (the pair sum; the density, the threshold and the search for detached fluid
+    /// stay on the host in f64).
+    #[serde(default)]
+    pub free_surface: StagePlace,
 }
 
 /// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
-/// `gpu.shifting`).
+/// `gpu.shifting`, `gpu.free_surface`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum StagePlace {
     /// On the device, in f32 with positions and the differenced fields split into two f32
-    /// (kernels `pressure_gradient`, `viscosity`, `shifting`); the host applies the result
-    /// in f64.
+    /// (kernels `pressure_gradient`, `viscosity`, `shifting`, `kernel_density`); the host
+    /// applies the result in f64.
     #[default]
     Device,
     /// On the host in f64, as under the CPU backend.

@@ -3,14 +3,22 @@
 //! support, so it lies on the free surface and gets the Dirichlet condition p = 0.
 
 use bevy_ecs::prelude::*;
+use gpu::Backend;
 use rayon::prelude::*;
+use sim_core::case::{GpuOptions, StagePlace};
 use sim_core::prelude::*;
 use std::time::Instant;
 
+#[allow(clippy::too_many_arguments)]
 pub fn detect_free_surface<V: Vector>(
     mut arrays: ResMut<ParticleArrays<V>>,
     list: Res<NeighbourList>,
     params: Res<SimParams<V>>,
+    backend: Res<Backend>,
+    gpu_options: Res<GpuOptions>,
+    grid: Res<GridIndex>,
+    clock: Res<SimClock>,
+    mut fault: ResMut<RunFault>,
     mut diag: ResMut<StepDiagnostics>,
     mut timers: ResMut<StageTimers>,
 ) {
@@ -22,6 +30,22 @@ pub fn detect_free_surface<V: Vector>(
         f64::NEG_INFINITY
     } else {
         params.free_surface_threshold * params.lattice_density_kg_m3
+    };
+    // The neighbours' kernel sum from the device (`gpu.free_surface`), in units of the
+    // kernel's normalisation W(0); `None`: the host sums in f64.
+    let device_sums = if gpu_options.free_surface == StagePlace::Device {
+        backend_kernel_sums(&backend, a, &list, &params, grid.grid.origin_m)
+    } else {
+        None
+    };
+    let device_sums = match device_sums {
+        Some(Ok(s)) => Some(s),
+        Some(Err(e)) => {
+            let what = "kernel-sum density";
+            crate::fault::report_device(&mut fault, &clock, "free surface", what, &e);
+            return;
+        }
+        None => None,
     };
     let (pos, kind) = (&a.position, &a.kind);
     // Under WCSPH the density is the continuity equation's state: the kernel sum only
@@ -37,6 +61,7 @@ pub fn detect_free_surface<V: Vector>(
     } else {
         &mut scratch
     };
+    let w0 = kernel.w(0.0);
     density_out
         .par_iter_mut()
         .zip(a.free_surface.par_iter_mut())
@@ -47,10 +72,17 @@ pub fn detect_free_surface<V: Vector>(
                 *fs = false;
                 return;
             }
-            let mut sum = kernel.w(0.0);
-            for &j in list.of(i) {
-                sum += kernel.w(params.separation(pos[i], pos[j as usize]).norm());
-            }
+            let sum = match &device_sums {
+                // W_ij = W(0) (1 - q)^4 (1 + 4 q) for the Wendland C2 kernel.
+                Some(s) => w0 + w0 * s[i],
+                None => {
+                    let mut sum = w0;
+                    for &j in list.of(i) {
+                        sum += kernel.w(params.separation(pos[i], pos[j as usize]).norm());
+                    }
+                    sum
+                }
+            };
             // Uniform mass: rho = m sum_j W_ij.
             *rho = rho0 * params.particle_volume_m * sum;
             *fs = *rho < threshold;
@@ -58,6 +90,21 @@ pub fn detect_free_surface<V: Vector>(
     anchor_detached_groups(a, &list);
     diag.free_surface_particles = a.free_surface.iter().filter(|f| **f).count();
     timers.add(Stage::PpeAssembly, start);
+}
+
+/// The neighbours' kernel sums sum_j (1 - q_ij)^4 (1 + 4 q_ij) of every particle from the
+/// backend where it computes them (the GPU backend, kernel `kernel_density`), or `None`
+/// where the host does.
+pub fn backend_kernel_sums<V: Vector>(
+    backend: &Backend,
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    origin_m: [f64; 3],
+) -> Option<Result<Vec<f64>, gpu::GpuError>> {
+    backend.kernel_sums(&gpu::DensityQuery {
+        particles: crate::device_stages::pair_particles(a, list, params, origin_m),
+    })
 }
 
 /// The fluid particles joined to a free-surface particle by a path of fluid neighbours are

@@ -25,11 +25,11 @@ pub struct WgpuBackend {
     pub max_block_words: Option<usize>,
     /// Layout of the matrix in [`ComputeBackend::spmv`] (the solve has its own setting).
     pub spmv_layout: super::SpmvLayout,
-    /// The pair stages' device arrays (the corrector's gradient, the viscosity, the
-    /// shifting: one set for all, kept between steps).
+    /// The pair stages' device arrays (the kernel-sum density, the corrector's gradient,
+    /// the viscosity, the shifting: one set for all, kept between steps).
     pair_arrays: Mutex<PairArrays>,
-    /// Whether the last gradient, viscosity and shifting read the resident list.
-    read_resident: [AtomicBool; 3],
+    /// Whether the last gradient, viscosity, shifting and kernel sum read the resident list.
+    read_resident: [AtomicBool; 4],
     /// The last neighbour list this backend built, kept on the device for the stages that
     /// run there (the corrector's gradient reads it instead of an upload).
     resident_list: Mutex<DeviceList>,
@@ -99,7 +99,12 @@ impl WgpuBackend {
         self.read_resident[2].load(Ordering::Relaxed)
     }
 
-    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting) on the shared arrays with
+    /// As [`WgpuBackend::gradient_read_resident_list`], for the last kernel-sum density.
+    pub fn density_read_resident_list(&self) -> bool {
+        self.read_resident[3].load(Ordering::Relaxed)
+    }
+
+    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum) on the shared arrays with
     /// the resident list; from the first call on, neighbour builds stay on the device.
     fn pair_stage<T>(
         &self,
@@ -244,6 +249,12 @@ impl ComputeBackend for WgpuBackend {
     ) -> Option<Result<Vec<f64>, GpuError>> {
         Some(self.pair_stage(1, |a, r, cap| {
             super::viscosity::compute(&self.ctx, a, q, Some(r), cap)
+        }))
+    }
+
+    fn kernel_sums(&self, q: &crate::DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        Some(self.pair_stage(3, |a, r, cap| {
+            super::density::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
 

@@ -1,5 +1,5 @@
-//! What the pair stages on the device (the corrector's gradient, the viscosity, the
-//! shifting) have in common: the neighbour list on the device (the particles' starts and
+//! What the pair stages on the device (the kernel-sum density, the corrector's gradient,
+//! the viscosity, the shifting) have in common: the neighbour list on the device (the particles' starts and
 //! the index in blocks that fit one binding; the backend keeps its latest build resident,
 //! [`super::backend::WgpuBackend`], and a stage given a list the backend does not hold
 //! uploads its own copy, [`resolve`]), the one set of arrays they share ([`PairArrays`]),
@@ -244,6 +244,36 @@ impl PairArrays {
         Ok(())
     }
 
+    /// As [`PairArrays::upload_inputs`] for a stage that reads only the positions: `op`,
+    /// and `xhi`/`xlo` with what `fill(i, xhi, xlo)` sets of their w slots (half the bytes
+    /// of the four records).
+    pub fn upload_positions(
+        &mut self,
+        ctx: &GpuContext,
+        op: &[f32],
+        p: &PairParticles<'_>,
+        fill: impl Fn(usize, &mut [f32; 4], &mut [f32; 4]) + Sync,
+    ) -> Result<(), GpuError> {
+        use rayon::prelude::*;
+        let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
+        let n = p.kind.len();
+        let mut xhi = vec![[0f32; 4]; n];
+        let mut xlo = vec![[0f32; 4]; n];
+        (&mut xhi, &mut xlo)
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(i, (h, l))| {
+                for k in 0..dim {
+                    (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
+                }
+                fill(i, h, l);
+            });
+        self.op.upload(ctx, op)?;
+        self.xhi.upload(ctx, words(&xhi))?;
+        self.xlo.upload(ctx, words(&xlo))?;
+        Ok(())
+    }
+
     /// Launch pair kernel `kernel` over every block of the list (the resident copy where it
     /// holds `list`, else an upload into `self.list`) and read back `out_per` four-word
     /// records per particle; the flag says whether the resident copy was read.
@@ -256,29 +286,38 @@ impl PairArrays {
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
     ) -> Result<(Vec<f32>, bool), GpuError> {
+        self.run_reading(ctx, kernel, p, 5, 4 * out_per, resident, max_block_pairs)
+    }
+
+    /// As [`PairArrays::run`] for a kernel that binds the first `inputs` of `op`, `xhi`,
+    /// `xlo`, `uhi`, `aux` (3: a stage of [`PairArrays::upload_positions`]) and writes
+    /// `out_words` words per particle.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_reading(
+        &mut self,
+        ctx: &GpuContext,
+        kernel: &'static str,
+        p: &PairParticles<'_>,
+        inputs: usize,
+        out_words: usize,
+        resident: Option<&DeviceList>,
+        max_block_pairs: Option<usize>,
+    ) -> Result<(Vec<f32>, bool), GpuError> {
         let (dim, list) = (p.dim, p.neighbours);
         let n = p.kind.len();
         check_list(kernel, list, n)?;
-        self.out.reserve(ctx, 4 * out_per * n)?;
+        self.out.reserve(ctx, out_words * n)?;
         let (dl, used) = resolve(ctx, &mut self.list, resident, list, max_block_pairs)?;
-        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launch_blocks(
-            ctx,
-            kernel,
-            dim,
-            dl,
-            &[
-                self.op.view(),
-                self.xhi.view(),
-                self.xlo.view(),
-                self.uhi.view(),
-                self.aux.view(),
-            ],
-            &[self.out.view()],
-        )
-        .into_iter()
-        .unzip();
+        let views: Vec<View<'_>> = [&self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux][..inputs]
+            .iter()
+            .map(|a| a.view())
+            .collect();
+        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) =
+            launch_blocks(ctx, kernel, dim, dl, &views, &[self.out.view()])
+                .into_iter()
+                .unzip();
         super::time_launches(ctx, &launches, 1)?;
-        Ok((ctx.read_words(self.out.buffer(), 4 * out_per * n)?, used))
+        Ok((ctx.read_words(self.out.buffer(), out_words * n)?, used))
     }
 
     pub fn bytes(&self) -> usize {

@@ -8,6 +8,7 @@
 //! not n.
 
 pub mod backend;
+pub mod density;
 pub mod gradient;
 pub mod list;
 pub mod operator;

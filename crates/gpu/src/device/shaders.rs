@@ -870,6 +870,57 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
+/// The kernel-sum density's pair sum (`free_surface.rs`): for each fluid particle i,
+///   s_i = sum_j (1 - q_ij)^4 (1 + 4 q_ij),  q_ij = |r_i - r_j| / R < 1,
+/// the Wendland C2 kernel's shape over its neighbours (the host multiplies by the kernel's
+/// normalisation and adds W(0)); 0 for boundary particles. `xhi`/`xlo`: the split
+/// positions, and 1 for fluid in `xlo`'s w; `op`: the support radius and the split periods
+/// and periodic flags (4..13). Launched as the gradient. Every term is positive, so the
+/// sum keeps f32's relative precision (about 1e-7 per term).
+pub const KERNEL_DENSITY: KernelSource = KernelSource {
+    name: "kernel_density",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> nstart: array<u32>;
+@group(0) @binding(5) var<storage, read> nindex: array<u32>;
+@group(0) @binding(6) var<storage, read_write> sums: array<f32>;
+"#,
+        split_separation!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    if (xlo[i].w == 0.0) { sums[i] = 0.0; return; }
+    let support = op[0];
+    // Eight terms at a time are summed apart and then added to the total: the rounding of
+    // a sum of n positive terms grows with the terms added to each partial sum, so about
+    // n / 8 + 8 of them instead of n (5.2e-7 of the sum in 3D became 2e-7).
+    var s = 0.0;
+    var part = 0.0;
+    var in_part = 0u;
+    for (var k = nstart[i] - prm.a; k < nstart[i + 1u] - prm.a; k = k + 1u) {
+        let q = length(separation(i, nindex[k])) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let t2 = t * t;
+        part = part + t2 * t2 * (1.0 + 4.0 * q);
+        in_part = in_part + 1u;
+        if (in_part == 8u) {
+            s = s + part;
+            part = 0.0;
+            in_part = 0u;
+        }
+    }
+    sums[i] = s + part;
+}
+"#
+    ),
+};
+
 /// Particle shifting (Lind, Xu, Stansby & Rogers 2012, eqs. 13-16 and 21-24), as
 /// `lind2012_shifting.rs` computes it on the host: dr_i = -D_i grad_shift_i, with
 /// grad C_i = sum_j V_j grad_i W_ij and grad_shift_i the same sum with the tensile weight
@@ -989,7 +1040,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 25] = [
+pub const ALL: [&KernelSource; 26] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1013,6 +1064,7 @@ pub const ALL: [&KernelSource; 25] = [
     &PPE_ROW_LENGTHS,
     &PPE_ASSEMBLE,
     &PRESSURE_GRADIENT,
+    &KERNEL_DENSITY,
     &VISCOSITY,
     &SHIFTING,
 ];
