@@ -104,8 +104,9 @@ impl WgpuBackend {
         self.read_resident[3].load(Ordering::Relaxed)
     }
 
-    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum) on the shared arrays with
-    /// the resident list; from the first call on, neighbour builds stay on the device.
+    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum) on the shared
+    /// arrays with the resident list; from the first call on, neighbour builds stay on the
+    /// device.
     fn pair_stage<T>(
         &self,
         k: usize,

@@ -1,10 +1,10 @@
 //! What the pair stages on the device (the kernel-sum density, the corrector's gradient,
-//! the viscosity, the shifting) have in common: the neighbour list on the device (the particles' starts and
-//! the index in blocks that fit one binding; the backend keeps its latest build resident,
-//! [`super::backend::WgpuBackend`], and a stage given a list the backend does not hold
-//! uploads its own copy, [`resolve`]), the one set of arrays they share ([`PairArrays`]),
-//! their constants' layout, and the splitting of f64 values into two f32 that they use for
-//! their differences.
+//! the viscosity, the shifting) have in common: the neighbour list on the device (the
+//! particles' starts and the index in blocks that fit one binding; the backend keeps its
+//! latest build resident, [`super::backend::WgpuBackend`], and a stage given a list the
+//! backend does not hold uploads its own copy, [`resolve`]), the one set of arrays they
+//! share ([`PairArrays`]), their constants' layout, and the splitting of f64 values into
+//! two f32 that they use for their differences.
 
 use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
 use sim_core::components::ParticleKind;
