@@ -231,6 +231,21 @@ fn sorted_particles(
     (pos, cells, ranges)
 }
 
+/// |r_i - r_j| in f64, the minimum image on the grid's periodic axes.
+fn distance(grid: &CellGrid, pos: &[f64], i: usize, j: usize) -> f64 {
+    let dim = grid.dim;
+    let mut d2 = 0.0;
+    for k in 0..dim {
+        let mut d = pos[i * dim + k] - pos[j * dim + k];
+        if grid.periodic.axes[k] {
+            let l = grid.periodic.period_m[k];
+            d -= l * (d / l).round();
+        }
+        d2 += d * d;
+    }
+    d2.sqrt()
+}
+
 #[test]
 fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
     let Some(gpu) = device() else { return };
@@ -298,19 +313,10 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
                 .copied()
                 .collect();
             for j in sym {
-                let mut d2 = 0.0;
-                for k in 0..dim {
-                    let mut d = pos[i * dim + k] - pos[j as usize * dim + k];
-                    if grid.periodic.axes[k] {
-                        let l = grid.periodic.period_m[k];
-                        d -= l * (d / l).round();
-                    }
-                    d2 += d * d;
-                }
+                let r = distance(&grid, &pos, i, j as usize);
                 assert!(
-                    (d2.sqrt() - h).abs() < 1e-5 * h,
-                    "particle {i}: neighbour {j} at {} differs (radius {h})",
-                    d2.sqrt()
+                    (r - h).abs() < 1e-5 * h,
+                    "particle {i}: neighbour {j} at {r} differs (radius {h})"
                 );
                 borderline += 1;
             }
@@ -401,16 +407,7 @@ fn kernel_sums_match_the_cpu_in_f64() {
             }
             let mut sum = 0.0;
             for &j in list.of(i) {
-                let mut d2 = 0.0;
-                for k in 0..dim {
-                    let mut d = pos[i * dim + k] - pos[j as usize * dim + k];
-                    if grid.periodic.axes[k] {
-                        let l = grid.periodic.period_m[k];
-                        d -= l * (d / l).round();
-                    }
-                    d2 += d * d;
-                }
-                let q = d2.sqrt() / h;
+                let q = distance(&grid, &pos, i, j as usize) / h;
                 if q < 1.0 {
                     sum += (1.0 - q).powi(4) * (1.0 + 4.0 * q);
                     terms += 1;
