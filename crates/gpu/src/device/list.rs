@@ -186,6 +186,19 @@ pub struct PairArrays {
     pub aux: DeviceArray,
     pub out: DeviceArray,
     pub list: DeviceList,
+    /// The host's packed records of the four inputs, kept between calls: arrays of 16-80 B
+    /// per particle allocated afresh every call were mapped and faulted in page by page
+    /// each time (at 1 M particles, tens of ms per stage).
+    staging: Staging,
+}
+
+/// Host staging of [`PairArrays`]'s inputs (`aux` holds `aux_per` records per particle).
+#[derive(Default)]
+struct Staging {
+    xhi: Vec<[f32; 4]>,
+    xlo: Vec<[f32; 4]>,
+    uhi: Vec<[f32; 4]>,
+    aux: Vec<[f32; 4]>,
 }
 
 impl Default for PairArrays {
@@ -198,6 +211,7 @@ impl Default for PairArrays {
             aux: DeviceArray::new("velocities (lo), normals and flags"),
             out: DeviceArray::new("pair stage results"),
             list: DeviceList::default(),
+            staging: Staging::default(),
         }
     }
 }
@@ -218,29 +232,34 @@ impl PairArrays {
         use rayon::prelude::*;
         let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
         let n = p.kind.len();
-        let mut xhi = vec![[0f32; 4]; n];
-        let mut xlo = vec![[0f32; 4]; n];
-        let mut uhi = vec![[0f32; 4]; n];
-        let mut aux = vec![[0f32; 4]; aux_per.max(1) * n];
+        let per = aux_per.max(1);
+        let st = &mut self.staging;
+        st.xhi.resize(n, [0.0; 4]);
+        st.xlo.resize(n, [0.0; 4]);
+        st.uhi.resize(n, [0.0; 4]);
+        st.aux.resize(per * n, [0.0; 4]);
         (
-            &mut xhi,
-            &mut xlo,
-            &mut uhi,
-            aux.par_chunks_mut(aux_per.max(1)),
+            &mut st.xhi,
+            &mut st.xlo,
+            &mut st.uhi,
+            st.aux.par_chunks_mut(per),
         )
             .into_par_iter()
             .enumerate()
             .for_each(|(i, (h, l, u, w))| {
+                // The records hold the last stage's values: every slot is set or zeroed.
+                (*h, *l, *u) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+                w.fill([0.0; 4]);
                 for k in 0..dim {
                     (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
                 }
                 fill(i, h, l, u, w);
             });
         self.op.upload(ctx, op)?;
-        self.xhi.upload(ctx, words(&xhi))?;
-        self.xlo.upload(ctx, words(&xlo))?;
-        self.uhi.upload(ctx, words(&uhi))?;
-        self.aux.upload(ctx, words(&aux))?;
+        self.xhi.upload(ctx, words(&st.xhi))?;
+        self.xlo.upload(ctx, words(&st.xlo))?;
+        self.uhi.upload(ctx, words(&st.uhi))?;
+        self.aux.upload(ctx, words(&st.aux))?;
         Ok(())
     }
 
@@ -257,20 +276,22 @@ impl PairArrays {
         use rayon::prelude::*;
         let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
         let n = p.kind.len();
-        let mut xhi = vec![[0f32; 4]; n];
-        let mut xlo = vec![[0f32; 4]; n];
-        (&mut xhi, &mut xlo)
+        let st = &mut self.staging;
+        st.xhi.resize(n, [0.0; 4]);
+        st.xlo.resize(n, [0.0; 4]);
+        (&mut st.xhi, &mut st.xlo)
             .into_par_iter()
             .enumerate()
             .for_each(|(i, (h, l))| {
+                (*h, *l) = ([0.0; 4], [0.0; 4]);
                 for k in 0..dim {
                     (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
                 }
                 fill(i, h, l);
             });
         self.op.upload(ctx, op)?;
-        self.xhi.upload(ctx, words(&xhi))?;
-        self.xlo.upload(ctx, words(&xlo))?;
+        self.xhi.upload(ctx, words(&st.xhi))?;
+        self.xlo.upload(ctx, words(&st.xlo))?;
         Ok(())
     }
 
