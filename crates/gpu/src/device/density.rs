@@ -29,5 +29,7 @@ pub fn compute(
     })?;
     let (v, used) =
         arrays.run_reading(ctx, "kernel_density", p, 3, 1, resident, max_block_pairs)?;
-    Ok((v.iter().map(|&s| s as f64).collect(), used))
+    // On all threads, as `unpack` does for the other stages (1.9 M values at 1 M fluid).
+    use rayon::prelude::*;
+    Ok((v.par_iter().map(|&s| s as f64).collect(), used))
 }
