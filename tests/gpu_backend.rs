@@ -9,9 +9,11 @@ use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
 use isph::gpu::device::SpmvLayout;
 use isph::gpu::{CpuBackend, GpuContext};
 use isph::prelude::*;
-use isph::sim_core::case::{CellOperator, MgCycle, MgShape};
+use isph::sim_core::case::{CellOperator, GpuOptions, MgCycle, MgShape, StagePlace};
 use isph::systems::pressure_solve::cell_geometry;
-use isph::systems::solver::{ConjugateGradient, MultigridPreconditioner, Preconditioner};
+use isph::systems::solver::{
+    ConjugateGradient, JacobiPreconditioner, MultigridPreconditioner, Preconditioner,
+};
 use std::sync::Arc;
 
 fn device() -> Option<Arc<GpuContext>> {
@@ -1083,6 +1085,150 @@ fn density_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, steps: u64) {
     assert!(
         flips == 0 || nearest < 2e-6,
         "{case}: {flips} flags differ, none near the threshold"
+    );
+}
+
+/// The PPE assembled from the device's pair terms (kernels `ppe_coefficients` and
+/// `ppe_source`; the host sums each diagonal and forms the right-hand side in f64) against
+/// the host's f64 assembly of the same state: the dam break in 2D and 3D (walls and a free
+/// surface), with the renormalised divergence, and the closed periodic Taylor-Green box.
+/// The same rows and columns; each entry within f32's rounding of its row's diagonal; every
+/// row's sum the host's (zero inside the fluid, or the closed box's shift) to f64's
+/// rounding, so the f32 entries add no mass term; the right-hand side within f32's
+/// rounding of its largest entry.
+#[test]
+fn the_device_ppe_assembly_matches_the_host() {
+    let Some(ctx) = device() else { return };
+    assembly_case::<DVec2>(&ctx, "dam_break_2d.ron", &[], 30);
+    assembly_case::<DVec2>(
+        &ctx,
+        "dam_break_2d.ron",
+        &["ppe.divergence=Renormalised"],
+        30,
+    );
+    assembly_case::<DVec3>(&ctx, "dam_break_3d.ron", &[], 5);
+    assembly_case::<DVec2>(&ctx, "taylor_green_2d.ron", &[], 3);
+}
+
+fn assembly_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
+    use bevy_ecs::system::RunSystemOnce;
+    use isph::systems::ppe_assembly::assemble_ppe;
+    let mut sim = Simulation::new(&common::load_case(case, overrides));
+    for _ in 0..steps {
+        sim.step().expect("step");
+    }
+    // The CPU backend assembles on the host whatever gpu.ppe_assembly says.
+    assert_eq!(
+        sim.world.resource::<GpuOptions>().ppe_assembly,
+        StagePlace::Device
+    );
+    sim.world
+        .run_system_once(assemble_ppe::<V>)
+        .expect("host assembly");
+    let host = sim.world.resource::<PpeSystem>().clone();
+    let dev_backend = isph::gpu::WgpuBackend::new(ctx.clone());
+    sim.world
+        .insert_resource(isph::gpu::Backend(Box::new(dev_backend)));
+    sim.world
+        .run_system_once(assemble_ppe::<V>)
+        .expect("device assembly");
+    assert!(
+        sim.world.resource::<RunFault>().0.is_none(),
+        "{case}: a fault"
+    );
+    let dev = sim.world.resource::<PpeSystem>();
+    let (hm, dm) = (&host.matrix, &dev.matrix);
+    assert_eq!(dm.row_start, hm.row_start, "{case}: row starts");
+    assert_eq!(dm.col, hm.col, "{case}: columns");
+    assert_eq!(dev.closed_domain, host.closed_domain);
+    let (mut worst_entry, mut worst_interior_sum, mut worst_sum) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut interior, mut changed) = (0usize, 0usize);
+    for r in 0..hm.rows {
+        let ks = hm.row_start[r]..hm.row_start[r + 1];
+        let diag = ks
+            .clone()
+            .find(|&k| hm.col[k] as usize == r)
+            .map(|k| hm.val[k])
+            .expect("a diagonal");
+        for k in ks.clone() {
+            worst_entry = worst_entry.max((dm.val[k] - hm.val[k]).abs() / diag);
+            changed += (dm.val[k] != hm.val[k]) as usize;
+        }
+        let (hs, ds): (f64, f64) = (hm.val[ks.clone()].iter().sum(), dm.val[ks].iter().sum());
+        // Inside the fluid (no free-surface neighbour) the host's row sums to zero, or to
+        // the closed box's shift, up to f64's rounding of its terms.
+        if (hs - host.diagonal_shift).abs() < 1e-12 * diag {
+            interior += 1;
+            worst_interior_sum = worst_interior_sum.max((ds - hs).abs() / diag);
+        } else {
+            worst_sum = worst_sum.max((ds - hs).abs() / diag);
+        }
+    }
+    let b_scale = host.rhs.iter().fold(0.0f64, |m, b| m.max(b.abs()));
+    let worst_b = dev
+        .rhs
+        .iter()
+        .zip(&host.rhs)
+        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()))
+        / b_scale;
+    // What the differences do to the pressure: both systems solved to 1e-10.
+    let solve = |a: &CsrMatrix, b: &[f64]| {
+        let params = SolveParams {
+            tol: 1e-10,
+            max_iter: 20_000,
+            record_history: false,
+        };
+        let mut cg = ConjugateGradient::new(params, JacobiPreconditioner::default());
+        let mut x = vec![0.0; a.rows];
+        cg.solve(a, b, &mut x, &CpuBackend).expect("CG");
+        x
+    };
+    let (p_host, p_dev) = (solve(hm, &host.rhs), solve(dm, &dev.rhs));
+    let p_scale = p_host.iter().fold(0.0f64, |m, p| m.max(p.abs()));
+    let worst_p = p_dev
+        .iter()
+        .zip(&p_host)
+        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()))
+        / p_scale;
+    println!(
+        "{case} {overrides:?}: {} rows ({interior} inside the fluid), entries within \
+         {worst_entry:.2e} of the diagonal ({changed} of {} differ); row sums within \
+         {worst_interior_sum:.2e} of the diagonal inside, {worst_sum:.2e} at the surface; \
+         right-hand side within {worst_b:.2e} of its largest; pressures within \
+         {worst_p:.2e} of the largest",
+        hm.rows,
+        hm.val.len()
+    );
+    assert!(
+        changed > 0,
+        "{case}: the device's entries are the host's: it did not run"
+    );
+    assert!(
+        interior > hm.rows / 4,
+        "{case}: {interior} rows inside the fluid"
+    );
+    assert!(
+        worst_entry < 2e-6,
+        "{case}: entries differ by {worst_entry:.2e}"
+    );
+    assert!(
+        worst_interior_sum < 1e-12,
+        "{case}: a row inside the fluid sums to {worst_interior_sum:.2e} of its diagonal"
+    );
+    assert!(
+        worst_sum < 2e-6,
+        "{case}: surface row sums differ by {worst_sum:.2e}"
+    );
+    // The divergence of a nearly divergence-free u* is a sum of terms that cancel (the
+    // Taylor-Green box's by about 1e-2): the right-hand side keeps f32's 1e-7 of the terms,
+    // not of itself.
+    assert!(
+        worst_b < 1e-4,
+        "{case}: right-hand sides differ by {worst_b:.2e}"
+    );
+    assert!(
+        worst_p < 1e-5,
+        "{case}: pressures differ by {worst_p:.2e} of the largest"
     );
 }
 

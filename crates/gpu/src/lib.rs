@@ -14,6 +14,7 @@ pub use device::backend::WgpuBackend;
 pub use device::density::DensityQuery;
 pub use device::gradient::GradientQuery;
 pub use device::list::PairParticles;
+pub use device::ppe::{PpeQuery, PpeTerms};
 pub use device::shifting::{ShiftQuery, Shifts};
 pub use device::viscosity::ViscosityQuery;
 pub use device::{GpuContext, GpuError};
@@ -66,6 +67,13 @@ pub trait ComputeBackend: Send + Sync {
     /// zero for boundary particles) computed by this backend, or `None` where the host
     /// computes the density (the CPU backend). The GPU backend computes it on the device.
     fn kernel_sums(&self, _q: &DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        None
+    }
+    /// The PPE assembly's pair terms (every neighbour entry's Laplacian coefficient, each
+    /// particle's divergence of u* and wall sum) computed by this backend, or `None` where
+    /// the host assembles in f64 (the CPU backend). The GPU backend computes them on the
+    /// device; the host still forms the matrix's diagonal and the right-hand side in f64.
+    fn ppe_terms(&self, _q: &PpeQuery<'_>) -> Option<Result<PpeTerms, GpuError>> {
         None
     }
     /// The corrector's pressure gradient of every particle (`dim` entries each, zero for

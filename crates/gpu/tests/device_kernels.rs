@@ -233,17 +233,25 @@ fn sorted_particles(
 
 /// |r_i - r_j| in f64, the minimum image on the grid's periodic axes.
 fn distance(grid: &CellGrid, pos: &[f64], i: usize, j: usize) -> f64 {
+    separation(grid, pos, i, j)
+        .iter()
+        .map(|d| d * d)
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// r_i - r_j, the minimum image on periodic axes (zero past `grid.dim`).
+fn separation(grid: &CellGrid, pos: &[f64], i: usize, j: usize) -> [f64; 3] {
     let dim = grid.dim;
-    let mut d2 = 0.0;
+    let mut d = [0.0; 3];
     for k in 0..dim {
-        let mut d = pos[i * dim + k] - pos[j * dim + k];
+        d[k] = pos[i * dim + k] - pos[j * dim + k];
         if grid.periodic.axes[k] {
             let l = grid.periodic.period_m[k];
-            d -= l * (d / l).round();
+            d[k] -= l * (d[k] / l).round();
         }
-        d2 += d * d;
     }
-    d2.sqrt()
+    d
 }
 
 #[test]
@@ -418,6 +426,172 @@ fn kernel_sums_match_the_cpu_in_f64() {
         println!("{dim}D: {n} particles, {terms} terms, worst relative error {worst:.2e}");
         assert!(terms > 10 * n, "{terms} terms: the test should have many");
         assert!(worst < 2e-6, "{dim}D: kernel sums differ by {worst:.2e}");
+    }
+}
+
+/// The PPE assembly's pair terms (kernels `ppe_coefficients` and `ppe_source`) against f64
+/// on random particles and velocities, a fifth of them walls with random unit normals: 2D
+/// periodic in x with the grid far from the origin, and 3D. The coefficients are checked
+/// against their row's largest (near the support a coefficient is small and its own
+/// relative error large), the two sums against the sum of their terms' sizes.
+#[test]
+fn ppe_pair_terms_match_the_cpu_in_f64() {
+    use gpu::{PairParticles, PpeQuery};
+    use sim_core::components::ParticleKind;
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(13);
+    let h = 0.1;
+    let eta2 = 0.01 * 0.025 * 0.025;
+    let cases = [
+        (
+            CellGrid::new(2, &[0.0, 100.0], &[1.0, 101.0], h).with_periodic([true, false, false]),
+            5000,
+            [1.0, 1.0, 0.0],
+        ),
+        (
+            CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.4], h),
+            8000,
+            [0.6, 0.5, 0.4],
+        ),
+    ];
+    for (grid, n, size) in cases {
+        let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
+        let dim = grid.dim;
+        let list = CpuBackend.neighbour_list(&NeighbourQuery {
+            positions: &pos,
+            dim,
+            cell_of: &cells,
+            wants: &vec![true; n],
+            grid: &grid,
+            cell_range: &ranges,
+            radius_m: h,
+        });
+        let kind: Vec<ParticleKind> = (0..n)
+            .map(|i| {
+                if i % 5 == 2 {
+                    ParticleKind::Wall
+                } else {
+                    ParticleKind::Fluid
+                }
+            })
+            .collect();
+        // u* of the fluid, the walls' own velocity (a tenth of it), unit wall normals.
+        let velocity_star: Vec<f64> = rng.vec(dim * n);
+        let velocity: Vec<f64> = rng.vec(dim * n).iter().map(|v| 0.1 * v).collect();
+        let mut normal = rng.vec(dim * n);
+        for c in normal.chunks_mut(dim) {
+            let l = c.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-9);
+            c.iter_mut().for_each(|x| *x /= l);
+        }
+        let volume: Vec<f64> = (0..n).map(|_| 0.5 + rng.next()).collect();
+        let query = |list| PpeQuery {
+            particles: PairParticles {
+                dim,
+                positions_m: &pos,
+                origin_m: grid.origin_m,
+                velocity_m_s: &velocity,
+                volume_m3: &volume,
+                kind: &kind,
+                normal: &normal,
+                neighbours: list,
+                support_m: h,
+                kernel_c20: 1.0,
+                periodic: grid.periodic,
+            },
+            velocity_star_m_s: &velocity_star,
+            eta2_m2: eta2,
+            renormalised: false,
+            min_det: 0.0,
+        };
+        assert!(CpuBackend.ppe_terms(&query(&list)).is_none());
+        let dev = gpu
+            .ppe_terms(&query(&list))
+            .expect("the GPU backend computes them")
+            .expect("device PPE terms");
+        assert_eq!(dev.coefficients.len(), list.index.len());
+        assert_eq!(dev.source.len(), 2 * n);
+        // The list in blocks of at most 3,000 entries: the same terms, bit for bit.
+        let mut split = WgpuBackend::new(gpu.context().clone());
+        split.max_block_words = Some(3000);
+        let blocks = split.ppe_terms(&query(&list)).unwrap().unwrap();
+        assert_eq!(blocks.coefficients, dev.coefficients);
+        assert_eq!(blocks.source, dev.source);
+        let (mut worst_coef, mut worst_div, mut worst_wall) = (0.0f64, 0.0f64, 0.0f64);
+        let (mut pairs, mut wall_pairs) = (0usize, 0usize);
+        let vel = |i: usize| {
+            if kind[i].is_fluid() {
+                &velocity_star
+            } else {
+                &velocity
+            }
+        };
+        for i in 0..n {
+            let k0 = list.start[i] as usize;
+            if !kind[i].is_fluid() {
+                assert_eq!(&dev.source[2 * i..2 * i + 2], &[0.0, 0.0], "wall {i}");
+                assert!(dev.coefficients[k0..list.start[i + 1] as usize]
+                    .iter()
+                    .all(|&c| c == 0.0));
+                continue;
+            }
+            let (mut div, mut div_scale, mut wall, mut wall_scale) = (0.0, 0.0, 0.0, 0.0);
+            let mut coef = Vec::new();
+            for &j in list.of(i) {
+                let j = j as usize;
+                let d = separation(&grid, &pos, i, j);
+                let r2: f64 = d.iter().map(|x| x * x).sum();
+                let q = r2.sqrt() / h;
+                let dwr = if q < 1.0 { -(1.0 - q).powi(3) } else { 0.0 };
+                let f = -(volume[i] + volume[j]) * dwr * r2 / (r2 + eta2);
+                coef.push(f);
+                pairs += 1;
+                let du: Vec<f64> = (0..dim)
+                    .map(|k| vel(j)[j * dim + k] - vel(i)[i * dim + k])
+                    .collect();
+                if kind[j].is_fluid() {
+                    let t: f64 = (0..dim).map(|k| volume[j] * du[k] * d[k] * dwr).sum();
+                    div += t;
+                    div_scale += t.abs();
+                } else {
+                    wall_pairs += 1;
+                    let nb = &normal[j * dim..(j + 1) * dim];
+                    let un: f64 = (0..dim).map(|k| -du[k] * nb[k]).sum();
+                    let nd: f64 = (0..dim).map(|k| -nb[k] * d[k]).sum();
+                    wall += f * un * nd;
+                    wall_scale += (f * un * nd).abs();
+                }
+            }
+            let row_max = coef.iter().fold(0.0f64, |m, c| m.max(c.abs())).max(1e-30);
+            for (k, c) in coef.iter().enumerate() {
+                let e = (dev.coefficients[k0 + k] as f64 - c).abs() / row_max;
+                worst_coef = worst_coef.max(e);
+            }
+            worst_div =
+                worst_div.max((dev.source[2 * i] as f64 - div).abs() / div_scale.max(1e-30));
+            worst_wall =
+                worst_wall.max((dev.source[2 * i + 1] as f64 - wall).abs() / wall_scale.max(1e-30));
+        }
+        println!(
+            "{dim}D: {n} particles, {pairs} pairs ({wall_pairs} with walls), worst error: \
+             coefficients {worst_coef:.2e} of the row's largest, divergence {worst_div:.2e} \
+             and wall sum {worst_wall:.2e} of their terms' sizes"
+        );
+        assert!(
+            pairs > 10 * n && wall_pairs > n,
+            "{pairs} pairs: the test should have many"
+        );
+        assert!(
+            worst_coef < 2e-6,
+            "{dim}D: coefficients differ by {worst_coef:.2e}"
+        );
+        assert!(
+            worst_div < 2e-6,
+            "{dim}D: divergence differs by {worst_div:.2e}"
+        );
+        assert!(
+            worst_wall < 2e-6,
+            "{dim}D: wall sum differs by {worst_wall:.2e}"
+        );
     }
 }
 

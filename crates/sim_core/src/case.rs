@@ -409,14 +409,22 @@ pub struct GpuOptions {
     /// stay on the host in f64).
     #[serde(default)]
     pub free_surface: StagePlace,
+    /// Where the PPE assembly's pair loops (the Laplacian's pair coefficients, the
+    /// divergence of u*, the walls' ghost-pressure terms) run under the GPU backend. On the
+    /// device the host keeps the matrix in f64: each diagonal is summed from the device's
+    /// coefficients, so every row keeps its exact row sum, and the right-hand side is
+    /// formed from the device's sums and the density.
+    #[serde(default)]
+    pub ppe_assembly: StagePlace,
 }
 
 /// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
-/// `gpu.shifting`, `gpu.free_surface`).
+/// `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum StagePlace {
     /// On the device, in f32 with positions and the differenced fields split into two f32
-    /// (kernels `pressure_gradient`, `viscosity`, `shifting`, `kernel_density`); the host
+    /// (kernels `pressure_gradient`, `viscosity`, `shifting`, `kernel_density`,
+    /// `ppe_coefficients` and `ppe_source`); the host
     /// applies the result in f64.
     #[default]
     Device,

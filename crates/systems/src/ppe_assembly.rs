@@ -17,7 +17,9 @@
 
 use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
+use gpu::Backend;
 use rayon::prelude::*;
+use sim_core::case::{GpuOptions, StagePlace};
 use sim_core::prelude::*;
 use std::time::Instant;
 
@@ -45,11 +47,16 @@ pub fn wall_ghost_jump<V: Vector>(
     rho0_over_dt * (us_i - u_b).dot(n_b) * n_b.dot(r_b_minus_r_i)
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn assemble_ppe<V: Vector>(
     arrays: Res<ParticleArrays<V>>,
     list: Res<NeighbourList>,
     params: Res<SimParams<V>>,
     clock: Res<SimClock>,
+    backend: Res<Backend>,
+    gpu_options: Res<GpuOptions>,
+    grid: Res<GridIndex>,
+    mut fault: ResMut<RunFault>,
     mut ppe: ResMut<PpeSystem>,
     mut timers: ResMut<StageTimers>,
 ) {
@@ -89,6 +96,22 @@ pub fn assemble_ppe<V: Vector>(
     let kernel = params.kernel;
     let eta2 = 0.01 * params.spacing_m * params.spacing_m;
     ppe.eta2_m2 = eta2;
+    // The pair loops on the device (`gpu.ppe_assembly`): each entry's coefficient F_ij and
+    // each particle's divergence and wall sum; `None`: the host's f64 loops below.
+    let device = if gpu_options.ppe_assembly == StagePlace::Device {
+        backend_ppe_terms(&backend, a, &list, &params, grid.grid.origin_m, eta2)
+    } else {
+        None
+    };
+    let device = match device {
+        Some(Ok(t)) => Some(t),
+        Some(Err(e)) => {
+            let what = "PPE pair coefficients and source";
+            crate::fault::report_device(&mut fault, &clock, "PPE assembly", what, &e);
+            return;
+        }
+        None => None,
+    };
     let unknown_of = &ppe.unknown_of_particle;
     let rows = &ppe.particle_of_unknown;
     let renormalised = params.divergence == Divergence::Renormalised;
@@ -155,7 +178,33 @@ pub fn assemble_ppe<V: Vector>(
                 row.clear();
                 runs.clear();
                 let mut run_cell = u32::MAX;
-                for &j in list.of(i) {
+                if let Some(d) = &device {
+                    // The device's F_ij: the same row, each diagonal summed here in f64.
+                    let k0 = list.start[i] as usize;
+                    for (k, &j) in list.of(i).iter().enumerate() {
+                        let j = j as usize;
+                        if !a.kind[j].is_fluid() {
+                            continue;
+                        }
+                        let coeff = d.coefficients[k0 + k] as f64;
+                        diag += coeff;
+                        let uj = unknown_of[j];
+                        if uj != NOT_UNKNOWN {
+                            if a.cell[j] != run_cell {
+                                run_cell = a.cell[j];
+                                runs.push(Run {
+                                    first_col: uj,
+                                    start: row.len(),
+                                    end: row.len(),
+                                });
+                            }
+                            row.push((uj, -coeff));
+                        }
+                    }
+                    div = d.source[2 * i] as f64;
+                    b = rho0_over_dt * d.source[2 * i + 1] as f64;
+                }
+                for &j in list.of(i).iter().filter(|_| device.is_none()) {
                     let j = j as usize;
                     let rij = params.separation(ri, a.position[j]);
                     let r2 = rij.norm_squared();
@@ -193,7 +242,7 @@ pub fn assemble_ppe<V: Vector>(
                         b += coeff * jump;
                     }
                 }
-                if renormalised && !wall_neighbour {
+                if renormalised && !wall_neighbour && device.is_none() {
                     // div u = sum_k (M^-1 sum_j V_j (u_j - u_i)_k grad_i W_ij)_k; a splash
                     // particle whose M is near-singular keeps the difference form.
                     let trace: Option<f64> = (0..V::DIM)
@@ -224,6 +273,25 @@ pub fn assemble_ppe<V: Vector>(
         make_closed_system_solvable(ppe);
     }
     timers.add(Stage::PpeAssembly, start);
+}
+
+/// The PPE's pair terms from the backend where it computes them (the GPU backend, kernels
+/// `ppe_coefficients` and `ppe_source`), or `None` where the host does.
+pub fn backend_ppe_terms<V: Vector>(
+    backend: &Backend,
+    a: &ParticleArrays<V>,
+    list: &NeighbourList,
+    params: &SimParams<V>,
+    origin_m: [f64; 3],
+    eta2_m2: f64,
+) -> Option<Result<gpu::PpeTerms, gpu::GpuError>> {
+    backend.ppe_terms(&gpu::PpeQuery {
+        particles: crate::device_stages::pair_particles(a, list, params, origin_m),
+        velocity_star_m_s: V::flatten(&a.velocity_star),
+        eta2_m2,
+        renormalised: params.divergence == Divergence::Renormalised,
+        min_det: min_renormalisation_det(V::DIM),
+    })
 }
 
 /// One neighbour cell's stretch of a matrix row, in the neighbour list's order.

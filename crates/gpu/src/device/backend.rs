@@ -29,7 +29,7 @@ pub struct WgpuBackend {
     /// the viscosity, the shifting: one set for all, kept between steps).
     pair_arrays: Mutex<PairArrays>,
     /// Whether the last gradient, viscosity, shifting and kernel sum read the resident list.
-    read_resident: [AtomicBool; 4],
+    read_resident: [AtomicBool; 5],
     /// The last neighbour list this backend built, kept on the device for the stages that
     /// run there (the corrector's gradient reads it instead of an upload).
     resident_list: Mutex<DeviceList>,
@@ -104,7 +104,13 @@ impl WgpuBackend {
         self.read_resident[3].load(Ordering::Relaxed)
     }
 
-    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum) on the shared
+    /// As [`WgpuBackend::gradient_read_resident_list`], for the last PPE pair terms.
+    pub fn ppe_read_resident_list(&self) -> bool {
+        self.read_resident[4].load(Ordering::Relaxed)
+    }
+
+    /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum, 4 PPE
+    /// terms) on the shared
     /// arrays with the resident list; from the first call on, neighbour builds stay on the
     /// device.
     fn pair_stage<T>(
@@ -250,6 +256,12 @@ impl ComputeBackend for WgpuBackend {
     ) -> Option<Result<Vec<f64>, GpuError>> {
         Some(self.pair_stage(1, |a, r, cap| {
             super::viscosity::compute(&self.ctx, a, q, Some(r), cap)
+        }))
+    }
+
+    fn ppe_terms(&self, q: &crate::PpeQuery<'_>) -> Option<Result<crate::PpeTerms, GpuError>> {
+        Some(self.pair_stage(4, |a, r, cap| {
+            super::ppe::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
 

@@ -185,6 +185,9 @@ pub struct PairArrays {
     pub uhi: DeviceArray,
     pub aux: DeviceArray,
     pub out: DeviceArray,
+    /// Per-neighbour-entry results, one array per block of the list (the PPE's pair
+    /// coefficients: 4 bytes per entry).
+    pub entry_out: Vec<DeviceArray>,
     pub list: DeviceList,
     /// The host's packed records of the four inputs, kept between calls: arrays of 16-80 B
     /// per particle allocated afresh every call were mapped and faulted in page by page
@@ -210,6 +213,7 @@ impl Default for PairArrays {
             uhi: DeviceArray::new("velocities (hi) and a per-particle field"),
             aux: DeviceArray::new("velocities (lo), normals and flags"),
             out: DeviceArray::new("pair stage results"),
+            entry_out: Vec::new(),
             list: DeviceList::default(),
             staging: Staging::default(),
         }
@@ -341,6 +345,57 @@ impl PairArrays {
         Ok((ctx.read_words(self.out.buffer(), out_words * n)?, used))
     }
 
+    /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
+    /// (into the block's own array, entry k at k - the block's first), read back as one
+    /// array in the list's order (`p.neighbours.index.len()` words).
+    pub fn run_per_entry(
+        &mut self,
+        ctx: &GpuContext,
+        kernel: &'static str,
+        p: &PairParticles<'_>,
+        inputs: usize,
+        resident: Option<&DeviceList>,
+        max_block_pairs: Option<usize>,
+    ) -> Result<(Vec<f32>, bool), GpuError> {
+        let (dim, list) = (p.dim, p.neighbours);
+        check_list(kernel, list, p.kind.len())?;
+        let (dl, used) = resolve(ctx, &mut self.list, resident, list, max_block_pairs)?;
+        let blocks = dl.blocks();
+        while self.entry_out.len() < blocks.len() {
+            self.entry_out
+                .push(DeviceArray::new("pair stage results per neighbour"));
+        }
+        let entries = |b: &ListBlock| list.start[b.i1] as usize - b.k0;
+        for (b, out) in blocks.iter().zip(&mut self.entry_out) {
+            out.reserve(ctx, entries(b).max(1))?;
+        }
+        let views: Vec<View<'_>> = [&self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux][..inputs]
+            .iter()
+            .map(|a| a.view())
+            .collect();
+        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = blocks
+            .iter()
+            .zip(&self.entry_out)
+            .map(|(b, out)| {
+                let mut v = views.clone();
+                v.extend([dl.nstart.view(), b.nindex.view(), out.view()]);
+                let prm = Params::n(b.i1)
+                    .with_a(b.k0 as u32)
+                    .with_b(dim as u32)
+                    .with_c(b.i0 as u32);
+                Launch::over(ctx, kernel, prm, &v, b.i1 - b.i0)
+            })
+            .unzip();
+        super::time_launches(ctx, &launches, 1)?;
+        let mut out = vec![0f32; list.index.len()];
+        for (b, arr) in blocks.iter().zip(&self.entry_out) {
+            if entries(b) > 0 {
+                ctx.read_words_into(arr.buffer(), &mut out[b.k0..b.k0 + entries(b)])?;
+            }
+        }
+        Ok((out, used))
+    }
+
     pub fn bytes(&self) -> usize {
         [
             &self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux, &self.out,
@@ -348,6 +403,7 @@ impl PairArrays {
         .iter()
         .map(|a| a.bytes())
         .sum::<usize>()
+            + self.entry_out.iter().map(|a| a.bytes()).sum::<usize>()
             + self.list.bytes()
     }
 

@@ -13,6 +13,7 @@ pub mod gradient;
 pub mod list;
 pub mod operator;
 pub mod pcg;
+pub mod ppe;
 pub mod shaders;
 pub mod shifting;
 pub mod viscosity;

@@ -921,6 +921,145 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
+/// The PPE's pair coefficients (`ppe_assembly.rs`, Cummins & Rudman 1999 eq. 13 / Shao &
+/// Lo 2003): for every neighbour entry k = (i, j) of a fluid particle i,
+///   coef[k] = F_ij = -(V_i + V_j) (dW/dr / r) r^2 / (r^2 + eta^2),
+/// 0 past the support. The host takes them as the matrix's off-diagonal entries -F_ij and
+/// sums each diagonal from them in f64, so every row keeps the Laplacian's row sum. The
+/// separations come from the split positions, so each coefficient keeps about 1e-7 of
+/// itself. `xhi`: position hi and volume (w); `xlo`: position lo and 1 for fluid (w); `op`
+/// as for [`PPE_SOURCE`]. A launch covers one block of the list; `coef` is that block's
+/// (entry k at k - `prm.a`).
+pub const PPE_COEFFICIENTS: KernelSource = KernelSource {
+    name: "ppe_coefficients",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> nstart: array<u32>;
+@group(0) @binding(5) var<storage, read> nindex: array<u32>;
+@group(0) @binding(6) var<storage, read_write> coef: array<f32>;
+"#,
+        ppe_coefficient!(),
+        split_separation!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    // A boundary particle owns no row: its entries (if it has any) are zero.
+    let fluid = xlo[i].w != 0.0;
+    let vi = xhi[i].w;
+    for (var k = nstart[i] - prm.a; k < nstart[i + 1u] - prm.a; k = k + 1u) {
+        let j = nindex[k];
+        var f = 0.0;
+        if (fluid) { f = ppe_coefficient(separation(i, j), vi, xhi[j].w, op[0], op[1], op[2]); }
+        coef[k] = f;
+    }
+}
+"#
+    ),
+};
+
+/// The PPE source's pair sums (`ppe_assembly.rs`) of every fluid particle i, two words:
+///   src[2i]     = div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij over fluid j (or, with
+///                 the renormalised flag and no wall neighbour, the trace of M^-1 sum_j
+///                 V_j grad_i W_ij (x) (u*_j - u*_i), M = sum_j V_j grad_i W_ij (x)
+///                 (r_j - r_i), Bonet & Lok 1999 eq. 36, where det M > min_det);
+///   src[2i + 1] = sum_b F_ib ((u*_i - u_b) . n_b) (n_b . (r_b - r_i)) over wall particles
+///                 b: the Neumann ghost pressures' term without its factor rho0 / dt.
+/// The host forms b_i = rho0/dt (src[2i + 1] - src[2i]) + the relaxation term in f64.
+/// Positions and velocities come split into two f32, so the differences keep about 1e-7
+/// of their own size. `xhi`: position hi and volume; `xlo`: position lo and 1 for fluid;
+/// `uhi`: u* (fluid) or the wall's velocity, hi; `aux[2i]`: the same, lo; `aux[2i + 1]`:
+/// the wall normal. `op`: support radius, 20 alpha / R^2, eta^2, min_det, the split periods
+/// and periodic flags (4..13), the renormalised flag (13). Launched as the gradient.
+pub const PPE_SOURCE: KernelSource = KernelSource {
+    name: "ppe_source",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> uhi: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> aux: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> nstart: array<u32>;
+@group(0) @binding(7) var<storage, read> nindex: array<u32>;
+@group(0) @binding(8) var<storage, read_write> src: array<f32>;
+"#,
+        split_separation!(),
+        renormalised_solve!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    if (xlo[i].w == 0.0) { src[2u * i] = 0.0; src[2u * i + 1u] = 0.0; return; }
+    let support = op[0];
+    let c20 = op[1];
+    let eta2 = op[2];
+    let renormalise = op[13] != 0.0;
+    let vi = xhi[i].w;
+    let u_hi = uhi[i].xyz;
+    let u_lo = aux[2u * i].xyz;
+    var div = 0.0;
+    var wall = 0.0;
+    var near_wall = false;
+    var m0 = vec3<f32>(0.0);
+    var m1 = vec3<f32>(0.0);
+    var m2 = vec3<f32>(0.0);
+    var g0 = vec3<f32>(0.0);
+    var g1 = vec3<f32>(0.0);
+    var g2 = vec3<f32>(0.0);
+    for (var k = nstart[i] - prm.a; k < nstart[i + 1u] - prm.a; k = k + 1u) {
+        let j = nindex[k];
+        let d = separation(i, j);
+        let r2 = dot(d, d);
+        let q = sqrt(r2) / support;
+        let fluid = xlo[j].w != 0.0;
+        if (!fluid) { near_wall = true; }
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let dwr = -c20 * t * t * t;
+        let vj = xhi[j].w;
+        if (fluid) {
+            let du = (uhi[j].xyz - u_hi) + (aux[2u * j].xyz - u_lo);
+            div = div + vj * dot(du, d) * dwr;
+            if (renormalise) {
+                let gw = d * (vj * dwr);
+                m0 = m0 - gw.x * d;
+                m1 = m1 - gw.y * d;
+                m2 = m2 - gw.z * d;
+                g0 = g0 + gw * du.x;
+                g1 = g1 + gw * du.y;
+                g2 = g2 + gw * du.z;
+            }
+        } else {
+            let f = -(vi + vj) * dwr * r2 / (r2 + eta2);
+            let n = aux[2u * j + 1u].xyz;
+            let dus = (u_hi - uhi[j].xyz) + (u_lo - aux[2u * j].xyz);
+            wall = wall + f * dot(dus, n) * dot(n, -d);
+        }
+    }
+    if (renormalise && !near_wall) {
+        // A splash particle whose M is near-singular keeps the difference form.
+        var det = m0.x * m1.y - m0.y * m1.x;
+        if (prm.b == 3u) { det = dot(m0, cross(m1, m2)); }
+        if (det > op[3]) {
+            var trace = solve_renormalised(m0, m1, m2, g0, op[3]).x
+                + solve_renormalised(m0, m1, m2, g1, op[3]).y;
+            if (prm.b == 3u) { trace = trace + solve_renormalised(m0, m1, m2, g2, op[3]).z; }
+            div = trace;
+        }
+    }
+    src[2u * i] = div;
+    src[2u * i + 1u] = wall;
+}
+"#
+    ),
+};
+
 /// Particle shifting (Lind, Xu, Stansby & Rogers 2012, eqs. 13-16 and 21-24), as
 /// `lind2012_shifting.rs` computes it on the host: dr_i = -D_i grad_shift_i, with
 /// grad C_i = sum_j V_j grad_i W_ij and grad_shift_i the same sum with the tensile weight
@@ -1040,7 +1179,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 26] = [
+pub const ALL: [&KernelSource; 28] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1063,6 +1202,8 @@ pub const ALL: [&KernelSource; 26] = [
     &PPE_MATRIX_FREE,
     &PPE_ROW_LENGTHS,
     &PPE_ASSEMBLE,
+    &PPE_COEFFICIENTS,
+    &PPE_SOURCE,
     &PRESSURE_GRADIENT,
     &KERNEL_DENSITY,
     &VISCOSITY,

@@ -1,0 +1,79 @@
+//! The PPE assembly's pair loops on the device (kernels `ppe_coefficients` and
+//! `ppe_source` in `shaders.rs`), as `systems/src/ppe_assembly.rs` computes them on the
+//! host: the Laplacian's pair coefficient F_ij of every neighbour entry, and each fluid
+//! particle's divergence of u* and wall (Neumann ghost-pressure) sum. The host keeps the
+//! matrix in f64: it takes -F_ij as the off-diagonal entries and sums each diagonal from
+//! the same F_ij in f64, so every row sums exactly to its free-surface neighbours' part
+//! (zero inside the fluid) and the f32 rounding adds no mass term; it forms the right-hand
+//! side from the two sums and the density in f64.
+
+use super::list::{pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::{GpuContext, GpuError};
+
+/// What the PPE's pair loops read: the particles (the walls' velocities and normals), u*,
+/// and the Laplacian's and divergence's settings.
+pub struct PpeQuery<'a> {
+    pub particles: PairParticles<'a>,
+    /// u* of the fluid particles, m/s (flattened, `dim` per particle).
+    pub velocity_star_m_s: &'a [f64],
+    /// eta^2 of the Laplacian's denominator, m^2.
+    pub eta2_m2: f64,
+    /// The renormalised divergence (`ppe.divergence: Renormalised`).
+    pub renormalised: bool,
+    /// Smallest determinant of the renormalisation matrix that is inverted.
+    pub min_det: f64,
+}
+
+/// The device's pair sums of the PPE.
+pub struct PpeTerms {
+    /// F_ij of every neighbour entry, in the list's order (0 past the support; 0 for the
+    /// entries of boundary particles, which own no row).
+    pub coefficients: Vec<f32>,
+    /// Two words per particle: the divergence of u* and the wall sum (zero for boundary
+    /// particles; see the kernel `ppe_source`).
+    pub source: Vec<f32>,
+}
+
+/// The PPE's pair terms of every particle: the inputs go up once (80 bytes per particle)
+/// and both kernels read them; 4 bytes per neighbour entry and 8 per particle come back.
+/// `resident` as for the pressure gradient.
+pub fn compute(
+    ctx: &GpuContext,
+    arrays: &mut PairArrays,
+    q: &PpeQuery<'_>,
+    resident: Option<&DeviceList>,
+    max_block_pairs: Option<usize>,
+) -> Result<(PpeTerms, bool), GpuError> {
+    let p = &q.particles;
+    let dim = p.dim;
+    let mut op = pair_constants(p, 14);
+    op[2] = q.eta2_m2 as f32;
+    op[3] = q.min_det as f32;
+    op[13] = if q.renormalised { 1.0 } else { 0.0 };
+    arrays.upload_inputs(ctx, &op, p, 2, |i, h, l, u, w| {
+        h[3] = p.volume_m3[i] as f32;
+        let fluid = p.kind[i].is_fluid();
+        l[3] = if fluid { 1.0 } else { 0.0 };
+        let v = if fluid {
+            q.velocity_star_m_s
+        } else {
+            p.velocity_m_s
+        };
+        for k in 0..dim {
+            (u[k], w[0][k]) = split_f32(v[i * dim + k]);
+            if !fluid {
+                w[1][k] = p.normal[i * dim + k] as f32;
+            }
+        }
+    })?;
+    let (coefficients, used) =
+        arrays.run_per_entry(ctx, "ppe_coefficients", p, 3, resident, max_block_pairs)?;
+    let (source, _) = arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
+    Ok((
+        PpeTerms {
+            coefficients,
+            source,
+        },
+        used,
+    ))
+}
