@@ -894,19 +894,21 @@ fn the_device_stages_step_like_the_host_stages() {
         ("dam_break_3d.ron", vec![], 4),
         ("taylor_green_2d.ron", vec!["spacing_m=0.04"], 4),
     ] {
-        let sim_with = |place: &str, density: &str| {
+        let sim_with = |place: &str, density: &str, assembly: &str| {
             let mut o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
             o.push("backend=Gpu".into());
             o.push(format!("gpu.corrector={place}"));
             o.push(format!("gpu.viscosity={place}"));
             o.push(format!("gpu.shifting={place}"));
             o.push(format!("gpu.free_surface={density}"));
+            o.push(format!("gpu.ppe_assembly={assembly}"));
             let o: Vec<&str> = o.iter().map(|s| s.as_str()).collect();
             Simulation::new(&common::load_case(case, &o))
         };
-        let mut host = sim_with("Host", "Host");
-        let mut dev = sim_with("Device", "Host");
-        let mut dens = sim_with("Device", "Device");
+        let mut host = sim_with("Host", "Host", "Host");
+        let mut dev = sim_with("Device", "Host", "Host");
+        let mut dens = sim_with("Device", "Device", "Host");
+        let mut all = sim_with("Device", "Device", "Device");
         let spacing = if case.contains("3d") {
             host.world.resource::<SimParams<DVec3>>().spacing_m
         } else {
@@ -951,10 +953,12 @@ fn the_device_stages_step_like_the_host_stages() {
         };
         let (mut worst_x, mut worst_u) = (0.0f64, 0.0f64);
         let (mut density_x, mut density_u) = (0.0f64, 0.0f64);
+        let (mut assembly_x, mut assembly_u) = (0.0f64, 0.0f64);
         for step in 1..=steps {
             host.step().expect("step");
             dev.step().expect("step");
             dens.step().expect("step");
+            all.step().expect("step");
             // From the second step on, the scheduled stages read the device copy of the
             // step's neighbour list (the first step's build did not know a stage wanted it).
             let wgpu_of = |sim: &Simulation| {
@@ -966,16 +970,18 @@ fn the_device_stages_step_like_the_host_stages() {
                     wgpu.viscosity_read_resident_list(),
                     wgpu.shifting_read_resident_list(),
                     wgpu.density_read_resident_list(),
+                    wgpu.ppe_read_resident_list(),
                 )
             };
-            let resident = step > 1;
+            let r = step > 1;
             assert_eq!(
                 wgpu_of(&dev),
-                (resident, resident, resident, false),
-                "{case} step {step}: where the gradient's, the viscosity's, the shifting's and \
-                 the kernel sum's neighbour lists came from"
+                (r, r, r, false, false),
+                "{case} step {step}: where the gradient's, the viscosity's, the shifting's, \
+                 the kernel sum's and the PPE terms' neighbour lists came from"
             );
-            assert_eq!(wgpu_of(&dens), (resident, resident, resident, resident));
+            assert_eq!(wgpu_of(&dens), (r, r, r, r, false));
+            assert_eq!(wgpu_of(&all), (r, r, r, r, r));
             let surface = |sim: &Simulation| {
                 sim.world
                     .resource::<StepDiagnostics>()
@@ -988,13 +994,17 @@ fn the_device_stages_step_like_the_host_stages() {
             );
             let (x, u) = differ(&host, &dev, step);
             (worst_x, worst_u) = (worst_x.max(x), worst_u.max(u));
+            assert_eq!(surface(&all), surface(&dens));
             let (x, u) = differ(&dev, &dens, step);
             (density_x, density_u) = (density_x.max(x), density_u.max(u));
+            let (x, u) = differ(&dens, &all, step);
+            (assembly_x, assembly_u) = (assembly_x.max(x), assembly_u.max(u));
         }
         println!(
             "{case}: {steps} steps, positions within {worst_x:.2e} of a spacing, velocities \
              within {worst_u:.2e} of the largest; with the device's kernel sum, within \
-             {density_x:.2e} and {density_u:.2e} of that"
+             {density_x:.2e} and {density_u:.2e} of that; with the PPE's pair terms too, \
+             within {assembly_x:.2e} and {assembly_u:.2e} of that"
         );
         // The f32 gradient differs from the f64 one somewhere: identical runs would mean
         // both corrected on the host (the runs are deterministic); and so for the density.
@@ -1018,6 +1028,18 @@ fn the_device_stages_step_like_the_host_stages() {
         assert!(
             density_u < 1e-4,
             "{case}: with the device's kernel sum, velocities differ by {density_u:.2e}"
+        );
+        assert!(
+            assembly_u > 0.0,
+            "{case}: gpu.ppe_assembly=Device ran on the host"
+        );
+        assert!(
+            assembly_x < 1e-6,
+            "{case}: with the PPE's pair terms, positions differ by {assembly_x:.2e} spacings"
+        );
+        assert!(
+            assembly_u < 1e-4,
+            "{case}: with the PPE's pair terms, velocities differ by {assembly_u:.2e}"
         );
     }
 }
@@ -1417,21 +1439,28 @@ fn break_the_list_at_step_2(mut list: ResMut<NeighbourList>, clock: Res<SimClock
 /// faulty user system could leave it) stops the run with a fault that names the step, the
 /// stage and the device's error, not a panic; the components keep the last good step, and
 /// the simulation stays stopped. The first device stage after the force systems fails:
-/// the free-surface detection's kernel sum, or with it on the host the corrector's
-/// gradient.
+/// the free-surface detection's kernel sum; with it on the host, the PPE assembly's pair
+/// terms; with both on the host, the corrector's gradient.
 #[test]
 fn a_failing_device_stage_stops_the_run_naming_the_stage() {
     if device().is_none() {
         return;
     }
-    for (place, stage, what) in [
-        ("Device", "free surface", "kernel-sum density"),
-        ("Host", "corrector", "pressure gradient"),
+    for (density, assembly, stage, what) in [
+        ("Device", "Device", "free surface", "kernel-sum density"),
+        ("Host", "Device", "PPE assembly", "PPE pair coefficients"),
+        ("Host", "Host", "corrector", "pressure gradient"),
     ] {
-        let free_surface = format!("gpu.free_surface={place}");
+        let free_surface = format!("gpu.free_surface={density}");
+        let ppe_assembly = format!("gpu.ppe_assembly={assembly}");
         let case = common::load_case(
             "dam_break_2d.ron",
-            &["backend=Gpu", "spacing_m=0.00584", &free_surface],
+            &[
+                "backend=Gpu",
+                "spacing_m=0.00584",
+                &free_surface,
+                &ppe_assembly,
+            ],
         );
         let mut sim = Simulation::new(&case);
         // A force system: after the viscosity, before the free surface and the corrector.
