@@ -11,9 +11,10 @@
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
 //! `--stages host` computes the corrector's pressure gradient, the viscosity, the
-//! shifting and the free-surface detection's kernel-sum density on the host under the GPU
-//! backend (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`, `gpu.free_surface: Host`; the
-//! default is the device).
+//! shifting, the free-surface detection's kernel-sum density and the PPE assembly's pair
+//! loops on the host under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
+//! `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly: Host`; the default is the
+//! device).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -48,6 +49,7 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) 
             format!("gpu.viscosity={stages}"),
             format!("gpu.shifting={stages}"),
             format!("gpu.free_surface={stages}"),
+            format!("gpu.ppe_assembly={stages}"),
         ],
     )
     .unwrap_or_else(|e| {

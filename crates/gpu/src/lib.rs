@@ -70,10 +70,11 @@ pub trait ComputeBackend: Send + Sync {
         None
     }
     /// The PPE assembly's pair terms (every neighbour entry's Laplacian coefficient, each
-    /// particle's divergence of u* and wall sum) computed by this backend, or `None` where
-    /// the host assembles in f64 (the CPU backend). The GPU backend computes them on the
-    /// device; the host still forms the matrix's diagonal and the right-hand side in f64.
-    fn ppe_terms(&self, _q: &PpeQuery<'_>) -> Option<Result<PpeTerms, GpuError>> {
+    /// particle's divergence of u* and wall sum) computed by this backend into `out` (the
+    /// caller's, kept between steps), or `None` where the host assembles in f64 (the CPU
+    /// backend). The GPU backend computes them on the device; the host still forms the
+    /// matrix's diagonal and the right-hand side in f64.
+    fn ppe_terms(&self, _q: &PpeQuery<'_>, _out: &mut PpeTerms) -> Option<Result<(), GpuError>> {
         None
     }
     /// The corrector's pressure gradient of every particle (`dim` entries each, zero for

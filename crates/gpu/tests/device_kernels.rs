@@ -436,7 +436,7 @@ fn kernel_sums_match_the_cpu_in_f64() {
 /// relative error large), the two sums against the sum of their terms' sizes.
 #[test]
 fn ppe_pair_terms_match_the_cpu_in_f64() {
-    use gpu::{PairParticles, PpeQuery};
+    use gpu::{PairParticles, PpeQuery, PpeTerms};
     use sim_core::components::ParticleKind;
     let Some(gpu) = device() else { return };
     let mut rng = Rng(13);
@@ -503,9 +503,9 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
             renormalised: false,
             min_det: 0.0,
         };
-        assert!(CpuBackend.ppe_terms(&query(&list)).is_none());
-        let dev = gpu
-            .ppe_terms(&query(&list))
+        let mut dev = PpeTerms::default();
+        assert!(CpuBackend.ppe_terms(&query(&list), &mut dev).is_none());
+        gpu.ppe_terms(&query(&list), &mut dev)
             .expect("the GPU backend computes them")
             .expect("device PPE terms");
         assert_eq!(dev.coefficients.len(), list.index.len());
@@ -513,7 +513,15 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
         // The list in blocks of at most 3,000 entries: the same terms, bit for bit.
         let mut split = WgpuBackend::new(gpu.context().clone());
         split.max_block_words = Some(3000);
-        let blocks = split.ppe_terms(&query(&list)).unwrap().unwrap();
+        // Into arrays holding another call's values: every word is written.
+        let mut blocks = PpeTerms {
+            coefficients: vec![f32::NAN; dev.coefficients.len() / 2],
+            source: vec![f32::NAN; 3 * n],
+        };
+        split
+            .ppe_terms(&query(&list), &mut blocks)
+            .unwrap()
+            .unwrap();
         assert_eq!(blocks.coefficients, dev.coefficients);
         assert_eq!(blocks.source, dev.source);
         let (mut worst_coef, mut worst_div, mut worst_wall) = (0.0f64, 0.0f64, 0.0f64);

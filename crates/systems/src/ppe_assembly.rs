@@ -59,6 +59,7 @@ pub fn assemble_ppe<V: Vector>(
     mut fault: ResMut<RunFault>,
     mut ppe: ResMut<PpeSystem>,
     mut timers: ResMut<StageTimers>,
+    mut device_terms: Local<gpu::PpeTerms>,
 ) {
     let start = Instant::now();
     let a = &*arrays;
@@ -99,12 +100,21 @@ pub fn assemble_ppe<V: Vector>(
     // The pair loops on the device (`gpu.ppe_assembly`): each entry's coefficient F_ij and
     // each particle's divergence and wall sum; `None`: the host's f64 loops below.
     let device = if gpu_options.ppe_assembly == StagePlace::Device {
-        backend_ppe_terms(&backend, a, &list, &params, grid.grid.origin_m, eta2)
+        let origin_m = grid.grid.origin_m;
+        backend_ppe_terms(
+            &backend,
+            a,
+            &list,
+            &params,
+            origin_m,
+            eta2,
+            &mut device_terms,
+        )
     } else {
         None
     };
     let device = match device {
-        Some(Ok(t)) => Some(t),
+        Some(Ok(())) => Some(&*device_terms),
         Some(Err(e)) => {
             let what = "PPE pair coefficients and source";
             crate::fault::report_device(&mut fault, &clock, "PPE assembly", what, &e);
@@ -178,7 +188,7 @@ pub fn assemble_ppe<V: Vector>(
                 row.clear();
                 runs.clear();
                 let mut run_cell = u32::MAX;
-                if let Some(d) = &device {
+                if let Some(d) = device {
                     // The device's F_ij: the same row, each diagonal summed here in f64.
                     let k0 = list.start[i] as usize;
                     for (k, &j) in list.of(i).iter().enumerate() {
@@ -275,8 +285,8 @@ pub fn assemble_ppe<V: Vector>(
     timers.add(Stage::PpeAssembly, start);
 }
 
-/// The PPE's pair terms from the backend where it computes them (the GPU backend, kernels
-/// `ppe_coefficients` and `ppe_source`), or `None` where the host does.
+/// The PPE's pair terms into `out` from the backend where it computes them (the GPU
+/// backend, kernels `ppe_coefficients` and `ppe_source`), or `None` where the host does.
 pub fn backend_ppe_terms<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
@@ -284,14 +294,16 @@ pub fn backend_ppe_terms<V: Vector>(
     params: &SimParams<V>,
     origin_m: [f64; 3],
     eta2_m2: f64,
-) -> Option<Result<gpu::PpeTerms, gpu::GpuError>> {
-    backend.ppe_terms(&gpu::PpeQuery {
+    out: &mut gpu::PpeTerms,
+) -> Option<Result<(), gpu::GpuError>> {
+    let query = gpu::PpeQuery {
         particles: crate::device_stages::pair_particles(a, list, params, origin_m),
         velocity_star_m_s: V::flatten(&a.velocity_star),
         eta2_m2,
         renormalised: params.divergence == Divergence::Renormalised,
         min_det: min_renormalisation_det(V::DIM),
-    })
+    };
+    backend.ppe_terms(&query, out)
 }
 
 /// One neighbour cell's stretch of a matrix row, in the neighbour list's order.

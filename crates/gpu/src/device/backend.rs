@@ -259,9 +259,13 @@ impl ComputeBackend for WgpuBackend {
         }))
     }
 
-    fn ppe_terms(&self, q: &crate::PpeQuery<'_>) -> Option<Result<crate::PpeTerms, GpuError>> {
+    fn ppe_terms(
+        &self,
+        q: &crate::PpeQuery<'_>,
+        out: &mut crate::PpeTerms,
+    ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(4, |a, r, cap| {
-            super::ppe::compute(&self.ctx, a, q, Some(r), cap)
+            super::ppe::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 

@@ -346,17 +346,21 @@ impl PairArrays {
     }
 
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
-    /// (into the block's own array, entry k at k - the block's first), read back as one
-    /// array in the list's order (`p.neighbours.index.len()` words).
+    /// (into the block's own array, entry k at k - the block's first), read back into `out`
+    /// in the list's order (`p.neighbours.index.len()` words). `out` is the caller's, kept
+    /// between steps: a fresh array's first touch cost three times the copy (0.095 against
+    /// 0.030 s for 120 MB on lavapipe). The flag says whether the resident list was read.
+    #[allow(clippy::too_many_arguments)]
     pub fn run_per_entry(
         &mut self,
         ctx: &GpuContext,
         kernel: &'static str,
         p: &PairParticles<'_>,
         inputs: usize,
+        out: &mut Vec<f32>,
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
-    ) -> Result<(Vec<f32>, bool), GpuError> {
+    ) -> Result<bool, GpuError> {
         let (dim, list) = (p.dim, p.neighbours);
         check_list(kernel, list, p.kind.len())?;
         let (dl, used) = resolve(ctx, &mut self.list, resident, list, max_block_pairs)?;
@@ -387,13 +391,14 @@ impl PairArrays {
             })
             .unzip();
         super::time_launches(ctx, &launches, 1)?;
-        let mut out = vec![0f32; list.index.len()];
+        // Every entry is written below (the blocks cover the list): only growth is zeroed.
+        out.resize(list.index.len(), 0.0);
         for (b, arr) in blocks.iter().zip(&self.entry_out) {
             if entries(b) > 0 {
                 ctx.read_words_into(arr.buffer(), &mut out[b.k0..b.k0 + entries(b)])?;
             }
         }
-        Ok((out, used))
+        Ok(used)
     }
 
     pub fn bytes(&self) -> usize {

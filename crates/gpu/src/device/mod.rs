@@ -91,7 +91,16 @@ pub struct GpuContext {
     /// (kernel parameters included) and every readback, the traffic of the host link that
     /// a step pays whatever the device's own speed ([`GpuContext::transferred`]).
     transferred_bytes: [std::sync::atomic::AtomicU64; 2],
+    /// The staging buffer of every readback, kept between calls (see [`READBACK_CHUNK_BYTES`]).
+    readback: std::sync::Mutex<Option<wgpu::Buffer>>,
 }
+
+/// Readbacks pass through one mappable staging buffer kept between calls, in chunks of at
+/// most this many bytes, so it holds at most 64 MiB of host memory. A staging buffer created
+/// for each readback cost more than the copy: on lavapipe 120 MB came back in 0.18-0.45 s
+/// through a fresh one and 0.03 s through a kept one (a plain memcpy: 0.014 s), and a
+/// driver's allocation of mappable memory is slow on a GPU too.
+pub const READBACK_CHUNK_BYTES: u64 = 64 << 20;
 
 /// Bytes that crossed between host and device ([`GpuContext::transferred`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -160,6 +169,7 @@ impl GpuContext {
             limits,
             pipelines,
             transferred_bytes: Default::default(),
+            readback: Default::default(),
         })
     }
 
@@ -266,9 +276,9 @@ impl GpuContext {
         src: &wgpu::Buffer,
         len: usize,
     ) -> Result<Vec<T>, GpuError> {
-        self.map_read(src, len, |words| {
-            bytemuck::cast_slice::<u8, T>(words)[..len].to_vec()
-        })
+        let mut out = vec![T::zeroed(); len];
+        self.read_words_into(src, &mut out)?;
+        Ok(out)
     }
 
     /// Copy the first `out.len()` 32-bit words of `src` into `out`: a caller that keeps its
@@ -278,47 +288,61 @@ impl GpuContext {
         src: &wgpu::Buffer,
         out: &mut [T],
     ) -> Result<(), GpuError> {
-        let len = out.len();
-        self.map_read(src, len, |words| {
-            out.copy_from_slice(&bytemuck::cast_slice::<u8, T>(words)[..len])
-        })
+        let mut one_word = [0u8; 4];
+        let bytes: &mut [u8] = if out.is_empty() {
+            // An empty read still reads (and counts) one word, as the device's arrays hold one.
+            &mut one_word
+        } else {
+            bytemuck::cast_slice_mut(out)
+        };
+        self.read_bytes_into(src, bytes)
     }
 
-    /// Map `len` words of `src` (at least one) through a staging buffer and hand them to `f`.
-    fn map_read<R>(
-        &self,
-        src: &wgpu::Buffer,
-        len: usize,
-        f: impl FnOnce(&[u8]) -> R,
-    ) -> Result<R, GpuError> {
-        let bytes = (len.max(1) * 4) as u64;
-        self.transferred_bytes[1].fetch_add(bytes, std::sync::atomic::Ordering::Relaxed);
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut enc = self.device.create_command_encoder(&Default::default());
-        enc.copy_buffer_to_buffer(src, 0, &staging, 0, bytes);
-        self.queue.submit([enc.finish()]);
-        let slice = staging.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device
-            .poll(wgpu::PollType::Wait {
-                submission_index: None,
-                timeout: None,
-            })
-            .map_err(|e| GpuError::Device(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| GpuError::Device(e.to_string()))?
-            .map_err(|e| GpuError::Device(e.to_string()))?;
-        let out = f(&slice.get_mapped_range());
-        staging.unmap();
-        Ok(out)
+    /// Read the first `out.len()` bytes of `src` (a multiple of 4) through the kept staging
+    /// buffer, [`READBACK_CHUNK_BYTES`] at a time.
+    fn read_bytes_into(&self, src: &wgpu::Buffer, out: &mut [u8]) -> Result<(), GpuError> {
+        let total = out.len() as u64;
+        self.transferred_bytes[1].fetch_add(total, std::sync::atomic::Ordering::Relaxed);
+        let chunk = total.min(READBACK_CHUNK_BYTES);
+        let mut kept = self
+            .readback
+            .lock()
+            .map_err(|_| GpuError::Device("the readback buffer's lock is poisoned".into()))?;
+        if kept.as_ref().is_none_or(|b| b.size() < chunk) {
+            // Grown by half again at least, as the device arrays are, up to the chunk.
+            let old = kept.as_ref().map_or(0, |b| b.size());
+            let size = chunk.max((old + old / 2).min(READBACK_CHUNK_BYTES));
+            *kept = Some(self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }));
+        }
+        let staging = kept.as_ref().expect("a staging buffer");
+        for (c, part) in out.chunks_mut(READBACK_CHUNK_BYTES as usize).enumerate() {
+            let (offset, len) = (c as u64 * READBACK_CHUNK_BYTES, part.len() as u64);
+            let mut enc = self.device.create_command_encoder(&Default::default());
+            enc.copy_buffer_to_buffer(src, offset, staging, 0, len);
+            self.queue.submit([enc.finish()]);
+            let slice = staging.slice(..len);
+            let (tx, rx) = std::sync::mpsc::channel();
+            slice.map_async(wgpu::MapMode::Read, move |r| {
+                let _ = tx.send(r);
+            });
+            self.device
+                .poll(wgpu::PollType::Wait {
+                    submission_index: None,
+                    timeout: None,
+                })
+                .map_err(|e| GpuError::Device(e.to_string()))?;
+            rx.recv()
+                .map_err(|e| GpuError::Device(e.to_string()))?
+                .map_err(|e| GpuError::Device(e.to_string()))?;
+            part.copy_from_slice(&slice.get_mapped_range());
+            staging.unmap();
+        }
+        Ok(())
     }
 }
 

@@ -24,7 +24,9 @@ pub struct PpeQuery<'a> {
     pub min_det: f64,
 }
 
-/// The device's pair sums of the PPE.
+/// The device's pair sums of the PPE. The caller keeps it between steps, so its arrays are
+/// reused (the coefficients are 4 bytes per neighbour entry: 400 MB at 1 M 3D particles).
+#[derive(Default)]
 pub struct PpeTerms {
     /// F_ij of every neighbour entry, in the list's order (0 past the support; 0 for the
     /// entries of boundary particles, which own no row).
@@ -34,16 +36,17 @@ pub struct PpeTerms {
     pub source: Vec<f32>,
 }
 
-/// The PPE's pair terms of every particle: the inputs go up once (80 bytes per particle)
-/// and both kernels read them; 4 bytes per neighbour entry and 8 per particle come back.
-/// `resident` as for the pressure gradient.
+/// The PPE's pair terms of every particle, into `out`: the inputs go up once (80 bytes per
+/// particle) and both kernels read them; 4 bytes per neighbour entry and 8 per particle
+/// come back. `resident` as for the pressure gradient; the flag says whether it was read.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &PpeQuery<'_>,
+    out: &mut PpeTerms,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
-) -> Result<(PpeTerms, bool), GpuError> {
+) -> Result<bool, GpuError> {
     let p = &q.particles;
     let dim = p.dim;
     let mut op = pair_constants(p, 14);
@@ -66,14 +69,16 @@ pub fn compute(
             }
         }
     })?;
-    let (coefficients, used) =
-        arrays.run_per_entry(ctx, "ppe_coefficients", p, 3, resident, max_block_pairs)?;
+    let used = arrays.run_per_entry(
+        ctx,
+        "ppe_coefficients",
+        p,
+        3,
+        &mut out.coefficients,
+        resident,
+        max_block_pairs,
+    )?;
     let (source, _) = arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
-    Ok((
-        PpeTerms {
-            coefficients,
-            source,
-        },
-        used,
-    ))
+    out.source = source;
+    Ok(used)
 }
