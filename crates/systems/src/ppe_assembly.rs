@@ -24,6 +24,9 @@ use sim_core::prelude::*;
 use std::time::Instant;
 
 pub const NOT_UNKNOWN: u32 = u32::MAX;
+/// The code of a wall or dummy particle among the rows built from the device's coefficients
+/// (a fluid particle's is its column, or [`NOT_UNKNOWN`] on the free surface).
+const WALL_CODE: u32 = u32::MAX - 1;
 
 /// The fraction of the step's pressure kick that the solved pressure applies: 1, or 1/2
 /// under `time.integrator: KickDriftKick` (its first half is the carried pressure's). The
@@ -168,6 +171,18 @@ pub fn assemble_ppe<V: Vector>(
             (col_rest, val_rest, rhs_rest) = (cr, vr, br);
         }
     }
+    let code: Option<Vec<u32>> = device.map(|_| {
+        (0..n)
+            .into_par_iter()
+            .map(|j| {
+                if a.kind[j].is_fluid() {
+                    unknown_of[j]
+                } else {
+                    WALL_CODE
+                }
+            })
+            .collect()
+    });
     let row_start = &mat.row_start;
     pieces
         .into_par_iter()
@@ -188,68 +203,77 @@ pub fn assemble_ppe<V: Vector>(
                 row.clear();
                 runs.clear();
                 let mut run_cell = u32::MAX;
-                if let Some(d) = device {
-                    // The device's F_ij: the same row, each diagonal summed here in f64.
+                if let (Some(d), Some(code)) = (device, &code) {
+                    // The device's F_ij: the same row, each diagonal summed here in f64. A
+                    // stretch of consecutive columns is one run (a neighbour cell's
+                    // unknowns, split where a particle that is not one interrupts them):
+                    // one gather per entry, where the cells' runs need three.
                     let k0 = list.start[i] as usize;
+                    let mut next_col = u32::MAX;
                     for (k, &j) in list.of(i).iter().enumerate() {
-                        let j = j as usize;
-                        if !a.kind[j].is_fluid() {
+                        let c = code[j as usize];
+                        if c == WALL_CODE {
                             continue;
                         }
                         let coeff = d.coefficients[k0 + k] as f64;
                         diag += coeff;
-                        let uj = unknown_of[j];
-                        if uj != NOT_UNKNOWN {
-                            if a.cell[j] != run_cell {
-                                run_cell = a.cell[j];
+                        if c != NOT_UNKNOWN {
+                            if c != next_col {
                                 runs.push(Run {
-                                    first_col: uj,
+                                    first_col: c,
                                     start: row.len(),
                                     end: row.len(),
                                 });
                             }
-                            row.push((uj, -coeff));
+                            next_col = c + 1;
+                            row.push((c, -coeff));
                         }
                     }
                     div = d.source[2 * i] as f64;
                     b = rho0_over_dt * d.source[2 * i + 1] as f64;
-                }
-                for &j in list.of(i).iter().filter(|_| device.is_none()) {
-                    let j = j as usize;
-                    let rij = params.separation(ri, a.position[j]);
-                    let r2 = rij.norm_squared();
-                    let dwr = kernel.dw_dr_over_r(r2.sqrt());
-                    let coeff = -(vi + a.volume[j]) * dwr * r2 / (r2 + eta2);
-                    if a.kind[j].is_fluid() {
-                        // div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij
-                        let du = a.velocity_star[j] - usi;
-                        div += a.volume[j] * du.dot(rij) * dwr;
-                        if renormalised {
-                            let grad_w = rij * (a.volume[j] * dwr);
-                            grad_w.add_outer(-rij, 1.0, &mut m);
-                            for (k, g) in grad_u.iter_mut().enumerate().take(V::DIM) {
-                                *g += grad_w * du.axis(k);
+                } else {
+                    for &j in list.of(i) {
+                        let j = j as usize;
+                        let rij = params.separation(ri, a.position[j]);
+                        let r2 = rij.norm_squared();
+                        let dwr = kernel.dw_dr_over_r(r2.sqrt());
+                        let coeff = -(vi + a.volume[j]) * dwr * r2 / (r2 + eta2);
+                        if a.kind[j].is_fluid() {
+                            // div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij
+                            let du = a.velocity_star[j] - usi;
+                            div += a.volume[j] * du.dot(rij) * dwr;
+                            if renormalised {
+                                let grad_w = rij * (a.volume[j] * dwr);
+                                grad_w.add_outer(-rij, 1.0, &mut m);
+                                for (k, g) in grad_u.iter_mut().enumerate().take(V::DIM) {
+                                    *g += grad_w * du.axis(k);
+                                }
                             }
-                        }
-                        diag += coeff;
-                        let uj = unknown_of[j];
-                        if uj != NOT_UNKNOWN {
-                            // A neighbour cell's particles come in one ascending run.
-                            if a.cell[j] != run_cell {
-                                run_cell = a.cell[j];
-                                runs.push(Run {
-                                    first_col: uj,
-                                    start: row.len(),
-                                    end: row.len(),
-                                });
+                            diag += coeff;
+                            let uj = unknown_of[j];
+                            if uj != NOT_UNKNOWN {
+                                // A neighbour cell's particles come in one ascending run.
+                                if a.cell[j] != run_cell {
+                                    run_cell = a.cell[j];
+                                    runs.push(Run {
+                                        first_col: uj,
+                                        start: row.len(),
+                                        end: row.len(),
+                                    });
+                                }
+                                row.push((uj, -coeff));
                             }
-                            row.push((uj, -coeff));
+                        } else {
+                            wall_neighbour = true;
+                            let jump = wall_ghost_jump(
+                                rho0_over_dt,
+                                usi,
+                                a.velocity[j],
+                                a.normal[j],
+                                -rij,
+                            );
+                            b += coeff * jump;
                         }
-                    } else {
-                        wall_neighbour = true;
-                        let jump =
-                            wall_ghost_jump(rho0_over_dt, usi, a.velocity[j], a.normal[j], -rij);
-                        b += coeff * jump;
                     }
                 }
                 if renormalised && !wall_neighbour && device.is_none() {
