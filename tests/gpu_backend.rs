@@ -1113,7 +1113,8 @@ fn density_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, steps: u64) {
 /// The PPE assembled from the device's pair terms (kernels `ppe_coefficients` and
 /// `ppe_source`; the host sums each diagonal and forms the right-hand side in f64) against
 /// the host's f64 assembly of the same state: the dam break in 2D and 3D (walls and a free
-/// surface), with the renormalised divergence, and the closed periodic Taylor-Green box.
+/// surface), with the renormalised divergence, the closed periodic Taylor-Green box, and
+/// the closed periodic Poiseuille channel (walls on both sides) under KickDriftKick.
 /// The same rows and columns; each entry within f32's rounding of its row's diagonal; every
 /// row's sum the host's (zero inside the fluid, or the closed box's shift) to f64's
 /// rounding, so the f32 entries add no mass term; the right-hand side within f32's
@@ -1130,6 +1131,9 @@ fn the_device_ppe_assembly_matches_the_host() {
     );
     assembly_case::<DVec3>(&ctx, "dam_break_3d.ron", &[], 5);
     assembly_case::<DVec2>(&ctx, "taylor_green_2d.ron", &[], 3);
+    // KickDriftKick's half kick scales the source and the walls' ghost pressures.
+    let kdk = ["time.integrator=KickDriftKick"];
+    assembly_case::<DVec2>(&ctx, "poiseuille_2d.ron", &kdk, 20);
 }
 
 fn assembly_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
@@ -1186,13 +1190,25 @@ fn assembly_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
             worst_sum = worst_sum.max((ds - hs).abs() / diag);
         }
     }
+    // Differences that cancel to roundoff (the channel's pressure is 1e-12 Pa) are judged
+    // by what they do: a pressure difference dp kicks a particle by about dt dp / (rho0 h),
+    // and a source difference db is a velocity difference of db dt h / rho0 across a
+    // spacing; both against the largest speed of u*.
+    let (dt, spacing, rho0, u_max) = {
+        let params = sim.world.resource::<SimParams<V>>();
+        let a = sim.arrays::<V>();
+        let u_max = a.velocity_star.iter().fold(0.0f64, |m, u| m.max(u.norm()));
+        let dt = sim.world.resource::<SimClock>().dt_s;
+        (dt, params.spacing_m, params.rest_density_kg_m3, u_max)
+    };
+    let kick = |x: f64| x * dt / (rho0 * spacing * u_max);
     let b_scale = host.rhs.iter().fold(0.0f64, |m, b| m.max(b.abs()));
-    let worst_b = dev
+    let max_db = dev
         .rhs
         .iter()
         .zip(&host.rhs)
-        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()))
-        / b_scale;
+        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()));
+    let (worst_b, b_kick) = (max_db / b_scale, kick(max_db * spacing * spacing));
     // What the differences do to the pressure: both systems solved to 1e-10.
     let solve = |a: &CsrMatrix, b: &[f64]| {
         let params = SolveParams {
@@ -1207,17 +1223,18 @@ fn assembly_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     };
     let (p_host, p_dev) = (solve(hm, &host.rhs), solve(dm, &dev.rhs));
     let p_scale = p_host.iter().fold(0.0f64, |m, p| m.max(p.abs()));
-    let worst_p = p_dev
+    let max_dp = p_dev
         .iter()
         .zip(&p_host)
-        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()))
-        / p_scale;
+        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()));
+    let (worst_p, p_kick) = (max_dp / p_scale, kick(max_dp));
     println!(
         "{case} {overrides:?}: {} rows ({interior} inside the fluid), entries within \
          {worst_entry:.2e} of the diagonal ({changed} of {} differ); row sums within \
          {worst_interior_sum:.2e} of the diagonal inside, {worst_sum:.2e} at the surface; \
-         right-hand side within {worst_b:.2e} of its largest; pressures within \
-         {worst_p:.2e} of the largest",
+         right-hand side within {worst_b:.2e} of its largest ({b_kick:.2e} of the largest \
+         speed as a velocity difference); pressures within {worst_p:.2e} of the largest \
+         (a kick of {p_kick:.2e} of the largest speed)",
         hm.rows,
         hm.val.len()
     );
@@ -1241,16 +1258,15 @@ fn assembly_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         worst_sum < 2e-6,
         "{case}: surface row sums differ by {worst_sum:.2e}"
     );
-    // The divergence of a nearly divergence-free u* is a sum of terms that cancel (the
-    // Taylor-Green box's by about 1e-2): the right-hand side keeps f32's 1e-7 of the terms,
-    // not of itself.
+    // The divergence of a nearly divergence-free u* is a sum of terms that cancel: the
+    // right-hand side keeps f32's 1e-7 of the terms, not of itself.
     assert!(
-        worst_b < 1e-4,
-        "{case}: right-hand sides differ by {worst_b:.2e}"
+        b_kick < 1e-6,
+        "{case}: right-hand sides differ by {b_kick:.2e} of the largest speed"
     );
     assert!(
-        worst_p < 1e-5,
-        "{case}: pressures differ by {worst_p:.2e} of the largest"
+        p_kick < 1e-6,
+        "{case}: pressures differ by a kick of {p_kick:.2e} of the largest speed"
     );
 }
 

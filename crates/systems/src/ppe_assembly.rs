@@ -24,9 +24,6 @@ use sim_core::prelude::*;
 use std::time::Instant;
 
 pub const NOT_UNKNOWN: u32 = u32::MAX;
-/// The code of a wall or dummy particle among the rows built from the device's coefficients
-/// (a fluid particle's is its column, or [`NOT_UNKNOWN`] on the free surface).
-const WALL_CODE: u32 = u32::MAX - 1;
 
 /// The fraction of the step's pressure kick that the solved pressure applies: 1, or 1/2
 /// under `time.integrator: KickDriftKick` (its first half is the carried pressure's). The
@@ -171,18 +168,6 @@ pub fn assemble_ppe<V: Vector>(
             (col_rest, val_rest, rhs_rest) = (cr, vr, br);
         }
     }
-    let code: Option<Vec<u32>> = device.map(|_| {
-        (0..n)
-            .into_par_iter()
-            .map(|j| {
-                if a.kind[j].is_fluid() {
-                    unknown_of[j]
-                } else {
-                    WALL_CODE
-                }
-            })
-            .collect()
-    });
     let row_start = &mat.row_start;
     pieces
         .into_par_iter()
@@ -203,30 +188,28 @@ pub fn assemble_ppe<V: Vector>(
                 row.clear();
                 runs.clear();
                 let mut run_cell = u32::MAX;
-                if let (Some(d), Some(code)) = (device, &code) {
-                    // The device's F_ij: the same row, each diagonal summed here in f64. A
-                    // stretch of consecutive columns is one run (a neighbour cell's
-                    // unknowns, split where a particle that is not one interrupts them):
-                    // one gather per entry, where the cells' runs need three.
+                if let Some(d) = device {
+                    // The device's F_ij: the same row, each diagonal summed here in f64.
                     let k0 = list.start[i] as usize;
-                    let mut next_col = u32::MAX;
                     for (k, &j) in list.of(i).iter().enumerate() {
-                        let c = code[j as usize];
-                        if c == WALL_CODE {
+                        let j = j as usize;
+                        if !a.kind[j].is_fluid() {
                             continue;
                         }
                         let coeff = d.coefficients[k0 + k] as f64;
                         diag += coeff;
-                        if c != NOT_UNKNOWN {
-                            if c != next_col {
+                        let uj = unknown_of[j];
+                        if uj != NOT_UNKNOWN {
+                            // A neighbour cell's particles come in one ascending run.
+                            if a.cell[j] != run_cell {
+                                run_cell = a.cell[j];
                                 runs.push(Run {
-                                    first_col: c,
+                                    first_col: uj,
                                     start: row.len(),
                                     end: row.len(),
                                 });
                             }
-                            next_col = c + 1;
-                            row.push((c, -coeff));
+                            row.push((uj, -coeff));
                         }
                     }
                     div = d.source[2 * i] as f64;
