@@ -337,16 +337,19 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
     }
 }
 
-/// The kernel-sum density's pair sum (kernel `kernel_density`) against f64 on random
-/// particles, a fifth of them walls (whose sums are 0): 2D periodic in x with the grid far
-/// from the origin, and 3D. Every term is positive, so f32 keeps about 1e-7 of the sum.
-#[test]
-fn kernel_sums_match_the_cpu_in_f64() {
-    use gpu::{DensityQuery, PairParticles};
+/// The pair stages' random particles: 5,000 in 2D periodic in x with the grid 100 m from
+/// the origin, and 8,000 in 3D; cell-sorted, with their neighbour lists within `h`, and
+/// every fifth a wall.
+fn pair_stage_cases(
+    rng: &mut Rng,
+    h: f64,
+) -> Vec<(
+    CellGrid,
+    Vec<f64>,
+    sim_core::resources::NeighbourList,
+    Vec<sim_core::components::ParticleKind>,
+)> {
     use sim_core::components::ParticleKind;
-    let Some(gpu) = device() else { return };
-    let mut rng = Rng(11);
-    let h = 0.1;
     let cases = [
         (
             CellGrid::new(2, &[0.0, 100.0], &[1.0, 101.0], h).with_periodic([true, false, false]),
@@ -359,27 +362,44 @@ fn kernel_sums_match_the_cpu_in_f64() {
             [0.6, 0.5, 0.4],
         ),
     ];
-    for (grid, n, size) in cases {
-        let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
-        let dim = grid.dim;
-        let list = CpuBackend.neighbour_list(&NeighbourQuery {
-            positions: &pos,
-            dim,
-            cell_of: &cells,
-            wants: &vec![true; n],
-            grid: &grid,
-            cell_range: &ranges,
-            radius_m: h,
-        });
-        let kind: Vec<ParticleKind> = (0..n)
-            .map(|i| {
-                if i % 5 == 2 {
-                    ParticleKind::Wall
-                } else {
-                    ParticleKind::Fluid
-                }
-            })
-            .collect();
+    cases
+        .into_iter()
+        .map(|(grid, n, size)| {
+            let (pos, cells, ranges) = sorted_particles(rng, &grid, n, size);
+            let list = CpuBackend.neighbour_list(&NeighbourQuery {
+                positions: &pos,
+                dim: grid.dim,
+                cell_of: &cells,
+                wants: &vec![true; n],
+                grid: &grid,
+                cell_range: &ranges,
+                radius_m: h,
+            });
+            let kind = (0..n)
+                .map(|i| {
+                    if i % 5 == 2 {
+                        ParticleKind::Wall
+                    } else {
+                        ParticleKind::Fluid
+                    }
+                })
+                .collect();
+            (grid, pos, list, kind)
+        })
+        .collect()
+}
+
+/// The kernel-sum density's pair sum (kernel `kernel_density`) against f64 on random
+/// particles, a fifth of them walls (whose sums are 0): 2D periodic in x with the grid far
+/// from the origin, and 3D. Every term is positive, so f32 keeps about 1e-7 of the sum.
+#[test]
+fn kernel_sums_match_the_cpu_in_f64() {
+    use gpu::{DensityQuery, PairParticles};
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(11);
+    let h = 0.1;
+    for (grid, pos, list, kind) in pair_stage_cases(&mut rng, h) {
+        let (dim, n) = (grid.dim, kind.len());
         let zeros = vec![0.0; dim * n];
         let volume = vec![1.0; n];
         let query = |list| DensityQuery {
@@ -437,44 +457,12 @@ fn kernel_sums_match_the_cpu_in_f64() {
 #[test]
 fn ppe_pair_terms_match_the_cpu_in_f64() {
     use gpu::{PairParticles, PpeQuery, PpeTerms};
-    use sim_core::components::ParticleKind;
     let Some(gpu) = device() else { return };
     let mut rng = Rng(13);
     let h = 0.1;
     let eta2 = 0.01 * 0.025 * 0.025;
-    let cases = [
-        (
-            CellGrid::new(2, &[0.0, 100.0], &[1.0, 101.0], h).with_periodic([true, false, false]),
-            5000,
-            [1.0, 1.0, 0.0],
-        ),
-        (
-            CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.4], h),
-            8000,
-            [0.6, 0.5, 0.4],
-        ),
-    ];
-    for (grid, n, size) in cases {
-        let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
-        let dim = grid.dim;
-        let list = CpuBackend.neighbour_list(&NeighbourQuery {
-            positions: &pos,
-            dim,
-            cell_of: &cells,
-            wants: &vec![true; n],
-            grid: &grid,
-            cell_range: &ranges,
-            radius_m: h,
-        });
-        let kind: Vec<ParticleKind> = (0..n)
-            .map(|i| {
-                if i % 5 == 2 {
-                    ParticleKind::Wall
-                } else {
-                    ParticleKind::Fluid
-                }
-            })
-            .collect();
+    for (grid, pos, list, kind) in pair_stage_cases(&mut rng, h) {
+        let (dim, n) = (grid.dim, kind.len());
         // u* of the fluid, the walls' own velocity (a tenth of it), unit wall normals.
         let velocity_star: Vec<f64> = rng.vec(dim * n);
         let velocity: Vec<f64> = rng.vec(dim * n).iter().map(|v| 0.1 * v).collect();

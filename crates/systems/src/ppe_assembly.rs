@@ -200,16 +200,7 @@ pub fn assemble_ppe<V: Vector>(
                         diag += coeff;
                         let uj = unknown_of[j];
                         if uj != NOT_UNKNOWN {
-                            // A neighbour cell's particles come in one ascending run.
-                            if a.cell[j] != run_cell {
-                                run_cell = a.cell[j];
-                                runs.push(Run {
-                                    first_col: uj,
-                                    start: row.len(),
-                                    end: row.len(),
-                                });
-                            }
-                            row.push((uj, -coeff));
+                            push_entry(&mut row, &mut runs, &mut run_cell, a.cell[j], uj, -coeff);
                         }
                     }
                     div = d.source[2 * i] as f64;
@@ -235,16 +226,8 @@ pub fn assemble_ppe<V: Vector>(
                             diag += coeff;
                             let uj = unknown_of[j];
                             if uj != NOT_UNKNOWN {
-                                // A neighbour cell's particles come in one ascending run.
-                                if a.cell[j] != run_cell {
-                                    run_cell = a.cell[j];
-                                    runs.push(Run {
-                                        first_col: uj,
-                                        start: row.len(),
-                                        end: row.len(),
-                                    });
-                                }
-                                row.push((uj, -coeff));
+                                let cell = a.cell[j];
+                                push_entry(&mut row, &mut runs, &mut run_cell, cell, uj, -coeff);
                             }
                         } else {
                             wall_neighbour = true;
@@ -311,6 +294,29 @@ pub fn backend_ppe_terms<V: Vector>(
         min_det: min_renormalisation_det(V::DIM),
     };
     backend.ppe_terms(&query, out)
+}
+
+/// Append the entry (`col`, `value`) of an unknown neighbour in `cell` to `row`, opening a
+/// run where the neighbour's cell is not the last one's (a neighbour cell's particles come
+/// in one ascending run).
+#[inline]
+fn push_entry(
+    row: &mut Vec<(u32, f64)>,
+    runs: &mut Vec<Run>,
+    run_cell: &mut u32,
+    cell: u32,
+    col: u32,
+    value: f64,
+) {
+    if cell != *run_cell {
+        *run_cell = cell;
+        runs.push(Run {
+            first_col: col,
+            start: row.len(),
+            end: row.len(),
+        });
+    }
+    row.push((col, value));
 }
 
 /// One neighbour cell's stretch of a matrix row, in the neighbour list's order.
