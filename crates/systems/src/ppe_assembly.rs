@@ -14,6 +14,11 @@
 //! The divergence of u* is the difference form sum_j V_j (u*_j - u*_i) . grad_i W_ij, or with
 //! `ppe.divergence: Renormalised` the trace of the velocity gradient renormalised as in the
 //! corrector (Bonet & Lok 1999, eq. 36), exact for linear fields on any neighbourhood.
+//! Under the GPU backend with `gpu.ppe_assembly: Device` the pair loops (F_ij of every
+//! neighbour entry, the divergence and the walls' sum of every particle) run on the device
+//! in f32 (`crates/gpu/src/device/ppe.rs`); the rows, each diagonal (summed in f64 from the
+//! same F_ij, so every row keeps its exact row sum) and the right-hand side are formed here
+//! in f64 either way.
 
 use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
