@@ -348,8 +348,9 @@ impl PairArrays {
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
     /// (into the block's own array, entry k at k - the block's first), read back into `out`
     /// in the list's order (`p.neighbours.index.len()` words). `out` is the caller's, kept
-    /// between steps: a fresh array's first touch cost three times the copy (0.095 against
-    /// 0.030 s for 120 MB on lavapipe). The flag says whether the resident list was read.
+    /// between steps: a fresh array's first touch cost more than the copy (0.14 against
+    /// 0.03 s for 120 MB on lavapipe, `readback_probe`). The flag says whether the resident
+    /// list was read.
     #[allow(clippy::too_many_arguments)]
     pub fn run_per_entry(
         &mut self,

@@ -97,9 +97,10 @@ pub struct GpuContext {
 
 /// Readbacks pass through one mappable staging buffer kept between calls, in chunks of at
 /// most this many bytes, so it holds at most 64 MiB of host memory. A staging buffer created
-/// for each readback cost more than the copy: on lavapipe 120 MB came back in 0.18-0.45 s
-/// through a fresh one and 0.03 s through a kept one (a plain memcpy: 0.014 s), and a
-/// driver's allocation of mappable memory is slow on a GPU too.
+/// for each readback cost more than the copy: on lavapipe 120 MB came back into a kept host
+/// array in 0.11-0.21 s through a fresh one and 0.03 s through a kept one (a plain memcpy:
+/// 0.014 s; `cargo run --release -p gpu --example readback_probe`), and a driver's
+/// allocation of mappable memory is slow on a GPU too.
 pub const READBACK_CHUNK_BYTES: u64 = 64 << 20;
 
 /// Bytes that crossed between host and device ([`GpuContext::transferred`]).

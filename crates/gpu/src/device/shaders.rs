@@ -988,6 +988,7 @@ pub const PPE_SOURCE: KernelSource = KernelSource {
 @group(0) @binding(7) var<storage, read> nindex: array<u32>;
 @group(0) @binding(8) var<storage, read_write> src: array<f32>;
 "#,
+        ppe_coefficient!(),
         split_separation!(),
         renormalised_solve!(),
         r#"
@@ -1036,7 +1037,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
                 g2 = g2 + gw * du.z;
             }
         } else {
-            let f = -(vi + vj) * dwr * r2 / (r2 + eta2);
+            let f = ppe_coefficient(d, vi, vj, support, c20, eta2);
             let n = aux[2u * j + 1u].xyz;
             let dus = (u_hi - uhi[j].xyz) + (u_lo - aux[2u * j].xyz);
             wall = wall + f * dot(dus, n) * dot(n, -d);
