@@ -309,6 +309,13 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         let mut borderline = 0;
         for i in 0..n {
             let (a, b) = (cpu.of(i), dev.of(i));
+            // Both in strictly ascending order, which the PPE's rows rely on.
+            for (list, which) in [(a, "CPU"), (b, "device")] {
+                assert!(
+                    list.windows(2).all(|w| w[0] < w[1]),
+                    "particle {i}: the {which} list is not ascending"
+                );
+            }
             pairs += a.len();
             if a == b {
                 continue;
@@ -447,6 +454,140 @@ fn kernel_sums_match_the_cpu_in_f64() {
         assert!(terms > 10 * n, "{terms} terms: the test should have many");
         assert!(worst < 2e-6, "{dim}D: kernel sums differ by {worst:.2e}");
     }
+}
+
+/// The pair stages share the particles' records on the device (split positions, volumes,
+/// fluid flags): a stage given the particles of the last upload uploads none of them (32
+/// bytes per particle fewer, counted on a context of its own), and one given particles
+/// that moved, or whose volumes or kinds changed, with the same neighbour list uploads
+/// them again. Each result is compared bit for bit with a fresh backend's, which has no
+/// records to reuse: a record kept stale would give the last particles' answer.
+#[test]
+fn pair_stages_upload_the_particles_only_when_they_changed() {
+    use gpu::device::GpuContext;
+    use gpu::{GradientQuery, PairParticles, ViscosityQuery};
+    use sim_core::components::ParticleKind;
+    if device().is_none() {
+        return;
+    }
+    let ctx = std::sync::Arc::new(GpuContext::open().expect("a context of its own"));
+    let mut rng = Rng(41);
+    let h = 0.1;
+    let (grid, pos, list, kind) = pair_stage_cases(&mut rng, h).pop().expect("the 3D case");
+    let (dim, n) = (grid.dim, kind.len());
+    let velocity = rng.vec(dim * n);
+    let pressure: Vec<f64> = rng.vec(n).iter().map(|p| 1e4 + 1e3 * p).collect();
+    let normal: Vec<f64> = (0..n).flat_map(|_| [0.0, 0.0, 1.0]).collect();
+    let volume = vec![1e-3; n];
+    let base = PairParticles {
+        dim,
+        positions_m: &pos,
+        origin_m: grid.origin_m,
+        velocity_m_s: &velocity,
+        volume_m3: &volume,
+        kind: &kind,
+        normal: &normal,
+        neighbours: &list,
+        support_m: h,
+        kernel_c20: 20.0 / (h * h),
+        periodic: grid.periodic,
+    };
+    let viscosity = |p| ViscosityQuery {
+        particles: p,
+        eta2_m2: 0.01 * h * h,
+        nu_m2_s: 1e-3,
+        normalised: false,
+        wall_depth_m: None,
+    };
+    let gradient = |p| GradientQuery {
+        particles: p,
+        pressure_pa: &pressure,
+        velocity_star_m_s: &velocity,
+        rho0_over_dt: 1e6,
+        min_det: 1e-6,
+    };
+    let backend = WgpuBackend::new(ctx.clone());
+    let uploaded = |f: &dyn Fn() -> Vec<f64>| {
+        let before = ctx.transferred().to_device_bytes;
+        let out = f();
+        (out, ctx.transferred().to_device_bytes - before)
+    };
+    let fresh_viscosity = |p| {
+        let b = WgpuBackend::new(ctx.clone());
+        b.viscous_acceleration(&viscosity(p)).unwrap().unwrap()
+    };
+    let records = (32 * n) as u64;
+
+    let (first, first_bytes) = uploaded(&|| {
+        backend
+            .viscous_acceleration(&viscosity(base))
+            .unwrap()
+            .unwrap()
+    });
+    let (again, again_bytes) = uploaded(&|| {
+        backend
+            .viscous_acceleration(&viscosity(base))
+            .unwrap()
+            .unwrap()
+    });
+    assert_eq!(again, first);
+    assert_eq!(
+        first_bytes - again_bytes,
+        records,
+        "the unchanged particles went up again"
+    );
+    // Another stage on the same particles reads the same records.
+    let (grad, _) = uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
+    let fresh = WgpuBackend::new(ctx.clone());
+    assert_eq!(
+        grad,
+        fresh.pressure_gradient(&gradient(base)).unwrap().unwrap()
+    );
+    assert!(grad.iter().any(|&g| g != 0.0));
+
+    // The same list, the particles moved by 1e-3 of the support.
+    let moved: Vec<f64> = pos.iter().map(|x| x + 1e-4 * rng.vec(1)[0]).collect();
+    let moved_p = PairParticles {
+        positions_m: &moved,
+        ..base
+    };
+    let (out, bytes) = uploaded(&|| {
+        let q = viscosity(moved_p);
+        backend.viscous_acceleration(&q).unwrap().unwrap()
+    });
+    assert_eq!(bytes, first_bytes, "moved particles were not uploaded");
+    assert_eq!(out, fresh_viscosity(moved_p));
+    assert_ne!(out, first);
+    // Only the volumes changed.
+    let grown: Vec<f64> = volume.iter().map(|v| v * 1.5).collect();
+    let grown_p = PairParticles {
+        volume_m3: &grown,
+        ..moved_p
+    };
+    let (out, bytes) = uploaded(&|| {
+        let q = viscosity(grown_p);
+        backend.viscous_acceleration(&q).unwrap().unwrap()
+    });
+    assert_eq!(bytes, first_bytes, "changed volumes were not uploaded");
+    assert_eq!(out, fresh_viscosity(grown_p));
+    // Only one kind changed: a fluid particle became a wall.
+    let mut walls = kind.clone();
+    let i = walls
+        .iter()
+        .position(|k| k.is_fluid())
+        .expect("a fluid particle");
+    walls[i] = ParticleKind::Wall;
+    let walls_p = PairParticles {
+        kind: &walls,
+        ..grown_p
+    };
+    let (out, bytes) = uploaded(&|| {
+        let q = viscosity(walls_p);
+        backend.viscous_acceleration(&q).unwrap().unwrap()
+    });
+    assert_eq!(bytes, first_bytes, "a changed kind was not uploaded");
+    assert_eq!(out, fresh_viscosity(walls_p));
+    assert!(out[i * dim..(i + 1) * dim].iter().all(|&a| a == 0.0));
 }
 
 /// The PPE assembly's pair terms (kernels `ppe_coefficients` and `ppe_source`) against f64

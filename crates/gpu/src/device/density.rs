@@ -14,7 +14,7 @@ pub struct DensityQuery<'a> {
 
 /// sum_j (1 - q_ij)^4 (1 + 4 q_ij) over each fluid particle's neighbours (0 for boundary
 /// particles), one value per particle. Only the split positions go up (32 bytes per
-/// particle) and one f32 per particle comes back. `resident` as for the pressure gradient.
+/// particle, none when an earlier stage of the step uploaded them) and one f32 per particle comes back. `resident` as for the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
@@ -24,9 +24,7 @@ pub fn compute(
 ) -> Result<(Vec<f64>, bool), GpuError> {
     let p = &q.particles;
     let op = pair_constants(p, 13);
-    arrays.upload_positions(ctx, &op, p, |i, _h, l| {
-        l[3] = if p.kind[i].is_fluid() { 1.0 } else { 0.0 };
-    })?;
+    arrays.upload_positions(ctx, &op, p)?;
     let (v, used) =
         arrays.run_reading(ctx, "kernel_density", p, 3, 1, resident, max_block_pairs)?;
     // On all threads, as `unpack` does for the other stages (1.9 M values at 1 M fluid).

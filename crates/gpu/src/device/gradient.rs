@@ -38,8 +38,8 @@ pub fn compute(
     let mut op = pair_constants(p, 13);
     op[2] = q.rho0_over_dt as f32;
     op[3] = q.min_det as f32;
-    arrays.upload_inputs(ctx, &op, p, 1, |i, h, l, u, m| {
-        (h[3], l[3]) = split_f32(q.pressure_pa[i]);
+    arrays.upload_inputs(ctx, &op, p, 1, |i, u, m| {
+        (u[3], m[0][3]) = split_f32(q.pressure_pa[i]);
         let fluid = p.kind[i].is_fluid();
         let v = if fluid {
             q.velocity_star_m_s
@@ -52,8 +52,6 @@ pub fn compute(
                 m[0][k] = p.normal[i * dim + k] as f32;
             }
         }
-        u[3] = p.volume_m3[i] as f32;
-        m[0][3] = if fluid { 1.0 } else { 0.0 };
     })?;
     let (v, used) = arrays.run(ctx, "pressure_gradient", p, 1, resident, max_block_pairs)?;
     Ok((unpack(&v, dim, 1, 0), used))

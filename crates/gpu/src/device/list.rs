@@ -3,8 +3,10 @@
 //! particles' starts and the index in blocks that fit one binding; the backend keeps its
 //! latest build resident, [`super::backend::WgpuBackend`], and a stage given a list the
 //! backend does not hold uploads its own copy, [`resolve`]), the one set of arrays they
-//! share ([`PairArrays`]), their constants' layout, and the splitting of f64 values into
-//! two f32 that they use for their differences.
+//! share ([`PairArrays`]; the particles' records in it, split positions, volumes and fluid
+//! flags, go up only when they changed since the last stage,
+//! [`PairArrays::upload_positions`]), their constants' layout, and the splitting of f64
+//! values into two f32 that they use for their differences.
 
 use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
 use sim_core::components::ParticleKind;
@@ -193,6 +195,69 @@ pub struct PairArrays {
     /// per particle allocated afresh every call were mapped and faulted in page by page
     /// each time (at 1 M particles, tens of ms per stage).
     staging: Staging,
+    /// What `xhi`/`xlo` hold on the device, kept on the host to compare the next stage's
+    /// particles with.
+    uploaded: UploadedParticles,
+    positions_reused: u64,
+}
+
+/// The host's copy of what the particles' records on the device were made from.
+#[derive(Default)]
+struct UploadedParticles {
+    valid: bool,
+    dim: usize,
+    origin_m: [f64; 3],
+    positions_m: Vec<f64>,
+    volume_m3: Vec<f64>,
+    fluid: Vec<bool>,
+}
+
+impl UploadedParticles {
+    /// Whether the records were made from exactly these particles (bit for bit; a NaN
+    /// never matches, so it is uploaded again).
+    fn holds(&self, p: &PairParticles<'_>) -> bool {
+        use rayon::prelude::*;
+        self.valid
+            && self.dim == p.dim
+            && self.origin_m == p.origin_m
+            && self.positions_m.len() == p.positions_m.len()
+            && self.volume_m3.len() == p.volume_m3.len()
+            && self.fluid.len() == p.kind.len()
+            && self
+                .positions_m
+                .par_iter()
+                .zip(p.positions_m)
+                .all(|(a, b)| a == b)
+            && self
+                .volume_m3
+                .par_iter()
+                .zip(p.volume_m3)
+                .all(|(a, b)| a == b)
+            && self
+                .fluid
+                .par_iter()
+                .zip(p.kind)
+                .all(|(&a, b)| a == b.is_fluid())
+    }
+
+    fn clear(&mut self) {
+        self.valid = false;
+    }
+
+    fn set(&mut self, p: &PairParticles<'_>) {
+        use rayon::prelude::*;
+        self.dim = p.dim;
+        self.origin_m = p.origin_m;
+        self.positions_m.clear();
+        self.positions_m
+            .par_extend(p.positions_m.par_iter().copied());
+        self.volume_m3.clear();
+        self.volume_m3.par_extend(p.volume_m3.par_iter().copied());
+        self.fluid.clear();
+        self.fluid
+            .par_extend(p.kind.par_iter().map(|k| k.is_fluid()));
+        self.valid = true;
+    }
 }
 
 /// Host staging of [`PairArrays`]'s inputs (`aux` holds `aux_per` records per particle).
@@ -208,76 +273,74 @@ impl Default for PairArrays {
     fn default() -> Self {
         Self {
             op: DeviceArray::new("pair stage constants"),
-            xhi: DeviceArray::new("positions (hi) and a per-particle field"),
-            xlo: DeviceArray::new("positions (lo) and a per-particle field"),
+            xhi: DeviceArray::new("positions (hi) and volumes"),
+            xlo: DeviceArray::new("positions (lo) and fluid flags"),
             uhi: DeviceArray::new("velocities (hi) and a per-particle field"),
             aux: DeviceArray::new("velocities (lo), normals and flags"),
             out: DeviceArray::new("pair stage results"),
             entry_out: Vec::new(),
             list: DeviceList::default(),
             staging: Staging::default(),
+            uploaded: UploadedParticles::default(),
+            positions_reused: 0,
         }
     }
 }
 
 impl PairArrays {
     /// Pack and upload one stage's inputs: `op` (its constants; see [`pair_constants`]), the
-    /// positions (relative to the origin) split into `xhi`/`xlo` for every particle, and
-    /// what `fill(i, xhi, xlo, uhi, aux)` sets of particle i's records (the w slots, `uhi`,
-    /// and `aux_per` records of `aux`).
+    /// particles' records `xhi`/`xlo` ([`PairArrays::upload_positions`]: uploaded only when
+    /// they changed since the last stage), and what `fill(i, uhi, aux)` sets of particle i's
+    /// own records (`uhi`, and `aux_per` records of `aux`).
     pub fn upload_inputs(
         &mut self,
         ctx: &GpuContext,
         op: &[f32],
         p: &PairParticles<'_>,
         aux_per: usize,
-        fill: impl Fn(usize, &mut [f32; 4], &mut [f32; 4], &mut [f32; 4], &mut [[f32; 4]]) + Sync,
+        fill: impl Fn(usize, &mut [f32; 4], &mut [[f32; 4]]) + Sync,
     ) -> Result<(), GpuError> {
         use rayon::prelude::*;
-        let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
+        self.upload_positions(ctx, op, p)?;
         let n = p.kind.len();
         let per = aux_per.max(1);
         let st = &mut self.staging;
-        st.xhi.resize(n, [0.0; 4]);
-        st.xlo.resize(n, [0.0; 4]);
         st.uhi.resize(n, [0.0; 4]);
         st.aux.resize(per * n, [0.0; 4]);
-        (
-            &mut st.xhi,
-            &mut st.xlo,
-            &mut st.uhi,
-            st.aux.par_chunks_mut(per),
-        )
+        (&mut st.uhi, st.aux.par_chunks_mut(per))
             .into_par_iter()
             .enumerate()
-            .for_each(|(i, (h, l, u, w))| {
+            .for_each(|(i, (u, w))| {
                 // The records hold the last stage's values: every slot is set or zeroed.
-                (*h, *l, *u) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+                *u = [0.0; 4];
                 w.fill([0.0; 4]);
-                for k in 0..dim {
-                    (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
-                }
-                fill(i, h, l, u, w);
+                fill(i, u, w);
             });
-        self.op.upload(ctx, op)?;
-        self.xhi.upload(ctx, words(&st.xhi))?;
-        self.xlo.upload(ctx, words(&st.xlo))?;
         self.uhi.upload(ctx, words(&st.uhi))?;
         self.aux.upload(ctx, words(&st.aux))?;
         Ok(())
     }
 
-    /// As [`PairArrays::upload_inputs`] for a stage that reads only the positions: `op`,
-    /// and `xhi`/`xlo` with what `fill(i, xhi, xlo)` sets of their w slots (half the bytes
-    /// of the four records).
+    /// Upload `op` and the records every pair kernel reads of the particles: `xhi` (the
+    /// position relative to the origin, its f32 rounding, and the volume in w) and `xlo`
+    /// (the position's remainder, and 1 for fluid, 0 for boundary in w). They go up only
+    /// when the positions, the origin, the volumes or the kinds differ from the last upload
+    /// (compared on the host, bit for bit): the kernel sum, the viscosity, the PPE's pair
+    /// terms and the corrector's gradient all read the positions of one neighbour search,
+    /// so a step uploads them once, and again after the position update for the shifting.
+    /// 32 of the 64-80 bytes per particle of each later stage's upload are saved.
     pub fn upload_positions(
         &mut self,
         ctx: &GpuContext,
         op: &[f32],
         p: &PairParticles<'_>,
-        fill: impl Fn(usize, &mut [f32; 4], &mut [f32; 4]) + Sync,
     ) -> Result<(), GpuError> {
         use rayon::prelude::*;
+        self.op.upload(ctx, op)?;
+        if self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1) {
+            self.positions_reused += 1;
+            return Ok(());
+        }
         let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
         let n = p.kind.len();
         let st = &mut self.staging;
@@ -291,12 +354,21 @@ impl PairArrays {
                 for k in 0..dim {
                     (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
                 }
-                fill(i, h, l);
+                h[3] = p.volume_m3[i] as f32;
+                l[3] = if p.kind[i].is_fluid() { 1.0 } else { 0.0 };
             });
-        self.op.upload(ctx, op)?;
+        // Forgotten first: a failed upload leaves no key that claims the device holds them.
+        self.uploaded.clear();
         self.xhi.upload(ctx, words(&st.xhi))?;
         self.xlo.upload(ctx, words(&st.xlo))?;
+        self.uploaded.set(p);
         Ok(())
+    }
+
+    /// How many stages found the particles' records on the device already and uploaded
+    /// none (since this set of arrays was made).
+    pub fn positions_reused(&self) -> u64 {
+        self.positions_reused
     }
 
     /// Launch pair kernel `kernel` over every block of the list (the resident copy where it

@@ -36,8 +36,9 @@ pub struct PpeTerms {
     pub source: Vec<f32>,
 }
 
-/// The PPE's pair terms of every particle, into `out`: the inputs go up once (80 bytes per
-/// particle) and both kernels read them; 4 bytes per neighbour entry and 8 per particle
+/// The PPE's pair terms of every particle, into `out`: the inputs go up once (48 bytes per
+/// particle, and the particles' records, 32, where no earlier stage left them on the
+/// device) and both kernels read them; 4 bytes per neighbour entry and 8 per particle
 /// come back. `resident` as for the pressure gradient; the flag says whether it was read.
 pub fn compute(
     ctx: &GpuContext,
@@ -53,10 +54,8 @@ pub fn compute(
     op[2] = q.eta2_m2 as f32;
     op[3] = q.min_det as f32;
     op[13] = if q.renormalised { 1.0 } else { 0.0 };
-    arrays.upload_inputs(ctx, &op, p, 2, |i, h, l, u, w| {
-        h[3] = p.volume_m3[i] as f32;
+    arrays.upload_inputs(ctx, &op, p, 2, |i, u, w| {
         let fluid = p.kind[i].is_fluid();
-        l[3] = if fluid { 1.0 } else { 0.0 };
         let v = if fluid {
             q.velocity_star_m_s
         } else {

@@ -400,25 +400,42 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
             if (per[k]) { lo[k] = c[k] - 1; hi[k] = c[k] + 1; }
             else { lo[k] = max(c[k] - 1, 0); hi[k] = min(c[k] + 1, dims[k] - 1); }
         }
+        // The neighbour cells' particle ranges, sorted by their first particle (insertion
+        // sort of at most 27): the particles are sorted by cell, so the list comes out in
+        // ascending particle order, as the CPU backend's does.
+        var rs: array<vec2<u32>, 27>;
+        var nr = 0u;
         for (var z = lo.z; z <= hi.z; z = z + 1) {
             for (var y = lo.y; y <= hi.y; y = y + 1) {
                 for (var x = lo.x; x <= hi.x; x = x + 1) {
                     let wc = vec3<i32>((x + dims.x) % dims.x, (y + dims.y) % dims.y, (z + dims.z) % dims.z);
                     let lin = u32(wc.x + dims.x * (wc.y + dims.y * wc.z));
                     let rg = ranges[lin];
-                    for (var j = rg.x; j < rg.y; j = j + 1u) {
-                        if (j == i) { continue; }
-                        var d2 = 0.0;
-                        for (var k = 0u; k < prm.b; k = k + 1u) {
-                            var d = comp(i, k) - comp(j, k);
-                            if (per[k]) { d = d - len[k] * round(d / len[k]); }
-                            d2 = d2 + d * d;
+                    if (rg.x < rg.y) {
+                        var at = nr;
+                        while (at > 0u && rs[at - 1u].x > rg.x) {
+                            rs[at] = rs[at - 1u];
+                            at = at - 1u;
                         }
-                        if (d2 < prm.f0) {
-                            if (prm.a == 1u) { dst[w + count] = j; }
-                            count = count + 1u;
-                        }
+                        rs[at] = rg;
+                        nr = nr + 1u;
                     }
+                }
+            }
+        }
+        for (var r = 0u; r < nr; r = r + 1u) {
+            let rg = rs[r];
+            for (var j = rg.x; j < rg.y; j = j + 1u) {
+                if (j == i) { continue; }
+                var d2 = 0.0;
+                for (var k = 0u; k < prm.b; k = k + 1u) {
+                    var d = comp(i, k) - comp(j, k);
+                    if (per[k]) { d = d - len[k] * round(d / len[k]); }
+                    d2 = d2 + d * d;
+                }
+                if (d2 < prm.f0) {
+                    if (prm.a == 1u) { dst[w + count] = j; }
+                    count = count + 1u;
                 }
             }
         }
@@ -716,9 +733,10 @@ fn solve_renormalised(m0: vec3<f32>, m1: vec3<f32>, m2: vec3<f32>, s: vec3<f32>,
 /// their own size, where single f32 values would keep 1e-7 of the tank size and of the
 /// pressure (1e-4 of a 15 Pa neighbour difference at 1e4 Pa).
 ///
-/// `xhi`/`xlo`: position relative to the grid origin (xyz) and pressure (w); `uv`: u* of a
-/// fluid particle or the velocity of a wall particle (xyz) and volume (w); `nrm`: the wall
-/// normal (xyz) and 1 for fluid, 0 for wall (w). `op`: support radius, 20 alpha / R^2,
+/// `xhi`: position relative to the grid origin, hi (xyz), and volume (w); `xlo`: position
+/// lo (xyz) and 1 for fluid, 0 for wall (w), the records every pair stage shares; `uv`: u*
+/// of a fluid particle or the velocity of a wall particle (xyz) and pressure hi (w); `nrm`:
+/// the wall normal (xyz) and pressure lo (w). `op`: support radius, 20 alpha / R^2,
 /// rho0 / dt of the kick, min_det, the periods split hi (4..7) and lo (7..10), the
 /// periodic flags (10..13). `prm.b` is the dimension; a launch covers particles
 /// [`prm.c`, `prm.n`), whose neighbour entries `nindex` holds from entry `prm.a` of the
@@ -745,8 +763,8 @@ fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f3
     let support = op[0];
     let c20 = op[1];
     let rho0_over_dt = op[2];
-    let p_hi = xhi[i].w;
-    let p_lo = xlo[i].w;
+    let p_hi = uv[i].w;
+    let p_lo = nrm[i].w;
     let usi = uv[i].xyz;
     var m0 = vec3<f32>(0.0);
     var m1 = vec3<f32>(0.0);
@@ -754,20 +772,19 @@ fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f3
     var s = vec3<f32>(0.0);
     for (var k = k0; k < k1; k = k + 1u) {
         let j = nindex[k];
-        let nj = nrm[j];
-        let fluid = nj.w != 0.0;
+        let fluid = xlo[j].w != 0.0;
         if (!walls && !fluid) { continue; }
         let d = separation(i, j);
         let q = length(d) / support;
         if (q >= 1.0) { continue; }
         let t = 1.0 - q;
-        let gw = d * (uv[j].w * (-c20 * t * t * t));
+        let gw = d * (xhi[j].w * (-c20 * t * t * t));
         m0 = m0 - gw.x * d;
         m1 = m1 - gw.y * d;
         m2 = m2 - gw.z * d;
-        var jump = (xhi[j].w - p_hi) + (xlo[j].w - p_lo);
+        var jump = (uv[j].w - p_hi) + (nrm[j].w - p_lo);
         if (!fluid) {
-            let n = nj.xyz;
+            let n = nrm[j].xyz;
             let db = -d;
             jump = rho0_over_dt * dot(usi - uv[j].xyz, n) * dot(n, db)
                 + dot(fo, db - n * dot(db, n));
@@ -781,12 +798,12 @@ fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f3
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
     let i = index(g, nw) + prm.c;
     if (i >= prm.n) { return; }
-    if (nrm[i].w == 0.0) { grad[i] = vec4<f32>(0.0); return; }
+    if (xlo[i].w == 0.0) { grad[i] = vec4<f32>(0.0); return; }
     let k0 = nstart[i] - prm.a;
     let k1 = nstart[i + 1u] - prm.a;
     var near_wall = false;
     for (var k = k0; k < k1; k = k + 1u) {
-        if (nrm[nindex[k]].w == 0.0) { near_wall = true; break; }
+        if (xlo[nindex[k]].w == 0.0) { near_wall = true; break; }
     }
     var fo = vec3<f32>(0.0);
     if (near_wall) { fo = renormalised(i, k0, k1, false, fo); }

@@ -48,14 +48,11 @@ pub fn compute(
     op[14] = (t_dx.powi(4) * (1.0 + 4.0 * q_dx)) as f32;
     op[15] = q.min_det as f32;
     op[16] = if q.correct_velocity { 1.0 } else { 0.0 };
-    arrays.upload_inputs(ctx, &op, p, 2, |i, h, l, u, w| {
+    arrays.upload_inputs(ctx, &op, p, 2, |i, u, w| {
         for k in 0..dim {
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
-        h[3] = p.volume_m3[i] as f32;
-        let fluid = p.kind[i].is_fluid();
-        l[3] = if fluid { 1.0 } else { 0.0 };
-        if fluid {
+        if p.kind[i].is_fluid() {
             u[3] = q.coefficient_m2[i] as f32;
             w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
         } else {

@@ -36,14 +36,11 @@ pub fn compute(
     op[3] = (2.0 * q.nu_m2_s) as f32;
     op[13] = if q.wall_depth_m.is_some() { 1.0 } else { 0.0 };
     op[14] = if q.normalised { 1.0 } else { 0.0 };
-    arrays.upload_inputs(ctx, &op, p, 2, |i, h, l, u, w| {
+    arrays.upload_inputs(ctx, &op, p, 2, |i, u, w| {
         for k in 0..dim {
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
-        h[3] = p.volume_m3[i] as f32;
-        let fluid = p.kind[i].is_fluid();
-        l[3] = if fluid { 1.0 } else { 0.0 };
-        if let (false, Some(depth)) = (fluid, q.wall_depth_m) {
+        if let (false, Some(depth)) = (p.kind[i].is_fluid(), q.wall_depth_m) {
             for k in 0..dim {
                 w[1][k] = p.normal[i * dim + k] as f32;
             }
