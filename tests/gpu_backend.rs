@@ -300,6 +300,20 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
         assert_eq!(uploads(&free), 1, "{case}: matrix-free list uploads");
         assert_eq!(uploads(&formed), 1, "{case}: device-assembled list uploads");
         assert_eq!(uploads(&assembled), 0, "{case}: assembled list uploads");
+        // Nor do the operators upload positions: the pair stages before the solve (the
+        // kernel sum and the PPE's pair terms) left their records of the same particles on
+        // the device every step.
+        let positions = |sim: &Simulation| {
+            sim.world
+                .resource::<SolverStats>()
+                .operator_position_uploads
+        };
+        assert_eq!(positions(&free), 0, "{case}: matrix-free position uploads");
+        assert_eq!(
+            positions(&formed),
+            0,
+            "{case}: device-assembled position uploads"
+        );
         let (bytes_assembled, bytes_free) = (solver_of(&assembled).2, solver_of(&free).2);
         println!(
             "{case}: {steps} steps, iterations {} (matrix-free) and {} (device-assembled) \
@@ -576,6 +590,7 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         particle_of_unknown: &particle_of_unknown,
         neighbours: list,
         resident_list: None,
+        resident_records: None,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: ppe.eta2_m2,
@@ -659,6 +674,57 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     assert!(!not_resident.reads_resident_list(), "{case}");
     let n_other = differ(run(&not_resident));
     assert_eq!(n_other, 0, "{case}: another list's copy, rows that differ");
+    // Reading the backend's records of the particles (the split positions and volumes a
+    // pair stage left on the device, here the kernel sum) instead of uploading its own
+    // positions: the same products, bit for bit. Moved particles get no records.
+    let backend = isph::gpu::WgpuBackend::new(ctx.clone());
+    let zeros = vec![0.0; snap.positions_m.len()];
+    let pair = isph::gpu::PairParticles {
+        dim: V::DIM,
+        positions_m: &snap.positions_m,
+        origin_m: grid.origin_m,
+        velocity_m_s: &zeros,
+        volume_m3: &arrays.volume,
+        kind: &snap.kinds,
+        normal: &zeros,
+        neighbours: list,
+        support_m: params.kernel.support_m,
+        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+        periodic: params.periodic,
+    };
+    assert!(
+        backend.resident_records(&pair).is_none(),
+        "{case}: no stage ran"
+    );
+    backend
+        .kernel_sums(&isph::gpu::DensityQuery { particles: pair })
+        .expect("the GPU backend computes it")
+        .expect("kernel sums");
+    let records = backend
+        .resident_records(&pair)
+        .expect("the kernel sum's records");
+    let moved: Vec<f64> = snap.positions_m.iter().map(|x| x + 1e-9).collect();
+    let moved_pair = isph::gpu::PairParticles {
+        positions_m: &moved,
+        ..pair
+    };
+    assert!(
+        backend.resident_records(&moved_pair).is_none(),
+        "{case}: moved"
+    );
+    let record_particles = PpeParticles {
+        resident_records: Some(&records),
+        ..particles
+    };
+    let mut on_records = MatrixFreeOperator::new();
+    on_records.upload(ctx, &record_particles).expect("upload");
+    assert!(on_records.reads_resident_records(), "{case}");
+    assert!(!op.reads_resident_records(), "{case}");
+    let n_records = differ(run(&on_records));
+    assert_eq!(
+        n_records, 0,
+        "{case}: the backend's records, rows that differ"
+    );
     // The same operator formed as a CSR matrix on the device (`DeviceAssembled`), from its
     // own list and from the resident one in blocks, into whole and split matrix blocks
     // (blocks of rows that cross the list's blocks): the host's nonzeros, and from split
@@ -675,9 +741,11 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         resident_list: Some(&resident),
         ..particles
     };
+    let mut formed_products = Vec::new();
     for (from, p, cap) in [
         (&mut op, &particles, None),
         (&mut on_resident, &tagged_particles, Some(3000)),
+        (&mut on_records, &record_particles, None),
     ] {
         let mut m = isph::gpu::device::DeviceMatrix::new();
         m.max_block_nonzeros = cap;
@@ -699,6 +767,9 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         for layout in [SpmvLayout::Csr, SpmvLayout::VectorCsr] {
             m.layout = layout;
             let z = product(&m);
+            if cap.is_none() {
+                formed_products.push(z.clone());
+            }
             let worst = (0..a.rows)
                 .map(|r| {
                     let scale: f64 = (a.row_start[r]..a.row_start[r + 1])
@@ -718,6 +789,13 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
             );
         }
     }
+    // Formed from the backend's records, the matrix is the one formed from the operator's
+    // own upload, bit for bit (both layouts' products).
+    assert_eq!(formed_products.len(), 4);
+    assert!(
+        formed_products[2..] == formed_products[..2],
+        "{case}: the matrix formed from the backend's records differs"
+    );
     let mut worst = 0.0f64;
     for r in 0..a.rows {
         let scale: f64 = (a.row_start[r]..a.row_start[r + 1])

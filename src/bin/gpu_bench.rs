@@ -349,6 +349,7 @@ fn operator_comparison(sim: &Simulation) {
         particle_of_unknown: &particle_of_unknown,
         neighbours: sim.world.resource::<NeighbourList>(),
         resident_list: None,
+        resident_records: None,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: sim.world.resource::<PpeSystem>().eta2_m2,

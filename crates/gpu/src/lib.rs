@@ -101,6 +101,14 @@ pub trait ComputeBackend: Send + Sync {
     fn resident_list(&self, _list: &NeighbourList) -> Option<device::list::DeviceList> {
         None
     }
+    /// Handles on this backend's device records of the particles `p` (the pair stages'
+    /// shared `xhi`/`xlo`: the split positions with the volumes and with the fluid flags,
+    /// [`device::list::PairArrays::upload_positions`]), where the last upload was of these
+    /// particles, for a reader on the same device that would otherwise upload them (the
+    /// solve's matrix-free or device-assembled operator); `None` otherwise.
+    fn resident_records(&self, _p: &PairParticles<'_>) -> Option<[device::DeviceArray; 2]> {
+        None
+    }
     /// Device memory this backend holds between calls (the device stages' arrays and the resident neighbour list), bytes; the
     /// pressure solver counts its own.
     fn device_bytes(&self) -> usize {

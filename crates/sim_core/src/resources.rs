@@ -293,6 +293,9 @@ pub struct SolverStats {
     /// neighbour list; the others read the backend's resident copy (from the second step
     /// on).
     pub operator_list_uploads: u64,
+    /// As `operator_list_uploads`, for the particles' positions: the solves whose operator
+    /// found no records of them from the pair stages on the device.
+    pub operator_position_uploads: u64,
 }
 
 /// The stages of a time step, in order; each owns a wall-time accumulator.

@@ -47,11 +47,20 @@ pub fn solve_pressure<V: Vector>(
         // The backend's device copy of the list, where it keeps one: the operator reads it
         // instead of uploading the list again.
         let resident = backend.resident_list(&list);
+        // And the pair stages' records of these particles, where the PPE assembly left
+        // them: the operator reads them instead of uploading its own positions.
+        let records = backend.resident_records(&crate::device_stages::pair_particles(
+            a,
+            &list,
+            &params,
+            grid_index.grid.origin_m,
+        ));
         with_ppe_particles(
             a,
             ppe,
             &list,
             resident.as_ref(),
+            records.as_ref(),
             &grid_index.grid,
             &params,
             |p| solver.0.set_particles(p),
@@ -73,6 +82,7 @@ pub fn solve_pressure<V: Vector>(
         stats.host_refinement_s += info.host_refinement_s;
         stats.refinement_passes += info.refinement_passes as u64;
         stats.operator_list_uploads += info.operator_list_uploaded as u64;
+        stats.operator_position_uploads += info.operator_positions_uploaded as u64;
         if info.fell_back_to_jacobi {
             stats.preconditioner_fallbacks += 1;
             eprintln!(
@@ -146,6 +156,7 @@ pub fn with_ppe_particles<V: Vector, R>(
     ppe: &PpeSystem,
     list: &NeighbourList,
     resident_list: Option<&gpu::device::list::DeviceList>,
+    resident_records: Option<&[gpu::device::DeviceArray; 2]>,
     grid: &CellGrid,
     params: &SimParams<V>,
     f: impl FnOnce(&gpu::device::operator::PpeParticles<'_>) -> R,
@@ -161,6 +172,7 @@ pub fn with_ppe_particles<V: Vector, R>(
         particle_of_unknown: &ppe.particle_of_unknown,
         neighbours: list,
         resident_list,
+        resident_records,
         support_m: params.kernel.support_m,
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: ppe.eta2_m2,

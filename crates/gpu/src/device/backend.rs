@@ -246,6 +246,10 @@ impl ComputeBackend for WgpuBackend {
         resident.holds(list).then(|| resident.share())
     }
 
+    fn resident_records(&self, p: &crate::PairParticles<'_>) -> Option<[super::DeviceArray; 2]> {
+        lock(&self.pair_arrays).records_of(p)
+    }
+
     fn device_bytes(&self) -> usize {
         lock(&self.pair_arrays).bytes() + lock(&self.resident_list).bytes()
     }

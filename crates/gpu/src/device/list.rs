@@ -337,7 +337,7 @@ impl PairArrays {
     ) -> Result<(), GpuError> {
         use rayon::prelude::*;
         self.op.upload(ctx, op)?;
-        if self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1) {
+        if self.records_of(p).is_some() {
             self.positions_reused += 1;
             return Ok(());
         }
@@ -363,6 +363,12 @@ impl PairArrays {
         self.xlo.upload(ctx, words(&st.xlo))?;
         self.uploaded.set(p);
         Ok(())
+    }
+
+    /// Handles on the particles' records (`xhi`, `xlo`) where they were made from `p`.
+    pub fn records_of(&self, p: &PairParticles<'_>) -> Option<[DeviceArray; 2]> {
+        (self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1))
+            .then(|| [self.xhi.share(), self.xlo.share()])
     }
 
     /// How many stages found the particles' records on the device already and uploaded

@@ -31,6 +31,10 @@ pub struct PpeParticles<'a> {
     /// The backend's device copy of `neighbours`, where it holds one: read instead of an
     /// upload (a copy that is not of `neighbours` is ignored and the list uploaded).
     pub resident_list: Option<&'a DeviceList>,
+    /// The backend's records of these particles (the pair stages' split positions with the
+    /// volumes, and their lo parts: [`crate::ComputeBackend::resident_records`]), where it
+    /// holds them: read instead of uploading `pv` and `xlo`.
+    pub resident_records: Option<&'a [DeviceArray; 2]>,
     pub support_m: f64,
     /// -dW/dr / r of the kernel at r = 0 (20 alpha / R^2 for Wendland C2), 1/m^(D+2).
     pub kernel_c20: f64,
@@ -60,6 +64,9 @@ pub struct MatrixFreeOperator {
     /// unknowns [u0, u1) of each of its particle blocks; the own `nstart` and `blocks` are
     /// then empty.
     resident: Option<(DeviceList, Vec<(usize, usize)>)>,
+    /// Handles on the backend's particle records when the last upload was given them
+    /// (read in place of `pv` and `xlo`, which are then empty).
+    records: Option<[DeviceArray; 2]>,
     rows: usize,
     /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
     pub max_block_pairs: Option<usize>,
@@ -94,6 +101,7 @@ impl MatrixFreeOperator {
             blocks: Vec::new(),
             block_count: 0,
             resident: None,
+            records: None,
             rows: 0,
             max_block_pairs: None,
         }
@@ -112,6 +120,21 @@ impl MatrixFreeOperator {
         self.resident.is_some()
     }
 
+    /// Whether the last upload read the backend's particle records instead of its own.
+    pub fn reads_resident_records(&self) -> bool {
+        self.records.is_some()
+    }
+
+    /// The positions (hi) and volumes the kernels read: the backend's records or `pv`.
+    fn positions(&self) -> &DeviceArray {
+        self.records.as_ref().map_or(&self.pv, |r| &r[0])
+    }
+
+    /// The positions' lo parts the device assembly reads: the backend's or `xlo`.
+    fn positions_lo(&self) -> &DeviceArray {
+        self.records.as_ref().map_or(&self.xlo, |r| &r[1])
+    }
+
     pub fn upload(&mut self, ctx: &GpuContext, p: &PpeParticles<'_>) -> Result<(), GpuError> {
         let n = p.volumes_m3.len();
         let mut op = vec![0f32; 10];
@@ -123,12 +146,24 @@ impl MatrixFreeOperator {
             op[4 + k] = p.periodic.period_m[k] as f32;
             op[7 + k] = if p.periodic.axes[k] { 1.0 } else { 0.0 };
         }
-        let mut pv = vec![0f32; 4 * n];
-        for i in 0..n {
-            for k in 0..p.dim {
-                pv[4 * i + k] = (p.positions_m[i * p.dim + k] - p.origin_m[k]) as f32;
+        // The backend's records hold the same words as `pv` (x - origin rounded to f32, the
+        // volume in w) and the lo parts: where it has them, neither goes up again.
+        self.records = p
+            .resident_records
+            .filter(|r| r[0].len_words == 4 * n.max(1) && r[1].len_words == 4 * n.max(1))
+            .map(|r| [r[0].share(), r[1].share()]);
+        if self.records.is_some() {
+            self.pv = DeviceArray::new("positions and volumes");
+            self.xlo = DeviceArray::new("positions (lo)");
+        } else {
+            let mut pv = vec![0f32; 4 * n];
+            for i in 0..n {
+                for k in 0..p.dim {
+                    pv[4 * i + k] = (p.positions_m[i * p.dim + k] - p.origin_m[k]) as f32;
+                }
+                pv[4 * i + 3] = p.volumes_m3[i] as f32;
             }
-            pv[4 * i + 3] = p.volumes_m3[i] as f32;
+            self.pv.upload(ctx, &pv)?;
         }
         let code: Vec<u32> = (0..n)
             .map(|i| {
@@ -142,7 +177,6 @@ impl MatrixFreeOperator {
             })
             .collect();
         self.op.upload(ctx, &op)?;
-        self.pv.upload(ctx, &pv)?;
         self.code.upload(ctx, &code)?;
         self.part_of.upload(ctx, p.particle_of_unknown)?;
         self.rows = p.particle_of_unknown.len();
@@ -220,7 +254,7 @@ impl MatrixFreeOperator {
                 Params::n(u1).with_b(k0 as u32).with_c(u0 as u32),
                 &[
                     self.op.view(),
-                    self.pv.view(),
+                    self.positions().view(),
                     self.code.view(),
                     self.part_of.view(),
                     nstart,
@@ -279,12 +313,15 @@ impl MatrixFreeOperator {
         }
         // The lo parts of the positions (pv holds their f32 roundings, the hi parts) and
         // the constants with the periods split likewise.
-        let mut xlo = vec![[0f32; 4]; p.volumes_m3.len()];
-        xlo.par_iter_mut().enumerate().for_each(|(i, l)| {
-            for k in 0..p.dim {
-                l[k] = super::list::split_f32(p.positions_m[i * p.dim + k] - p.origin_m[k]).1;
-            }
-        });
+        if self.records.is_none() {
+            let mut xlo = vec![[0f32; 4]; p.volumes_m3.len()];
+            xlo.par_iter_mut().enumerate().for_each(|(i, l)| {
+                for k in 0..p.dim {
+                    l[k] = super::list::split_f32(p.positions_m[i * p.dim + k] - p.origin_m[k]).1;
+                }
+            });
+            self.xlo.upload(ctx, super::list::words(&xlo))?;
+        }
         let mut op = vec![0f32; 13];
         op[0] = p.support_m as f32;
         op[1] = p.kernel_c20 as f32;
@@ -294,7 +331,6 @@ impl MatrixFreeOperator {
             (op[4 + k], op[7 + k]) = super::list::split_f32(p.periodic.period_m[k]);
             op[10 + k] = if p.periodic.axes[k] { 1.0 } else { 0.0 };
         }
-        self.xlo.upload(ctx, super::list::words(&xlo))?;
         self.assembly_op.upload(ctx, &op)?;
         // The list's blocks, as particle ranges and their first entries.
         let segments: Vec<(usize, usize, usize, View<'_>, View<'_>)> = match &self.resident {
@@ -365,8 +401,8 @@ impl MatrixFreeOperator {
                         .with_c(a as u32),
                     &[
                         self.assembly_op.view(),
-                        self.pv.view(),
-                        self.xlo.view(),
+                        self.positions().view(),
+                        self.positions_lo().view(),
                         self.code.view(),
                         nstart,
                         nindex,
@@ -383,7 +419,8 @@ impl MatrixFreeOperator {
         Ok(())
     }
 
-    /// Device memory of the operator's own arrays (a resident list is the backend's).
+    /// Device memory of the operator's own arrays (a resident list and resident records
+    /// are the backend's).
     pub fn bytes(&self) -> usize {
         [
             &self.op,

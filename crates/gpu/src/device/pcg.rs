@@ -96,6 +96,9 @@ pub struct DeviceSolveInfo {
     /// The matrix-free or device-assembled operator uploaded its own neighbour list for
     /// this solve (it found no resident copy of the system's list on the device).
     pub operator_list_uploaded: bool,
+    /// The matrix-free or device-assembled operator uploaded its own positions for this
+    /// solve (the backend's pair stages held no records of these particles).
+    pub operator_positions_uploaded: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -185,6 +188,8 @@ pub struct DevicePcg {
     particles_upload_s: f64,
     /// That upload included the neighbour list (no resident copy was given).
     particles_list_uploaded: bool,
+    /// That upload included the positions (no resident records were given).
+    particles_positions_uploaded: bool,
     d0: DeviceArray,
     parent0: DeviceArray,
     cs0: DeviceArray,
@@ -216,6 +221,7 @@ impl DevicePcg {
             particles_fresh: false,
             particles_upload_s: 0.0,
             particles_list_uploaded: false,
+            particles_positions_uploaded: false,
             d0: DeviceArray::new("inverse diagonal"),
             parent0: DeviceArray::new("particle cells"),
             cs0: DeviceArray::new("cell particle starts"),
@@ -262,6 +268,7 @@ impl DevicePcg {
             self.particles_fresh = true;
             self.particles_upload_s = t.elapsed().as_secs_f64();
             self.particles_list_uploaded = !self.matrix_free.reads_resident_list();
+            self.particles_positions_uploaded = !self.matrix_free.reads_resident_records();
         }
         Ok(())
     }
@@ -332,6 +339,7 @@ impl DevicePcg {
         self.upload(a, pre, max_iter)?;
         info.upload_s = t.elapsed().as_secs_f64() + std::mem::take(&mut self.particles_upload_s);
         info.operator_list_uploaded = std::mem::take(&mut self.particles_list_uploaded);
+        info.operator_positions_uploaded = std::mem::take(&mut self.particles_positions_uploaded);
         let mut use_jacobi = matches!(pre, DevicePreconditioner::Jacobi);
         let mut launches = self.record(n, pre, use_jacobi);
         let mut r = vec![0.0; n];

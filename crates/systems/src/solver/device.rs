@@ -109,6 +109,7 @@ impl PressureSolver for DeviceSolver {
             info.host_refinement_s = d.host_s;
             info.refinement_passes = d.refinement_passes;
             info.operator_list_uploaded = d.operator_list_uploaded;
+            info.operator_positions_uploaded = d.operator_positions_uploaded;
             if self.params.record_history {
                 info.residual_history = d.residual_history.clone();
             }

@@ -56,6 +56,9 @@ pub struct SolveInfo {
     /// GPU solves with the matrix-free operator: it uploaded its own neighbour list (no
     /// resident copy of the step's list was on the device).
     pub operator_list_uploaded: bool,
+    /// As `operator_list_uploaded`, for the particles' positions: no records of them were
+    /// on the device from the pair stages.
+    pub operator_positions_uploaded: bool,
 }
 
 /// What the background-cell multigrid needs to know of the particles: the level-1
