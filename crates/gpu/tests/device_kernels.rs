@@ -538,49 +538,44 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     );
     assert!(grad.iter().any(|&g| g != 0.0));
 
-    // The same list, the particles moved by 1e-3 of the support.
+    // The same list with the particles moved (by up to 1e-3 of the support), then their
+    // volumes changed too, then one kind too (a fluid particle made a wall): each is
+    // uploaded again and gives a fresh backend's answer.
     let moved: Vec<f64> = pos.iter().map(|x| x + 1e-4 * rng.vec(1)[0]).collect();
-    let moved_p = PairParticles {
-        positions_m: &moved,
-        ..base
-    };
-    let (out, bytes) = uploaded(&|| {
-        let q = viscosity(moved_p);
-        backend.viscous_acceleration(&q).unwrap().unwrap()
-    });
-    assert_eq!(bytes, first_bytes, "moved particles were not uploaded");
-    assert_eq!(out, fresh_viscosity(moved_p));
-    assert_ne!(out, first);
-    // Only the volumes changed.
     let grown: Vec<f64> = volume.iter().map(|v| v * 1.5).collect();
-    let grown_p = PairParticles {
-        volume_m3: &grown,
-        ..moved_p
-    };
-    let (out, bytes) = uploaded(&|| {
-        let q = viscosity(grown_p);
-        backend.viscous_acceleration(&q).unwrap().unwrap()
-    });
-    assert_eq!(bytes, first_bytes, "changed volumes were not uploaded");
-    assert_eq!(out, fresh_viscosity(grown_p));
-    // Only one kind changed: a fluid particle became a wall.
     let mut walls = kind.clone();
     let i = walls
         .iter()
         .position(|k| k.is_fluid())
         .expect("a fluid particle");
     walls[i] = ParticleKind::Wall;
+    let moved_p = PairParticles {
+        positions_m: &moved,
+        ..base
+    };
+    let grown_p = PairParticles {
+        volume_m3: &grown,
+        ..moved_p
+    };
     let walls_p = PairParticles {
         kind: &walls,
         ..grown_p
     };
-    let (out, bytes) = uploaded(&|| {
-        let q = viscosity(walls_p);
-        backend.viscous_acceleration(&q).unwrap().unwrap()
-    });
-    assert_eq!(bytes, first_bytes, "a changed kind was not uploaded");
-    assert_eq!(out, fresh_viscosity(walls_p));
-    assert!(out[i * dim..(i + 1) * dim].iter().all(|&a| a == 0.0));
+    for (p, what) in [
+        (moved_p, "moved particles"),
+        (grown_p, "changed volumes"),
+        (walls_p, "a changed kind"),
+    ] {
+        let (out, bytes) = uploaded(&|| {
+            let q = viscosity(p);
+            backend.viscous_acceleration(&q).unwrap().unwrap()
+        });
+        assert_eq!(bytes, first_bytes, "{what}: not uploaded");
+        assert_eq!(out, fresh_viscosity(p), "{what}");
+        assert_ne!(out, first, "{what}");
+    }
+    let last = fresh_viscosity(walls_p);
+    assert!(last[i * dim..(i + 1) * dim].iter().all(|&a| a == 0.0));
 }
 
 /// The PPE assembly's pair terms (kernels `ppe_coefficients` and `ppe_source`) against f64
