@@ -14,7 +14,8 @@ pub struct DensityQuery<'a> {
 
 /// sum_j (1 - q_ij)^4 (1 + 4 q_ij) over each fluid particle's neighbours (0 for boundary
 /// particles), one value per particle. Only the split positions go up (32 bytes per
-/// particle, none when an earlier stage of the step uploaded them) and one f32 per particle comes back. `resident` as for the pressure gradient.
+/// particle, none when an earlier stage of the step uploaded them) and one f32 per
+/// particle comes back. `resident` as for the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,

@@ -198,7 +198,6 @@ pub struct PairArrays {
     /// What `xhi`/`xlo` hold on the device, kept on the host to compare the next stage's
     /// particles with.
     uploaded: UploadedParticles,
-    positions_reused: u64,
 }
 
 /// The host's copy of what the particles' records on the device were made from.
@@ -282,7 +281,6 @@ impl Default for PairArrays {
             list: DeviceList::default(),
             staging: Staging::default(),
             uploaded: UploadedParticles::default(),
-            positions_reused: 0,
         }
     }
 }
@@ -337,8 +335,7 @@ impl PairArrays {
     ) -> Result<(), GpuError> {
         use rayon::prelude::*;
         self.op.upload(ctx, op)?;
-        if self.records_of(p).is_some() {
-            self.positions_reused += 1;
+        if self.holds_records(p) {
             return Ok(());
         }
         let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
@@ -365,16 +362,15 @@ impl PairArrays {
         Ok(())
     }
 
-    /// Handles on the particles' records (`xhi`, `xlo`) where they were made from `p`.
-    pub fn records_of(&self, p: &PairParticles<'_>) -> Option<[DeviceArray; 2]> {
-        (self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1))
-            .then(|| [self.xhi.share(), self.xlo.share()])
+    /// Whether the particles' records (`xhi`, `xlo`) on the device were made from `p`.
+    fn holds_records(&self, p: &PairParticles<'_>) -> bool {
+        self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1)
     }
 
-    /// How many stages found the particles' records on the device already and uploaded
-    /// none (since this set of arrays was made).
-    pub fn positions_reused(&self) -> u64 {
-        self.positions_reused
+    /// Handles on the particles' records where they were made from `p`.
+    pub fn records_of(&self, p: &PairParticles<'_>) -> Option<[DeviceArray; 2]> {
+        self.holds_records(p)
+            .then(|| [self.xhi.share(), self.xlo.share()])
     }
 
     /// Launch pair kernel `kernel` over every block of the list (the resident copy where it
