@@ -103,50 +103,56 @@ fn isph_is_stable_at_cfl_half_where_wcsph_at_the_same_dt_is_not() {
     assert!(frames as u64 <= steps + 1);
 }
 
-/// At small time steps the density relaxation of stabilised ISPH stiffens as 1/dt^2: the dam
-/// break at a/50 and CFL 0.05 blows up near T = 1.6 (the stability map, BENCHMARKS.md), and
-/// at 80,000 particles and CFL 0.2 near T = 3.1. Bounding its time scale from below
-/// (`ppe.relaxation_time_s`, here about the CFL-0.2 step at a/50) keeps the run stable.
+/// At small time steps the density relaxation of stabilised ISPH stiffens as 1/dt^2 (the dam
+/// break at 80,000 particles and CFL 0.2 blows up near T = 3.1), so `ppe.relaxation_time_s`
+/// bounds its time scale from below (here about the CFL-0.2 step at a/50). That alone does
+/// not keep the small steps stable: a pair collapses inside the fluid and the relaxation turns
+/// it into a spike. Measured without the case's tensile term (BENCHMARKS.md, "The shipped dam
+/// break carries the tensile term"): at CFL 0.049 and 0.051 the run blew up (23 m/s, a pair
+/// beside the floor at 0.35 spacings under 2 MPa) while 0.05 and 0.0505 completed, so a test
+/// at one CFL number passed by luck. With the term both sides of CFL 0.05 complete with the
+/// closest pair near 0.7 spacings.
 #[test]
-fn a_relaxation_time_scale_keeps_isph_stable_at_small_steps() {
-    let out = common::temp_dir("relaxation-time");
-    let options = RunOptions {
-        case_path: common::case_path("dam_break_2d.ron"),
-        out_dir: Some(out.clone()),
-        overrides: vec![
-            "time.dt_max_s=0.1".into(),
-            "time.cfl=0.05".into(),
-            "ppe.relaxation_time_s=2.5e-4".into(),
-        ],
-        until_s: Some(0.15),
-        no_pictures: true,
-        no_vtk: true,
-        rrd: RrdChoice::Off,
-        ..Default::default()
-    };
-    let s = run_case(&options).expect("ISPH at CFL 0.05 with a relaxation time scale completes");
-    assert_eq!(s.status, "completed");
-    assert_eq!(s.wall_guard_events, 0);
+fn isph_stays_stable_on_both_sides_of_cfl_0_05_with_a_relaxation_time_scale() {
     // Physical speeds: below 1.2 times Ritter's (1892) dry-bed front speed 2 sqrt(g H) =
-    // 3.38 m/s for H = 2a (the blow-up reached 24 m/s), and no collapsed pair. At CFL 0.05
-    // the closest pair sits near 0.1 spacings whatever the relaxation (measured: 0.089 with
-    // this time scale, 0.103 with no relaxation at all, 0.146 at CFL 0.1), so the bound
-    // here is half that.
+    // 3.38 m/s for H = 2a (the blow-ups reached 23-24 m/s), and no pair below the studies'
+    // clumping threshold of 0.1 spacings, with margin (measured: 0.69).
     let ritter = 2.0 * (9.81f64 * 0.292).sqrt();
-    assert!(
-        s.final_max_speed_m_s < 1.2 * ritter,
-        "{} m/s",
-        s.final_max_speed_m_s
-    );
-    assert!(
-        s.min_pair_distance_over_spacing > 0.05,
-        "closest pair at {} spacings",
-        s.min_pair_distance_over_spacing
-    );
-    println!(
-        "{} steps, max speed {:.2} m/s, closest pair {:.2} spacings",
-        s.steps, s.final_max_speed_m_s, s.min_pair_distance_over_spacing
-    );
+    for cfl in ["0.049", "0.051"] {
+        let out = common::temp_dir(&format!("relaxation-time-{cfl}"));
+        let options = RunOptions {
+            case_path: common::case_path("dam_break_2d.ron"),
+            out_dir: Some(out.clone()),
+            overrides: vec![
+                "time.dt_max_s=0.1".into(),
+                format!("time.cfl={cfl}"),
+                "ppe.relaxation_time_s=2.5e-4".into(),
+            ],
+            until_s: Some(0.15),
+            no_pictures: true,
+            no_vtk: true,
+            rrd: RrdChoice::Off,
+            ..Default::default()
+        };
+        let s = run_case(&options)
+            .unwrap_or_else(|e| panic!("ISPH at CFL {cfl} with a relaxation time scale: {e}"));
+        assert_eq!(s.status, "completed", "CFL {cfl}");
+        assert_eq!(s.wall_guard_events, 0, "CFL {cfl}");
+        assert!(
+            s.final_max_speed_m_s < 1.2 * ritter,
+            "CFL {cfl}: {} m/s",
+            s.final_max_speed_m_s
+        );
+        assert!(
+            s.min_pair_distance_over_spacing > 0.3,
+            "CFL {cfl}: closest pair at {} spacings",
+            s.min_pair_distance_over_spacing
+        );
+        println!(
+            "CFL {cfl}: {} steps, max speed {:.2} m/s, closest pair {:.2} spacings",
+            s.steps, s.final_max_speed_m_s, s.min_pair_distance_over_spacing
+        );
+    }
 }
 
 /// Lind et al.'s (2012, eqs. 21-24) tensile term in the shifting keeps close pairs apart:

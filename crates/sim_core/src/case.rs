@@ -544,8 +544,10 @@ pub enum Shifting {
         /// (Wendland C2, 2.6 spacings of support). With the term the shift also loses its
         /// part into a wall within one spacing of it. In the dam break to T = 3.5 it keeps
         /// the closest pair at 0.65-0.71 spacings from a/25 to a/200 (0.022-0.106 without
-        /// it) and lowers the front error (BENCHMARKS.md, "The tensile term"). Off by
-        /// default, so the figures recorded with the default case stand. 0: no tensile term.
+        /// it) and lowers the front error (BENCHMARKS.md, "The tensile term"); without it a
+        /// pair that collapses at small steps blows the dam break up. 0 (the key's default,
+        /// Lind's shifting without the term) unless set; the shipped dam_break_2d case sets
+        /// 0.2.
         #[serde(default)]
         tensile_correction: f64,
     },
