@@ -79,7 +79,13 @@ fn check<V: Vector>(case_name: &str, overrides: &[&str], seed: u64) {
     let mut pairs = 0usize;
     let mut across = 0usize;
     for i in 0..n {
+        // Each list is strictly ascending: the PPE's rows are written in its order with
+        // no sort (`ppe_assembly.rs`), and a repeated neighbour would be a repeated entry.
         let mut found: Vec<u32> = list.of(i).to_vec();
+        assert!(
+            found.windows(2).all(|w| w[0] < w[1]),
+            "particle {i}: the list is not ascending: {found:?}"
+        );
         found.sort_unstable();
         let mut brute: Vec<u32> = if a.kind[i].is_fluid() {
             (0..n)

@@ -156,7 +156,7 @@ impl ComputeBackend for CpuBackend {
 }
 
 /// The pairs of the particles `c * chunk ..` within the radius (squared: `r2`): the count of
-/// each particle and the neighbours in cell order. The dimension and whether any axis is
+/// each particle and its neighbours in ascending order. The dimension and whether any axis is
 /// periodic are compile-time constants, so the distance loop is straight-line code; the
 /// arithmetic (d = x_i - x_j, wrapped on periodic axes, summed in axis order) is the same in
 /// every instance.
@@ -177,13 +177,29 @@ fn scan_chunk<const D: usize, const PERIODIC: bool>(
             .try_into()
             .expect("D coordinates per particle")
     };
+    // The neighbour cells' particle ranges in ascending order (the particles are sorted by
+    // cell, so each cell's are one range): every list comes out in ascending particle
+    // order, and the PPE's rows need no sort. Consecutive particles share a cell, so the
+    // ranges are gathered and sorted once per cell.
+    let mut stencil: Vec<(u32, u32)> = Vec::with_capacity(27);
+    let mut stencil_cell = u32::MAX;
     for i in lo..hi {
         let before = index.len();
         if wants[i] {
             let pi = point(i);
-            let ci = grid.coord_of_linear(q.cell_of[i] as usize);
-            grid.for_each_neighbour_cell(ci, |cell| {
-                let (first, end) = q.cell_range[cell];
+            if q.cell_of[i] != stencil_cell {
+                stencil_cell = q.cell_of[i];
+                stencil.clear();
+                let ci = grid.coord_of_linear(stencil_cell as usize);
+                grid.for_each_neighbour_cell(ci, |cell| {
+                    let range = q.cell_range[cell];
+                    if range.0 < range.1 {
+                        stencil.push(range);
+                    }
+                });
+                stencil.sort_unstable();
+            }
+            for &(first, end) in &stencil {
                 for j in first as usize..end as usize {
                     if j == i {
                         continue;
@@ -202,7 +218,7 @@ fn scan_chunk<const D: usize, const PERIODIC: bool>(
                         index.push(j as u32);
                     }
                 }
-            });
+            }
         }
         counts.push((index.len() - before) as u32);
     }

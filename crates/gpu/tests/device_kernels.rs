@@ -309,6 +309,13 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         let mut borderline = 0;
         for i in 0..n {
             let (a, b) = (cpu.of(i), dev.of(i));
+            // Both in strictly ascending order, which the PPE's rows rely on.
+            for (list, which) in [(a, "CPU"), (b, "device")] {
+                assert!(
+                    list.windows(2).all(|w| w[0] < w[1]),
+                    "particle {i}: the {which} list is not ascending"
+                );
+            }
             pairs += a.len();
             if a == b {
                 continue;

@@ -29,7 +29,7 @@ use sim_core::prelude::*;
 use std::time::Instant;
 
 pub const NOT_UNKNOWN: u32 = u32::MAX;
-/// The low word of a boundary particle's row code ([`row_codes`]).
+/// A boundary particle's row code ([`row_codes`]).
 const WALL_CODE: u32 = u32::MAX - 1;
 
 /// The fraction of the step's pressure kick that the solved pressure applies: 1, or 1/2
@@ -67,7 +67,7 @@ pub fn assemble_ppe<V: Vector>(
     mut ppe: ResMut<PpeSystem>,
     mut timers: ResMut<StageTimers>,
     mut device_terms: Local<gpu::PpeTerms>,
-    mut codes: Local<Vec<u64>>,
+    mut codes: Local<Vec<u32>>,
 ) {
     let start = Instant::now();
     let a = &*arrays;
@@ -151,7 +151,7 @@ pub fn assemble_ppe<V: Vector>(
             *len = 1 + list
                 .of(i as usize)
                 .iter()
-                .filter(|&&j| (codes[j as usize] as u32) < WALL_CODE)
+                .filter(|&&j| codes[j as usize] < WALL_CODE)
                 .count();
         });
     for r in 1..=m {
@@ -182,8 +182,7 @@ pub fn assemble_ppe<V: Vector>(
         .into_par_iter()
         .for_each(|(lo, hi, cols, vals, rhs)| {
             let base = row_start[lo];
-            let mut row: Vec<(u32, f64)> = Vec::with_capacity(64);
-            let mut runs: Vec<Run> = Vec::with_capacity(32);
+            let mut spill: Vec<(u32, f64)> = Vec::with_capacity(64);
             for u in lo..hi {
                 let i = rows[u] as usize;
                 let (ri, usi, vi) = (a.position[i], a.velocity_star[i], a.volume[i]);
@@ -194,23 +193,20 @@ pub fn assemble_ppe<V: Vector>(
                 let mut m = [0.0f64; 9];
                 let mut grad_u = [V::zero(); 3];
                 let mut wall_neighbour = false;
-                row.clear();
-                runs.clear();
-                let mut run_cell = u32::MAX;
+                let (k0, k1) = (row_start[u] - base, row_start[u + 1] - base);
+                let mut row = RowWriter::new(u as u32, &mut cols[k0..k1], &mut vals[k0..k1]);
                 if let Some(d) = device {
                     // The device's F_ij: the same row, each diagonal summed here in f64.
                     let k0 = list.start[i] as usize;
                     for (k, &j) in list.of(i).iter().enumerate() {
-                        let code = codes[j as usize];
-                        let uj = code as u32;
+                        let uj = codes[j as usize];
                         if uj == WALL_CODE {
                             continue;
                         }
                         let coeff = d.coefficients[k0 + k] as f64;
                         diag += coeff;
                         if uj != NOT_UNKNOWN {
-                            let cell = (code >> 32) as u32;
-                            push_entry(&mut row, &mut runs, &mut run_cell, cell, uj, -coeff);
+                            row.push(uj, -coeff);
                         }
                     }
                     div = d.source[2 * i] as f64;
@@ -222,8 +218,7 @@ pub fn assemble_ppe<V: Vector>(
                         let r2 = rij.norm_squared();
                         let dwr = kernel.dw_dr_over_r(r2.sqrt());
                         let coeff = -(vi + a.volume[j]) * dwr * r2 / (r2 + eta2);
-                        let code = codes[j];
-                        let uj = code as u32;
+                        let uj = codes[j];
                         if uj != WALL_CODE {
                             // div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij
                             let du = a.velocity_star[j] - usi;
@@ -237,8 +232,7 @@ pub fn assemble_ppe<V: Vector>(
                             }
                             diag += coeff;
                             if uj != NOT_UNKNOWN {
-                                let cell = (code >> 32) as u32;
-                                push_entry(&mut row, &mut runs, &mut run_cell, cell, uj, -coeff);
+                                row.push(uj, -coeff);
                             }
                         } else {
                             wall_neighbour = true;
@@ -264,17 +258,7 @@ pub fn assemble_ppe<V: Vector>(
                     }
                 }
                 b += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
-                let (k0, k1) = (row_start[u] - base, row_start[u + 1] - base);
-                debug_assert_eq!(row.len() + 1, k1 - k0);
-                let (row_cols, row_vals) = (&mut cols[k0..k1], &mut vals[k0..k1]);
-                if !merge_runs(&row, &mut runs, (u as u32, diag), row_cols, row_vals) {
-                    row.push((u as u32, diag));
-                    row.sort_unstable_by_key(|e| e.0);
-                    for (k, &(col, v)) in row.iter().enumerate() {
-                        row_cols[k] = col;
-                        row_vals[k] = v;
-                    }
-                }
+                row.finish(diag, &mut spill);
                 rhs[u - lo] = b;
             }
         });
@@ -287,18 +271,17 @@ pub fn assemble_ppe<V: Vector>(
 }
 
 /// Each particle's code for the rows, one word to gather per neighbour entry instead of
-/// three (its kind, unknown index and cell): the cell in the high 32 bits, and in the low
-/// its unknown index, [`NOT_UNKNOWN`] (free-surface fluid) or `WALL_CODE` (boundary). The
-/// row loop is bound by these gathers' latency, not by bandwidth.
-fn row_codes<V: Vector>(a: &ParticleArrays<V>, unknown_of: &[u32], codes: &mut Vec<u64>) {
+/// two (its kind and its unknown index): its unknown index, [`NOT_UNKNOWN`] (free-surface
+/// fluid) or `WALL_CODE` (boundary). The row loop is bound by these gathers' latency, not
+/// by bandwidth.
+fn row_codes<V: Vector>(a: &ParticleArrays<V>, unknown_of: &[u32], codes: &mut Vec<u32>) {
     codes.resize(a.len(), 0);
     codes.par_iter_mut().enumerate().for_each(|(j, c)| {
-        let low = if a.kind[j].is_fluid() {
+        *c = if a.kind[j].is_fluid() {
             unknown_of[j]
         } else {
             WALL_CODE
         };
-        *c = ((a.cell[j] as u64) << 32) | low as u64;
     });
 }
 
@@ -323,94 +306,72 @@ pub fn backend_ppe_terms<V: Vector>(
     backend.ppe_terms(&query, out)
 }
 
-/// Append the entry (`col`, `value`) of an unknown neighbour in `cell` to `row`, opening a
-/// run where the neighbour's cell is not the last one's (a neighbour cell's particles come
-/// in one ascending run).
-#[inline]
-fn push_entry(
-    row: &mut Vec<(u32, f64)>,
-    runs: &mut Vec<Run>,
-    run_cell: &mut u32,
-    cell: u32,
-    col: u32,
-    value: f64,
-) {
-    if cell != *run_cell {
-        *run_cell = cell;
-        runs.push(Run {
-            first_col: col,
-            start: row.len(),
-            end: row.len(),
-        });
-    }
-    row.push((col, value));
+/// Writes one matrix row into its stretch of the CSR arrays: the off-diagonal entries as
+/// they come, in the neighbour list's order, with a slot kept for the diagonal before the
+/// first column above the row's own. The neighbour search lists each particle's neighbours
+/// in ascending order and the unknowns are numbered in particle order, so the row comes
+/// out sorted with no sort (sorting each row was a quarter of the assembly, and ordering
+/// it by its cells' runs, the method before, cost a push and a merge per entry). The
+/// order is checked as the row is written; a row out of order (a list not built that way)
+/// is sorted at the end.
+struct RowWriter<'a> {
+    diag_col: u32,
+    cols: &'a mut [u32],
+    vals: &'a mut [f64],
+    len: usize,
+    diag_at: Option<usize>,
+    last: Option<u32>,
+    ordered: bool,
 }
 
-/// One neighbour cell's stretch of a matrix row, in the neighbour list's order.
-struct Run {
-    first_col: u32,
-    start: usize,
-    end: usize,
-}
+impl<'a> RowWriter<'a> {
+    fn new(diag_col: u32, cols: &'a mut [u32], vals: &'a mut [f64]) -> Self {
+        Self {
+            diag_col,
+            cols,
+            vals,
+            len: 0,
+            diag_at: None,
+            last: None,
+            ordered: true,
+        }
+    }
 
-/// Writes the row (its off-diagonal entries `row`, in neighbour-list order, and `diag`)
-/// sorted by column into `cols`/`vals`, by ordering its runs instead of sorting its entries.
-///
-/// The neighbour list takes each neighbour cell's particles in one ascending run, and the
-/// cells' particles are contiguous in the sorted (Morton) order, so the runs' column ranges
-/// do not interleave: ordering the runs by their first column orders the row (a sort of up
-/// to 27 runs instead of about 75 entries in 3D; the sort was a quarter of the assembly).
-/// The order is checked as it is written; where it does not hold (a list not built that
-/// way) the function returns false and the caller sorts the entries. The columns of a row
-/// are distinct, so both give the same row.
-fn merge_runs(
-    row: &[(u32, f64)],
-    runs: &mut [Run],
-    diag: (u32, f64),
-    cols: &mut [u32],
-    vals: &mut [f64],
-) -> bool {
-    for r in 0..runs.len() {
-        runs[r].end = runs.get(r + 1).map_or(row.len(), |next| next.start);
-    }
-    // Insertion sort: a handful of runs, often nearly in order already.
-    for r in 1..runs.len() {
-        let mut k = r;
-        while k > 0 && runs[k - 1].first_col > runs[k].first_col {
-            runs.swap(k - 1, k);
-            k -= 1;
+    #[inline]
+    fn push(&mut self, col: u32, value: f64) {
+        if self.diag_at.is_none() && col > self.diag_col {
+            self.diag_at = Some(self.len);
+            self.len += 1;
         }
-    }
-    let mut k = 0;
-    let mut last: Option<u32> = None;
-    let mut diag_written = false;
-    let mut put = |col: u32, v: f64, k: &mut usize, last: &mut Option<u32>| -> bool {
-        if last.is_some_and(|l| col <= l) {
-            return false;
+        if self.last.is_some_and(|l| col <= l) || col == self.diag_col {
+            self.ordered = false;
         }
-        cols[*k] = col;
-        vals[*k] = v;
-        *k += 1;
-        *last = Some(col);
-        true
-    };
-    for run in runs.iter() {
-        for &(col, v) in &row[run.start..run.end] {
-            if !diag_written && col > diag.0 {
-                if !put(diag.0, diag.1, &mut k, &mut last) {
-                    return false;
-                }
-                diag_written = true;
-            }
-            if !put(col, v, &mut k, &mut last) {
-                return false;
+        self.cols[self.len] = col;
+        self.vals[self.len] = value;
+        self.len += 1;
+        self.last = Some(col);
+    }
+
+    /// Put the diagonal in its slot (the row's stretch is then full); sort a row that came
+    /// out of order, `spill` being the scratch for it.
+    fn finish(self, diag: f64, spill: &mut Vec<(u32, f64)>) {
+        let at = self.diag_at.unwrap_or(self.len);
+        debug_assert_eq!(
+            self.len + usize::from(self.diag_at.is_none()),
+            self.cols.len()
+        );
+        self.cols[at] = self.diag_col;
+        self.vals[at] = diag;
+        if !self.ordered {
+            spill.clear();
+            spill.extend(self.cols.iter().copied().zip(self.vals.iter().copied()));
+            spill.sort_by_key(|e| e.0);
+            for (k, &(col, v)) in spill.iter().enumerate() {
+                self.cols[k] = col;
+                self.vals[k] = v;
             }
         }
     }
-    if !diag_written && !put(diag.0, diag.1, &mut k, &mut last) {
-        return false;
-    }
-    true
 }
 
 /// A closed domain's A is singular: its rows sum to zero (A 1 = 0), and A is symmetric, so
@@ -487,65 +448,73 @@ pub fn snapshot_ppe<V: Vector>(
 
 #[cfg(test)]
 mod tests {
-    use super::{merge_runs, Run};
+    use super::RowWriter;
 
-    /// Splits `row` into runs at the given starts, as the assembly does at each new cell.
-    fn runs_at(starts: &[usize]) -> Vec<Run> {
-        starts
-            .iter()
-            .map(|&start| Run {
-                first_col: 0,
-                start,
-                end: 0,
-            })
-            .collect()
+    /// The row `entries` (in their order) with diagonal `diag`, as the assembly writes it.
+    fn written(entries: &[(u32, f64)], diag: (u32, f64)) -> Vec<(u32, f64)> {
+        let n = entries.len() + 1;
+        let (mut cols, mut vals) = (vec![u32::MAX; n], vec![f64::NAN; n]);
+        let mut row = RowWriter::new(diag.0, &mut cols, &mut vals);
+        for &(c, v) in entries {
+            row.push(c, v);
+        }
+        row.finish(diag.1, &mut Vec::new());
+        cols.into_iter().zip(vals).collect()
     }
 
-    fn merged(row: &[(u32, f64)], starts: &[usize], diag: (u32, f64)) -> Option<Vec<(u32, f64)>> {
-        let mut runs = runs_at(starts);
-        for r in runs.iter_mut() {
-            r.first_col = row[r.start].0;
-        }
-        let n = row.len() + 1;
-        let (mut cols, mut vals) = (vec![u32::MAX; n], vec![f64::NAN; n]);
-        merge_runs(row, &mut runs, diag, &mut cols, &mut vals)
-            .then(|| cols.into_iter().zip(vals).collect())
+    fn sorted(entries: &[(u32, f64)], diag: (u32, f64)) -> Vec<(u32, f64)> {
+        let mut want = entries.to_vec();
+        want.push(diag);
+        want.sort_by_key(|e| e.0);
+        want
     }
 
     #[test]
-    fn runs_of_disjoint_ranges_are_merged_into_the_sorted_row() {
-        // Three cells' runs out of order, the diagonal (column 7) inside the second range.
+    fn an_ascending_row_gets_its_diagonal_in_place() {
         let row = [
-            (20, 2.0),
-            (21, 2.1),
+            (1, 0.1),
             (5, 0.5),
             (9, 0.9),
+            (20, 2.0),
+            (21, 2.1),
             (30, 3.0),
-            (1, 0.1),
         ];
-        let got = merged(&row, &[0, 2, 4, 5], (7, 7.0)).expect("disjoint runs merge");
-        let mut want = row.to_vec();
-        want.push((7, 7.0));
-        want.sort_unstable_by_key(|e| e.0);
-        assert_eq!(got, want);
-        // The diagonal first and last.
-        let got = merged(&row, &[0, 2, 4, 5], (0, -1.0)).unwrap();
-        assert_eq!(got[0], (0, -1.0));
-        let got = merged(&row, &[0, 2, 4, 5], (99, 9.9)).unwrap();
-        assert_eq!(*got.last().unwrap(), (99, 9.9));
+        for diag in [(7, 7.0), (0, -1.0), (99, 9.9), (10, 1.0)] {
+            assert_eq!(written(&row, diag), sorted(&row, diag), "diagonal {diag:?}");
+        }
+        assert_eq!(written(&row, (0, -1.0))[0], (0, -1.0));
+        assert_eq!(*written(&row, (99, 9.9)).last().unwrap(), (99, 9.9));
         // A row with no off-diagonal entries.
-        assert_eq!(merged(&[], &[], (3, 1.0)).unwrap(), vec![(3, 1.0)]);
+        assert_eq!(written(&[], (3, 1.0)), vec![(3, 1.0)]);
     }
 
     #[test]
-    fn interleaved_or_repeated_columns_are_refused() {
-        // Runs whose ranges interleave: ordering the runs does not order the row.
-        let row = [(10, 1.0), (30, 3.0), (20, 2.0), (40, 4.0)];
-        assert!(merged(&row, &[0, 2], (0, 0.0)).is_none());
-        // A run that is not ascending.
-        assert!(merged(&[(5, 0.0), (4, 0.0)], &[0], (9, 0.0)).is_none());
-        // A column equal to the diagonal's, or repeated.
-        assert!(merged(&[(4, 0.0)], &[0], (4, 0.0)).is_none());
-        assert!(merged(&[(4, 0.0), (4, 0.0)], &[0, 1], (9, 0.0)).is_none());
+    fn a_row_out_of_order_is_sorted() {
+        // Cells' runs out of order, the diagonal inside one of them; a descending row; a
+        // repeated column (kept, as a list that repeats a neighbour would give).
+        let rows: [&[(u32, f64)]; 3] = [
+            &[
+                (20, 2.0),
+                (21, 2.1),
+                (5, 0.5),
+                (9, 0.9),
+                (30, 3.0),
+                (1, 0.1),
+            ],
+            &[(9, 0.9), (5, 0.5), (4, 0.4)],
+            &[(4, 0.4), (4, 0.5), (8, 0.8)],
+        ];
+        for row in rows {
+            for diag in [(7, 7.0), (0, 0.0), (50, 5.0)] {
+                let got = written(row, diag);
+                let cols = |r: &[(u32, f64)]| r.iter().map(|e| e.0).collect::<Vec<_>>();
+                assert_eq!(cols(&got), cols(&sorted(row, diag)), "{row:?}");
+                let mut got_sorted = got.clone();
+                got_sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                let mut want = sorted(row, diag);
+                want.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                assert_eq!(got_sorted, want, "the same entries, {row:?}");
+            }
+        }
     }
 }

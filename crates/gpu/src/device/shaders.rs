@@ -400,25 +400,42 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
             if (per[k]) { lo[k] = c[k] - 1; hi[k] = c[k] + 1; }
             else { lo[k] = max(c[k] - 1, 0); hi[k] = min(c[k] + 1, dims[k] - 1); }
         }
+        // The neighbour cells' particle ranges, sorted by their first particle (insertion
+        // sort of at most 27): the particles are sorted by cell, so the list comes out in
+        // ascending particle order, as the CPU backend's does.
+        var rs: array<vec2<u32>, 27>;
+        var nr = 0u;
         for (var z = lo.z; z <= hi.z; z = z + 1) {
             for (var y = lo.y; y <= hi.y; y = y + 1) {
                 for (var x = lo.x; x <= hi.x; x = x + 1) {
                     let wc = vec3<i32>((x + dims.x) % dims.x, (y + dims.y) % dims.y, (z + dims.z) % dims.z);
                     let lin = u32(wc.x + dims.x * (wc.y + dims.y * wc.z));
                     let rg = ranges[lin];
-                    for (var j = rg.x; j < rg.y; j = j + 1u) {
-                        if (j == i) { continue; }
-                        var d2 = 0.0;
-                        for (var k = 0u; k < prm.b; k = k + 1u) {
-                            var d = comp(i, k) - comp(j, k);
-                            if (per[k]) { d = d - len[k] * round(d / len[k]); }
-                            d2 = d2 + d * d;
+                    if (rg.x < rg.y) {
+                        var at = nr;
+                        while (at > 0u && rs[at - 1u].x > rg.x) {
+                            rs[at] = rs[at - 1u];
+                            at = at - 1u;
                         }
-                        if (d2 < prm.f0) {
-                            if (prm.a == 1u) { dst[w + count] = j; }
-                            count = count + 1u;
-                        }
+                        rs[at] = rg;
+                        nr = nr + 1u;
                     }
+                }
+            }
+        }
+        for (var r = 0u; r < nr; r = r + 1u) {
+            let rg = rs[r];
+            for (var j = rg.x; j < rg.y; j = j + 1u) {
+                if (j == i) { continue; }
+                var d2 = 0.0;
+                for (var k = 0u; k < prm.b; k = k + 1u) {
+                    var d = comp(i, k) - comp(j, k);
+                    if (per[k]) { d = d - len[k] * round(d / len[k]); }
+                    d2 = d2 + d * d;
+                }
+                if (d2 < prm.f0) {
+                    if (prm.a == 1u) { dst[w + count] = j; }
+                    count = count + 1u;
                 }
             }
         }
