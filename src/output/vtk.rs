@@ -28,7 +28,7 @@ pub fn frame_to_vtk(frame: &Frame) -> Vtk {
         point.push(Attribute::scalars(name.as_str(), 1).with_data(values.clone()));
     }
     Vtk {
-        version: Version::new((1, 0)),
+        version: Version::new_xml(1, 0),
         title: format!("isph step {} t = {} s", frame.step, frame.time_s),
         byte_order: ByteOrder::LittleEndian,
         file_path: None,
