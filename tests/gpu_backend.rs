@@ -1425,15 +1425,16 @@ fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&st
 
 /// Particle shifting on the device (kernel `shifting`) against the host's f64
 /// (`host_shifts`, what the CPU backend uses): the plain shifting of the 2D dam break (the
-/// surface's tangential projection), with the tensile term that the case carries (the walls'
-/// impermeability), in 3D, and the Taylor-Green box's shifting with the velocity correction
-/// (periodic).
+/// surface's tangential projection) and with the tensile term that the case carries (the
+/// walls' impermeability), the same two in 3D, and the Taylor-Green box's shifting with the
+/// velocity correction (periodic).
 #[test]
 fn the_device_shifting_matches_the_host() {
     let Some(ctx) = device() else { return };
     let plain = ["shifting=Some(Lind(coefficient: 2.0))"];
     shifting_case::<DVec2>(&ctx, "dam_break_2d.ron", &plain, 30);
     shifting_case::<DVec2>(&ctx, "dam_break_2d.ron", &[], 30);
+    shifting_case::<DVec3>(&ctx, "dam_break_3d.ron", &plain, 5);
     shifting_case::<DVec3>(&ctx, "dam_break_3d.ron", &[], 5);
     shifting_case::<DVec2>(&ctx, "taylor_green_2d.ron", &[], 3);
 }

@@ -546,7 +546,7 @@ pub enum Shifting {
         /// the closest pair at 0.65-0.71 spacings from a/25 to a/200 (0.022-0.106 without
         /// it) and lowers the front error (BENCHMARKS.md, "The tensile term"); without it a
         /// pair that collapses at small steps blows the dam break up. 0 (the key's default,
-        /// Lind's shifting without the term) unless set; the shipped dam_break_2d case sets
+        /// Lind's shifting without the term) unless set; the shipped dam-break cases set
         /// 0.2.
         #[serde(default)]
         tensile_correction: f64,
