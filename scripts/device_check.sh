@@ -23,7 +23,8 @@
 # target/release/{isph,gpu_bench,device_kernels} carried along (about 41 MB). Every part
 # writes to OUT_DIR as it goes. Environment: PARTICLES, HOST_STAGES_PARTICLES, CG_PARTICLES
 # and CPU_PARTICLES (the counts of parts 2, 3 and 5), STEPS, SPMV=csr|sell|vector (the
-# solve's layout), OPERATOR=assembled|matrix-free|device-assembled (the solve's particle operator),
+# solve's layout), OPERATOR=auto|assembled|matrix-free|device-assembled (the solve's
+# particle operator; auto, the default, is device-assembled where the adapter can),
 # STAGES=device|host (where parts 2 and 3's CG run compute the pair stages),
 # and time limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, HOST_STAGES_TIMEOUT_S,
 # CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
@@ -34,7 +35,7 @@ mkdir -p "$out"
 bin=target/release
 steps="${STEPS:-3}"
 spmv="${SPMV:-csr}"
-operator="${OPERATOR:-assembled}"
+operator="${OPERATOR:-auto}"
 stages="${STAGES:-device}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 command -v nvidia-smi >/dev/null && nvidia-smi | tee "$out/nvidia-smi.txt"

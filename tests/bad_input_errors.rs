@@ -292,6 +292,15 @@ fn bad_override_names_the_key() {
         out.contains("gpu.operator") && out.contains("SlicedEll"),
         "{out}"
     );
+    // The default operator (`Auto`) with the sliced layout is accepted: it uploads the
+    // host's matrix.
+    let (code, out) = isph(&[
+        "check",
+        case.to_str().expect("utf8"),
+        "--set",
+        "gpu.spmv=SlicedEll",
+    ]);
+    assert_eq!(code, 0, "{out}");
     let (code, out) = isph(&[
         "check",
         case.to_str().expect("utf8"),

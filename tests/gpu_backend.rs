@@ -212,7 +212,21 @@ fn every_spmv_layout_solves_the_dam_break_ppe_like_csr() {
         .0
         .name();
     assert!(name.contains("spmv=SlicedEll"), "{name}");
+    // The default operator (`Auto`) cannot form a sliced matrix on the device: it uploads
+    // the host's, where with CSR it forms the matrix on the device (lavapipe binds the
+    // device assembly's 9 storage buffers).
+    assert!(!name.contains("operator="), "{name}");
     assert!(sim.world.resource::<SolverStats>().iterations_total > 0);
+    let csr = Simulation::new(&common::load_case(
+        "dam_break_2d.ron",
+        &["spacing_m=0.00584", "backend=Gpu"],
+    ));
+    let name = csr
+        .world
+        .resource::<isph::systems::pressure_solve::PressureSolverRes>()
+        .0
+        .name();
+    assert!(name.contains("operator=device-assembled"), "{name}");
 }
 
 /// `gpu.operator: MatrixFree` solves every step's PPE with products evaluated from the

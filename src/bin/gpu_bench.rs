@@ -5,7 +5,7 @@
 //!
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
 //!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]
-//!  [--operator assembled|matrix-free|device-assembled] [--stages device|host]`
+//!  [--operator auto|assembled|matrix-free|device-assembled] [--stages device|host]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
@@ -184,8 +184,9 @@ struct Args {
     /// The device solve's matrix layout (`gpu.spmv`; every layout's product is timed anyway).
     #[arg(long, default_value = "csr", value_parser = ["csr", "sell", "vector"])]
     spmv: String,
-    /// The device solve's particle-level operator (`gpu.operator`).
-    #[arg(long, default_value = "assembled", value_parser = ["assembled", "matrix-free", "device-assembled"])]
+    /// The device solve's particle-level operator (`gpu.operator`; `auto`, the case's
+    /// default, is `device-assembled` where the adapter and layout allow).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "assembled", "matrix-free", "device-assembled"])]
     operator: String,
     /// Where the corrector's gradient, the viscosity and the shifting run under the GPU
     /// backend (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`).
@@ -219,7 +220,8 @@ fn main() {
     let operator = match args.operator.as_str() {
         "matrix-free" => "MatrixFree",
         "device-assembled" => "DeviceAssembled",
-        _ => "Assembled",
+        "assembled" => "Assembled",
+        _ => "Auto",
     };
     let stages = match args.stages.as_str() {
         "host" => "Host",

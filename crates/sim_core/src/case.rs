@@ -435,9 +435,16 @@ pub enum StagePlace {
 /// The particle-level operator of the device solve (`gpu.operator`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum DeviceOperator {
+    /// The default: `DeviceAssembled` where it can run (`gpu.spmv` `Csr` or `VectorCsr`,
+    /// and an adapter that binds the 9 storage buffers of its kernel), `Assembled`
+    /// otherwise. Forming the matrix on the device takes the solve's uploads from 554 to
+    /// 63 bytes per fluid particle-step on the 3D dam break at 28,830 particles (the
+    /// step's from 1,666 to 1,176), and spares the host the matrix's f32 copy;
+    /// BENCHMARKS.md, "The matrix formed on the device by default".
+    #[default]
+    Auto,
     /// The host's assembled matrix, converted to f32 and uploaded every step (in the layout
     /// of `gpu.spmv`).
-    #[default]
     Assembled,
     /// No matrix on the device: every product evaluates the PPE's pair coefficients from
     /// the particles' positions and volumes and the neighbour list (kernel
@@ -449,6 +456,21 @@ pub enum DeviceOperator {
     /// assembled product without the matrix's upload (8 bytes per nonzero). Needs
     /// `gpu.spmv` `Csr` or `VectorCsr`.
     DeviceAssembled,
+}
+
+impl DeviceOperator {
+    /// The operator this choice stands for on a device laying its matrices out in `spmv`
+    /// where `can_assemble` says whether the adapter has the device assembly's kernel
+    /// (`Auto` resolved; the others are themselves).
+    pub fn resolved(self, spmv: SpmvLayout, can_assemble: bool) -> DeviceOperator {
+        match self {
+            DeviceOperator::Auto if can_assemble && spmv != SpmvLayout::SlicedEll => {
+                DeviceOperator::DeviceAssembled
+            }
+            DeviceOperator::Auto => DeviceOperator::Assembled,
+            other => other,
+        }
+    }
 }
 
 /// Device storage of a sparse matrix, and so the kernel of its product (`gpu.spmv`).
@@ -1468,4 +1490,24 @@ fn check_len(key: &str, v: &[f64], d: usize) -> Result<(), (String, String)> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `gpu.operator: Auto` forms the matrix on the device where the layout is CSR and the
+    /// adapter has the kernel, and uploads the host's otherwise; a named operator is kept.
+    #[test]
+    fn the_default_device_operator_resolves_by_layout_and_adapter() {
+        use DeviceOperator::*;
+        assert_eq!(GpuOptions::default().operator, Auto);
+        assert_eq!(Auto.resolved(SpmvLayout::Csr, true), DeviceAssembled);
+        assert_eq!(Auto.resolved(SpmvLayout::VectorCsr, true), DeviceAssembled);
+        assert_eq!(Auto.resolved(SpmvLayout::SlicedEll, true), Assembled);
+        assert_eq!(Auto.resolved(SpmvLayout::Csr, false), Assembled);
+        for op in [Assembled, MatrixFree, DeviceAssembled] {
+            assert_eq!(op.resolved(SpmvLayout::SlicedEll, false), op);
+        }
+    }
 }

@@ -171,9 +171,9 @@ pub struct DevicePcg {
     pub closed_domain: bool,
     /// Ones, for the sums of the mean removal.
     ones: DeviceArray,
-    /// How the particle-level products are taken (the case's `gpu.operator`). With
-    /// `MatrixFree` or `DeviceAssembled`, [`DevicePcg::set_particles`] must be called
-    /// before each solve.
+    /// How the particle-level products are taken (the case's `gpu.operator`; `Auto` is
+    /// resolved by [`DevicePcg::resolved_operator`]). With `MatrixFree` or
+    /// `DeviceAssembled`, [`DevicePcg::set_particles`] must be called before each solve.
     pub operator: DeviceOperator,
     /// The particle matrix (split into row blocks when it exceeds one binding); not
     /// used under `DeviceOperator::MatrixFree`, formed on the device under
@@ -249,7 +249,8 @@ impl DevicePcg {
     /// (`DeviceOperator::MatrixFree`), or to form the matrix from them on the device
     /// (`DeviceOperator::DeviceAssembled`); a no-op for `Assembled`.
     pub fn set_particles(&mut self, p: &PpeParticles<'_>) -> Result<(), GpuError> {
-        let assemble = self.operator == DeviceOperator::DeviceAssembled;
+        let operator = self.resolved_operator();
+        let assemble = operator == DeviceOperator::DeviceAssembled;
         if assemble && self.spmv_layout == SpmvLayout::SlicedEll {
             return Err(GpuError::Device(
                 "gpu.operator DeviceAssembled forms a CSR matrix: gpu.spmv must be Csr or \
@@ -257,7 +258,7 @@ impl DevicePcg {
                     .into(),
             ));
         }
-        if self.operator != DeviceOperator::Assembled {
+        if operator != DeviceOperator::Assembled {
             let t = Instant::now();
             self.matrix_free.upload(&self.ctx, p)?;
             if assemble {
@@ -273,10 +274,17 @@ impl DevicePcg {
         Ok(())
     }
 
+    /// The operator the solve uses: `operator`, with `Auto` resolved for this layout and
+    /// adapter (`DeviceAssembled` where the adapter has its kernel and the layout is CSR).
+    pub fn resolved_operator(&self) -> DeviceOperator {
+        self.operator
+            .resolved(self.spmv_layout, self.ctx.has_kernel("ppe_assemble"))
+    }
+
     /// y = A x on the particles, with the operator the solve uses.
     fn particle_spmv(&self, x: View<'_>, y: View<'_>) -> Vec<(Launch, wgpu::Buffer)> {
-        match self.operator {
-            DeviceOperator::Assembled | DeviceOperator::DeviceAssembled => {
+        match self.resolved_operator() {
+            DeviceOperator::Auto | DeviceOperator::Assembled | DeviceOperator::DeviceAssembled => {
                 self.a0.spmv(&self.ctx, x, y)
             }
             DeviceOperator::MatrixFree => self.matrix_free.apply(&self.ctx, x, y),
@@ -452,8 +460,8 @@ impl DevicePcg {
     ) -> Result<(), GpuError> {
         let ctx = self.ctx.clone();
         let n = a.rows;
-        match self.operator {
-            DeviceOperator::Assembled => {
+        match self.resolved_operator() {
+            DeviceOperator::Auto | DeviceOperator::Assembled => {
                 self.a0.layout = self.spmv_layout;
                 self.a0.upload(&ctx, a)?;
             }

@@ -64,8 +64,8 @@ impl PressureSolver for DeviceSolver {
         if self.pcg.spmv_layout != gpu::device::SpmvLayout::Csr {
             name += &format!(", spmv={:?}", self.pcg.spmv_layout);
         }
-        match self.pcg.operator {
-            gpu::device::DeviceOperator::Assembled => {}
+        match self.pcg.resolved_operator() {
+            gpu::device::DeviceOperator::Auto | gpu::device::DeviceOperator::Assembled => {}
             gpu::device::DeviceOperator::MatrixFree => name += ", operator=matrix-free",
             gpu::device::DeviceOperator::DeviceAssembled => name += ", operator=device-assembled",
         }
@@ -160,7 +160,7 @@ impl PressureSolver for DeviceSolver {
     }
 
     fn wants_particles(&self) -> bool {
-        self.pcg.operator != gpu::device::DeviceOperator::Assembled
+        self.pcg.resolved_operator() != gpu::device::DeviceOperator::Assembled
     }
 
     fn set_particles(

@@ -305,8 +305,39 @@ fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>) {
 /// Galerkin coarse operator R A R^T for piecewise-constant aggregation: one coarse row per
 /// aggregate, built in parallel from its children's rows with a sparse accumulator (a marker
 /// per coarse column, so each fine nonzero costs O(1); a coarse row has at most 3^d entries).
+///
+/// Where every aggregate's rows are one contiguous range (on level 1 the cell-sorted
+/// particles make it so, on the cell levels their Morton numbering), a row's columns that fall in the
+/// range of the last column's aggregate are added without looking up their parent: the
+/// sorted rows of a cell's particles hold one run of columns per neighbour cell, so most
+/// entries continue a run. The entries are added in the same order either way, so the
+/// result is the same to the bit.
 fn galerkin(a: &CsrMatrix, parent: &[u32], child_start: &[usize], child: &[u32]) -> CsrMatrix {
+    galerkin_by(a, parent, child_start, child, true)
+}
+
+/// [`galerkin`], taking the runs of columns (`runs`) where the aggregates allow it.
+fn galerkin_by(
+    a: &CsrMatrix,
+    parent: &[u32],
+    child_start: &[usize],
+    child: &[u32],
+    runs: bool,
+) -> CsrMatrix {
     let n_coarse = child_start.len() - 1;
+    // The fine range [first, end) of each aggregate, where each is contiguous.
+    let ranges: Option<Vec<(u32, u32)>> = if runs {
+        (0..n_coarse)
+            .map(|i| {
+                let c = &child[child_start[i]..child_start[i + 1]];
+                let (first, last) = (*c.first()?, *c.last()?);
+                let contiguous = c.windows(2).all(|w| w[1] == w[0] + 1);
+                contiguous.then_some((first, last + 1))
+            })
+            .collect()
+    } else {
+        None
+    };
     let rows: Vec<Vec<(u32, f64)>> = (0..n_coarse)
         .into_par_iter()
         .map_init(
@@ -315,19 +346,52 @@ fn galerkin(a: &CsrMatrix, parent: &[u32], child_start: &[usize], child: &[u32])
                 // slot[c] = position of coarse column c in this row's output, valid when the
                 // entry there has column c (stale slots from other rows are detected).
                 let mut out: Vec<(u32, f64)> = Vec::with_capacity(32);
+                let mut add = |p: u32, v: f64, out: &mut Vec<(u32, f64)>| -> usize {
+                    let s = slot[p as usize] as usize;
+                    match out.get_mut(s) {
+                        Some(e) if e.0 == p => {
+                            e.1 += v;
+                            s
+                        }
+                        _ => {
+                            slot[p as usize] = out.len() as u32;
+                            out.push((p, v));
+                            out.len() - 1
+                        }
+                    }
+                };
                 for &r in &child[child_start[i]..child_start[i + 1]] {
                     let r = r as usize;
-                    for k in a.row_start[r]..a.row_start[r + 1] {
-                        let p = parent[a.col[k] as usize];
-                        if p == NO_PARENT {
-                            continue;
+                    let (k0, k1) = (a.row_start[r], a.row_start[r + 1]);
+                    match &ranges {
+                        Some(ranges) => {
+                            // Each run of columns in one aggregate's range is summed in a
+                            // register from the entry's partial sum, in the entries' order.
+                            let (cols, vals) = (&a.col[k0..k1], &a.val[k0..k1]);
+                            let mut k = 0;
+                            while k < cols.len() {
+                                let p = parent[cols[k] as usize];
+                                if p == NO_PARENT {
+                                    k += 1;
+                                    continue;
+                                }
+                                let at = add(p, vals[k], &mut out);
+                                let mut sum = out[at].1;
+                                let (lo, hi) = ranges[p as usize];
+                                k += 1;
+                                while k < cols.len() && cols[k] >= lo && cols[k] < hi {
+                                    sum += vals[k];
+                                    k += 1;
+                                }
+                                out[at].1 = sum;
+                            }
                         }
-                        let s = slot[p as usize] as usize;
-                        match out.get_mut(s) {
-                            Some(e) if e.0 == p => e.1 += a.val[k],
-                            _ => {
-                                slot[p as usize] = out.len() as u32;
-                                out.push((p, a.val[k]));
+                        None => {
+                            for k in k0..k1 {
+                                let p = parent[a.col[k] as usize];
+                                if p != NO_PARENT {
+                                    add(p, a.val[k], &mut out);
+                                }
                             }
                         }
                     }
@@ -961,5 +1025,122 @@ impl Preconditioner for MultigridPreconditioner {
 
     fn hierarchy_bytes(&self) -> usize {
         self.memory_bytes() - self.inv_diag0.capacity() * 8
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A symmetric sparse matrix of `n` rows whose columns are sorted (or not), a few
+    /// entries per row, deterministic pseudo-random values.
+    fn random_matrix(n: usize, sorted: bool) -> CsrMatrix {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut rows: Vec<Vec<(u32, f64)>> = vec![Vec::new(); n];
+        for r in 0..n {
+            rows[r].push((r as u32, 10.0 + (next() % 1000) as f64 / 7.0));
+            for _ in 0..4 {
+                let c = (r + 1 + (next() % 12) as usize) % n;
+                if c != r && !rows[r].iter().any(|e| e.0 == c as u32) {
+                    let v = -((next() % 997) as f64 + 1.0) / 13.0;
+                    rows[r].push((c as u32, v));
+                    rows[c].push((r as u32, v));
+                }
+            }
+        }
+        for row in &mut rows {
+            if sorted {
+                row.sort_by_key(|e| e.0);
+            } else {
+                row.reverse();
+            }
+        }
+        csr_from_rows(rows)
+    }
+
+    /// R A R^T entry by entry, as a dense matrix.
+    fn dense_galerkin(a: &CsrMatrix, parent: &[u32], n_coarse: usize) -> Vec<f64> {
+        let mut d = vec![0.0; n_coarse * n_coarse];
+        for r in 0..a.rows {
+            for k in a.row_start[r]..a.row_start[r + 1] {
+                let (p, q) = (parent[r], parent[a.col[k] as usize]);
+                if p != NO_PARENT && q != NO_PARENT {
+                    d[p as usize * n_coarse + q as usize] += a.val[k];
+                }
+            }
+        }
+        d
+    }
+
+    fn dense(m: &CsrMatrix) -> Vec<f64> {
+        let mut d = vec![0.0; m.rows * m.rows];
+        for r in 0..m.rows {
+            for k in m.row_start[r]..m.row_start[r + 1] {
+                d[r * m.rows + m.col[k] as usize] += m.val[k];
+            }
+        }
+        d
+    }
+
+    /// The Galerkin product equals R A R^T; where the aggregates are contiguous ranges, the
+    /// runs of columns give the same matrix to the bit as the lookup of every column's
+    /// parent, with sorted rows or not and with rows left out of the coarse level
+    /// (NO_PARENT); aggregates out of order fall back to the lookups.
+    #[test]
+    fn the_galerkin_product_is_r_a_rt_with_or_without_the_runs() {
+        let n = 240;
+        // Contiguous aggregates of 1 to 7 rows; every 11th aggregate is left out.
+        let mut parent = Vec::with_capacity(n);
+        let mut agg = 0u32;
+        while parent.len() < n {
+            let size = 1 + (agg as usize * 5) % 7;
+            let p = if agg % 11 == 3 { NO_PARENT } else { agg };
+            parent.extend(std::iter::repeat_n(p, size.min(n - parent.len())));
+            agg += 1;
+        }
+        // Renumber the kept aggregates 0.. in order.
+        let mut map = HashMap::default();
+        for p in parent.iter_mut() {
+            if *p != NO_PARENT {
+                let len = map.len() as u32;
+                *p = *map.entry(*p).or_insert(len);
+            }
+        }
+        let n_coarse = map.len();
+        let (cs, ch) = children_of(&parent, n_coarse);
+        for sorted in [true, false] {
+            let a = random_matrix(n, sorted);
+            let with_runs = galerkin_by(&a, &parent, &cs, &ch, true);
+            let without = galerkin_by(&a, &parent, &cs, &ch, false);
+            assert_eq!(with_runs.row_start, without.row_start);
+            assert_eq!(with_runs.col, without.col);
+            let bits = |m: &CsrMatrix| m.val.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&with_runs), bits(&without), "sorted rows: {sorted}");
+            let want = dense_galerkin(&a, &parent, n_coarse);
+            for (got, want) in dense(&with_runs).iter().zip(&want) {
+                assert!(
+                    (got - want).abs() <= 1e-12 * want.abs().max(1.0),
+                    "{got} vs {want}"
+                );
+            }
+        }
+        // Aggregates whose rows interleave: no ranges, the same product.
+        let shuffled: Vec<u32> = (0..n as u32).map(|r| r % 13).collect();
+        let (cs, ch) = children_of(&shuffled, 13);
+        let a = random_matrix(n, true);
+        let m = galerkin(&a, &shuffled, &cs, &ch);
+        let want = dense_galerkin(&a, &shuffled, 13);
+        for (got, want) in dense(&m).iter().zip(&want) {
+            assert!(
+                (got - want).abs() <= 1e-12 * want.abs().max(1.0),
+                "{got} vs {want}"
+            );
+        }
     }
 }
