@@ -55,6 +55,9 @@ pub struct DeviceLevel<'a> {
 #[derive(Clone, Debug)]
 pub struct DeviceMultigrid<'a> {
     pub levels: Vec<DeviceLevel<'a>>,
+    /// The particle matrix's inverse diagonal as the multigrid set-up computed it (0 where
+    /// the diagonal is not positive), so that the upload does not compute it again.
+    pub inv_diag0: &'a [f64],
     /// Level-1 cell of each particle unknown, and the cells' particle lists.
     pub parent0: &'a [u32],
     pub child_start0: &'a [usize],
@@ -476,12 +479,27 @@ impl DevicePcg {
                 self.particles_fresh = false;
             }
         }
-        let inv: Vec<f64> = a
-            .diagonal()
-            .iter()
-            .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
-            .collect();
-        self.d0.upload_f64(&ctx, &inv)?;
+        match pre {
+            // The CPU multigrid's D0^-1 leaves zero rows at 0 (the CG's Jacobi uses 1); its
+            // set-up has it already.
+            DevicePreconditioner::Multigrid(mg) => {
+                if mg.inv_diag0.len() != n {
+                    return Err(GpuError::Device(format!(
+                        "the multigrid's inverse diagonal has {} rows for a system of {n}",
+                        mg.inv_diag0.len()
+                    )));
+                }
+                self.d0.upload_f64(&ctx, mg.inv_diag0)?
+            }
+            _ => {
+                let inv: Vec<f64> = a
+                    .diagonal()
+                    .par_iter()
+                    .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
+                    .collect();
+                self.d0.upload_f64(&ctx, &inv)?;
+            }
+        }
         for v in [
             &mut self.x,
             &mut self.r,
@@ -499,14 +517,7 @@ impl DevicePcg {
         self.sc.reserve(&ctx, SC_LEN)?;
         self.hist.reserve(&ctx, max_iter + 1)?;
         if let DevicePreconditioner::Multigrid(mg) = pre {
-            // The CPU multigrid's D0^-1 leaves zero rows at 0 (the CG's Jacobi uses 1).
-            let inv0: Vec<f64> = a
-                .diagonal()
-                .iter()
-                .map(|d| if *d > 0.0 { 1.0 / d } else { 0.0 })
-                .collect();
             self.t0.upload_f64(&ctx, &vec![0.0; n])?;
-            self.d0.upload_f64(&ctx, &inv0)?;
             self.parent0.upload(&ctx, mg.parent0)?;
             self.cs0.upload_usize(&ctx, mg.child_start0)?;
             self.ch0.upload(&ctx, mg.child0)?;

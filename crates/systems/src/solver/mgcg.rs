@@ -216,6 +216,7 @@ impl MultigridPreconditioner {
                     child: &l.child,
                 })
                 .collect(),
+            inv_diag0: &self.inv_diag0,
             parent0: &self.parent0,
             child_start0: &self.child_start0,
             child0: &self.child0,
