@@ -308,11 +308,11 @@ fn aggregate(keys: &[[i32; 3]]) -> (Vec<u32>, Vec<[i32; 3]>) {
 /// per coarse column, so each fine nonzero costs O(1); a coarse row has at most 3^d entries).
 ///
 /// Where every aggregate's rows are one contiguous range (on level 1 the cell-sorted
-/// particles make it so, on the cell levels their Morton numbering), a row's columns that fall in the
-/// range of the last column's aggregate are added without looking up their parent: the
-/// sorted rows of a cell's particles hold one run of columns per neighbour cell, so most
-/// entries continue a run. The entries are added in the same order either way, so the
-/// result is the same to the bit.
+/// particles make it so, on the cell levels their Morton numbering), a row's columns that
+/// fall in the range of the last column's aggregate are added without looking up their
+/// parent: the sorted rows of a cell's particles hold one run of columns per neighbour
+/// cell, so most entries continue a run. The entries are added in the same order either
+/// way, so the result is the same to the bit.
 fn galerkin(a: &CsrMatrix, parent: &[u32], child_start: &[usize], child: &[u32]) -> CsrMatrix {
     galerkin_by(a, parent, child_start, child, true)
 }
