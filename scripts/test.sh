@@ -6,9 +6,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# A driver manifest in either directory (one `ls` of both globs failed whenever one of
+# them matched nothing, so an installed driver was installed again) and the loader.
 have_vulkan_driver() {
-    ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1 &&
-        ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1'
+    local f
+    for f in /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json; do
+        if [ -e "$f" ]; then
+            ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1'
+            return
+        fi
+    done
+    return 1
 }
 
 if ! have_vulkan_driver; then
