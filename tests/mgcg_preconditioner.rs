@@ -200,6 +200,7 @@ fn cell_classification_at_walls_corners_and_free_surface() {
         row_start: (0..=n).collect(),
         col: (0..n as u32).collect(),
         val: vec![1.0; n],
+        diagonal_at: vec![],
     };
     let mut mg = MultigridPreconditioner::new(2, 1, 1).with_operator(CellOperator::Rediscretised);
     mg.direct_solve_max = 0; // coarsen this small grid too

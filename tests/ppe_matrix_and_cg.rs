@@ -30,6 +30,11 @@ fn check_symmetric_positive_diagonal(a: &CsrMatrix) {
         let d = a.get(r, r);
         assert!(d > 0.0, "diagonal of row {r} is {d}");
         assert!(d >= off * (1.0 - 1e-12), "row {r} is diagonally dominant");
+        // The assembly's diagonal hint points at this very entry (the solvers' diagonal
+        // reads it there without a search).
+        assert_eq!(a.diagonal_at.len(), a.rows, "a hint for every row");
+        let at = a.row_start[r] + a.diagonal_at[r] as usize;
+        assert_eq!(a.col[at] as usize, r, "row {r}'s diagonal hint");
     }
 }
 

@@ -161,26 +161,32 @@ pub fn assemble_ppe<V: Vector>(
     // Only the growth past last step's length is zero-filled; every entry is written below.
     mat.col.resize(total, 0);
     mat.val.resize(total, 0.0);
+    mat.diagonal_at.resize(m, 0);
     ppe.rhs.resize(m, 0.0);
     let chunk = 1024;
     let mut pieces = Vec::with_capacity(m.div_ceil(chunk));
     {
-        let (mut col_rest, mut val_rest, mut rhs_rest) =
-            (&mut mat.col[..], &mut mat.val[..], &mut ppe.rhs[..]);
+        let (mut col_rest, mut val_rest, mut rhs_rest, mut diag_rest) = (
+            &mut mat.col[..],
+            &mut mat.val[..],
+            &mut ppe.rhs[..],
+            &mut mat.diagonal_at[..],
+        );
         for c in 0..m.div_ceil(chunk) {
             let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(m));
             let len = mat.row_start[hi] - mat.row_start[lo];
             let (cc, cr) = col_rest.split_at_mut(len);
             let (vc, vr) = val_rest.split_at_mut(len);
             let (bc, br) = rhs_rest.split_at_mut(hi - lo);
-            pieces.push((lo, hi, cc, vc, bc));
-            (col_rest, val_rest, rhs_rest) = (cr, vr, br);
+            let (dc, dr) = diag_rest.split_at_mut(hi - lo);
+            pieces.push((lo, hi, cc, vc, bc, dc));
+            (col_rest, val_rest, rhs_rest, diag_rest) = (cr, vr, br, dr);
         }
     }
     let row_start = &mat.row_start;
     pieces
         .into_par_iter()
-        .for_each(|(lo, hi, cols, vals, rhs)| {
+        .for_each(|(lo, hi, cols, vals, rhs, diag_at)| {
             let base = row_start[lo];
             let mut spill: Vec<(u32, f64)> = Vec::with_capacity(64);
             for u in lo..hi {
@@ -258,7 +264,7 @@ pub fn assemble_ppe<V: Vector>(
                     }
                 }
                 b += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
-                row.finish(diag, &mut spill);
+                diag_at[u - lo] = row.finish(diag, &mut spill);
                 rhs[u - lo] = b;
             }
         });
@@ -353,8 +359,9 @@ impl<'a> RowWriter<'a> {
     }
 
     /// Put the diagonal in its slot (the row's stretch is then full); sort a row that came
-    /// out of order, `spill` being the scratch for it.
-    fn finish(self, diag: f64, spill: &mut Vec<(u32, f64)>) {
+    /// out of order, `spill` being the scratch for it. Returns the diagonal's offset in the
+    /// row (the matrix's [`CsrMatrix::diagonal_at`] hint).
+    fn finish(self, diag: f64, spill: &mut Vec<(u32, f64)>) -> u32 {
         let at = self.diag_at.unwrap_or(self.len);
         debug_assert_eq!(
             self.len + usize::from(self.diag_at.is_none()),
@@ -370,7 +377,10 @@ impl<'a> RowWriter<'a> {
                 self.cols[k] = col;
                 self.vals[k] = v;
             }
+            let diag_col = self.diag_col;
+            return self.cols.iter().position(|&c| c == diag_col).unwrap_or(0) as u32;
         }
+        at as u32
     }
 }
 
@@ -458,7 +468,9 @@ mod tests {
         for &(c, v) in entries {
             row.push(c, v);
         }
-        row.finish(diag.1, &mut Vec::new());
+        let at = row.finish(diag.1, &mut Vec::new()) as usize;
+        // The offset it returns (the matrix's diagonal hint) holds the diagonal.
+        assert_eq!((cols[at], vals[at]), diag, "diagonal offset {at}");
         cols.into_iter().zip(vals).collect()
     }
 

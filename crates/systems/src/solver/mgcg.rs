@@ -275,10 +275,14 @@ impl MultigridPreconditioner {
 }
 
 fn inverse_diagonal(a: &CsrMatrix) -> Vec<f64> {
-    a.diagonal()
-        .par_iter()
-        .map(|d| if *d > 0.0 { 1.0 / d } else { 0.0 })
-        .collect()
+    let mut inv = Vec::new();
+    inverse_diagonal_into(a, &mut inv);
+    inv
+}
+
+/// 1 / A_ii, 0 where A_ii <= 0, into `out` (its allocation kept between steps).
+fn inverse_diagonal_into(a: &CsrMatrix, out: &mut Vec<f64>) {
+    a.diagonal_map_into(out, |d| if d > 0.0 { 1.0 / d } else { 0.0 });
 }
 
 /// Aggregate rows by key: (parent of each row, key of each aggregate). The
@@ -415,7 +419,10 @@ fn csr_from_rows(rows: Vec<Vec<(u32, f64)>>) -> CsrMatrix {
     let nnz = rows.iter().map(|r| r.len()).sum();
     m.col.reserve(nnz);
     m.val.reserve(nnz);
-    for row in rows {
+    m.diagonal_at.reserve(m.rows);
+    for (r, row) in rows.into_iter().enumerate() {
+        let at = row.iter().position(|e| e.0 as usize == r);
+        m.diagonal_at.push(at.map_or(u32::MAX, |k| k as u32));
         for (c, v) in row {
             m.col.push(c);
             m.val.push(v);
@@ -917,7 +924,7 @@ impl Preconditioner for MultigridPreconditioner {
     }
 
     fn setup(&mut self, a: &CsrMatrix) {
-        self.inv_diag0 = inverse_diagonal(a);
+        inverse_diagonal_into(a, &mut self.inv_diag0);
         self.hierarchy.clear();
         self.coarse_factor = None;
         if self.geometry.cell_of_unknown.len() != a.rows || a.rows == 0 {
