@@ -203,11 +203,23 @@ fn sorted_particles(
     size: [f64; 3],
 ) -> (Vec<f64>, Vec<u32>, Vec<(u32, u32)>) {
     let dim = grid.dim;
-    let mut pts: Vec<(u32, Vec<f64>)> = (0..n)
+    let points = (0..n)
         .map(|_| {
-            let p: Vec<f64> = (0..dim)
+            (0..dim)
                 .map(|k| grid.origin_m[k] + rng.next() * size[k])
-                .collect();
+                .collect()
+        })
+        .collect();
+    sorted_points(grid, points)
+}
+
+/// `points` (`grid.dim` coordinates each) sorted by cell: (positions, cells, cell ranges).
+fn sorted_points(grid: &CellGrid, points: Vec<Vec<f64>>) -> (Vec<f64>, Vec<u32>, Vec<(u32, u32)>) {
+    let dim = grid.dim;
+    let n = points.len();
+    let mut pts: Vec<(u32, Vec<f64>)> = points
+        .into_iter()
+        .map(|p| {
             let c = match dim {
                 2 => grid.cell_of(glam::DVec2::new(p[0], p[1])),
                 _ => grid.cell_of(glam::DVec3::new(p[0], p[1], p[2])),
@@ -252,6 +264,87 @@ fn separation(grid: &CellGrid, pos: &[f64], i: usize, j: usize) -> [f64; 3] {
         }
     }
     d
+}
+
+/// Pairs placed a few millionths of the radius inside or outside it, across a grid of
+/// 4,000 cells (and across its periodic boundary): the device classes every one as the
+/// CPU's f64 does. Coordinates taken relative to the grid origin carried about 1e-7 of the
+/// grid's 40 m there, 3e-5 of the radius, and classed many of these pairs wrongly (run and
+/// seen); relative to each particle's own cell they carry 1e-7 of a cell.
+#[test]
+fn pairs_a_hair_from_the_radius_far_from_the_origin_are_classed_as_on_the_cpu() {
+    let Some(gpu) = device() else { return };
+    let mut rng = Rng(11);
+    let h = 0.01;
+    for periodic in [false, true] {
+        let mut grid = CellGrid::new(2, &[0.0, 0.0], &[40.0, 0.05], h);
+        if periodic {
+            grid = grid.with_periodic([true, false, false]);
+        }
+        let length = grid.dims[0] as f64 * h;
+        let mut points: Vec<Vec<f64>> = Vec::new();
+        let mut placed = [0usize; 2];
+        for k in 0..600 {
+            // Half the pairs a hair inside the radius, half a hair outside.
+            let inside = k % 2 == 0;
+            let hair = (1.0 + 4.0 * rng.next()) * 1e-6;
+            let r = h * if inside { 1.0 - hair } else { 1.0 + hair };
+            let theta = 2.0 * std::f64::consts::PI * rng.next();
+            // Every twentieth pair straddles the right-hand end (periodic: across the
+            // boundary).
+            let x = if k % 20 == 0 {
+                length - 0.5 * h * rng.next()
+            } else {
+                0.02 + rng.next() * (length - 0.04)
+            };
+            let a = [x, 0.015 + 0.02 * rng.next()];
+            let mut b = [a[0] + r * theta.cos().abs(), a[1] + r * theta.sin()];
+            if b[0] >= length {
+                if !periodic {
+                    continue;
+                }
+                b[0] -= length;
+            }
+            points.push(a.to_vec());
+            points.push(b.to_vec());
+            placed[usize::from(inside)] += 1;
+        }
+        let n = points.len();
+        let (pos, cells, ranges) = sorted_points(&grid, points);
+        let wants = vec![true; n];
+        let query = NeighbourQuery {
+            positions: &pos,
+            dim: 2,
+            cell_of: &cells,
+            wants: &wants,
+            grid: &grid,
+            cell_range: &ranges,
+            radius_m: h,
+        };
+        let cpu = CpuBackend.neighbour_list(&query);
+        let dev = gpu.neighbour_list(&query);
+        // The CPU found the pairs placed inside, each from both ends (and those that chance
+        // put together, mostly among the pairs at the end).
+        let cpu_pairs = cpu.index.len();
+        assert!(
+            cpu_pairs >= 2 * placed[1],
+            "periodic {periodic}: {cpu_pairs} list entries for {} pairs inside",
+            placed[1]
+        );
+        if periodic {
+            assert!(placed[1] > 250, "{} pairs inside", placed[1]);
+        }
+        let wrong: Vec<(usize, &[u32], &[u32])> = (0..n)
+            .filter(|&i| cpu.of(i) != dev.of(i))
+            .map(|i| (i, cpu.of(i), dev.of(i)))
+            .collect();
+        assert!(
+            wrong.is_empty(),
+            "periodic {periodic}: {} of {n} particles' lists differ from the CPU's, first {:?}",
+            wrong.len(),
+            wrong.first()
+        );
+    }
 }
 
 #[test]

@@ -388,12 +388,22 @@ impl ComputeBackend for WgpuBackend {
         } = *q;
         let ctx = &*self.ctx;
         let n = wants.len();
-        // Coordinates relative to the grid origin keep f32's relative precision for the
-        // pair distances (a tank far from the origin would lose digits otherwise).
+        // Coordinates relative to the lower corner of each particle's own cell: the kernel
+        // takes a pair's separation as the corners' difference (-1, 0 or 1 cell) plus the
+        // offsets' difference, so f32 keeps about 1e-7 of a cell. Coordinates relative to the
+        // grid origin kept 1e-7 of the grid: at 1,000 cells a pair within 1e-4 of the radius
+        // of it could be classed differently from the CPU's f64.
+        let cell_m = grid.cell_size_m;
+        let (dx, dy) = (grid.dims[0].max(1), grid.dims[1].max(1));
         let rel: Vec<f32> = positions
             .par_iter()
             .enumerate()
-            .map(|(i, &x)| (x - grid.origin_m[i % dim]) as f32)
+            .map(|(e, &x)| {
+                let (i, k) = (e / dim, e % dim);
+                let lin = cell_of[i] as usize;
+                let c = [lin % dx, (lin / dx) % dy, lin / (dx * dy)][k];
+                (x - grid.origin_m[k] - c as f64 * cell_m) as f32
+            })
             .collect();
         let tp = self.temp("positions", &rel);
         let tcell = self.temp("cells", cell_of);
@@ -415,7 +425,21 @@ impl ComputeBackend for WgpuBackend {
             (per.period_m[0] as f32).to_bits(),
             (per.period_m[1] as f32).to_bits(),
             (per.period_m[2] as f32).to_bits(),
+            (cell_m as f32).to_bits(),
         ];
+        // How far the grid's cells overhang one period, per periodic axis (0 where the grid
+        // spans it exactly): an image cell's corner is shifted by it.
+        let g: Vec<u32> = g
+            .into_iter()
+            .chain((0..3).map(|k| {
+                let over = if per.axes[k] {
+                    grid.dims[k] as f64 * cell_m - per.period_m[k]
+                } else {
+                    0.0
+                };
+                (over as f32).to_bits()
+            }))
+            .collect();
         let tg = self.temp("grid", &g);
         let counts = self.temp("neighbour counts", &vec![0u32; n]);
         let r2 = (radius_m * radius_m) as f32;

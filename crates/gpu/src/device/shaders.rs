@@ -364,12 +364,16 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-/// Neighbour count or fill (prm.a = 0: count, 1: fill at `start`). Positions are relative to
-/// the grid origin; cell ranges are (first, end) pairs of the cell-sorted particles. The fill
-/// runs over particle blocks whose lists fit one binding: thread t handles particle
-/// t + prm.c and writes at start[i] - start[prm.c] of the block's output.
-/// prm.b = dimension, prm.f0 = radius^2; `grid` holds dims[3], periodic flags[3] and, as f32
-/// bits, the periods[3].
+/// Neighbour count or fill (prm.a = 0: count, 1: fill at `start`). Each position is relative
+/// to the lower corner of its own cell (`cell[i]`), and a pair's separation is rebuilt as
+/// (cell i's corner - the corner of the neighbour cell's image) + (offset i - offset j): the
+/// corners' difference is -1, 0 or 1 cell (and on a periodic axis the image's shift by the
+/// grid's overhang W = dims * cell - period), so f32 keeps about 1e-7 of a cell, where
+/// coordinates relative to the grid origin kept 1e-7 of the grid. Cell ranges are (first,
+/// end) pairs of the cell-sorted particles. The fill runs over particle blocks whose lists
+/// fit one binding: thread t handles particle t + prm.c and writes at start[i] -
+/// start[prm.c] of the block's output. prm.b = dimension, prm.f0 = radius^2; `grid` holds
+/// dims[3], periodic flags[3] and, as f32 bits, the periods[3], the cell size and W[3].
 pub const NEIGHBOURS: KernelSource = KernelSource {
     name: "neighbours",
     body: r#"
@@ -392,6 +396,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
         let dims = vec3<i32>(i32(grid[0]), i32(grid[1]), i32(grid[2]));
         let per = vec3<bool>(grid[3] != 0u, grid[4] != 0u, grid[5] != 0u);
         let len = vec3<f32>(bitcast<f32>(grid[6]), bitcast<f32>(grid[7]), bitcast<f32>(grid[8]));
+        let cs = bitcast<f32>(grid[9]);
+        let over = vec3<f32>(bitcast<f32>(grid[10]), bitcast<f32>(grid[11]), bitcast<f32>(grid[12]));
         let ci = i32(cell[i]);
         let c = vec3<i32>(ci % dims.x, (ci / dims.x) % dims.y, ci / (dims.x * dims.y));
         var lo = vec3<i32>(0, 0, 0);
@@ -403,21 +409,32 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
         // The neighbour cells' particle ranges, sorted by their first particle (insertion
         // sort of at most 27): the particles are sorted by cell, so the list comes out in
         // ascending particle order, as the CPU backend's does.
+        // Beside each range, the separation of cell i's corner from the corner of the
+        // neighbour cell's image (u: the cell before wrapping).
         var rs: array<vec2<u32>, 27>;
+        var rd: array<vec3<f32>, 27>;
         var nr = 0u;
         for (var z = lo.z; z <= hi.z; z = z + 1) {
             for (var y = lo.y; y <= hi.y; y = y + 1) {
                 for (var x = lo.x; x <= hi.x; x = x + 1) {
-                    let wc = vec3<i32>((x + dims.x) % dims.x, (y + dims.y) % dims.y, (z + dims.z) % dims.z);
+                    let u = vec3<i32>(x, y, z);
+                    let wc = (u + dims) % dims;
                     let lin = u32(wc.x + dims.x * (wc.y + dims.y * wc.z));
                     let rg = ranges[lin];
                     if (rg.x < rg.y) {
+                        // The image of a cell wrapped from below (u < 0) sits one period
+                        // lower: its particles' corner is u * cell + W from the origin.
+                        let shift = vec3<f32>(select(vec3<i32>(0), vec3<i32>(1), u < vec3<i32>(0)))
+                            - vec3<f32>(select(vec3<i32>(0), vec3<i32>(1), u >= dims));
+                        let base = vec3<f32>(c - u) * cs - shift * over;
                         var at = nr;
                         while (at > 0u && rs[at - 1u].x > rg.x) {
                             rs[at] = rs[at - 1u];
+                            rd[at] = rd[at - 1u];
                             at = at - 1u;
                         }
                         rs[at] = rg;
+                        rd[at] = base;
                         nr = nr + 1u;
                     }
                 }
@@ -425,11 +442,14 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
         }
         for (var r = 0u; r < nr; r = r + 1u) {
             let rg = rs[r];
+            let base = rd[r];
             for (var j = rg.x; j < rg.y; j = j + 1u) {
                 if (j == i) { continue; }
                 var d2 = 0.0;
                 for (var k = 0u; k < prm.b; k = k + 1u) {
-                    var d = comp(i, k) - comp(j, k);
+                    var d = base[k] + (comp(i, k) - comp(j, k));
+                    // A grid of fewer than 3 cells on a periodic axis meets a cell twice:
+                    // the nearest image, as before.
                     if (per[k]) { d = d - len[k] * round(d / len[k]); }
                     d2 = d2 + d * d;
                 }
