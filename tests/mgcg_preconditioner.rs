@@ -254,6 +254,50 @@ fn cell_classification_at_walls_corners_and_free_surface() {
     assert_eq!(mg.level_class(1, [3, 1, 0]), Empty);
 }
 
+/// The Galerkin set-up builds no cell classes (R A R^T needs none) and finds them only when
+/// asked: they are the classes that the re-discretised set-up builds for the same cells
+/// (with `min_fill` 0 it keeps every cell, as Galerkin does), at every level, in 2D and 3D.
+#[test]
+fn galerkin_levels_find_the_same_cell_classes_on_demand() {
+    use isph::systems::solver::Preconditioner;
+    let states = [
+        frozen::<DVec2>("dam_break_2d.ron", 3),
+        frozen::<DVec3>("dam_break_3d.ron", 2),
+    ];
+    for (d, f) in states.iter().enumerate() {
+        let build = |op: CellOperator| {
+            let mut mg = MultigridPreconditioner::new(6, 1, 1).with_operator(op);
+            mg.min_fill = 0.0;
+            mg.set_geometry(f.cells.clone());
+            mg.setup(&f.a);
+            mg
+        };
+        let (galerkin, rediscretised) = (
+            build(CellOperator::Galerkin),
+            build(CellOperator::Rediscretised),
+        );
+        let levels = galerkin.built_levels();
+        assert!(levels >= 3, "{}D: {levels} levels", d + 2);
+        assert_eq!(levels, rediscretised.built_levels());
+        let (lazy, eager) = (galerkin.cell_levels(), rediscretised.cell_levels());
+        let mut bordering = 0;
+        for k in 0..levels {
+            assert_eq!(galerkin.level_cells(k), rediscretised.level_cells(k));
+            assert_eq!(lazy[k].cell_size_m, eager[k].cell_size_m);
+            assert_eq!(lazy[k].cells, eager[k].cells, "{}D level {}", d + 2, k + 1);
+            bordering += lazy[k]
+                .cells
+                .iter()
+                .filter(|(_, c)| *c != isph::systems::solver::CellClass::Fluid)
+                .count();
+            // One lookup agrees too.
+            let (c, class) = *lazy[k].cells.last().expect("cells");
+            assert_eq!(galerkin.level_class(k, c), class);
+        }
+        assert!(bordering > 20, "{}D: {bordering} bordering cells", d + 2);
+    }
+}
+
 /// A preconditioner that is negative definite: r.z < 0 from the first application.
 struct Negated;
 

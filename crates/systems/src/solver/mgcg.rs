@@ -123,6 +123,9 @@ pub struct MultigridPreconditioner {
     child_start0: Vec<usize>,
     child0: Vec<u32>,
     hierarchy: Vec<Level>,
+    /// Whether the set-up found each level's boundary classes (the re-discretised
+    /// operator needs them; for Galerkin levels they are found when asked for).
+    classes_built: bool,
     /// Cholesky factor (row-major lower) of the coarsest operator when it is small.
     coarse_factor: Option<(usize, Vec<f64>)>,
     /// Particle-level scratch of the multiplicative cycle.
@@ -147,6 +150,7 @@ impl MultigridPreconditioner {
             child_start0: vec![],
             child0: vec![],
             hierarchy: vec![],
+            classes_built: false,
             coarse_factor: None,
             t0: vec![],
         }
@@ -194,7 +198,13 @@ impl MultigridPreconditioner {
         if lv.coords.contains(&c) {
             return CellClass::Fluid;
         }
-        lv.boundary.get(&c).copied().unwrap_or(CellClass::Empty)
+        let found = |b: &HashMap<[i32; 3], CellClass>| b.get(&c).copied();
+        let class = if self.classes_built {
+            found(&lv.boundary)
+        } else {
+            found(&self.boundary_classes()[k])
+        };
+        class.unwrap_or(CellClass::Empty)
     }
 
     /// The hierarchy of the last setup for the device solver (`gpu::device::pcg`): the level
@@ -661,74 +671,79 @@ impl MultigridPreconditioner {
     /// count as a full cell of water and put the coarse free surface up to a cell too far
     /// out; left out, it is a Dirichlet neighbour and its particles get the smoother's
     /// correction only (R and P = R^T skip them alike, so M stays symmetric).
+    ///
+    /// The Galerkin levels need neither the fills nor the classes of the cells around the
+    /// fluid (R A R^T holds the boundary conditions), so they are built from the cells
+    /// alone, and the classes are found only when asked for ([`Self::level_class`], the
+    /// recording's cell levels): the hash maps of the fills and the classes were about a
+    /// fifth of the set-up at 1 M particles.
     fn build_hierarchy(&mut self, a: &CsrMatrix) {
         let g = &self.geometry;
         let dim = g.dimension.clamp(1, 3);
-        let theta = match self.operator {
-            CellOperator::Rediscretised => self.min_fill,
-            CellOperator::Galerkin => 0.0,
-        };
+        let rediscretised = self.operator == CellOperator::Rediscretised;
+        let theta = if rediscretised { self.min_fill } else { 0.0 };
         let volume = if g.particle_volume_m3 > 0.0 {
             g.particle_volume_m3
         } else {
             g.cell_size_m.powi(dim as i32)
         };
         let mut cell_size = g.cell_size_m;
-        // Occupied non-fluid level-1 cells.
-        // The cell lists hold one entry per particle in Morton order, so a cell's particles
-        // are one run: one map operation per run (about 0.9 M wall particles at 1 M fluid).
-        let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::default();
-        for run in g.wall_cells.chunk_by(|a, b| a == b) {
-            occupied.insert(run[0], CellClass::Wall);
-        }
-        for run in g.free_surface_cells.chunk_by(|a, b| a == b) {
-            occupied.insert(run[0], CellClass::FreeSurface); // fluid wins over wall
-        }
-        // Level 1: the cells holding unknowns, and the fill of every occupied cell (unknown
-        // and boundary particles: a corner cell that is mostly wall is still a full cell).
+        let mut occupied = if rediscretised {
+            level1_classes(g)
+        } else {
+            HashMap::default()
+        };
+        // Level 1: the cells holding unknowns, and (re-discretised) the fill of every
+        // occupied cell (unknown and boundary particles: a corner cell that is mostly wall is
+        // still a full cell).
         let (agg_parent, agg_coords) = aggregate(&g.cell_of_unknown);
-        let (agg_start, _) = children_of(&agg_parent, agg_coords.len());
-        let full = cell_size.powi(dim as i32) / volume;
         let mut fills: HashMap<[i32; 3], f64> = HashMap::default();
-        for (k, c) in agg_coords.iter().enumerate() {
-            fills.insert(*c, (agg_start[k + 1] - agg_start[k]) as f64 / full);
-        }
-        for run in g.wall_cells.chunk_by(|a, b| a == b) {
-            let fill = fills.entry(run[0]).or_insert(0.0);
-            for _ in run {
-                *fill += 1.0 / full; // one particle at a time, as the sum was always taken
+        if rediscretised {
+            let (agg_start, _) = children_of(&agg_parent, agg_coords.len());
+            let full = cell_size.powi(dim as i32) / volume;
+            for (k, c) in agg_coords.iter().enumerate() {
+                fills.insert(*c, (agg_start[k + 1] - agg_start[k]) as f64 / full);
+            }
+            for run in g.wall_cells.chunk_by(|a, b| a == b) {
+                let fill = fills.entry(run[0]).or_insert(0.0);
+                for _ in run {
+                    *fill += 1.0 / full; // one particle at a time, as the sum was always taken
+                }
             }
         }
-        let (keep, mut coords) = keep_filled(&agg_coords, &fills, theta, &mut occupied);
-        let parent0: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
-        let (cs0, c0) = children_of(&parent0, coords.len());
-        let mut op_galerkin = if self.operator == CellOperator::Galerkin {
-            Some(galerkin(a, &parent0, &cs0, &c0))
+        let (parent0, mut coords) = if rediscretised {
+            let (keep, coords) = keep_filled(&agg_coords, &fills, theta, &mut occupied);
+            let parent0: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
+            (parent0, coords)
         } else {
+            (agg_parent, agg_coords)
+        };
+        let (cs0, c0) = children_of(&parent0, coords.len());
+        let mut op_galerkin = if rediscretised {
             None
+        } else {
+            Some(galerkin(a, &parent0, &cs0, &c0))
         };
         for level in 1..=self.levels {
             if coords.is_empty() {
                 break;
             }
-            let index: HashMap<[i32; 3], u32> = coords
-                .iter()
-                .enumerate()
-                .map(|(i, c)| (*c, i as u32))
-                .collect();
-            for c in &coords {
-                occupied.remove(c);
-            }
-            let boundary = border_classes(&index, &occupied, &coords, dim);
-            let op = match op_galerkin.take() {
-                Some(m) => m,
-                None => finite_difference(
-                    &coords,
-                    &index,
-                    &boundary,
-                    dim,
-                    cell_size.powi(dim as i32 - 2) / volume,
-                ),
+            let (op, boundary) = match op_galerkin.take() {
+                Some(m) => (m, HashMap::default()),
+                None => {
+                    let index: HashMap<[i32; 3], u32> = coords
+                        .iter()
+                        .enumerate()
+                        .map(|(i, c)| (*c, i as u32))
+                        .collect();
+                    for c in &coords {
+                        occupied.remove(c);
+                    }
+                    let boundary = border_classes(&index, &occupied, &coords, dim);
+                    let coeff = cell_size.powi(dim as i32 - 2) / volume;
+                    let op = finite_difference(&coords, &index, &boundary, dim, coeff);
+                    (op, boundary)
+                }
             };
             let n = op.rows;
             let last = level == self.levels || n <= self.direct_solve_max;
@@ -742,29 +757,28 @@ impl MultigridPreconditioner {
                 ..Default::default()
             };
             if !last {
-                let up = |c: &[i32; 3]| [c[0] >> 1, c[1] >> 1, c[2] >> 1];
-                // Fill of the next level from every occupied cell of this one.
-                let mut next_fill: HashMap<[i32; 3], f64> = HashMap::default();
-                let children = (1usize << dim) as f64;
-                for (c, f) in &fills {
-                    *next_fill.entry(up(c)).or_insert(0.0) += f / children;
-                }
                 let merged: Vec<[i32; 3]> = coords.iter().map(up).collect();
                 let (agg_parent, agg_coords) = aggregate(&merged);
-                // Occupied non-fluid cells of the next level.
-                let mut next: HashMap<[i32; 3], CellClass> = HashMap::default();
-                for (c, class) in occupied.iter() {
-                    let e = next.entry(up(c)).or_insert(CellClass::Empty);
-                    *e = merge_class(*e, *class);
-                }
-                let (keep, coarse) = keep_filled(&agg_coords, &next_fill, theta, &mut next);
-                let parent: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
+                let (parent, coarse) = if rediscretised {
+                    // Fill of the next level from every occupied cell of this one.
+                    let mut next_fill: HashMap<[i32; 3], f64> = HashMap::default();
+                    let children = (1usize << dim) as f64;
+                    for (c, f) in &fills {
+                        *next_fill.entry(up(c)).or_insert(0.0) += f / children;
+                    }
+                    let mut next = coarser_classes(&occupied);
+                    let (keep, coarse) = keep_filled(&agg_coords, &next_fill, theta, &mut next);
+                    occupied = next;
+                    fills = next_fill;
+                    let parent: Vec<u32> = agg_parent.iter().map(|&p| keep[p as usize]).collect();
+                    (parent, coarse)
+                } else {
+                    (agg_parent, agg_coords)
+                };
                 let (cs, ch) = children_of(&parent, coarse.len());
-                if self.operator == CellOperator::Galerkin {
+                if !rediscretised {
                     op_galerkin = Some(galerkin(&op, &parent, &cs, &ch));
                 }
-                occupied = next;
-                fills = next_fill;
                 lv.parent = parent;
                 lv.child_start = cs;
                 lv.child = ch;
@@ -791,7 +805,66 @@ impl MultigridPreconditioner {
         self.parent0 = parent0;
         self.child_start0 = cs0;
         self.child0 = c0;
+        self.classes_built = rediscretised;
     }
+
+    /// The classes of the non-fluid cells bordering each level's fluid cells, as the
+    /// re-discretised set-up finds them: the level-1 classes from the geometry, then each
+    /// level's occupied cells merged into the next (Galerkin keeps every occupied cell, so
+    /// no cell is dropped for its fill). Built on demand for the Galerkin levels.
+    fn boundary_classes(&self) -> Vec<HashMap<[i32; 3], CellClass>> {
+        if self.classes_built {
+            return self.hierarchy.iter().map(|l| l.boundary.clone()).collect();
+        }
+        let dim = self.geometry.dimension.clamp(1, 3);
+        let mut occupied = level1_classes(&self.geometry);
+        let mut out = Vec::with_capacity(self.hierarchy.len());
+        for (k, lv) in self.hierarchy.iter().enumerate() {
+            let index: HashMap<[i32; 3], u32> = lv
+                .coords
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (*c, i as u32))
+                .collect();
+            for c in &lv.coords {
+                occupied.remove(c);
+            }
+            out.push(border_classes(&index, &occupied, &lv.coords, dim));
+            if k + 1 < self.hierarchy.len() {
+                occupied = coarser_classes(&occupied);
+            }
+        }
+        out
+    }
+}
+
+/// The cell of the next coarser level holding cell `c` (2 cells per axis merge).
+fn up(c: &[i32; 3]) -> [i32; 3] {
+    [c[0] >> 1, c[1] >> 1, c[2] >> 1]
+}
+
+/// Occupied non-fluid level-1 cells and their classes, from the geometry. The cell lists
+/// hold one entry per particle in Morton order, so a cell's particles are one run: one map
+/// operation per run (about 0.9 M wall particles at 1 M fluid).
+fn level1_classes(g: &CellGeometry) -> HashMap<[i32; 3], CellClass> {
+    let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::default();
+    for run in g.wall_cells.chunk_by(|a, b| a == b) {
+        occupied.insert(run[0], CellClass::Wall);
+    }
+    for run in g.free_surface_cells.chunk_by(|a, b| a == b) {
+        occupied.insert(run[0], CellClass::FreeSurface); // fluid wins over wall
+    }
+    occupied
+}
+
+/// The occupied non-fluid cells of the next coarser level, from this level's.
+fn coarser_classes(occupied: &HashMap<[i32; 3], CellClass>) -> HashMap<[i32; 3], CellClass> {
+    let mut next: HashMap<[i32; 3], CellClass> = HashMap::default();
+    for (c, class) in occupied.iter() {
+        let e = next.entry(up(c)).or_insert(CellClass::Empty);
+        *e = merge_class(*e, *class);
+    }
+    next
 }
 
 /// The cycle on `levels[0]` (the rest are coarser): smooth from zero, `gamma` coarse
@@ -1015,10 +1088,11 @@ impl Preconditioner for MultigridPreconditioner {
         let mut size = self.geometry.cell_size_m;
         self.hierarchy
             .iter()
-            .map(|lv| {
+            .zip(self.boundary_classes())
+            .map(|(lv, boundary)| {
                 let mut cells: Vec<([i32; 3], CellClass)> =
                     lv.coords.iter().map(|c| (*c, CellClass::Fluid)).collect();
-                cells.extend(lv.boundary.iter().map(|(c, k)| (*c, *k)));
+                cells.extend(boundary.iter().map(|(c, k)| (*c, *k)));
                 // HashMap order is arbitrary: sort so the output is reproducible.
                 cells.sort_unstable_by_key(|(c, _)| *c);
                 let view = super::CellLevelView {
