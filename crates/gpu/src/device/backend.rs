@@ -427,19 +427,6 @@ impl ComputeBackend for WgpuBackend {
             (per.period_m[2] as f32).to_bits(),
             (cell_m as f32).to_bits(),
         ];
-        // How far the grid's cells overhang one period, per periodic axis (0 where the grid
-        // spans it exactly): an image cell's corner is shifted by it.
-        let g: Vec<u32> = g
-            .into_iter()
-            .chain((0..3).map(|k| {
-                let over = if per.axes[k] {
-                    grid.dims[k] as f64 * cell_m - per.period_m[k]
-                } else {
-                    0.0
-                };
-                (over as f32).to_bits()
-            }))
-            .collect();
         let tg = self.temp("grid", &g);
         let counts = self.temp("neighbour counts", &vec![0u32; n]);
         let r2 = (radius_m * radius_m) as f32;

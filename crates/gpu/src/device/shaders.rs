@@ -367,13 +367,13 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// Neighbour count or fill (prm.a = 0: count, 1: fill at `start`). Each position is relative
 /// to the lower corner of its own cell (`cell[i]`), and a pair's separation is rebuilt as
 /// (cell i's corner - the corner of the neighbour cell's image) + (offset i - offset j): the
-/// corners' difference is -1, 0 or 1 cell (and on a periodic axis the image's shift by the
-/// grid's overhang W = dims * cell - period), so f32 keeps about 1e-7 of a cell, where
-/// coordinates relative to the grid origin kept 1e-7 of the grid. Cell ranges are (first,
+/// corners' difference is -1, 0 or 1 cell (a periodic grid spans exactly one period, so an
+/// image cell's corner is its unwrapped coordinate times the cell size), so f32 keeps about
+/// 1e-7 of a cell, where coordinates relative to the grid origin kept 1e-7 of the grid. Cell ranges are (first,
 /// end) pairs of the cell-sorted particles. The fill runs over particle blocks whose lists
 /// fit one binding: thread t handles particle t + prm.c and writes at start[i] -
 /// start[prm.c] of the block's output. prm.b = dimension, prm.f0 = radius^2; `grid` holds
-/// dims[3], periodic flags[3] and, as f32 bits, the periods[3], the cell size and W[3].
+/// dims[3], periodic flags[3] and, as f32 bits, the periods[3] and the cell size.
 pub const NEIGHBOURS: KernelSource = KernelSource {
     name: "neighbours",
     body: r#"
@@ -397,7 +397,6 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
         let per = vec3<bool>(grid[3] != 0u, grid[4] != 0u, grid[5] != 0u);
         let len = vec3<f32>(bitcast<f32>(grid[6]), bitcast<f32>(grid[7]), bitcast<f32>(grid[8]));
         let cs = bitcast<f32>(grid[9]);
-        let over = vec3<f32>(bitcast<f32>(grid[10]), bitcast<f32>(grid[11]), bitcast<f32>(grid[12]));
         let ci = i32(cell[i]);
         let c = vec3<i32>(ci % dims.x, (ci / dims.x) % dims.y, ci / (dims.x * dims.y));
         var lo = vec3<i32>(0, 0, 0);
@@ -422,11 +421,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
                     let lin = u32(wc.x + dims.x * (wc.y + dims.y * wc.z));
                     let rg = ranges[lin];
                     if (rg.x < rg.y) {
-                        // The image of a cell wrapped from below (u < 0) sits one period
-                        // lower: its particles' corner is u * cell + W from the origin.
-                        let shift = vec3<f32>(select(vec3<i32>(0), vec3<i32>(1), u < vec3<i32>(0)))
-                            - vec3<f32>(select(vec3<i32>(0), vec3<i32>(1), u >= dims));
-                        let base = vec3<f32>(c - u) * cs - shift * over;
+                        let base = vec3<f32>(c - u) * cs;
                         var at = nr;
                         while (at > 0u && rs[at - 1u].x > rg.x) {
                             rs[at] = rs[at - 1u];
