@@ -6,7 +6,7 @@
 mod common;
 use isph::driver::{run_case, RunOptions};
 use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
-use isph::gpu::device::SpmvLayout;
+use isph::gpu::device::{DeviceOperator, SpmvLayout};
 use isph::gpu::{CpuBackend, GpuContext};
 use isph::prelude::*;
 use isph::sim_core::case::{CellOperator, GpuOptions, MgCycle, MgShape, StagePlace};
@@ -37,12 +37,21 @@ fn frozen(
     overrides: &[&str],
     steps: usize,
 ) -> (CsrMatrix, Vec<f64>, isph::systems::solver::CellGeometry) {
-    let mut sim = Simulation::new(&common::load_case("dam_break_2d.ron", overrides));
+    frozen_case::<DVec2>("dam_break_2d.ron", overrides, steps)
+}
+
+/// The PPE system and cells of a case after `steps` CPU steps.
+fn frozen_case<V: Vector>(
+    case: &str,
+    overrides: &[&str],
+    steps: usize,
+) -> (CsrMatrix, Vec<f64>, isph::systems::solver::CellGeometry) {
+    let mut sim = Simulation::new(&common::load_case(case, overrides));
     for _ in 0..steps {
         sim.step().expect("step");
     }
     let ppe = sim.world.resource::<PpeSystem>();
-    let arrays = sim.arrays::<DVec2>();
+    let arrays = sim.arrays::<V>();
     let grid = &sim.world.resource::<GridIndex>().grid;
     (
         ppe.matrix.clone(),
@@ -148,6 +157,155 @@ fn device_mgcg_solves_the_dam_break_ppe_like_the_cpu() {
             info.iterations,
             info_cpu.iterations
         );
+    }
+}
+
+/// The multigrid's level-1 Galerkin product R A R^T taken on the device (kernel
+/// `galerkin_level1`, `gpu.galerkin: Device`) is the host's f64 product to f32 rounding: on
+/// the 2D and 3D dam breaks and the periodic Taylor-Green box (cells that neighbour across
+/// the boundary), with the matrix in one binding and split into row blocks, every
+/// row has the host's columns and each entry is within 1e-5 of the sum of the magnitudes it
+/// adds (R |A| R^T). The coarser levels come out the same size, and the solve with this
+/// hierarchy (which uploads neither the matrix nor the cell maps again) meets the f64
+/// tolerance within a sync batch per pass of the host product's iterations. A scheduled GPU
+/// run takes the product on the device at every solve, from the matrix the device formed,
+/// unless `gpu.galerkin: Host`, and iterates as with the host's product.
+#[test]
+fn the_level1_galerkin_product_on_the_device_is_the_hosts() {
+    let Some(ctx) = device() else { return };
+    let (op, cycle, shape) = VARIANTS[0];
+    let tol = 1e-8;
+    // The periodic box's cells wrap: a neighbour across the boundary lies dims - 1 away.
+    let systems = [
+        ("2D", frozen(&[], 30), false),
+        (
+            "3D",
+            frozen_case::<DVec3>("dam_break_3d.ron", &[], 4),
+            false,
+        ),
+        (
+            "periodic 2D",
+            frozen_case::<DVec2>("taylor_green_2d.ron", &["spacing_m=0.04"], 2),
+            true,
+        ),
+    ];
+    for (name, (a, b, cells), closed) in &systems {
+        let setup = |m: &CsrMatrix| {
+            let mut mg = multigrid(op, cycle, shape);
+            mg.set_geometry(cells.clone());
+            mg.setup(m);
+            mg
+        };
+        let host = setup(a);
+        let mut magnitudes = a.clone();
+        magnitudes.val.iter_mut().for_each(|v| *v = v.abs());
+        let bound = setup(&magnitudes);
+        let (h1, m1) = (host.level_operator(0), bound.level_operator(0));
+        let mut pcg_host = DevicePcg::new(ctx.clone());
+        pcg_host.galerkin_on_device = false;
+        pcg_host.closed_domain = *closed;
+        let mut x_host = vec![0.0; a.rows];
+        let pre = DevicePreconditioner::Multigrid(host.export_device().expect("hierarchy"));
+        let info_host = pcg_host
+            .solve(a, b, &mut x_host, &pre, tol, 1000)
+            .expect("device MGCG, host product");
+        for blocks in [None, Some(a.nnz() / 3)] {
+            let mut pcg = DevicePcg::new(ctx.clone());
+            pcg.operator = DeviceOperator::Assembled;
+            pcg.closed_domain = *closed;
+            pcg.a0.max_block_nonzeros = blocks;
+            let mut dev = multigrid(op, cycle, shape);
+            dev.set_geometry(cells.clone());
+            dev.setup_with_level1(a, &mut |parent, start, child, coords| {
+                pcg.level1_galerkin(a, parent, start, child, coords)
+                    .expect("device product")
+            });
+            assert_eq!(
+                pcg.level1_products, 1,
+                "{name} {blocks:?}: taken on the host"
+            );
+            if blocks.is_some() {
+                assert!(pcg.a0.block_count() >= 3, "{} blocks", pcg.a0.block_count());
+            }
+            let d1 = dev.level_operator(0);
+            assert_eq!(d1.row_start, h1.row_start, "{name}: row lengths");
+            assert_eq!(d1.col, h1.col, "{name}: columns");
+            let worst = d1
+                .val
+                .iter()
+                .zip(&h1.val)
+                .zip(&m1.val)
+                .map(|((d, h), m)| (d - h).abs() / m)
+                .fold(0.0f64, f64::max);
+            println!(
+                "{name}, {} blocks: {} cells, worst |A1_dev - A1_host| / (R|A|R^T) = {worst:.1e}",
+                pcg.a0.block_count(),
+                d1.rows
+            );
+            assert!(
+                worst < 1e-5,
+                "{name}: entry off by {worst:.1e} of its magnitudes"
+            );
+            assert_eq!(dev.level_sizes(), host.level_sizes(), "{name}");
+            let pre = DevicePreconditioner::Multigrid(dev.export_device().expect("hierarchy"));
+            let mut x = vec![0.0; a.rows];
+            let info = pcg
+                .solve(a, b, &mut x, &pre, tol, 1000)
+                .expect("device MGCG, device product");
+            let diff: Vec<f64> = x.iter().zip(&x_host).map(|(p, q)| p - q).collect();
+            let rel = norm(&diff) / norm(&x_host);
+            println!(
+                "  {} iterations ({} with the host's product), |x - x_host| / |x_host| = {rel:.1e}",
+                info.iterations, info_host.iterations
+            );
+            assert!(
+                info.relative_residual <= tol,
+                "{name}: {:.1e}",
+                info.relative_residual
+            );
+            assert!(rel < 1e-7, "{name}: solutions differ by {rel:.1e}");
+            assert!(
+                info.iterations.abs_diff(info_host.iterations) <= 4 * info.refinement_passes,
+                "{name}: {} iterations against {}",
+                info.iterations,
+                info_host.iterations
+            );
+        }
+    }
+    // Scheduled: the default operator forms the matrix on the device, and the product reads it.
+    let steps = 4;
+    let run = |galerkin: &str| {
+        let case = common::load_case(
+            "dam_break_2d.ron",
+            &[
+                "spacing_m=0.00584",
+                "backend=Gpu",
+                &format!("gpu.galerkin={galerkin}"),
+            ],
+        );
+        let mut sim = Simulation::new(&case);
+        let mut iterations = Vec::new();
+        for _ in 0..steps {
+            sim.step().expect("step");
+            iterations.push(sim.world.resource::<SolverStats>().last_iterations);
+        }
+        let solver = &sim
+            .world
+            .resource::<isph::systems::pressure_solve::PressureSolverRes>()
+            .0;
+        assert!(
+            solver.name().contains("device-assembled"),
+            "{}",
+            solver.name()
+        );
+        (solver.device_level1_products(), iterations)
+    };
+    let (on_device, it_device) = run("Device");
+    let (on_host, it_host) = run("Host");
+    println!("scheduled: iterations {it_device:?} (host product: {it_host:?})");
+    assert_eq!((on_device, on_host), (steps, 0));
+    for (d, h) in it_device.iter().zip(&it_host) {
+        assert!(d.abs_diff(*h) <= 4, "{it_device:?} against {it_host:?}");
     }
 }
 

@@ -416,10 +416,17 @@ pub struct GpuOptions {
     /// formed from the device's sums and the density.
     #[serde(default)]
     pub ppe_assembly: StagePlace,
+    /// Where the multigrid set-up takes its level-1 Galerkin product R A R^T (the largest
+    /// part of the set-up) under the GPU backend: on the device from its f32 copy of the
+    /// matrix (kernel `galerkin_level1`; summed in f32 in the host's order), or on the host
+    /// in f64. The coarser levels' products stay on the host. The device needs a CSR matrix
+    /// of its own: with `operator: MatrixFree` or `spmv: SlicedEll` the host takes it.
+    #[serde(default)]
+    pub galerkin: StagePlace,
 }
 
 /// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
-/// `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly`).
+/// `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly`, `gpu.galerkin`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum StagePlace {
     /// On the device, in f32 with positions and the differenced fields split into two f32

@@ -137,6 +137,8 @@ impl Simulation {
                 let mut solver = solver::device::DeviceSolver::from_choice(ctx, &case.solver);
                 solver.pcg.spmv_layout = case.gpu.spmv;
                 solver.pcg.operator = case.gpu.operator;
+                solver.pcg.galerkin_on_device =
+                    case.gpu.galerkin == sim_core::case::StagePlace::Device;
                 Box::new(solver)
             }
             None => solver::solver_from_choice(&case.solver),

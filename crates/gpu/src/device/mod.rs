@@ -738,6 +738,56 @@ impl DeviceMatrix {
             .collect()
     }
 
+    /// The launches of the level-1 Galerkin product (kernel `galerkin_level1`) of this CSR
+    /// matrix, one per row block, into `out` (`shaders::GALERKIN_WIDTH` slots of two words
+    /// per coarse row): `parent` is the cell of each row, `child_start` and `child` each
+    /// cell's rows, `cell` each cell's three coordinates. None for the sliced layout (no
+    /// row starts to read).
+    pub fn galerkin_level1(
+        &self,
+        ctx: &GpuContext,
+        cells: usize,
+        [parent, child_start, child, cell]: [View<'_>; 4],
+        out: View<'_>,
+    ) -> Option<Vec<(Launch, wgpu::Buffer)>> {
+        if self.layout == SpmvLayout::SlicedEll {
+            return None;
+        }
+        // 64 threads per workgroup (see the kernel), folded into two axes as `groups_for`.
+        let g = cells.max(1).div_ceil(64) as u64;
+        let groups = if g <= MAX_GROUPS_X as u64 {
+            (g as u32, 1)
+        } else {
+            (MAX_GROUPS_X, g.div_ceil(MAX_GROUPS_X as u64) as u32)
+        };
+        let launches = self.blocks[..self.block_count]
+            .iter()
+            .enumerate()
+            .map(|(k, b)| {
+                Launch::with_groups(
+                    ctx,
+                    "galerkin_level1",
+                    Params::n(cells)
+                        .with_a(b.row0 as u32)
+                        .with_b(b.rows as u32)
+                        .with_c(u32::from(k == 0)),
+                    &[
+                        b.rs.view(),
+                        b.col.view(),
+                        b.val.view(),
+                        parent,
+                        child_start,
+                        child,
+                        cell,
+                        out,
+                    ],
+                    groups,
+                )
+            })
+            .collect();
+        Some(launches)
+    }
+
     pub fn bytes(&self) -> usize {
         self.blocks
             .iter()

@@ -193,6 +193,19 @@ pub struct DevicePcg {
     particles_list_uploaded: bool,
     /// That upload included the positions (no resident records were given).
     particles_positions_uploaded: bool,
+    /// Take the multigrid's level-1 Galerkin product on the device
+    /// ([`DevicePcg::level1_galerkin`]; the case's `gpu.galerkin`).
+    pub galerkin_on_device: bool,
+    /// Level-1 products `level1_galerkin` has taken on the device.
+    pub level1_products: usize,
+    /// (rows, nonzeros) of the matrix `level1_galerkin` uploaded under `Assembled`: the
+    /// solve that follows does not upload it again.
+    a0_ready: Option<(usize, usize)>,
+    /// (unknowns, cells) of the level-1 cell maps `level1_galerkin` uploaded.
+    cells_ready: Option<(usize, usize)>,
+    /// Level-1 cell coordinates, and the product's slots, for `level1_galerkin`.
+    a1_cells: DeviceArray,
+    a1: DeviceArray,
     d0: DeviceArray,
     parent0: DeviceArray,
     cs0: DeviceArray,
@@ -225,6 +238,12 @@ impl DevicePcg {
             particles_upload_s: 0.0,
             particles_list_uploaded: false,
             particles_positions_uploaded: false,
+            galerkin_on_device: true,
+            level1_products: 0,
+            a0_ready: None,
+            cells_ready: None,
+            a1_cells: DeviceArray::new("level-1 cell coordinates"),
+            a1: DeviceArray::new("level-1 product slots"),
             d0: DeviceArray::new("inverse diagonal"),
             parent0: DeviceArray::new("particle cells"),
             cs0: DeviceArray::new("cell particle starts"),
@@ -313,6 +332,8 @@ impl DevicePcg {
                 &self.sc,
                 &self.hist,
                 &self.coarse_inverse,
+                &self.a1_cells,
+                &self.a1,
             ]
             .iter()
             .map(|a| a.bytes())
@@ -455,6 +476,120 @@ impl DevicePcg {
         Ok(z.into_iter().map(|v| v as f64).collect())
     }
 
+    /// The multigrid's level-1 operator A1 = R A0 R^T taken on the device from its copy of
+    /// the particle matrix (kernel `galerkin_level1`; the host's product is the largest part
+    /// of the set-up at 1 M particles), for the multigrid set-up (`systems::solver::mgcg`):
+    /// `parent0`
+    /// is the level-1 cell of each unknown, `child_start0` and `child0` each cell's
+    /// unknowns. The entries are summed in f32 in the host's order, and come back as f64.
+    ///
+    /// Under `Assembled` it uploads `a` here, and the solve of the same system that follows
+    /// does not upload it again; under `DeviceAssembled` it reads the matrix
+    /// [`DevicePcg::set_particles`] formed. The cell maps stay on the device for the solve.
+    /// `Ok(None)` where the host must take the product: `galerkin_on_device` off, the
+    /// matrix-free operator or the sliced layout (no CSR matrix on the device), an adapter
+    /// without the kernel, or a cell whose particles reach cells that are not its neighbours.
+    pub fn level1_galerkin(
+        &mut self,
+        a: &CsrMatrix,
+        parent0: &[u32],
+        child_start0: &[usize],
+        child0: &[u32],
+        cell_coords: &[[i32; 3]],
+    ) -> Result<Option<CsrMatrix>, GpuError> {
+        use shaders::{GALERKIN_EMPTY, GALERKIN_OVERFLOW, GALERKIN_WIDTH as W};
+        let ctx = self.ctx.clone();
+        let n = a.rows;
+        let cells = child_start0.len().saturating_sub(1);
+        if !self.galerkin_on_device
+            || !ctx.has_kernel("galerkin_level1")
+            || self.spmv_layout == SpmvLayout::SlicedEll
+            || parent0.len() != n
+            || cell_coords.len() != cells
+            || cells == 0
+        {
+            return Ok(None);
+        }
+        match self.resolved_operator() {
+            DeviceOperator::MatrixFree => return Ok(None),
+            DeviceOperator::DeviceAssembled => {
+                if !self.particles_fresh || self.matrix_free.rows() != n {
+                    return Ok(None); // the solve reports the missing particles
+                }
+            }
+            DeviceOperator::Auto | DeviceOperator::Assembled => {
+                self.a0.layout = self.spmv_layout;
+                self.a0.upload(&ctx, a)?;
+                self.a0_ready = Some((n, a.nnz()));
+            }
+        }
+        self.parent0.upload(&ctx, parent0)?;
+        self.cs0.upload_usize(&ctx, child_start0)?;
+        self.ch0.upload(&ctx, child0)?;
+        self.cells_ready = Some((parent0.len(), child_start0.len()));
+        let flat: Vec<i32> = cell_coords.iter().flatten().copied().collect();
+        self.a1_cells.upload(&ctx, &flat)?;
+        self.a1.reserve(&ctx, 2 * cells * W)?;
+        let Some(launches) = self.a0.galerkin_level1(
+            &ctx,
+            cells,
+            [
+                self.parent0.view(),
+                self.cs0.view(),
+                self.ch0.view(),
+                self.a1_cells.view(),
+            ],
+            self.a1.view(),
+        ) else {
+            return Ok(None);
+        };
+        let (recorded, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            encode(&ctx, &mut pass, &recorded);
+        }
+        ctx.queue.submit([enc.finish()]);
+        let slots: Vec<[u32; 2]> = ctx
+            .read_words(self.a1.buffer(), 2 * cells * W)?
+            .chunks_exact(2)
+            .map(|w| [w[0], w[1]])
+            .collect();
+        if slots.chunks(W).any(|row| row[0][0] == GALERKIN_OVERFLOW) {
+            return Ok(None);
+        }
+        // Each row's slots in column order (the host product's order), as f64.
+        let rows: Vec<Vec<(u32, f64)>> = slots
+            .par_chunks(W)
+            .map(|row| {
+                let mut row: Vec<(u32, f64)> = row
+                    .iter()
+                    .filter(|e| e[0] != GALERKIN_EMPTY)
+                    .map(|e| (e[0], f32::from_bits(e[1]) as f64))
+                    .collect();
+                row.sort_unstable_by_key(|e| e.0);
+                row
+            })
+            .collect();
+        let mut m = CsrMatrix {
+            rows: cells,
+            row_start: Vec::with_capacity(cells + 1),
+            ..Default::default()
+        };
+        m.row_start.push(0);
+        for (r, row) in rows.into_iter().enumerate() {
+            let at = row.iter().position(|e| e.0 as usize == r);
+            m.diagonal_at.push(at.map_or(u32::MAX, |k| k as u32));
+            for (c, v) in row {
+                m.col.push(c);
+                m.val.push(v);
+            }
+            m.row_start.push(m.col.len());
+        }
+        self.level1_products += 1;
+        Ok(Some(m))
+    }
+
     fn upload(
         &mut self,
         a: &CsrMatrix,
@@ -465,8 +600,11 @@ impl DevicePcg {
         let n = a.rows;
         match self.resolved_operator() {
             DeviceOperator::Auto | DeviceOperator::Assembled => {
-                self.a0.layout = self.spmv_layout;
-                self.a0.upload(&ctx, a)?;
+                // `level1_galerkin` uploaded this system's matrix already.
+                if self.a0_ready.take() != Some((n, a.nnz())) {
+                    self.a0.layout = self.spmv_layout;
+                    self.a0.upload(&ctx, a)?;
+                }
             }
             DeviceOperator::MatrixFree | DeviceOperator::DeviceAssembled => {
                 if !self.particles_fresh || self.matrix_free.rows() != n {
@@ -518,9 +656,12 @@ impl DevicePcg {
         self.hist.reserve(&ctx, max_iter + 1)?;
         if let DevicePreconditioner::Multigrid(mg) = pre {
             self.t0.upload_f64(&ctx, &vec![0.0; n])?;
-            self.parent0.upload(&ctx, mg.parent0)?;
-            self.cs0.upload_usize(&ctx, mg.child_start0)?;
-            self.ch0.upload(&ctx, mg.child0)?;
+            // `level1_galerkin` uploaded the cell maps of this hierarchy already.
+            if self.cells_ready.take() != Some((mg.parent0.len(), mg.child_start0.len())) {
+                self.parent0.upload(&ctx, mg.parent0)?;
+                self.cs0.upload_usize(&ctx, mg.child_start0)?;
+                self.ch0.upload(&ctx, mg.child0)?;
+            }
             while self.levels.len() < mg.levels.len() {
                 self.levels.push(LevelBuffers::new());
             }

@@ -331,6 +331,109 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// Slots of a coarse row of the level-1 Galerkin product: a cell whose size is at least the
+/// support radius (the neighbour-search cells) couples to its 3^3 neighbours at most.
+pub const GALERKIN_WIDTH: usize = 27;
+/// Column word of an unused slot of a coarse row.
+pub const GALERKIN_EMPTY: u32 = 0xffff_ffff;
+/// Written to a coarse row's first column word when two of its columns' cells fell in one
+/// slot (cells that are not neighbours): the host then takes the product itself.
+pub const GALERKIN_OVERFLOW: u32 = 0xffff_fffe;
+
+/// Level-1 Galerkin product A1 = R A0 R^T for piecewise-constant aggregation (R sums a
+/// cell's particles): one thread per cell I sums A0's entries of its particles' rows into
+/// the slots of their columns' cells, A1[I, parent(j)] += A0[i, j], in the order of the
+/// children and of each row's entries (the host's order, `mgcg.rs` `galerkin`), so only the
+/// f32 rounding differs from the host's f64 product. A column's cell J has its slot from
+/// where it lies, J - I in {-1, 0, 1}^3 (a difference beyond 1 is the periodic image), so
+/// no slot is searched for; a run of columns in one cell is summed in a register. 64
+/// threads per workgroup, their slots in workgroup memory (a thread's own array, indexed by
+/// a variable, is spilled or turned into selects by some compilers). Out: 27 slots per row,
+/// (column, f32 bits), unused columns `GALERKIN_EMPTY`. A matrix in row blocks is taken one
+/// block per launch: `prm.a` the block's first row, `prm.b` its rows, and `prm.c` = 1 on the
+/// first block (the slots start empty; later blocks add to them).
+pub const GALERKIN_LEVEL1: KernelSource = KernelSource {
+    name: "galerkin_level1",
+    body: r#"
+@group(0) @binding(1) var<storage, read> row_start: array<u32>;
+@group(0) @binding(2) var<storage, read> col: array<u32>;
+@group(0) @binding(3) var<storage, read> vals: array<f32>;
+@group(0) @binding(4) var<storage, read> parent: array<u32>;
+@group(0) @binding(5) var<storage, read> child_start: array<u32>;
+@group(0) @binding(6) var<storage, read> child: array<u32>;
+@group(0) @binding(7) var<storage, read> cell: array<i32>;
+@group(0) @binding(8) var<storage, read_write> out: array<vec2<u32>>;
+const W: u32 = 27u;
+const EMPTY: u32 = 0xffffffffu;
+const OVERFLOW: u32 = 0xfffffffeu;
+// 64 threads x 27 slots x 8 bytes = 13.8 KB, inside WebGPU's 16 KB minimum.
+var<workgroup> cols: array<u32, 1728>;
+var<workgroup> sums: array<f32, 1728>;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
+        @builtin(local_invocation_index) l: u32) {
+    let i = g.x + g.y * nw.x * 64u;
+    if (i >= prm.n) { return; }
+    let c0 = child_start[i];
+    let c1 = child_start[i + 1u];
+    let r0 = prm.a;
+    let r1 = prm.a + prm.b;
+    // Children ascend: a cell with none in this block has nothing to add.
+    if (c0 == c1 || child[c1 - 1u] < r0 || child[c0] >= r1) {
+        if (prm.c == 1u) {
+            for (var s = 0u; s < W; s = s + 1u) { out[i * W + s] = vec2<u32>(EMPTY, 0u); }
+        }
+        return;
+    }
+    let base = l * W;
+    if (prm.c == 1u) {
+        for (var s = 0u; s < W; s = s + 1u) { cols[base + s] = EMPTY; sums[base + s] = 0.0; }
+    } else {
+        if (out[i * W].x == OVERFLOW) { return; }
+        for (var s = 0u; s < W; s = s + 1u) {
+            let e = out[i * W + s];
+            cols[base + s] = e.x;
+            sums[base + s] = bitcast<f32>(e.y);
+        }
+    }
+    let me = vec3<i32>(cell[3u * i], cell[3u * i + 1u], cell[3u * i + 2u]);
+    var last = EMPTY;
+    var at = 0u;
+    var run = 0.0;
+    for (var c = c0; c < c1; c = c + 1u) {
+        let r = child[c];
+        if (r < r0) { continue; }
+        if (r >= r1) { break; }
+        for (var k = row_start[r - r0]; k < row_start[r - r0 + 1u]; k = k + 1u) {
+            let p = parent[col[k]];
+            if (p == EMPTY) { continue; }
+            if (p != last) {
+                if (last != EMPTY) { sums[base + at] = run; }
+                let d = vec3<i32>(cell[3u * p], cell[3u * p + 1u], cell[3u * p + 2u]) - me;
+                let w = select(select(d, vec3<i32>(-1), d > vec3<i32>(1)), vec3<i32>(1), d < vec3<i32>(-1));
+                let s = u32((w.x + 1) * 9 + (w.y + 1) * 3 + (w.z + 1));
+                if (cols[base + s] != p) {
+                    if (cols[base + s] != EMPTY) {
+                        out[i * W] = vec2<u32>(OVERFLOW, 0u);
+                        return;
+                    }
+                    cols[base + s] = p;
+                }
+                last = p;
+                at = s;
+                run = sums[base + s];
+            }
+            run = run + vals[k];
+        }
+    }
+    if (last != EMPTY) { sums[base + at] = run; }
+    for (var s = 0u; s < W; s = s + 1u) {
+        out[i * W + s] = vec2<u32>(cols[base + s], bitcast<u32>(sums[base + s]));
+    }
+}
+"#,
+};
+
 /// Coarsest level: x = A^-1 b with the dense inverse (at most a few hundred cells).
 pub const DENSE_MATVEC: KernelSource = KernelSource {
     name: "dense_matvec",
@@ -1212,7 +1315,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 28] = [
+pub const ALL: [&KernelSource; 29] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1226,6 +1329,7 @@ pub const ALL: [&KernelSource; 28] = [
     &JACOBI_UPDATE,
     &RESTRICT,
     &PROLONG_ADD,
+    &GALERKIN_LEVEL1,
     &DENSE_MATVEC,
     &AXPY,
     &NEIGHBOURS,

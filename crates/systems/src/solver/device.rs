@@ -1,8 +1,9 @@
 //! The pressure solve on the GPU: the same CG and background-cell multigrid as the CPU
 //! solvers, run by [`gpu::device::pcg::DevicePcg`] with every iteration on the device.
 //! The hierarchy (cells, classes, Galerkin or re-discretised level operators) is built on
-//! the host by [`MultigridPreconditioner::setup`], exactly as for the CPU solve, and
-//! uploaded once per step with the matrix; the V-cycle, SpMV and reductions run on the
+//! the host by [`MultigridPreconditioner::setup_with_level1`] as for the CPU solve, except
+//! that the level-1 Galerkin product is taken on the device from its copy of the matrix
+//! (`gpu.galerkin`), and uploaded once per step with the matrix; the V-cycle, SpMV and reductions run on the
 //! device. f32 on the device, f64 refinement on the host (see `pcg.rs`).
 
 use super::{
@@ -85,11 +86,24 @@ impl PressureSolver for DeviceSolver {
     ) -> Result<SolveInfo, SolveError> {
         let mut info = SolveInfo::default();
         let setup = std::time::Instant::now();
+        let pcg = &mut self.pcg;
         let pre = match &mut self.method {
             DeviceMethod::Identity => DevicePreconditioner::Identity,
             DeviceMethod::Jacobi => DevicePreconditioner::Jacobi,
             DeviceMethod::Multigrid(m) => {
-                m.setup(a);
+                // The level-1 Galerkin product from the device's copy of the matrix, where
+                // the device holds one (`gpu.galerkin`); the coarser levels on the host.
+                let mut device_error = None;
+                m.setup_with_level1(a, &mut |parent, child_start, child, coords| {
+                    pcg.level1_galerkin(a, parent, child_start, child, coords)
+                        .unwrap_or_else(|e| {
+                            device_error = Some(e);
+                            None
+                        })
+                });
+                if let Some(e) = device_error {
+                    return Err(SolveError::Device(e.to_string()));
+                }
                 match m.export_device() {
                     Some(h) => DevicePreconditioner::Multigrid(h),
                     None => DevicePreconditioner::Jacobi,
@@ -149,6 +163,10 @@ impl PressureSolver for DeviceSolver {
             DeviceMethod::Multigrid(m) => m.hierarchy_bytes(),
             _ => 0,
         }
+    }
+
+    fn device_level1_products(&self) -> usize {
+        self.pcg.level1_products
     }
 
     fn wants_cells(&self) -> bool {

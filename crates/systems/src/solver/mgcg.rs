@@ -677,7 +677,7 @@ impl MultigridPreconditioner {
     /// alone, and the classes are found only when asked for ([`Self::level_class`], the
     /// recording's cell levels): the hash maps of the fills and the classes were about a
     /// fifth of the set-up at 1 M particles.
-    fn build_hierarchy(&mut self, a: &CsrMatrix) {
+    fn build_hierarchy(&mut self, a: &CsrMatrix, product: &mut Level1Product<'_>) {
         let g = &self.geometry;
         let dim = g.dimension.clamp(1, 3);
         let rediscretised = self.operator == CellOperator::Rediscretised;
@@ -722,7 +722,8 @@ impl MultigridPreconditioner {
         let mut op_galerkin = if rediscretised {
             None
         } else {
-            Some(galerkin(a, &parent0, &cs0, &c0))
+            let given = product(&parent0, &cs0, &c0, &coords).filter(|m| m.rows == coords.len());
+            Some(given.unwrap_or_else(|| galerkin(a, &parent0, &cs0, &c0)))
         };
         for level in 1..=self.levels {
             if coords.is_empty() {
@@ -976,6 +977,35 @@ fn children_of(parent: &[u32], n: usize) -> (Vec<usize>, Vec<u32>) {
     (start, child)
 }
 
+/// Takes the level-1 Galerkin product R A R^T elsewhere (the device solver's
+/// `DevicePcg::level1_galerkin`): given the level-1 cell of each unknown, each cell's
+/// unknowns and each cell's coordinates, the product, or None where the host must take it.
+pub type Level1Product<'a> =
+    dyn FnMut(&[u32], &[usize], &[u32], &[[i32; 3]]) -> Option<CsrMatrix> + 'a;
+
+impl MultigridPreconditioner {
+    /// [`Preconditioner::setup`], with the level-1 Galerkin product taken by `product`
+    /// where it gives one (the re-discretised operator takes no product).
+    pub fn setup_with_level1(&mut self, a: &CsrMatrix, product: &mut Level1Product<'_>) {
+        inverse_diagonal_into(a, &mut self.inv_diag0);
+        self.hierarchy.clear();
+        self.coarse_factor = None;
+        if self.geometry.cell_of_unknown.len() != a.rows || a.rows == 0 {
+            return; // no geometry: M = D^-1 (Jacobi)
+        }
+        self.build_hierarchy(a, product);
+        let Some(coarsest) = self.hierarchy.last() else {
+            return; // no cell is full enough: M = D^-1
+        };
+        if coarsest.a.rows <= self.direct_solve_max.max(1) {
+            self.coarse_factor = cholesky(&coarsest.a);
+        }
+        if self.cycle == MgCycle::Multiplicative {
+            self.t0.resize(a.rows, 0.0);
+        }
+    }
+}
+
 impl Preconditioner for MultigridPreconditioner {
     fn name(&self) -> &'static str {
         match (self.operator, self.cycle) {
@@ -997,22 +1027,7 @@ impl Preconditioner for MultigridPreconditioner {
     }
 
     fn setup(&mut self, a: &CsrMatrix) {
-        inverse_diagonal_into(a, &mut self.inv_diag0);
-        self.hierarchy.clear();
-        self.coarse_factor = None;
-        if self.geometry.cell_of_unknown.len() != a.rows || a.rows == 0 {
-            return; // no geometry: M = D^-1 (Jacobi)
-        }
-        self.build_hierarchy(a);
-        let Some(coarsest) = self.hierarchy.last() else {
-            return; // no cell is full enough: M = D^-1
-        };
-        if coarsest.a.rows <= self.direct_solve_max.max(1) {
-            self.coarse_factor = cholesky(&coarsest.a);
-        }
-        if self.cycle == MgCycle::Multiplicative {
-            self.t0.resize(a.rows, 0.0);
-        }
+        self.setup_with_level1(a, &mut |_, _, _, _| None);
     }
 
     fn apply(&mut self, a: &CsrMatrix, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend) {

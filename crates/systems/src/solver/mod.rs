@@ -8,7 +8,7 @@ pub mod device;
 pub mod mgcg;
 
 pub use cg::{ConjugateGradient, IdentityPreconditioner, JacobiPreconditioner};
-pub use mgcg::{CellClass, MultigridPreconditioner};
+pub use mgcg::{CellClass, Level1Product, MultigridPreconditioner};
 
 use gpu::ComputeBackend;
 use sim_core::case::SolverChoice;
@@ -121,6 +121,11 @@ pub trait PressureSolver: Send + Sync {
     }
     /// Bytes of that held by a multigrid hierarchy (0 without one).
     fn hierarchy_bytes(&self) -> usize {
+        0
+    }
+    /// Solves whose multigrid took its level-1 Galerkin product on the device (0 for host
+    /// solvers; see `gpu.galerkin`).
+    fn device_level1_products(&self) -> usize {
         0
     }
     /// Whether the solver uses the background cells (geometric multigrid).
