@@ -131,7 +131,8 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         // Over warm-up and timed steps alike.
         let solves = stats.solves.max(1) as f64;
         print!(
-            " solve: upload {:.1}ms device {:.1}ms host-refine {:.1}ms passes {:.1} |",
+            " solve: set-up {:.1}ms upload {:.1}ms device {:.1}ms host-refine {:.1}ms passes {:.1} |",
+            1e3 * stats.preconditioner_setup_s / solves,
             1e3 * stats.device_upload_s / solves,
             1e3 * stats.device_iterate_s / solves,
             1e3 * stats.host_refinement_s / solves,
