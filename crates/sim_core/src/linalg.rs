@@ -27,6 +27,31 @@ impl PartialEq for CsrMatrix {
 }
 
 impl CsrMatrix {
+    /// A matrix from its rows, each a list of (column, value) in ascending column order,
+    /// with the diagonal hint of every row that holds its diagonal.
+    pub fn from_rows(rows: Vec<Vec<(u32, f64)>>) -> CsrMatrix {
+        let mut m = CsrMatrix {
+            rows: rows.len(),
+            row_start: Vec::with_capacity(rows.len() + 1),
+            ..Default::default()
+        };
+        m.row_start.push(0);
+        let nnz = rows.iter().map(|r| r.len()).sum();
+        m.col.reserve(nnz);
+        m.val.reserve(nnz);
+        m.diagonal_at.reserve(m.rows);
+        for (r, row) in rows.into_iter().enumerate() {
+            let at = row.iter().position(|e| e.0 as usize == r);
+            m.diagonal_at.push(at.map_or(u32::MAX, |k| k as u32));
+            for (c, v) in row {
+                m.col.push(c);
+                m.val.push(v);
+            }
+            m.row_start.push(m.col.len());
+        }
+        m
+    }
+
     pub fn nnz(&self) -> usize {
         self.val.len()
     }

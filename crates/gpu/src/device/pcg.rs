@@ -571,23 +571,8 @@ impl DevicePcg {
                 row
             })
             .collect();
-        let mut m = CsrMatrix {
-            rows: cells,
-            row_start: Vec::with_capacity(cells + 1),
-            ..Default::default()
-        };
-        m.row_start.push(0);
-        for (r, row) in rows.into_iter().enumerate() {
-            let at = row.iter().position(|e| e.0 as usize == r);
-            m.diagonal_at.push(at.map_or(u32::MAX, |k| k as u32));
-            for (c, v) in row {
-                m.col.push(c);
-                m.val.push(v);
-            }
-            m.row_start.push(m.col.len());
-        }
         self.level1_products += 1;
-        Ok(Some(m))
+        Ok(Some(CsrMatrix::from_rows(rows)))
     }
 
     fn upload(

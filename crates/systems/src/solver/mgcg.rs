@@ -416,30 +416,7 @@ fn galerkin_by(
             },
         )
         .collect();
-    csr_from_rows(rows)
-}
-
-fn csr_from_rows(rows: Vec<Vec<(u32, f64)>>) -> CsrMatrix {
-    let mut m = CsrMatrix {
-        rows: rows.len(),
-        row_start: Vec::with_capacity(rows.len() + 1),
-        ..Default::default()
-    };
-    m.row_start.push(0);
-    let nnz = rows.iter().map(|r| r.len()).sum();
-    m.col.reserve(nnz);
-    m.val.reserve(nnz);
-    m.diagonal_at.reserve(m.rows);
-    for (r, row) in rows.into_iter().enumerate() {
-        let at = row.iter().position(|e| e.0 as usize == r);
-        m.diagonal_at.push(at.map_or(u32::MAX, |k| k as u32));
-        for (c, v) in row {
-            m.col.push(c);
-            m.val.push(v);
-        }
-        m.row_start.push(m.col.len());
-    }
-    m
+    CsrMatrix::from_rows(rows)
 }
 
 /// Faces of a cell: the 2d axis neighbours.
@@ -505,7 +482,7 @@ fn finite_difference(
             row
         })
         .collect();
-    csr_from_rows(rows)
+    CsrMatrix::from_rows(rows)
 }
 
 /// Class of a coarse non-fluid cell from its children: a free-surface child makes it
@@ -1158,7 +1135,7 @@ mod tests {
                 row.reverse();
             }
         }
-        csr_from_rows(rows)
+        CsrMatrix::from_rows(rows)
     }
 
     /// R A R^T entry by entry, as a dense matrix.
