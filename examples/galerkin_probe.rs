@@ -1,6 +1,8 @@
-//! Times the multigrid's level-1 Galerkin product R A R^T on the host (f64, rayon) and on
-//! the device (kernel `galerkin_level1`, `gpu.galerkin: Device`) for the PPE of the 3D dam
-//! break after one CPU step, alternating the two, and checks that they agree.
+//! Times the multigrid's set-up with its level-1 Galerkin product R A R^T on the host (f64,
+//! rayon) and on the device (kernel `galerkin_level1`, `gpu.galerkin: Device`), the latter
+//! with and without D0^-1 left to the device (kernel `inverse_diagonal`, taken by the
+//! solve's upload), for the PPE of the 3D dam break after one CPU step, alternating them,
+//! and checks that the products agree.
 //!
 //! `cargo run --release --example galerkin_probe -- [spacing_m] [repeats]`
 //! (0.00146 m: about 1 M fluid particles; the default 0.0073 m: 8,000).
@@ -39,7 +41,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut host = MultigridPreconditioner::new(6, 2, 2);
     host.set_geometry(cells.clone());
     let mut dev = MultigridPreconditioner::new(6, 2, 2);
-    dev.set_geometry(cells);
+    dev.set_geometry(cells.clone());
+    let mut dev_diag = MultigridPreconditioner::new(6, 2, 2);
+    dev_diag.set_geometry(cells);
+    dev_diag.set_inverse_diagonal_on_device(true);
     // The matrix upload alone: under `Assembled` the product uploads it (and the solve
     // then does not); under `DeviceAssembled` the device formed it already.
     let t = Instant::now();
@@ -62,6 +67,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             m
         });
         let dev_s = t.elapsed().as_secs_f64();
+        let mut diag_product_s = 0.0;
+        let t = Instant::now();
+        dev_diag.setup_with_level1(&a, &mut |parent, start, child, coords| {
+            let tp = Instant::now();
+            let m = pcg
+                .level1_galerkin(&a, parent, start, child, coords)
+                .expect("device product");
+            diag_product_s = tp.elapsed().as_secs_f64();
+            m
+        });
+        let diag_host_s = t.elapsed().as_secs_f64() - diag_product_s;
         let (h1, d1) = (host.level_operator(0), dev.level_operator(0));
         let worst = h1
             .val
@@ -75,7 +91,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "set-up with the host product {host_s:.3} s; with the device product {dev_s:.3} s, \
              of which the host's part {:.3} s and the device call {product_s:.3} s (the \
              matrix upload {upload_s:.3} s, the kernel and the readback {:.3} s); {} cells, \
-             worst entry {worst:.1e} of the largest",
+             worst entry {worst:.1e} of the largest; with D0^-1 on the device too, the \
+             host's part {diag_host_s:.3} s",
             dev_s - product_s,
             product_s - upload_s,
             d1.rows

@@ -309,6 +309,57 @@ fn the_level1_galerkin_product_on_the_device_is_the_hosts() {
     }
 }
 
+/// The multigrid's particle-level inverse diagonal taken on the device from its copy of the
+/// matrix (kernel `inverse_diagonal`; the set-up then skips it) gives the cycle of the
+/// host's D0^-1 to f32 rounding, on the 2D and 3D dam breaks, the matrix whole and in row
+/// blocks; where the device holds no CSR matrix (the sliced layout) the solve says so.
+#[test]
+fn the_device_inverse_diagonal_gives_the_hosts_cycle() {
+    let Some(ctx) = device() else { return };
+    let (op, cycle, shape) = VARIANTS[0];
+    let systems = [
+        ("2D", frozen(&[], 30)),
+        ("3D", frozen_case::<DVec3>("dam_break_3d.ron", &[], 4)),
+    ];
+    for (name, (a, b, cells)) in &systems {
+        let setup = |on_device: bool| {
+            let mut mg = multigrid(op, cycle, shape);
+            mg.set_geometry(cells.clone());
+            mg.set_inverse_diagonal_on_device(on_device);
+            mg.setup(a);
+            mg
+        };
+        let (host, dev) = (setup(false), setup(true));
+        assert!(dev.export_device().expect("hierarchy").inv_diag0.is_empty());
+        for blocks in [None, Some(a.nnz() / 3)] {
+            let mut pcg = DevicePcg::new(ctx.clone());
+            pcg.operator = DeviceOperator::Assembled;
+            pcg.a0.max_block_nonzeros = blocks;
+            assert!(pcg.inverts_diagonal());
+            let pre = DevicePreconditioner::Multigrid(host.export_device().expect("hierarchy"));
+            let z_host = pcg.apply_preconditioner(a, &pre, b).expect("host D0^-1");
+            let pre = DevicePreconditioner::Multigrid(dev.export_device().expect("hierarchy"));
+            let z_dev = pcg.apply_preconditioner(a, &pre, b).expect("device D0^-1");
+            let diff: Vec<f64> = z_dev.iter().zip(&z_host).map(|(x, y)| x - y).collect();
+            let rel = norm(&diff) / norm(&z_host);
+            println!(
+                "{name}, {} blocks: |z_dev - z_host| / |z_host| = {rel:.1e}",
+                pcg.a0.block_count()
+            );
+            assert!(rel < 1e-6, "{name}: cycles differ by {rel:.1e}");
+        }
+        let mut sliced = DevicePcg::new(ctx.clone());
+        sliced.operator = DeviceOperator::Assembled;
+        sliced.spmv_layout = SpmvLayout::SlicedEll;
+        assert!(!sliced.inverts_diagonal());
+        let pre = DevicePreconditioner::Multigrid(dev.export_device().expect("hierarchy"));
+        let e = sliced
+            .apply_preconditioner(a, &pre, b)
+            .expect_err("no CSR matrix on the device");
+        assert!(e.to_string().contains("inverse diagonal"), "{e}");
+    }
+}
+
 /// The three device layouts of the matrix (`gpu.spmv`) give the same MGCG solve of a
 /// dam-break PPE: each meets 1e-8 in f64, within 1e-7 of the CSR solve's solution and
 /// within one sync batch per refinement pass of its iterations. The case key reaches the

@@ -738,6 +738,31 @@ impl DeviceMatrix {
             .collect()
     }
 
+    /// The launches of d = 1 / diag(A) (kernel `inverse_diagonal`; 0 where the diagonal is
+    /// not positive) of this CSR matrix, one per row block. None for the sliced layout.
+    pub fn inverse_diagonal(
+        &self,
+        ctx: &GpuContext,
+        d: View<'_>,
+    ) -> Option<Vec<(Launch, wgpu::Buffer)>> {
+        if self.layout == SpmvLayout::SlicedEll {
+            return None;
+        }
+        let launches = self.blocks[..self.block_count]
+            .iter()
+            .map(|b| {
+                Launch::over(
+                    ctx,
+                    "inverse_diagonal",
+                    Params::n(b.rows).with_c(b.row0 as u32),
+                    &[b.rs.view(), b.col.view(), b.val.view(), d],
+                    b.rows,
+                )
+            })
+            .collect();
+        Some(launches)
+    }
+
     /// The launches of the level-1 Galerkin product (kernel `galerkin_level1`) of this CSR
     /// matrix, one per row block, into `out` (`shaders::GALERKIN_WIDTH` slots of two words
     /// per coarse row): `parent` is the cell of each row, `child_start` and `child` each

@@ -56,7 +56,9 @@ pub struct DeviceLevel<'a> {
 pub struct DeviceMultigrid<'a> {
     pub levels: Vec<DeviceLevel<'a>>,
     /// The particle matrix's inverse diagonal as the multigrid set-up computed it (0 where
-    /// the diagonal is not positive), so that the upload does not compute it again.
+    /// the diagonal is not positive), so that the upload does not compute it again; empty
+    /// where the set-up left it to the device ([`DevicePcg::inverts_diagonal`]), which then
+    /// takes it from its copy of the matrix.
     pub inv_diag0: &'a [f64],
     /// Level-1 cell of each particle unknown, and the cells' particle lists.
     pub parent0: &'a [u32],
@@ -476,6 +478,15 @@ impl DevicePcg {
         Ok(z.into_iter().map(|v| v as f64).collect())
     }
 
+    /// Whether the solve can take the multigrid's particle-level inverse diagonal from the
+    /// device's CSR matrix (kernel `inverse_diagonal`), so that the set-up need not (a CSR
+    /// matrix on the device: not `MatrixFree`, not `SlicedEll`).
+    pub fn inverts_diagonal(&self) -> bool {
+        self.resolved_operator() != DeviceOperator::MatrixFree
+            && self.spmv_layout != SpmvLayout::SlicedEll
+            && self.ctx.has_kernel("inverse_diagonal")
+    }
+
     /// The multigrid's level-1 operator A1 = R A0 R^T taken on the device from its copy of
     /// the particle matrix (kernel `galerkin_level1`; the host's product is the largest part
     /// of the set-up at 1 M particles), for the multigrid set-up (`systems::solver::mgcg`):
@@ -543,13 +554,7 @@ impl DevicePcg {
         ) else {
             return Ok(None);
         };
-        let (recorded, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_compute_pass(&Default::default());
-            encode(&ctx, &mut pass, &recorded);
-        }
-        ctx.queue.submit([enc.finish()]);
+        submit_launches(&ctx, launches);
         let slots: Vec<[u32; 2]> = ctx
             .read_words(self.a1.buffer(), 2 * cells * W)?
             .chunks_exact(2)
@@ -605,6 +610,21 @@ impl DevicePcg {
         match pre {
             // The CPU multigrid's D0^-1 leaves zero rows at 0 (the CG's Jacobi uses 1); its
             // set-up has it already.
+            DevicePreconditioner::Multigrid(mg) if mg.inv_diag0.is_empty() => {
+                self.d0.reserve(&ctx, n)?;
+                let launches = self
+                    .inverts_diagonal()
+                    .then(|| self.a0.inverse_diagonal(&ctx, self.d0.view()))
+                    .flatten()
+                    .ok_or_else(|| {
+                        GpuError::Device(
+                            "the multigrid left its inverse diagonal to the device, which \
+                             holds no CSR matrix (operator MatrixFree or spmv SlicedEll)"
+                                .into(),
+                        )
+                    })?;
+                submit_launches(&ctx, launches);
+            }
             DevicePreconditioner::Multigrid(mg) => {
                 if mg.inv_diag0.len() != n {
                     return Err(GpuError::Device(format!(
@@ -1163,4 +1183,15 @@ pub fn dense_inverse_plus_constant(a: &CsrMatrix, c: f64) -> Option<Vec<f64>> {
         }
     }
     Some(inv)
+}
+
+/// Record `launches` into one compute pass and submit it (not waiting).
+fn submit_launches(ctx: &GpuContext, launches: Vec<(Launch, wgpu::Buffer)>) {
+    let (recorded, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        encode(ctx, &mut pass, &recorded);
+    }
+    ctx.queue.submit([enc.finish()]);
 }

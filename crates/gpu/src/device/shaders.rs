@@ -331,6 +331,29 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// The multigrid's particle-level inverse diagonal from the device's CSR matrix: d[r] =
+/// 1 / A_rr, 0 where A_rr <= 0 or the row has no diagonal entry (the CPU multigrid's rule).
+/// Row blocks as for `spmv` (`prm.c` the block's first row).
+pub const INVERSE_DIAGONAL: KernelSource = KernelSource {
+    name: "inverse_diagonal",
+    body: r#"
+@group(0) @binding(1) var<storage, read> row_start: array<u32>;
+@group(0) @binding(2) var<storage, read> col: array<u32>;
+@group(0) @binding(3) var<storage, read> vals: array<f32>;
+@group(0) @binding(4) var<storage, read_write> d: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let r = index(g, nw);
+    if (r >= prm.n) { return; }
+    var a = 0.0;
+    for (var k = row_start[r]; k < row_start[r + 1u]; k = k + 1u) {
+        if (col[k] == r + prm.c) { a = vals[k]; break; }
+    }
+    d[r + prm.c] = select(0.0, 1.0 / a, a > 0.0);
+}
+"#,
+};
+
 /// Slots of a coarse row of the level-1 Galerkin product: a cell whose size is at least the
 /// support radius (the neighbour-search cells) couples to its 3^3 neighbours at most.
 pub const GALERKIN_WIDTH: usize = 27;
@@ -1315,7 +1338,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 29] = [
+pub const ALL: [&KernelSource; 30] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1330,6 +1353,7 @@ pub const ALL: [&KernelSource; 29] = [
     &RESTRICT,
     &PROLONG_ADD,
     &GALERKIN_LEVEL1,
+    &INVERSE_DIAGONAL,
     &DENSE_MATVEC,
     &AXPY,
     &NEIGHBOURS,

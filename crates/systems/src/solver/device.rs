@@ -94,6 +94,7 @@ impl PressureSolver for DeviceSolver {
                 // The level-1 Galerkin product from the device's copy of the matrix, where
                 // the device holds one (`gpu.galerkin`); the coarser levels on the host.
                 let mut device_error = None;
+                m.set_inverse_diagonal_on_device(pcg.inverts_diagonal());
                 m.setup_with_level1(a, &mut |parent, child_start, child, coords| {
                     pcg.level1_galerkin(a, parent, child_start, child, coords)
                         .unwrap_or_else(|e| {

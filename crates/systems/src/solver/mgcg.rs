@@ -118,6 +118,9 @@ pub struct MultigridPreconditioner {
     pub cycle_index: usize,
     geometry: CellGeometry,
     inv_diag0: Vec<f64>,
+    /// The device solver takes D0^-1 from its own copy of the matrix: the set-up leaves
+    /// `inv_diag0` empty (and the CPU `apply` must not be called).
+    inverse_diagonal_on_device: bool,
     /// Level-1 cell of each particle unknown (restriction R from the particles).
     parent0: Vec<u32>,
     child_start0: Vec<usize>,
@@ -146,6 +149,7 @@ impl MultigridPreconditioner {
             cycle_index: MgShape::default().cycle_index(),
             geometry: CellGeometry::default(),
             inv_diag0: vec![],
+            inverse_diagonal_on_device: false,
             parent0: vec![],
             child_start0: vec![],
             child0: vec![],
@@ -177,6 +181,13 @@ impl MultigridPreconditioner {
     }
 
     /// Number of cell levels built at the last setup.
+    /// Leave D0^-1 to the device solver, which takes it from its copy of the matrix
+    /// (`DevicePcg::inverts_diagonal`): `setup` then skips it (37 ms per step at 1 M on
+    /// 2 threads) and this preconditioner can no longer be applied on the CPU.
+    pub fn set_inverse_diagonal_on_device(&mut self, on_device: bool) {
+        self.inverse_diagonal_on_device = on_device;
+    }
+
     pub fn built_levels(&self) -> usize {
         self.hierarchy.len()
     }
@@ -964,7 +975,11 @@ impl MultigridPreconditioner {
     /// [`Preconditioner::setup`], with the level-1 Galerkin product taken by `product`
     /// where it gives one (the re-discretised operator takes no product).
     pub fn setup_with_level1(&mut self, a: &CsrMatrix, product: &mut Level1Product<'_>) {
-        inverse_diagonal_into(a, &mut self.inv_diag0);
+        if self.inverse_diagonal_on_device {
+            self.inv_diag0.clear();
+        } else {
+            inverse_diagonal_into(a, &mut self.inv_diag0);
+        }
         self.hierarchy.clear();
         self.coarse_factor = None;
         if self.geometry.cell_of_unknown.len() != a.rows || a.rows == 0 {
@@ -1008,6 +1023,10 @@ impl Preconditioner for MultigridPreconditioner {
     }
 
     fn apply(&mut self, a: &CsrMatrix, r: &[f64], z: &mut [f64], backend: &dyn ComputeBackend) {
+        assert!(
+            !self.inverse_diagonal_on_device,
+            "the CPU multigrid was set up for the device (its D0^-1 left to the device)"
+        );
         if self.hierarchy.is_empty() {
             backend.hadamard(&self.inv_diag0, r, z);
             return;
