@@ -444,6 +444,15 @@ impl DeviceArray {
         Ok(())
     }
 
+    /// Reserve `len` words and set them to zero on the device (nothing crosses the link).
+    pub fn zero(&mut self, ctx: &GpuContext, len: usize) -> Result<(), GpuError> {
+        self.reserve(ctx, len)?;
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(self.buffer(), 0, Some((self.len_words * 4) as u64));
+        ctx.queue.submit([enc.finish()]);
+        Ok(())
+    }
+
     /// Converted to f32 on all host threads: the matrix values are the bulk of every
     /// step's upload (75 per row in 3D), and a serial conversion of a 30 M-particle matrix
     /// alone would take seconds.

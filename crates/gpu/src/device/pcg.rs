@@ -653,14 +653,15 @@ impl DevicePcg {
         ] {
             v.reserve(&ctx, n)?;
         }
-        if self.closed_domain {
+        // The ones change only with the system's size.
+        if self.closed_domain && self.ones.len_words != n {
             self.ones.upload(&ctx, &vec![1f32; n])?;
         }
         self.parts.reserve(&ctx, 256)?;
         self.sc.reserve(&ctx, SC_LEN)?;
         self.hist.reserve(&ctx, max_iter + 1)?;
         if let DevicePreconditioner::Multigrid(mg) = pre {
-            self.t0.upload_f64(&ctx, &vec![0.0; n])?;
+            self.t0.zero(&ctx, n)?;
             // `level1_galerkin` uploaded the cell maps of this hierarchy already.
             if self.cells_ready.take() != Some((mg.parent0.len(), mg.child_start0.len())) {
                 self.parent0.upload(&ctx, mg.parent0)?;
