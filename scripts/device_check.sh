@@ -8,8 +8,9 @@
 #      matrix-free product's, and the time to form the matrix on the device beside the CSR
 #      upload's: what ranks gpu.operator);
 #   3. the GPU with MGCG at 1 M with the pair stages (the corrector's gradient, the
-#      viscosity, the shifting, the kernel-sum density, the PPE's pair terms) on the
-#      host (`--stages host`: what those device stages save), then CG at 4 M (the
+#      viscosity, the shifting, the kernel-sum density, the PPE's pair terms, the
+#      multigrid's level-1 product) on the host (`--stages host`: what those device
+#      stages save; `solve: set-up` is the set-up per solve), then CG at 4 M (the
 #      MGCG-against-CG ratio on the device);
 #   4. the a/50 dam break on both backends (compare the front in the two probes.csv);
 #   5. the CPU rows at 1 M, the same machine's baseline.

@@ -11,10 +11,10 @@
 //! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
 //! `--stages host` computes the corrector's pressure gradient, the viscosity, the
-//! shifting, the free-surface detection's kernel-sum density and the PPE assembly's pair
-//! loops on the host under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
-//! `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly: Host`; the default is the
-//! device).
+//! shifting, the free-surface detection's kernel-sum density, the PPE assembly's pair
+//! loops and the multigrid's level-1 Galerkin product on the host under the GPU backend
+//! (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`, `gpu.free_surface`,
+//! `gpu.ppe_assembly`, `gpu.galerkin: Host`; the default is the device).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -50,6 +50,7 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) 
             format!("gpu.shifting={stages}"),
             format!("gpu.free_surface={stages}"),
             format!("gpu.ppe_assembly={stages}"),
+            format!("gpu.galerkin={stages}"),
         ],
     )
     .unwrap_or_else(|e| {
