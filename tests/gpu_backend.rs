@@ -272,6 +272,38 @@ fn the_level1_galerkin_product_on_the_device_is_the_hosts() {
             );
         }
     }
+    // What the product uploads is for the solve that follows only: after a solve that did
+    // not run (a zero right-hand side), another matrix of the same shape is uploaded.
+    let (a, b, cells) = &systems[0].1;
+    let mut pcg = DevicePcg::new(ctx.clone());
+    pcg.operator = DeviceOperator::Assembled;
+    let mut mg = multigrid(op, cycle, shape);
+    mg.set_geometry(cells.clone());
+    mg.setup_with_level1(a, &mut |parent, start, child, coords| {
+        pcg.level1_galerkin(a, parent, start, child, coords)
+            .expect("device product")
+    });
+    let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
+    let mut x = vec![0.0; a.rows];
+    pcg.solve(a, &vec![0.0; a.rows], &mut x, &pre, tol, 1000)
+        .expect("zero right-hand side");
+    let mut doubled = a.clone();
+    doubled.val.iter_mut().for_each(|v| *v *= 2.0);
+    let info = pcg
+        .solve(
+            &doubled,
+            b,
+            &mut x,
+            &DevicePreconditioner::Jacobi,
+            tol,
+            1000,
+        )
+        .expect("the doubled matrix, uploaded");
+    assert!(
+        info.relative_residual <= tol,
+        "{:.1e}",
+        info.relative_residual
+    );
     // Scheduled: the default operator forms the matrix on the device, and the product reads it.
     let steps = 4;
     let run = |galerkin: &str| {

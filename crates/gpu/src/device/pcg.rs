@@ -366,6 +366,7 @@ impl DevicePcg {
             });
         }
         if b_norm == 0.0 || n == 0 {
+            self.forget_prepared();
             x.iter_mut().for_each(|v| *v = 0.0);
             return Ok(info);
         }
@@ -478,6 +479,15 @@ impl DevicePcg {
         Ok(z.into_iter().map(|v| v as f64).collect())
     }
 
+    /// Forget what [`DevicePcg::level1_galerkin`] uploaded for the next solve (the matrix
+    /// under `Assembled`, the cell maps): that solve uploads them itself. The device solver
+    /// calls it before each set-up, so that nothing prepared for a solve that did not run
+    /// (a zero right-hand side, an error) is taken for another system's.
+    pub fn forget_prepared(&mut self) {
+        self.a0_ready = None;
+        self.cells_ready = None;
+    }
+
     /// Whether the solve can take the multigrid's particle-level inverse diagonal from the
     /// device's CSR matrix (kernel `inverse_diagonal`), so that the set-up need not (a CSR
     /// matrix on the device: not `MatrixFree`, not `SlicedEll`).
@@ -509,6 +519,7 @@ impl DevicePcg {
         cell_coords: &[[i32; 3]],
     ) -> Result<Option<CsrMatrix>, GpuError> {
         use shaders::{GALERKIN_EMPTY, GALERKIN_OVERFLOW, GALERKIN_WIDTH as W};
+        self.forget_prepared();
         let ctx = self.ctx.clone();
         let n = a.rows;
         let cells = child_start0.len().saturating_sub(1);

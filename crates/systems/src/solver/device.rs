@@ -87,6 +87,7 @@ impl PressureSolver for DeviceSolver {
         let mut info = SolveInfo::default();
         let setup = std::time::Instant::now();
         let pcg = &mut self.pcg;
+        pcg.forget_prepared();
         let pre = match &mut self.method {
             DeviceMethod::Identity => DevicePreconditioner::Identity,
             DeviceMethod::Jacobi => DevicePreconditioner::Jacobi,
