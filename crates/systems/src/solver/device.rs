@@ -2,9 +2,10 @@
 //! solvers, run by [`gpu::device::pcg::DevicePcg`] with every iteration on the device.
 //! The hierarchy (cells, classes, Galerkin or re-discretised level operators) is built on
 //! the host by [`MultigridPreconditioner::setup_with_level1`] as for the CPU solve, except
-//! that the level-1 Galerkin product is taken on the device from its copy of the matrix
-//! (`gpu.galerkin`), and uploaded once per step with the matrix; the V-cycle, SpMV and reductions run on the
-//! device. f32 on the device, f64 refinement on the host (see `pcg.rs`).
+//! that the level-1 Galerkin product (`gpu.galerkin`) and D0^-1 are taken on the device
+//! from its copy of the matrix where it holds one, and uploaded once per step with the
+//! matrix; the V-cycle, SpMV and reductions run on the device. f32 on the device, f64
+//! refinement on the host (see `pcg.rs`).
 
 use super::{
     CellGeometry, CellLevelView, MultigridPreconditioner, Preconditioner, PressureSolver,

@@ -180,7 +180,6 @@ impl MultigridPreconditioner {
         self
     }
 
-    /// Number of cell levels built at the last setup.
     /// Leave D0^-1 to the device solver, which takes it from its copy of the matrix
     /// (`DevicePcg::inverts_diagonal`): `setup` then skips it (37 ms per step at 1 M on
     /// 2 threads) and this preconditioner can no longer be applied on the CPU.
@@ -188,6 +187,7 @@ impl MultigridPreconditioner {
         self.inverse_diagonal_on_device = on_device;
     }
 
+    /// Number of cell levels built at the last setup.
     pub fn built_levels(&self) -> usize {
         self.hierarchy.len()
     }
