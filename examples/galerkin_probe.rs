@@ -56,28 +56,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let t = Instant::now();
         host.setup(&a);
         let host_s = t.elapsed().as_secs_f64();
-        let mut product_s = 0.0;
-        let t = Instant::now();
-        dev.setup_with_level1(&a, &mut |parent, start, child, coords| {
-            let tp = Instant::now();
-            let m = pcg
-                .level1_galerkin(&a, parent, start, child, coords)
-                .expect("device product");
-            product_s = tp.elapsed().as_secs_f64();
-            m
-        });
-        let dev_s = t.elapsed().as_secs_f64();
-        let mut diag_product_s = 0.0;
-        let t = Instant::now();
-        dev_diag.setup_with_level1(&a, &mut |parent, start, child, coords| {
-            let tp = Instant::now();
-            let m = pcg
-                .level1_galerkin(&a, parent, start, child, coords)
-                .expect("device product");
-            diag_product_s = tp.elapsed().as_secs_f64();
-            m
-        });
-        let diag_host_s = t.elapsed().as_secs_f64() - diag_product_s;
+        let (dev_s, product_s) = setup_timed(&mut dev, &mut pcg, &a);
+        let (diag_s, diag_product_s) = setup_timed(&mut dev_diag, &mut pcg, &a);
+        let diag_host_s = diag_s - diag_product_s;
         let (h1, d1) = (host.level_operator(0), dev.level_operator(0));
         let worst = h1
             .val
@@ -99,4 +80,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     Ok(())
+}
+
+/// The set-up of `mg` with its level-1 product on the device: (whole set-up, the device
+/// call), seconds.
+fn setup_timed(mg: &mut MultigridPreconditioner, pcg: &mut DevicePcg, a: &CsrMatrix) -> (f64, f64) {
+    let mut product_s = 0.0;
+    let t = Instant::now();
+    mg.setup_with_level1(a, &mut |parent, start, child, coords| {
+        let tp = Instant::now();
+        let m = pcg
+            .level1_galerkin(a, parent, start, child, coords)
+            .expect("device product");
+        product_s = tp.elapsed().as_secs_f64();
+        m
+    });
+    (t.elapsed().as_secs_f64(), product_s)
 }
