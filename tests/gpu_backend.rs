@@ -812,47 +812,76 @@ fn matrix_free_ppe_operator_matches_the_assembled_matrix() {
     matrix_free_case::<DVec2>(&ctx, "taylor_green_2d.ron", 3);
 }
 
+/// A case's PPE system at one step of a CPU run (its dump), with what the device's
+/// operator needs of its particles ([`Frozen::particles`]).
+struct Frozen {
+    sim: Simulation,
+    snap: isph::systems::ppe_assembly::PpeSnapshot,
+    particle_of_unknown: Vec<u32>,
+    is_fluid: Vec<bool>,
+}
+
+impl Frozen {
+    fn at(case: &str, overrides: &[&str], step: u64) -> Self {
+        use isph::systems::ppe_assembly::{PpeDumpRequest, PpeSnapshot};
+        let mut sim = Simulation::new(&common::load_case(case, overrides));
+        sim.world.resource_mut::<PpeDumpRequest>().0 = Some(step);
+        for _ in 0..step {
+            sim.step().expect("step");
+        }
+        let snap = sim.world.resource::<PpeSnapshot>().clone();
+        assert_eq!(snap.step, step);
+        let particle_of_unknown: Vec<u32> = (0..snap.unknown_of_particle.len() as u32)
+            .filter(|&i| snap.unknown_of_particle[i as usize] != u32::MAX)
+            .collect();
+        assert_eq!(particle_of_unknown.len(), snap.matrix.rows);
+        let is_fluid = snap.kinds.iter().map(|k| k.is_fluid()).collect();
+        Self {
+            sim,
+            snap,
+            particle_of_unknown,
+            is_fluid,
+        }
+    }
+
+    /// The particles of the dumped system (the snapshot is of the last step, whose system
+    /// the PpeSystem still holds), with no resident list or records.
+    fn particles<V: Vector>(&self) -> isph::gpu::device::operator::PpeParticles<'_> {
+        let params = self.sim.world.resource::<SimParams<V>>();
+        let ppe = self.sim.world.resource::<PpeSystem>();
+        isph::gpu::device::operator::PpeParticles {
+            dim: V::DIM,
+            positions_m: &self.snap.positions_m,
+            origin_m: self.sim.world.resource::<GridIndex>().grid.origin_m,
+            volumes_m3: &self.sim.arrays::<V>().volume,
+            is_fluid: &self.is_fluid,
+            unknown_of_particle: &self.snap.unknown_of_particle,
+            particle_of_unknown: &self.particle_of_unknown,
+            neighbours: self.sim.world.resource::<NeighbourList>(),
+            resident_list: None,
+            resident_records: None,
+            support_m: params.kernel.support_m,
+            kernel_c20: -params.kernel.dw_dr_over_r(0.0),
+            eta2_m2: ppe.eta2_m2,
+            // ppe_assembly.rs shifts a closed domain's diagonal by 1e-9 of its mean.
+            diagonal_shift: ppe.diagonal_shift,
+            host_matrix: true,
+            periodic: params.periodic,
+        }
+    }
+}
+
 fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
     use isph::gpu::device::{time_launches, DeviceArray};
-    use isph::systems::ppe_assembly::{PpeDumpRequest, PpeSnapshot};
-    let mut sim = Simulation::new(&common::load_case(case, &[]));
-    sim.world.resource_mut::<PpeDumpRequest>().0 = Some(step);
-    for _ in 0..step {
-        sim.step().expect("step");
-    }
-    let snap = sim.world.resource::<PpeSnapshot>().clone();
-    assert_eq!(snap.step, step);
+    let frozen = Frozen::at(case, &[], step);
+    let (sim, snap) = (&frozen.sim, &frozen.snap);
     let params = sim.world.resource::<SimParams<V>>();
     let list = sim.world.resource::<NeighbourList>();
     let grid = &sim.world.resource::<GridIndex>().grid;
     let arrays = sim.arrays::<V>();
     let a = &snap.matrix;
-    let particle_of_unknown: Vec<u32> = (0..snap.unknown_of_particle.len() as u32)
-        .filter(|&i| snap.unknown_of_particle[i as usize] != u32::MAX)
-        .collect();
-    assert_eq!(particle_of_unknown.len(), a.rows);
-    // The snapshot is of the last step, whose system the PpeSystem still holds.
-    let ppe = sim.world.resource::<PpeSystem>();
-    let is_fluid: Vec<bool> = snap.kinds.iter().map(|k| k.is_fluid()).collect();
-    let particles = PpeParticles {
-        dim: V::DIM,
-        positions_m: &snap.positions_m,
-        origin_m: grid.origin_m,
-        volumes_m3: &arrays.volume,
-        is_fluid: &is_fluid,
-        unknown_of_particle: &snap.unknown_of_particle,
-        particle_of_unknown: &particle_of_unknown,
-        neighbours: list,
-        resident_list: None,
-        resident_records: None,
-        support_m: params.kernel.support_m,
-        kernel_c20: -params.kernel.dw_dr_over_r(0.0),
-        eta2_m2: ppe.eta2_m2,
-        // ppe_assembly.rs shifts a closed domain's diagonal by 1e-9 of its mean.
-        diagonal_shift: ppe.diagonal_shift,
-        periodic: params.periodic,
-    };
+    let particles = frozen.particles::<V>();
     // Whole, and with the neighbour index split into blocks of at most 5,000 entries (as
     // past one binding): the same products, bit for bit.
     let mut op = MatrixFreeOperator::new();
@@ -1069,6 +1098,190 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
         worst < 3e-5,
         "{case}: matrix-free row differs by {worst:.2e}"
     );
+}
+
+/// The refinement on the device (`gpu.refinement: Device`): the solve of the matrix the
+/// device formed, its f64 residual taken there with the f64 diagonal of kernel
+/// `ppe_diagonal_f64`, meets the tolerance measured against the host's f64 matrix (the
+/// device's operator is the host's matrix, not its f32 copy, whose 1e-7 per entry is ten
+/// times the tolerance), and gives the host refinement's solution, whole and in row blocks,
+/// from a zero, a bad (dropped) and an exact warm start.
+#[test]
+fn the_device_refinement_solves_the_hosts_matrix() {
+    let Some(ctx) = device() else { return };
+    refinement_case::<DVec2>(&ctx, "dam_break_2d.ron", 30);
+    refinement_case::<DVec3>(&ctx, "dam_break_3d.ron", 4);
+}
+
+fn refinement_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
+    use isph::gpu::device::operator::PpeParticles;
+    use isph::sim_core::linalg::SystemMatrix;
+    // A GPU run refining on the host: its matrix is the one the host forms from the
+    // device's f32 coefficients, the matrix the device refinement must reproduce (a CPU
+    // run's f64 coefficients differ from them by 1e-7).
+    let frozen = Frozen::at(case, &["backend=Gpu", "gpu.refinement=Host"], step);
+    let (a, b) = (&frozen.snap.matrix, &frozen.snap.rhs);
+    let n = a.rows;
+    let tol = 1e-8;
+    let ppe = frozen.sim.world.resource::<PpeSystem>();
+    let grid = &frozen.sim.world.resource::<GridIndex>().grid;
+    let (op, cycle, shape) = VARIANTS[0];
+    let mut mg = multigrid(op, cycle, shape);
+    mg.set_geometry(cell_geometry(frozen.sim.arrays::<V>(), ppe, grid));
+    mg.setup(a);
+    let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
+    let host_residual = |x: &[f64]| {
+        let mut r = vec![0.0; n];
+        CpuBackend.spmv(a, x, &mut r);
+        let r: Vec<f64> = r.iter().zip(b).map(|(ax, b)| b - ax).collect();
+        norm(&r) / norm(b)
+    };
+    let formed = |host_matrix: bool, blocks: Option<usize>| {
+        let mut pcg = DevicePcg::new(ctx.clone());
+        pcg.operator = DeviceOperator::DeviceAssembled;
+        pcg.a0.max_block_nonzeros = blocks;
+        pcg.set_particles(&PpeParticles {
+            host_matrix,
+            ..frozen.particles::<V>()
+        })
+        .expect("set_particles");
+        pcg
+    };
+    let mut pcg_host = formed(true, None);
+    let mut x_host = vec![0.0; n];
+    let info_host = pcg_host
+        .solve(a, b, &mut x_host, &pre, tol, 1000)
+        .expect("host refinement");
+    let on_device = SystemMatrix::OnDevice { rows: n };
+    for blocks in [None, Some(a.nnz() / 3)] {
+        for start in ["zero", "bad", "exact"] {
+            let mut pcg = formed(false, blocks);
+            if blocks.is_some() {
+                assert!(pcg.a0.block_count() >= 3, "{} blocks", pcg.a0.block_count());
+            }
+            let mut x = match start {
+                "zero" => vec![0.0; n],
+                "bad" => vec![1e9; n],
+                _ => x_host.clone(),
+            };
+            let info = pcg
+                .solve(on_device, b, &mut x, &pre, tol, 1000)
+                .expect("device refinement");
+            let measured = host_residual(&x);
+            let diff: Vec<f64> = x.iter().zip(&x_host).map(|(p, q)| p - q).collect();
+            let rel = norm(&diff) / norm(&x_host);
+            println!(
+                "{case}, {} blocks, {start} start: {} iterations in {} passes ({} and {} on \
+                 the host), residual {:.2e} on the device, {measured:.2e} with the host's \
+                 matrix; |x - x_host| / |x_host| = {rel:.1e}",
+                pcg.a0.block_count(),
+                info.iterations,
+                info.refinement_passes,
+                info_host.iterations,
+                info_host.refinement_passes,
+                info.relative_residual
+            );
+            assert!(info.relative_residual <= tol, "{case}: {info:?}");
+            // The rounding of the two residuals' sums differs, 1e-16 of |A| |x|.
+            assert!(
+                measured <= 1.05 * tol,
+                "{case} {start}: {measured:.2e} against the host's matrix"
+            );
+            match start {
+                "exact" => {
+                    assert_eq!(info.refinement_passes, 0, "{case}: exact start");
+                    assert_eq!(x, x_host, "{case}: the exact start comes back as it went");
+                }
+                _ => {
+                    assert!(rel < 1e-7, "{case} {start}: solutions differ by {rel:.1e}");
+                    assert!(
+                        info.iterations.abs_diff(info_host.iterations)
+                            <= 4 * info.refinement_passes,
+                        "{case} {start}: {} iterations against {}",
+                        info.iterations,
+                        info_host.iterations
+                    );
+                }
+            }
+        }
+    }
+    // A solve of the device's matrix without its f64 diagonal (set_particles with the host's
+    // matrix), or of a closed domain's, is refused with an error.
+    let mut x = vec![0.0; n];
+    let err = formed(true, None)
+        .solve(on_device, b, &mut x, &pre, tol, 1000)
+        .expect_err("no f64 diagonal");
+    assert!(err.to_string().contains("host_matrix false"), "{err}");
+    let mut closed = DevicePcg::new(ctx.clone());
+    closed.operator = DeviceOperator::DeviceAssembled;
+    closed.closed_domain = true;
+    let err = closed
+        .set_particles(&PpeParticles {
+            host_matrix: false,
+            ..frozen.particles::<V>()
+        })
+        .expect_err("closed domain");
+    assert!(err.to_string().contains("gpu.refinement Host"), "{err}");
+}
+
+/// Scheduled, the device refinement leaves the host without PPE rows (and without the
+/// coefficients' readback) at every step but a dumped one, and takes the host
+/// refinement's iterations to the same pressures; a closed domain keeps the host's rows.
+#[test]
+fn with_the_device_refinement_the_host_forms_no_ppe_rows() {
+    use isph::systems::ppe_assembly::{PpeDumpRequest, PpeSnapshot};
+    let Some(_ctx) = device() else { return };
+    let steps = 4;
+    let run = |refinement: &str, dump: Option<u64>| {
+        let case = common::load_case(
+            "dam_break_2d.ron",
+            &[
+                "spacing_m=0.00584",
+                "backend=Gpu",
+                &format!("gpu.refinement={refinement}"),
+            ],
+        );
+        let mut sim = Simulation::new(&case);
+        sim.world.resource_mut::<PpeDumpRequest>().0 = dump;
+        let (mut iterations, mut host_rows) = (Vec::new(), Vec::new());
+        for _ in 0..steps {
+            sim.step().expect("step");
+            iterations.push(sim.world.resource::<SolverStats>().last_iterations);
+            let ppe = sim.world.resource::<PpeSystem>();
+            assert_eq!(ppe.host_matrix, ppe.matrix.rows == ppe.rhs.len());
+            host_rows.push(ppe.host_matrix);
+        }
+        let snap_rows = sim.world.resource::<PpeSnapshot>().matrix.rows;
+        let pressure = sim.arrays::<DVec2>().pressure.clone();
+        (iterations, host_rows, snap_rows, pressure)
+    };
+    let (it_dev, rows_dev, _, p_dev) = run("Device", None);
+    let (it_host, rows_host, _, p_host) = run("Host", None);
+    let (it_dump, rows_dump, snap_rows, _) = run("Device", Some(2));
+    println!(
+        "iterations {it_dev:?} (host refinement {it_host:?}, a dump at step 2 {it_dump:?}); \
+         host rows {rows_dev:?}, {rows_host:?}, {rows_dump:?}"
+    );
+    assert_eq!(rows_dev, vec![false; steps]);
+    assert_eq!(rows_host, vec![true; steps]);
+    assert_eq!(rows_dump, vec![false, true, false, false]);
+    assert!(snap_rows > 0, "the dump holds the host's rows");
+    for (d, h) in it_dev.iter().zip(&it_host) {
+        assert!(d.abs_diff(*h) <= 4, "{it_dev:?} against {it_host:?}");
+    }
+    let p_scale = p_host.iter().fold(0.0f64, |m, p| m.max(p.abs()));
+    let dp = p_dev
+        .iter()
+        .zip(&p_host)
+        .fold(0.0f64, |m, (d, h)| m.max((d - h).abs()));
+    println!("pressures within {:.1e} of the largest", dp / p_scale);
+    assert!(dp < 1e-6 * p_scale, "pressures differ by {dp:.2e} Pa");
+    // A closed domain (the periodic box) keeps the host's rows and refinement.
+    let case = common::load_case("taylor_green_2d.ron", &["spacing_m=0.04", "backend=Gpu"]);
+    let mut sim = Simulation::new(&case);
+    sim.step().expect("step");
+    let ppe = sim.world.resource::<PpeSystem>();
+    assert!(ppe.closed_domain && ppe.host_matrix);
 }
 
 /// The corrector's pressure gradient on the device (kernel `pressure_gradient`, f32 from

@@ -5,16 +5,20 @@
 //!
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
 //!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]
-//!  [--operator auto|assembled|matrix-free|device-assembled] [--stages device|host]`
+//!  [--operator auto|assembled|matrix-free|device-assembled] [--stages device|host]
+//!  [--refinement device|host]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
-//! is timed on the last step's PPE matrix either way. `--operator matrix-free` runs the
+//! is timed on the last warm-up step's PPE matrix either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
 //! `--stages host` computes the corrector's pressure gradient, the viscosity, the
 //! shifting, the free-surface detection's kernel-sum density, the PPE assembly's pair
 //! loops and the multigrid's level-1 Galerkin product on the host under the GPU backend
 //! (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`, `gpu.free_surface`,
-//! `gpu.ppe_assembly`, `gpu.galerkin: Host`; the default is the device).
+//! `gpu.ppe_assembly`, `gpu.galerkin`, `gpu.refinement: Host`; the default is the device).
+//! `--refinement host` moves only the solve's f64 refinement residual to the host (which
+//! then forms the PPE rows). The last warm-up step's system is kept for the operator
+//! comparison (a dump, so that step forms the host's rows), not a timed step's.
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
@@ -32,7 +36,14 @@ use std::time::Instant;
 /// Fluid volume of dam_break_3d: a x 2a x a/2 with a = 0.146 m.
 const FLUID_VOLUME_M3: f64 = 0.146 * 0.292 * 0.073;
 
-fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) -> Case {
+fn case(
+    spacing_m: f64,
+    solver: &str,
+    spmv: &str,
+    operator: &str,
+    stages: &str,
+    refinement: &str,
+) -> Case {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/cases/dam_break_3d.ron");
     let solver = match solver {
         "cg" => "Cg(tol: 1.0e-8, max_iter: 20000)",
@@ -51,6 +62,7 @@ fn case(spacing_m: f64, solver: &str, spmv: &str, operator: &str, stages: &str) 
             format!("gpu.free_surface={stages}"),
             format!("gpu.ppe_assembly={stages}"),
             format!("gpu.galerkin={stages}"),
+            format!("gpu.refinement={refinement}"),
         ],
     )
     .unwrap_or_else(|e| {
@@ -69,10 +81,11 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     let on_gpu = backend.device().is_some();
     let mut sim = Simulation::with_backend(case, backend);
     sim.initialize().expect("schedule");
-    // Keep the last step's PPE geometry for the operator comparison.
+    // Keep the last warm-up step's PPE system for the operator comparison (a dumped step
+    // forms the host's rows, which a timed step of the device refinement does not).
     sim.world
         .resource_mut::<isph::systems::ppe_assembly::PpeDumpRequest>()
-        .0 = Some((warmup + steps) as u64);
+        .0 = Some(warmup.max(1) as u64);
     for _ in 0..warmup {
         sim.step().expect("warm-up step");
     }
@@ -194,6 +207,10 @@ struct Args {
     /// backend (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`).
     #[arg(long, default_value = "device", value_parser = ["device", "host"])]
     stages: String,
+    /// Where the device solve's f64 refinement takes its residual (`gpu.refinement`; also
+    /// `host` under `--stages host`).
+    #[arg(long, default_value = "device", value_parser = ["device", "host"])]
+    refinement: String,
     /// Device memory for `max`, GB (else what nvidia-smi reports).
     #[arg(long, value_name = "GB")]
     device_memory_gb: Option<f64>,
@@ -227,6 +244,10 @@ fn main() {
     };
     let stages = match args.stages.as_str() {
         "host" => "Host",
+        _ => "Device",
+    };
+    let refinement = match (stages, args.refinement.as_str()) {
+        ("Host", _) | (_, "host") => "Host",
         _ => "Device",
     };
     let gpu = WgpuBackend::shared();
@@ -267,7 +288,7 @@ fn main() {
         };
         let spacing_m = (FLUID_VOLUME_M3 / n).cbrt();
         for solver in solvers {
-            let c = case(spacing_m, solver, spmv, operator, stages);
+            let c = case(spacing_m, solver, spmv, operator, stages, refinement);
             for backend in backends {
                 let label = format!("{backend} {solver}");
                 let b = match backend.as_str() {
@@ -328,7 +349,7 @@ fn host_memory_bytes() -> f64 {
 }
 
 /// The PPE operator on the device, assembled (CSR, f32 values) against matrix-free (from the
-/// particles and the neighbour list), on the last step's system: time per product and the
+/// particles and the neighbour list), on the last warm-up step's system: time per product and the
 /// bytes each keeps on the device.
 fn operator_comparison(sim: &Simulation) {
     use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
@@ -358,6 +379,7 @@ fn operator_comparison(sim: &Simulation) {
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: sim.world.resource::<PpeSystem>().eta2_m2,
         diagonal_shift: sim.world.resource::<PpeSystem>().diagonal_shift,
+        host_matrix: true,
         periodic: params.periodic,
     };
     let mut op = MatrixFreeOperator::new();

@@ -423,10 +423,20 @@ pub struct GpuOptions {
     /// of its own: with `operator: MatrixFree` or `spmv: SlicedEll` the host takes it.
     #[serde(default)]
     pub galerkin: StagePlace,
+    /// Where the pressure solve's f64 refinement takes its residual r = b - A x under the
+    /// GPU backend: on the device (kernels `ppe_diagonal_f64`, `residual_f64`; the f64
+    /// diagonal summed from the device's f32 coefficients in the host's order, so the
+    /// operator is the host's matrix), where the device forms the matrix (`operator`
+    /// `DeviceAssembled`, `Auto`'s choice), the adapter has f64 in shaders and the domain
+    /// is not closed; the host then forms no PPE rows and reads back no coefficients. Or on
+    /// the host with its f64 matrix (always so elsewhere).
+    #[serde(default)]
+    pub refinement: StagePlace,
 }
 
 /// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
-/// `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly`, `gpu.galerkin`).
+/// `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly`, `gpu.galerkin`,
+/// `gpu.refinement`).
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 pub enum StagePlace {
     /// On the device, in f32 with positions and the differenced fields split into two f32

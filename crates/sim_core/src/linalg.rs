@@ -16,6 +16,39 @@ pub struct CsrMatrix {
     pub diagonal_at: Vec<u32>,
 }
 
+/// The PPE matrix as a solver receives it: the host's f64 copy, or only its size where the
+/// device formed the matrix and holds it alone (the GPU backend's `gpu.refinement:
+/// Device`: the device then takes the refinement's f64 residual too, and the host forms
+/// no rows).
+#[derive(Clone, Copy, Debug)]
+pub enum SystemMatrix<'a> {
+    Host(&'a CsrMatrix),
+    OnDevice { rows: usize },
+}
+
+impl<'a> SystemMatrix<'a> {
+    pub fn rows(&self) -> usize {
+        match self {
+            SystemMatrix::Host(a) => a.rows,
+            SystemMatrix::OnDevice { rows } => *rows,
+        }
+    }
+
+    /// The host's copy, where there is one.
+    pub fn host(&self) -> Option<&'a CsrMatrix> {
+        match self {
+            SystemMatrix::Host(a) => Some(a),
+            SystemMatrix::OnDevice { .. } => None,
+        }
+    }
+}
+
+impl<'a> From<&'a CsrMatrix> for SystemMatrix<'a> {
+    fn from(a: &'a CsrMatrix) -> Self {
+        SystemMatrix::Host(a)
+    }
+}
+
 /// Two matrices are equal when their entries are: the diagonal hint is not compared.
 impl PartialEq for CsrMatrix {
     fn eq(&self, other: &Self) -> bool {

@@ -238,7 +238,12 @@ impl NeighbourList {
 /// particles, in their sorted order.
 #[derive(Resource, Clone, Debug, Default)]
 pub struct PpeSystem {
+    /// The host's f64 matrix, where [`PpeSystem::host_matrix`] says the host formed it.
     pub matrix: CsrMatrix,
+    /// The host formed `matrix` for this system. False where the GPU backend's device
+    /// solve forms the matrix and takes the refinement's residual itself (`gpu.refinement:
+    /// Device`): `matrix` is then empty, and `rhs` and the unknowns are the system.
+    pub host_matrix: bool,
     pub rhs: Vec<f64>,
     /// Sorted particle index of each unknown.
     pub particle_of_unknown: Vec<u32>,

@@ -139,6 +139,8 @@ impl Simulation {
                 solver.pcg.operator = case.gpu.operator;
                 solver.pcg.galerkin_on_device =
                     case.gpu.galerkin == sim_core::case::StagePlace::Device;
+                solver.pcg.refine_on_device =
+                    case.gpu.refinement == sim_core::case::StagePlace::Device;
                 Box::new(solver)
             }
             None => solver::solver_from_choice(&case.solver),

@@ -18,7 +18,11 @@
 //! neighbour entry, the divergence and the walls' sum of every particle) run on the device
 //! in f32 (`crates/gpu/src/device/ppe.rs`); the rows, each diagonal (summed in f64 from the
 //! same F_ij, so every row keeps its exact row sum) and the right-hand side are formed here
-//! in f64 either way.
+//! in f64 either way. Where the device solve forms the matrix itself and takes the
+//! refinement's residual there too (`gpu.refinement: Device`,
+//! [`crate::solver::PressureSolver::solves_without_host_matrix`]), only the right-hand
+//! side is formed here: no F_ij come back and no rows are written, unless a dump of this
+//! step's system asks for them.
 
 use crate::corrector::min_renormalisation_det;
 use bevy_ecs::prelude::*;
@@ -66,6 +70,8 @@ pub fn assemble_ppe<V: Vector>(
     mut fault: ResMut<RunFault>,
     mut ppe: ResMut<PpeSystem>,
     mut timers: ResMut<StageTimers>,
+    solver: Option<Res<crate::pressure_solve::PressureSolverRes>>,
+    dump: Option<Res<PpeDumpRequest>>,
     mut device_terms: Local<gpu::PpeTerms>,
     mut codes: Local<Vec<u32>>,
 ) {
@@ -84,6 +90,12 @@ pub fn assemble_ppe<V: Vector>(
         }
     }
     let m = ppe.particle_of_unknown.len();
+    ppe.closed_domain = m > 0 && m == a.kind.par_iter().filter(|k| k.is_fluid()).count();
+    // The host's rows only where the solver needs them or a dump of this step asks for
+    // them; the device solve may form the matrix and refine on its own.
+    let dumped = dump.is_some_and(|d| d.0 == Some(clock.step + 1));
+    let wants_rows =
+        dumped || !solver.is_some_and(|s| s.0.solves_without_host_matrix(ppe.closed_domain));
     let dt = clock.dt_s;
     let rho0 = params.rest_density_kg_m3;
     let kick = kick_fraction(&params);
@@ -116,6 +128,7 @@ pub fn assemble_ppe<V: Vector>(
             &params,
             origin_m,
             eta2,
+            wants_rows,
             &mut device_terms,
         )
     } else {
@@ -130,6 +143,28 @@ pub fn assemble_ppe<V: Vector>(
         }
         None => None,
     };
+    ppe.diagonal_shift = 0.0;
+    if let (Some(d), false) = (device, wants_rows) {
+        // The right-hand side alone, from the device's sums (as the rows' loop forms it).
+        let rows = &ppe.particle_of_unknown;
+        ppe.rhs.resize(m, 0.0);
+        ppe.rhs
+            .par_iter_mut()
+            .zip(rows.par_iter())
+            .for_each(|(b, &i)| {
+                let i = i as usize;
+                let div = d.source[2 * i] as f64;
+                let mut rhs = rho0_over_dt * d.source[2 * i + 1] as f64;
+                rhs += -rho0_over_dt * div + relax * (a.density[i] - rho_ref);
+                *b = rhs;
+            });
+        // Released: the device holds the matrix (12 bytes per nonzero here at 1 M).
+        ppe.matrix = CsrMatrix::default();
+        ppe.host_matrix = false;
+        timers.add(Stage::PpeAssembly, start);
+        return;
+    }
+    ppe.host_matrix = true;
     row_codes(a, &ppe.unknown_of_particle, &mut codes);
     let codes = &*codes;
     let rows = &ppe.particle_of_unknown;
@@ -268,8 +303,6 @@ pub fn assemble_ppe<V: Vector>(
                 rhs[u - lo] = b;
             }
         });
-    ppe.closed_domain = m > 0 && m == (0..n).filter(|&i| a.kind[i].is_fluid()).count();
-    ppe.diagonal_shift = 0.0;
     if ppe.closed_domain {
         make_closed_system_solvable(ppe);
     }
@@ -300,6 +333,7 @@ pub fn backend_ppe_terms<V: Vector>(
     params: &SimParams<V>,
     origin_m: [f64; 3],
     eta2_m2: f64,
+    coefficients: bool,
     out: &mut gpu::PpeTerms,
 ) -> Option<Result<(), gpu::GpuError>> {
     let query = gpu::PpeQuery {
@@ -308,6 +342,7 @@ pub fn backend_ppe_terms<V: Vector>(
         eta2_m2,
         renormalised: params.divergence == Divergence::Renormalised,
         min_det: min_renormalisation_det(V::DIM),
+        coefficients,
     };
     backend.ppe_terms(&query, out)
 }

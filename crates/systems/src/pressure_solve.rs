@@ -5,6 +5,7 @@ use crate::solver::{CellGeometry, PressureSolver, SolveError};
 use bevy_ecs::prelude::*;
 use gpu::Backend;
 use rayon::prelude::*;
+use sim_core::linalg::SystemMatrix;
 use sim_core::prelude::*;
 use std::time::Instant;
 
@@ -68,13 +69,21 @@ pub fn solve_pressure<V: Vector>(
     } else {
         Ok(())
     };
+    // The host's matrix, or only the size of the one the device formed.
+    let system = if ppe.host_matrix {
+        SystemMatrix::Host(&ppe.matrix)
+    } else {
+        SystemMatrix::OnDevice {
+            rows: ppe.rhs.len(),
+        }
+    };
     let result = result.and_then(|()| {
         solver
             .0
-            .solve(&ppe.matrix, &ppe.rhs, &mut ppe.solution, &**backend)
+            .solve_system(system, &ppe.rhs, &mut ppe.solution, &**backend)
     });
     stats.solves += 1;
-    stats.unknowns_last = ppe.matrix.rows;
+    stats.unknowns_last = ppe.rhs.len();
     if let Ok(info) | Err(SolveError::NoConvergence { info, .. }) = &result {
         stats.preconditioner_setup_s += info.preconditioner_setup_s;
         stats.device_upload_s += info.device_upload_s;
@@ -177,6 +186,7 @@ pub fn with_ppe_particles<V: Vector, R>(
         kernel_c20: -params.kernel.dw_dr_over_r(0.0),
         eta2_m2: ppe.eta2_m2,
         diagonal_shift: ppe.diagonal_shift,
+        host_matrix: ppe.host_matrix,
         periodic: params.periodic,
     })
 }

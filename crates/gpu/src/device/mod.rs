@@ -144,9 +144,12 @@ impl GpuContext {
         let adapter_info = adapter.get_info();
         // Ask for everything the adapter allows: buffer sizes are the limit on particle count.
         let limits = adapter.limits();
+        // f64 in shaders where the adapter has it (Vulkan and DX12 GPUs mostly do, Metal
+        // does not): the refinement's residual then runs on the device (`pcg.rs`).
+        let features = adapter.features() & wgpu::Features::SHADER_F64;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("isph"),
-            required_features: wgpu::Features::empty(),
+            required_features: features,
             required_limits: limits.clone(),
             ..Default::default()
         }))
@@ -158,8 +161,12 @@ impl GpuContext {
         // device assembly binds 9; the WebGPU minimum, and some DX12 hardware, is 8): the
         // code that needs it reports that instead ([`GpuContext::has_kernel`]).
         let mut pipelines = HashMap::new();
+        // The f64 kernels likewise where the adapter has no f64.
+        let has_f64 = features.contains(wgpu::Features::SHADER_F64);
         for k in shaders::ALL {
-            if k.storage_buffers() <= limits.max_storage_buffers_per_shader_stage {
+            if k.storage_buffers() <= limits.max_storage_buffers_per_shader_stage
+                && (has_f64 || !k.needs_f64())
+            {
                 pipelines.insert(k.name, compile(&device, k));
             }
         }
@@ -438,6 +445,16 @@ impl DeviceArray {
         data: &[T],
     ) -> Result<(), GpuError> {
         self.reserve(ctx, data.len())?;
+        if !data.is_empty() {
+            ctx.write(self.buffer(), data);
+        }
+        Ok(())
+    }
+
+    /// Reserve `len` f64 values (two words each) and write `data` as it is (not converted
+    /// to f32, as [`DeviceArray::upload_f64`] does).
+    pub fn upload_f64_exact(&mut self, ctx: &GpuContext, data: &[f64]) -> Result<(), GpuError> {
+        self.reserve(ctx, 2 * data.len())?;
         if !data.is_empty() {
             ctx.write(self.buffer(), data);
         }
@@ -766,6 +783,31 @@ impl DeviceMatrix {
                     Params::n(b.rows).with_c(b.row0 as u32),
                     &[b.rs.view(), b.col.view(), b.val.view(), d],
                     b.rows,
+                )
+            })
+            .collect();
+        Some(launches)
+    }
+
+    /// The launches of r = b - A x in f64 (kernel `residual_f64`) for this CSR matrix with
+    /// its diagonal `diag` in f64, one per row block. None for the sliced layout.
+    pub fn residual_f64(
+        &self,
+        ctx: &GpuContext,
+        [diag, x, b, r]: [View<'_>; 4],
+    ) -> Option<Vec<(Launch, wgpu::Buffer)>> {
+        if self.layout == SpmvLayout::SlicedEll {
+            return None;
+        }
+        let launches = self.blocks[..self.block_count]
+            .iter()
+            .map(|blk| {
+                Launch::over(
+                    ctx,
+                    "residual_f64",
+                    Params::n(blk.rows).with_c(blk.row0 as u32),
+                    &[blk.rs.view(), blk.col.view(), blk.val.view(), diag, x, b, r],
+                    blk.rows,
                 )
             })
             .collect();

@@ -42,6 +42,10 @@ pub struct PpeParticles<'a> {
     pub eta2_m2: f64,
     /// Closed domains: the diagonal shift of `ppe_assembly.rs`.
     pub diagonal_shift: f64,
+    /// The host formed the system's f64 matrix. Without it (the GPU backend's
+    /// `gpu.refinement: Device`) the device solve takes the refinement's residual itself,
+    /// and `DevicePcg::set_particles` also takes the f64 diagonal of the matrix it forms.
+    pub host_matrix: bool,
     pub periodic: Periodic,
 }
 
@@ -332,25 +336,10 @@ impl MatrixFreeOperator {
             op[10 + k] = if p.periodic.axes[k] { 1.0 } else { 0.0 };
         }
         self.assembly_op.upload(ctx, &op)?;
-        // The list's blocks, as particle ranges and their first entries.
-        let segments: Vec<(usize, usize, usize, View<'_>, View<'_>)> = match &self.resident {
-            Some((list, _)) => list
-                .blocks()
-                .iter()
-                .map(|b| (b.i0, b.i1, b.k0, list.nstart.view(), b.nindex.view()))
-                .collect(),
-            None => self.blocks[..self.block_count]
-                .iter()
-                .filter(|b| b.u1 > b.u0)
-                .map(|b| {
-                    let (i0, i1) = (part_of[b.u0] as usize, part_of[b.u1 - 1] as usize + 1);
-                    (i0, i1, b.k0, self.nstart.view(), b.nindex.view())
-                })
-                .collect(),
-        };
         // Each row's length (its diagonal and one entry per unknown neighbour) counted on
         // the device; only the lengths come back, for the row starts and the blocks.
         self.lengths.reserve(ctx, rows)?;
+        let segments = self.segments(part_of);
         let counts: Vec<(Launch, wgpu::Buffer)> = segments
             .iter()
             .map(|&(i0, i1, k0, nstart, nindex)| {
@@ -415,6 +404,68 @@ impl MatrixFreeOperator {
             }
         }
         // Submitted, not waited for: the solve's launches follow on the same queue.
+        submit(ctx, launches);
+        Ok(())
+    }
+
+    /// The list's blocks, as particle ranges [i0, i1), their first entries and their
+    /// views (`part_of`: the particle of each unknown).
+    fn segments(&self, part_of: &[u32]) -> Vec<(usize, usize, usize, View<'_>, View<'_>)> {
+        match &self.resident {
+            Some((list, _)) => list
+                .blocks()
+                .iter()
+                .map(|b| (b.i0, b.i1, b.k0, list.nstart.view(), b.nindex.view()))
+                .collect(),
+            None => self.blocks[..self.block_count]
+                .iter()
+                .filter(|b| b.u1 > b.u0)
+                .map(|b| {
+                    let (i0, i1) = (part_of[b.u0] as usize, part_of[b.u1 - 1] as usize + 1);
+                    (i0, i1, b.k0, self.nstart.view(), b.nindex.view())
+                })
+                .collect(),
+        }
+    }
+
+    /// The f64 diagonal of the matrix [`MatrixFreeOperator::assemble`] formed from these
+    /// particles (kernel `ppe_diagonal_f64`), into `diag` (two words per unknown), for the
+    /// refinement's residual on the device; submitted, not waited for. Called after
+    /// `assemble` with the same particles.
+    pub fn diagonal_f64(
+        &self,
+        ctx: &GpuContext,
+        p: &PpeParticles<'_>,
+        diag: View<'_>,
+    ) -> Result<(), GpuError> {
+        if !ctx.has_kernel("ppe_diagonal_f64") {
+            return Err(GpuError::Device(
+                "this adapter has no f64 in shaders (SHADER_F64): the refinement's residual \
+                 needs gpu.refinement Host"
+                    .into(),
+            ));
+        }
+        let launches = self
+            .segments(p.particle_of_unknown)
+            .into_iter()
+            .map(|(i0, i1, k0, nstart, nindex)| {
+                Launch::over(
+                    ctx,
+                    "ppe_diagonal_f64",
+                    Params::n(i1).with_b(k0 as u32).with_c(i0 as u32),
+                    &[
+                        self.assembly_op.view(),
+                        self.positions().view(),
+                        self.positions_lo().view(),
+                        self.code.view(),
+                        nstart,
+                        nindex,
+                        diag,
+                    ],
+                    i1 - i0,
+                )
+            })
+            .collect();
         submit(ctx, launches);
         Ok(())
     }

@@ -12,6 +12,15 @@
 //! relative 1e-4 (or less where that is enough), and the host adds |r| e to x. Each pass
 //! costs one host SpMV and one upload and download of a vector; a solve to 1e-8 takes two
 //! or three passes.
+//!
+//! On an adapter with f64 in shaders, with the matrix formed on the device and
+//! `refine_on_device` set (the case's `gpu.refinement: Device`), the refinement runs on the
+//! device instead ([`SystemMatrix::OnDevice`]): x, b and r are f64 arrays there, the
+//! residual is taken in f64 with the device's f32 off-diagonal entries and an f64 diagonal
+//! summed from the same f32 coefficients in the host's order (kernels `ppe_diagonal_f64`,
+//! `residual_f64`), so the operator is the host's f64 matrix, and the host forms no rows.
+//! Each pass then reads back 256 partial sums (|r|); b and the warm start go up once and x
+//! comes back once per solve.
 
 use super::operator::{MatrixFreeOperator, PpeParticles};
 use super::shaders::{self, SC_LEN, SC_PQ, SC_RR, SC_RZ, SC_RZ_NEW, SC_SUM};
@@ -22,7 +31,7 @@ use super::{
 use crate::cpu::CpuBackend;
 use crate::ComputeBackend;
 use rayon::prelude::*;
-use sim_core::linalg::CsrMatrix;
+use sim_core::linalg::{CsrMatrix, SystemMatrix};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -38,6 +47,8 @@ pub const DEFAULT_SYNC_EVERY: usize = 4;
 pub const COARSE_SWEEPS: usize = 50;
 /// Refinement passes that may fail to reduce the residual tenfold before the solve stops.
 const STALLED_PASSES: usize = 2;
+/// Workgroups of the f64 norm's partial sums (`dot_f64_partial`), added on the host.
+const F64_PARTS: usize = 256;
 
 /// One cell level of the multigrid, borrowed from the hierarchy the CPU built (uploaded
 /// from there, not copied first).
@@ -205,6 +216,20 @@ pub struct DevicePcg {
     a0_ready: Option<(usize, usize)>,
     /// (unknowns, cells) of the level-1 cell maps `level1_galerkin` uploaded.
     cells_ready: Option<(usize, usize)>,
+    /// Take the refinement's f64 residual on the device where it can
+    /// ([`DevicePcg::refines_on_device`]; the case's `gpu.refinement`).
+    pub refine_on_device: bool,
+    /// `set_particles` took the f64 diagonal `d64` of the matrix it formed (for a solve of
+    /// [`SystemMatrix::OnDevice`]).
+    diag64_fresh: bool,
+    /// The device refinement's f64 arrays: the matrix's diagonal, b, x, r, the norm's
+    /// partial sums and the pass's scalars (1/|r|, |r|).
+    d64: DeviceArray,
+    b64: DeviceArray,
+    x64: DeviceArray,
+    r64: DeviceArray,
+    parts64: DeviceArray,
+    s64: DeviceArray,
     /// Level-1 cell coordinates, and the product's slots, for `level1_galerkin`.
     a1_cells: DeviceArray,
     a1: DeviceArray,
@@ -244,6 +269,14 @@ impl DevicePcg {
             level1_products: 0,
             a0_ready: None,
             cells_ready: None,
+            refine_on_device: true,
+            diag64_fresh: false,
+            d64: DeviceArray::new("f64 diagonal"),
+            b64: DeviceArray::new("f64 right-hand side"),
+            x64: DeviceArray::new("f64 solution"),
+            r64: DeviceArray::new("f64 residual"),
+            parts64: DeviceArray::new("f64 norm partial sums"),
+            s64: DeviceArray::new("f64 pass scalars"),
             a1_cells: DeviceArray::new("level-1 cell coordinates"),
             a1: DeviceArray::new("level-1 product slots"),
             d0: DeviceArray::new("inverse diagonal"),
@@ -290,6 +323,21 @@ impl DevicePcg {
                 // The CSR arrays serve the vector kernel as they are.
                 self.a0.layout = self.spmv_layout;
             }
+            self.diag64_fresh = false;
+            if !p.host_matrix {
+                if !self.refines_on_device() {
+                    return Err(GpuError::Device(
+                        "the host formed no PPE matrix, and this device solve cannot take the \
+                         refinement's residual itself: set gpu.refinement Host"
+                            .into(),
+                    ));
+                }
+                self.d64
+                    .reserve(&self.ctx, 2 * p.particle_of_unknown.len())?;
+                self.matrix_free
+                    .diagonal_f64(&self.ctx, p, self.d64.view())?;
+                self.diag64_fresh = true;
+            }
             self.particles_fresh = true;
             self.particles_upload_s = t.elapsed().as_secs_f64();
             self.particles_list_uploaded = !self.matrix_free.reads_resident_list();
@@ -303,6 +351,31 @@ impl DevicePcg {
     pub fn resolved_operator(&self) -> DeviceOperator {
         self.operator
             .resolved(self.spmv_layout, self.ctx.has_kernel("ppe_assemble"))
+    }
+
+    /// Whether a solve of the system given to the last `set_particles` may be
+    /// [`SystemMatrix::OnDevice`] (the refinement's residual on the device, no host matrix):
+    /// `refine_on_device`, the matrix formed on the device (`DeviceAssembled`), an adapter
+    /// with the f64 kernels, and not a closed domain (whose diagonal shift is the mean of the
+    /// host's f64 diagonal). Set `closed_domain` before `set_particles`.
+    pub fn refines_on_device(&self) -> bool {
+        !self.closed_domain && self.can_refine_on_device()
+    }
+
+    /// [`DevicePcg::refines_on_device`] for a system that is not a closed domain.
+    pub fn can_refine_on_device(&self) -> bool {
+        self.refine_on_device
+            && self.resolved_operator() == DeviceOperator::DeviceAssembled
+            && self.inverts_diagonal()
+            && [
+                "ppe_diagonal_f64",
+                "residual_f64",
+                "dot_f64_partial",
+                "scale_f64_to_f32",
+                "axpy_f32_into_f64",
+            ]
+            .iter()
+            .all(|k| self.ctx.has_kernel(k))
     }
 
     /// y = A x on the particles, with the operator the solve uses.
@@ -336,6 +409,12 @@ impl DevicePcg {
                 &self.coarse_inverse,
                 &self.a1_cells,
                 &self.a1,
+                &self.d64,
+                &self.b64,
+                &self.x64,
+                &self.r64,
+                &self.parts64,
+                &self.s64,
             ]
             .iter()
             .map(|a| a.bytes())
@@ -344,22 +423,26 @@ impl DevicePcg {
     }
 
     /// Solve A x = b to ||b - A x|| <= tol ||b|| (residual in f64); `x` holds the initial
-    /// guess and receives the solution.
-    pub fn solve(
+    /// guess and receives the solution (the last iterate on `NoConvergence`). `a` is the
+    /// host's f64 matrix, or [`SystemMatrix::OnDevice`] for the matrix `set_particles` formed
+    /// (given `host_matrix: false`): the refinement then runs on the device.
+    pub fn solve<'m>(
         &mut self,
-        a: &CsrMatrix,
+        a: impl Into<SystemMatrix<'m>>,
         b: &[f64],
         x: &mut [f64],
         pre: &DevicePreconditioner<'_>,
         tol: f64,
         max_iter: usize,
     ) -> Result<DeviceSolveInfo, DeviceSolveError> {
-        let n = a.rows;
+        let a = a.into();
+        let n = a.rows();
         assert_eq!(b.len(), n, "rhs length");
         assert_eq!(x.len(), n, "solution length");
+        let on_device = a.host().is_none();
+        let diag64_fresh = std::mem::take(&mut self.diag64_fresh);
         let mut info = DeviceSolveInfo::default();
-        let cpu = CpuBackend;
-        let b_norm = cpu.dot(b, b).sqrt();
+        let b_norm = CpuBackend.dot(b, b).sqrt();
         if !b_norm.is_finite() {
             return Err(DeviceSolveError::NonFinite {
                 what: "right-hand side",
@@ -370,62 +453,156 @@ impl DevicePcg {
             x.iter_mut().for_each(|v| *v = 0.0);
             return Ok(info);
         }
+        if on_device && (!diag64_fresh || self.d64.len_words != 2 * n || self.closed_domain) {
+            return Err(GpuError::Device(format!(
+                "a solve of the device's own matrix ({n} unknowns) needs set_particles with \
+                 host_matrix false and this system's particles first, and no closed domain"
+            ))
+            .into());
+        }
         let t = Instant::now();
         self.upload(a, pre, max_iter)?;
+        if on_device {
+            self.b64.upload_f64_exact(&self.ctx, b)?;
+            self.x64.upload_f64_exact(&self.ctx, x)?;
+            self.r64.reserve(&self.ctx, 2 * n)?;
+            self.parts64.reserve(&self.ctx, 2 * F64_PARTS)?;
+            self.s64.reserve(&self.ctx, 4)?;
+        }
         info.upload_s = t.elapsed().as_secs_f64() + std::mem::take(&mut self.particles_upload_s);
         info.operator_list_uploaded = std::mem::take(&mut self.particles_list_uploaded);
         info.operator_positions_uploaded = std::mem::take(&mut self.particles_positions_uploaded);
+        let result = self.refine(a, b, x, pre, tol, max_iter, b_norm, &mut info);
+        if on_device && matches!(result, Ok(()) | Err(DeviceSolveError::NoConvergence { .. })) {
+            let th = Instant::now();
+            self.ctx.read_words_into(self.x64.buffer(), x)?;
+            info.host_s += th.elapsed().as_secs_f64();
+        }
+        match result {
+            Ok(()) => Ok(info),
+            Err(DeviceSolveError::NoConvergence { tol, .. }) => {
+                Err(DeviceSolveError::NoConvergence { info, tol })
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// The refinement loop of [`DevicePcg::solve`], its residual on the host (`a` the host's
+    /// matrix, `x` updated in place) or on the device (`x64` updated there). A
+    /// `NoConvergence` it returns carries an empty info: `info` is the solve's.
+    #[allow(clippy::too_many_arguments)]
+    fn refine(
+        &mut self,
+        a: SystemMatrix<'_>,
+        b: &[f64],
+        x: &mut [f64],
+        pre: &DevicePreconditioner<'_>,
+        tol: f64,
+        max_iter: usize,
+        b_norm: f64,
+        info: &mut DeviceSolveInfo,
+    ) -> Result<(), DeviceSolveError> {
+        let n = a.rows();
+        let cpu = CpuBackend;
+        let device = match a {
+            SystemMatrix::Host(_) => None,
+            SystemMatrix::OnDevice { .. } => Some(self.record_refinement(n)?),
+        };
         let mut use_jacobi = matches!(pre, DevicePreconditioner::Jacobi);
         let mut launches = self.record(n, pre, use_jacobi);
-        let mut r = vec![0.0; n];
+        let mut r = if device.is_some() {
+            Vec::new()
+        } else {
+            vec![0.0; n]
+        };
         let mut stalled = 0;
         let mut last_rel = f64::INFINITY;
+        let no_convergence = || DeviceSolveError::NoConvergence {
+            info: DeviceSolveInfo::default(),
+            tol,
+        };
         loop {
             let th = Instant::now();
-            cpu.spmv(a, x, &mut r);
-            cpu.xpby(b, -1.0, &mut r);
-            let mut r_norm = cpu.dot(&r, &r).sqrt();
+            let mut r_norm = match (&device, a) {
+                (Some(d), _) => self.device_residual_norm(d)?,
+                (None, SystemMatrix::Host(a)) => {
+                    cpu.spmv(a, x, &mut r);
+                    cpu.xpby(b, -1.0, &mut r);
+                    cpu.dot(&r, &r).sqrt()
+                }
+                (None, SystemMatrix::OnDevice { .. }) => unreachable!("recorded above"),
+            };
             // A warm start worse than zero is dropped: its residual is computed in f64 from
             // |A x| >> |b|, and the rounding of that product (1e-16 |A| |x|) is a floor the
             // passes cannot go below (measured: the Taylor-Green box's first step starts at
             // 7.6e13 |b| from the initial pressure and stalls at 5e-3).
             if info.refinement_passes == 0 && r_norm > b_norm {
-                x.iter_mut().for_each(|v| *v = 0.0);
-                r.copy_from_slice(b);
+                if device.is_some() {
+                    let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+                    enc.clear_buffer(self.x64.buffer(), 0, Some((8 * n) as u64));
+                    enc.copy_buffer_to_buffer(
+                        self.b64.buffer(),
+                        0,
+                        self.r64.buffer(),
+                        0,
+                        (8 * n) as u64,
+                    );
+                    self.ctx.queue.submit([enc.finish()]);
+                } else {
+                    x.iter_mut().for_each(|v| *v = 0.0);
+                    r.copy_from_slice(b);
+                }
                 r_norm = b_norm;
             }
             let rel = r_norm / b_norm;
             info.relative_residual = rel;
-            info.host_s += th.elapsed().as_secs_f64();
+            let residual_s = th.elapsed().as_secs_f64();
+            if device.is_some() {
+                info.device_s += residual_s;
+            } else {
+                info.host_s += residual_s;
+            }
             if !rel.is_finite() {
                 return Err(DeviceSolveError::NonFinite { what: "residual" });
             }
             if rel <= tol {
-                return Ok(info);
+                return Ok(());
             }
             if rel > 0.1 * last_rel {
                 stalled += 1;
             }
             if info.iterations >= max_iter || stalled > STALLED_PASSES {
-                return Err(DeviceSolveError::NoConvergence { info, tol });
+                return Err(no_convergence());
             }
             last_rel = rel;
             // The pass solves A e = r / |r| (unit right-hand side: no f32 range problems).
             let inner_tol = (tol / rel).clamp(INNER_TOL, 0.5);
-            let mean = if self.closed_domain {
-                r.iter().sum::<f64>() / n as f64
-            } else {
-                0.0
-            };
-            let scaled: Vec<f32> = r.par_iter().map(|v| ((v - mean) / r_norm) as f32).collect();
             let td = Instant::now();
+            let scaled: Vec<f32> = match &device {
+                Some(d) => {
+                    // The scalars the pass's two f64 kernels read: 1/|r| now, |r| after.
+                    self.ctx.write(self.s64.buffer(), &[1.0 / r_norm, r_norm]);
+                    submit_recorded(&self.ctx, &d.scale);
+                    Vec::new()
+                }
+                None => {
+                    let mean = if self.closed_domain {
+                        r.iter().sum::<f64>() / n as f64
+                    } else {
+                        0.0
+                    };
+                    r.par_iter().map(|v| ((v - mean) / r_norm) as f32).collect()
+                }
+            };
+            let r_hat = device.is_none().then_some(&scaled[..]);
             let outcome = self.run_pass(
                 &launches,
-                &scaled,
+                r_hat,
+                n,
                 inner_tol,
                 max_iter - info.iterations,
                 rel,
-                &mut info,
+                info,
             )?;
             info.device_s += td.elapsed().as_secs_f64();
             info.refinement_passes += 1;
@@ -446,13 +623,86 @@ impl DevicePcg {
                     continue;
                 }
             }
-            let th = Instant::now();
-            let e: Vec<f32> = self.ctx.read_words(self.x.buffer(), n)?;
-            for (xi, ei) in x.iter_mut().zip(&e) {
-                *xi += r_norm * *ei as f64;
+            match &device {
+                Some(d) => {
+                    let td = Instant::now();
+                    submit_recorded(&self.ctx, &d.correct);
+                    info.device_s += td.elapsed().as_secs_f64();
+                }
+                None => {
+                    let th = Instant::now();
+                    let e: Vec<f32> = self.ctx.read_words(self.x.buffer(), n)?;
+                    for (xi, ei) in x.iter_mut().zip(&e) {
+                        *xi += r_norm * *ei as f64;
+                    }
+                    info.host_s += th.elapsed().as_secs_f64();
+                }
             }
-            info.host_s += th.elapsed().as_secs_f64();
         }
+    }
+
+    /// The device refinement's launches for `n` unknowns: the residual r = b - A x in f64
+    /// and its norm's partial sums, the pass's f32 right-hand side r / |r|, and the
+    /// correction x += |r| e.
+    fn record_refinement(&self, n: usize) -> Result<RecordedRefinement, GpuError> {
+        let ctx = &*self.ctx;
+        fn v(a: &DeviceArray) -> View<'_> {
+            a.view()
+        }
+        let mut uniforms = Vec::new();
+        let mut keep = |launches: Vec<(Launch, wgpu::Buffer)>| -> Vec<Launch> {
+            launches
+                .into_iter()
+                .map(|(l, u)| {
+                    uniforms.push(u);
+                    l
+                })
+                .collect()
+        };
+        let mut residual = self
+            .a0
+            .residual_f64(
+                ctx,
+                [v(&self.d64), v(&self.x64), v(&self.b64), v(&self.r64)],
+            )
+            .ok_or_else(|| GpuError::Device("the device's PPE matrix is not CSR".into()))?;
+        let threads = F64_PARTS * shaders::WORKGROUP as usize;
+        residual.push(Launch::groups(
+            ctx,
+            "dot_f64_partial",
+            Params::n(n).with_a(threads as u32),
+            &[v(&self.r64), v(&self.parts64)],
+            F64_PARTS as u32,
+        ));
+        let residual = keep(residual);
+        let scale = keep(vec![Launch::over(
+            ctx,
+            "scale_f64_to_f32",
+            Params::n(n),
+            &[v(&self.s64), v(&self.r64), v(&self.r)],
+            n,
+        )]);
+        let correct = keep(vec![Launch::over(
+            ctx,
+            "axpy_f32_into_f64",
+            Params::n(n),
+            &[v(&self.s64), v(&self.x), v(&self.x64)],
+            n,
+        )]);
+        Ok(RecordedRefinement {
+            residual,
+            scale,
+            correct,
+            _uniforms: uniforms,
+        })
+    }
+
+    /// |b - A x| in f64 on the device: the residual's launches, then its 256 partial sums
+    /// read back and added here.
+    fn device_residual_norm(&self, d: &RecordedRefinement) -> Result<f64, GpuError> {
+        submit_recorded(&self.ctx, &d.residual);
+        let parts: Vec<f64> = self.ctx.read_words(self.parts64.buffer(), F64_PARTS)?;
+        Ok(parts.iter().sum::<f64>().sqrt())
     }
 
     /// z = M^-1 r once, on the device (for tests against the CPU preconditioner).
@@ -463,7 +713,7 @@ impl DevicePcg {
         r: &[f64],
     ) -> Result<Vec<f64>, GpuError> {
         let n = a.rows;
-        self.upload(a, pre, 1)?;
+        self.upload(a.into(), pre, 1)?;
         let rec = self.record(n, pre, false);
         let r32: Vec<f32> = r.par_iter().map(|&v| v as f32).collect();
         let ctx = self.ctx.clone();
@@ -497,6 +747,15 @@ impl DevicePcg {
             && self.ctx.has_kernel("inverse_diagonal")
     }
 
+    /// Whether [`DevicePcg::level1_galerkin`] takes the product on the device (it may still
+    /// give it back to the host for cells that are not neighbours).
+    pub fn takes_level1_product(&self) -> bool {
+        self.galerkin_on_device
+            && self.ctx.has_kernel("galerkin_level1")
+            && self.spmv_layout != SpmvLayout::SlicedEll
+            && self.resolved_operator() != DeviceOperator::MatrixFree
+    }
+
     /// The multigrid's level-1 operator A1 = R A0 R^T taken on the device from its copy of
     /// the particle matrix (kernel `galerkin_level1`; the host's product is the largest part
     /// of the set-up at 1 M particles), for the multigrid set-up (`systems::solver::mgcg`):
@@ -510,9 +769,9 @@ impl DevicePcg {
     /// `Ok(None)` where the host must take the product: `galerkin_on_device` off, the
     /// matrix-free operator or the sliced layout (no CSR matrix on the device), an adapter
     /// without the kernel, or a cell whose particles reach cells that are not its neighbours.
-    pub fn level1_galerkin(
+    pub fn level1_galerkin<'m>(
         &mut self,
-        a: &CsrMatrix,
+        a: impl Into<SystemMatrix<'m>>,
         parent0: &[u32],
         child_start0: &[usize],
         child0: &[u32],
@@ -520,12 +779,11 @@ impl DevicePcg {
     ) -> Result<Option<CsrMatrix>, GpuError> {
         use shaders::{GALERKIN_EMPTY, GALERKIN_OVERFLOW, GALERKIN_WIDTH as W};
         self.forget_prepared();
+        let a = a.into();
         let ctx = self.ctx.clone();
-        let n = a.rows;
+        let n = a.rows();
         let cells = child_start0.len().saturating_sub(1);
-        if !self.galerkin_on_device
-            || !ctx.has_kernel("galerkin_level1")
-            || self.spmv_layout == SpmvLayout::SlicedEll
+        if !self.takes_level1_product()
             || parent0.len() != n
             || cell_coords.len() != cells
             || cells == 0
@@ -540,6 +798,9 @@ impl DevicePcg {
                 }
             }
             DeviceOperator::Auto | DeviceOperator::Assembled => {
+                let Some(a) = a.host() else {
+                    return Ok(None); // the solve reports the missing matrix
+                };
                 self.a0.layout = self.spmv_layout;
                 self.a0.upload(&ctx, a)?;
                 self.a0_ready = Some((n, a.nnz()));
@@ -593,14 +854,21 @@ impl DevicePcg {
 
     fn upload(
         &mut self,
-        a: &CsrMatrix,
+        a: SystemMatrix<'_>,
         pre: &DevicePreconditioner<'_>,
         max_iter: usize,
     ) -> Result<(), GpuError> {
         let ctx = self.ctx.clone();
-        let n = a.rows;
+        let n = a.rows();
         match self.resolved_operator() {
             DeviceOperator::Auto | DeviceOperator::Assembled => {
+                let a = a.host().ok_or_else(|| {
+                    GpuError::Device(
+                        "gpu.operator Assembled uploads the host's matrix, and the host formed \
+                         none"
+                            .into(),
+                    )
+                })?;
                 // `level1_galerkin` uploaded this system's matrix already.
                 if self.a0_ready.take() != Some((n, a.nnz())) {
                     self.a0.layout = self.spmv_layout;
@@ -645,14 +913,26 @@ impl DevicePcg {
                 }
                 self.d0.upload_f64(&ctx, mg.inv_diag0)?
             }
-            _ => {
-                let inv: Vec<f64> = a
-                    .diagonal()
-                    .par_iter()
-                    .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
-                    .collect();
-                self.d0.upload_f64(&ctx, &inv)?;
-            }
+            _ => match a {
+                SystemMatrix::Host(a) => {
+                    let inv: Vec<f64> = a
+                        .diagonal()
+                        .par_iter()
+                        .map(|d| if *d > 0.0 { 1.0 / d } else { 1.0 })
+                        .collect();
+                    self.d0.upload_f64(&ctx, &inv)?;
+                }
+                // The device's own matrix: its inverse diagonal there (0, not 1, where a
+                // diagonal is not positive: a row no solve can satisfy either way).
+                SystemMatrix::OnDevice { .. } => {
+                    self.d0.reserve(&ctx, n)?;
+                    let launches = self
+                        .a0
+                        .inverse_diagonal(&ctx, self.d0.view())
+                        .ok_or_else(|| GpuError::Device("the device's matrix is not CSR".into()))?;
+                    submit_launches(&ctx, launches);
+                }
+            },
         }
         for v in [
             &mut self.x,
@@ -1077,18 +1357,23 @@ impl DevicePcg {
     }
 
     /// One f32 CG solve of A e = r_hat from e = 0, in batches of `sync_every` iterations.
+    /// One f32 CG pass on A e = r_hat from e = 0: `r_hat` uploaded, or already in `r` on the
+    /// device (None: the device refinement wrote it).
+    #[allow(clippy::too_many_arguments)]
     fn run_pass(
         &mut self,
         rec: &Recorded,
-        r_hat: &[f32],
+        r_hat: Option<&[f32]>,
+        n: usize,
         inner_tol: f64,
         budget: usize,
         scale: f64,
         info: &mut DeviceSolveInfo,
     ) -> Result<PassOutcome, DeviceSolveError> {
         let ctx = self.ctx.clone();
-        let n = r_hat.len();
-        ctx.write(self.r.buffer(), r_hat);
+        if let Some(r_hat) = r_hat {
+            ctx.write(self.r.buffer(), r_hat);
+        }
         ctx.write(self.sc.buffer(), &[0f32; SC_LEN]);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         // Each pass starts its correction from zero, cleared on the device (not uploaded).
@@ -1143,6 +1428,24 @@ struct Recorded {
     start: Vec<Launch>,
     iteration: Vec<Launch>,
     _uniforms: Vec<wgpu::Buffer>,
+}
+
+/// The device refinement's launches ([`DevicePcg::record_refinement`]).
+struct RecordedRefinement {
+    residual: Vec<Launch>,
+    scale: Vec<Launch>,
+    correct: Vec<Launch>,
+    _uniforms: Vec<wgpu::Buffer>,
+}
+
+/// Record recorded launches into one compute pass and submit them, without waiting.
+fn submit_recorded(ctx: &GpuContext, launches: &[Launch]) {
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        encode(ctx, &mut pass, launches);
+    }
+    ctx.queue.submit([enc.finish()]);
 }
 
 enum PassOutcome {

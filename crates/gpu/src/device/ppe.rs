@@ -22,6 +22,9 @@ pub struct PpeQuery<'a> {
     pub renormalised: bool,
     /// Smallest determinant of the renormalisation matrix that is inverted.
     pub min_det: f64,
+    /// Compute and read back the coefficients F_ij (for the host's matrix rows); false
+    /// leaves `PpeTerms::coefficients` empty (the device solve forms its own matrix).
+    pub coefficients: bool,
 }
 
 /// The device's pair sums of the PPE. The caller keeps it between steps, so its arrays are
@@ -38,8 +41,8 @@ pub struct PpeTerms {
 
 /// The PPE's pair terms of every particle, into `out`: the inputs go up once (48 bytes per
 /// particle, and the particles' records, 32, where no earlier stage left them on the
-/// device) and both kernels read them; 4 bytes per neighbour entry and 8 per particle
-/// come back. `resident` as for the pressure gradient; the flag says whether it was read.
+/// device) and both kernels read them; 4 bytes per neighbour entry (where `coefficients`
+/// asks for them) and 8 per particle come back. `resident` as for the pressure gradient; the flag says whether it was read.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
@@ -68,16 +71,23 @@ pub fn compute(
             }
         }
     })?;
-    let used = arrays.run_per_entry(
-        ctx,
-        "ppe_coefficients",
-        p,
-        3,
-        &mut out.coefficients,
-        resident,
-        max_block_pairs,
-    )?;
-    let (source, _) = arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
+    let used = if q.coefficients {
+        Some(arrays.run_per_entry(
+            ctx,
+            "ppe_coefficients",
+            p,
+            3,
+            &mut out.coefficients,
+            resident,
+            max_block_pairs,
+        )?)
+    } else {
+        // Released, not kept: 4 bytes per neighbour entry (300 MB at 1 M 3D particles).
+        out.coefficients = Vec::new();
+        None
+    };
+    let (source, used_source) =
+        arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
     out.source = source;
-    Ok(used)
+    Ok(used.unwrap_or(used_source))
 }

@@ -1,6 +1,8 @@
 //! WGSL compute kernels of the device backend, one module per kernel (each entry point gets
 //! its own bind-group layout from its bindings). All arithmetic is f32 (the portable WGSL
-//! type: Metal has no f64); where f32 is not enough the host takes over (see `pcg.rs`).
+//! type: Metal has no f64); where f32 is not enough the host takes over (see `pcg.rs`),
+//! or, on an adapter with `SHADER_F64`, the five f64 kernels of the refinement do
+//! ([`KernelSource::needs_f64`]: compiled only there).
 //!
 //! Every kernel is launched over a 2D grid of 256-thread workgroups, because one dispatch
 //! axis holds at most 65,535 workgroups (16.7 M threads) and a 30 M-particle system needs
@@ -40,6 +42,11 @@ impl KernelSource {
     /// Storage buffers the kernel binds (an adapter may bind as few as 8 per kernel).
     pub fn storage_buffers(&self) -> u32 {
         self.body.matches("var<storage").count() as u32
+    }
+
+    /// Whether the kernel uses f64 (WGSL's `f64` needs the adapter's `SHADER_F64`).
+    pub fn needs_f64(&self) -> bool {
+        self.body.contains("f64")
     }
 }
 
@@ -837,6 +844,132 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
+/// The f64 diagonal of the matrix [`PPE_ASSEMBLE`] forms, for the refinement's residual on
+/// the device (`pcg.rs`): each unknown's F_ij over its fluid neighbours, the same f32
+/// values in the same order as the assembly's, summed in f64 as the host sums its rows'
+/// diagonals (`ppe_assembly.rs`), so the device's f64 operator is the host's matrix. No
+/// closed domain's shift (closed domains refine on the host). Bindings and launches as for
+/// [`PPE_ASSEMBLE`]; `diag[u]` for the unknown u of each particle.
+pub const PPE_DIAGONAL_F64: KernelSource = KernelSource {
+    name: "ppe_diagonal_f64",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> code: array<u32>;
+@group(0) @binding(5) var<storage, read> nstart: array<u32>;
+@group(0) @binding(6) var<storage, read> nindex: array<u32>;
+@group(0) @binding(7) var<storage, read_write> diag: array<f64>;
+"#,
+        ppe_coefficient!(),
+        split_separation!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    let u = code[i];
+    if (u >= 0xFFFFFFFEu) { return; }
+    let vi = xhi[i].w;
+    var d = f64(0.0);
+    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
+        let j = nindex[k];
+        if (code[j] == 0xFFFFFFFEu) { continue; }
+        d = d + f64(ppe_coefficient(separation(i, j), vi, xhi[j].w, op[0], op[1], op[2]));
+    }
+    diag[u] = d;
+}
+"#
+    ),
+};
+
+/// The refinement's residual r = b - A x in f64 for one row block of a CSR matrix (row
+/// starts relative to the block, its first row `prm.c`): the off-diagonal entries are the
+/// matrix's f32 values, the diagonal is `diag` (f64, [`PPE_DIAGONAL_F64`]) and x, b and r
+/// are f64.
+pub const RESIDUAL_F64: KernelSource = KernelSource {
+    name: "residual_f64",
+    body: r#"
+@group(0) @binding(1) var<storage, read> row_start: array<u32>;
+@group(0) @binding(2) var<storage, read> col: array<u32>;
+@group(0) @binding(3) var<storage, read> vals: array<f32>;
+@group(0) @binding(4) var<storage, read> diag: array<f64>;
+@group(0) @binding(5) var<storage, read> x: array<f64>;
+@group(0) @binding(6) var<storage, read> b: array<f64>;
+@group(0) @binding(7) var<storage, read_write> r: array<f64>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let l = index(g, nw);
+    if (l >= prm.n) { return; }
+    let row = l + prm.c;
+    var s = diag[row] * x[row];
+    for (var k = row_start[l]; k < row_start[l + 1u]; k = k + 1u) {
+        let c = col[k];
+        if (c != row) { s = s + f64(vals[k]) * x[c]; }
+    }
+    r[row] = b[row] - s;
+}
+"#,
+};
+
+/// Partial sums of r . r in f64: `prm.a` threads in all (256 workgroups) stride over the
+/// `prm.n` entries, and workgroup w writes `parts[w]`; the host adds the 256 partials.
+pub const DOT_F64_PARTIAL: KernelSource = KernelSource {
+    name: "dot_f64_partial",
+    body: r#"
+@group(0) @binding(1) var<storage, read> r: array<f64>;
+@group(0) @binding(2) var<storage, read_write> parts: array<f64>;
+var<workgroup> acc: array<f64, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(local_invocation_index) l: u32,
+        @builtin(workgroup_id) w: vec3<u32>) {
+    var s = f64(0.0);
+    for (var i = g.x; i < prm.n; i = i + prm.a) { s = s + r[i] * r[i]; }
+    acc[l] = s;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (l < h) { acc[l] = acc[l] + acc[l + h]; }
+        workgroupBarrier();
+    }
+    if (l == 0u) { parts[w.x] = acc[0]; }
+}
+"#,
+};
+
+/// The f32 right-hand side of a refinement pass from the f64 residual: y = f32(r s[0])
+/// (`s[0]` = 1 / |r|, written by the host as f64).
+pub const SCALE_F64_TO_F32: KernelSource = KernelSource {
+    name: "scale_f64_to_f32",
+    body: r#"
+@group(0) @binding(1) var<storage, read> s: array<f64>;
+@group(0) @binding(2) var<storage, read> r: array<f64>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    y[i] = f32(r[i] * s[0]);
+}
+"#,
+};
+
+/// A refinement pass's correction added in f64: x += s[1] f64(e) (`s[1]` = |r|).
+pub const AXPY_F32_INTO_F64: KernelSource = KernelSource {
+    name: "axpy_f32_into_f64",
+    body: r#"
+@group(0) @binding(1) var<storage, read> s: array<f64>;
+@group(0) @binding(2) var<storage, read> e: array<f32>;
+@group(0) @binding(3) var<storage, read_write> x: array<f64>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    x[i] = x[i] + s[1] * f64(e[i]);
+}
+"#,
+};
+
 /// The renormalised gradient's solve M x = s for M's rows m0, m1, m2 by Cramer's rule,
 /// in `prm.b` dimensions; the plain sum s where det M is not above `min_det` (as
 /// `sim_core::vector::solve_small`). Shared by the pair kernels.
@@ -1338,7 +1471,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 30] = [
+pub const ALL: [&KernelSource; 35] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1363,6 +1496,11 @@ pub const ALL: [&KernelSource; 30] = [
     &PPE_MATRIX_FREE,
     &PPE_ROW_LENGTHS,
     &PPE_ASSEMBLE,
+    &PPE_DIAGONAL_F64,
+    &RESIDUAL_F64,
+    &DOT_F64_PARTIAL,
+    &SCALE_F64_TO_F32,
+    &AXPY_F32_INTO_F64,
     &PPE_COEFFICIENTS,
     &PPE_SOURCE,
     &PRESSURE_GRADIENT,

@@ -5,7 +5,8 @@
 //! that the level-1 Galerkin product (`gpu.galerkin`) and D0^-1 are taken on the device
 //! from its copy of the matrix where it holds one, and uploaded once per step with the
 //! matrix; the V-cycle, SpMV and reductions run on the device. f32 on the device, f64
-//! refinement on the host (see `pcg.rs`).
+//! refinement on the host (see `pcg.rs`), or on the device where it formed the matrix and
+//! has f64 (`gpu.refinement: Device`): the host then forms no matrix at all.
 
 use super::{
     CellGeometry, CellLevelView, MultigridPreconditioner, Preconditioner, PressureSolver,
@@ -13,8 +14,8 @@ use super::{
 };
 use gpu::device::pcg::{DevicePcg, DevicePreconditioner, DeviceSolveError};
 use gpu::{ComputeBackend, GpuContext};
-use sim_core::case::SolverChoice;
-use sim_core::linalg::CsrMatrix;
+use sim_core::case::{CellOperator, SolverChoice};
+use sim_core::linalg::{CsrMatrix, SystemMatrix};
 use std::sync::Arc;
 
 /// Which preconditioner the device CG applies.
@@ -83,6 +84,27 @@ impl PressureSolver for DeviceSolver {
         a: &CsrMatrix,
         b: &[f64],
         x: &mut [f64],
+        backend: &dyn ComputeBackend,
+    ) -> Result<SolveInfo, SolveError> {
+        self.solve_system(SystemMatrix::Host(a), b, x, backend)
+    }
+
+    fn solves_without_host_matrix(&self, closed_domain: bool) -> bool {
+        // The Galerkin levels then need the level-1 product from the device's matrix.
+        let product = match &self.method {
+            DeviceMethod::Multigrid(m) => m.operator == CellOperator::Galerkin,
+            _ => false,
+        };
+        !closed_domain
+            && self.pcg.can_refine_on_device()
+            && (!product || self.pcg.takes_level1_product())
+    }
+
+    fn solve_system(
+        &mut self,
+        a: SystemMatrix<'_>,
+        b: &[f64],
+        x: &mut [f64],
         _backend: &dyn ComputeBackend,
     ) -> Result<SolveInfo, SolveError> {
         let mut info = SolveInfo::default();
@@ -96,16 +118,30 @@ impl PressureSolver for DeviceSolver {
                 // The level-1 Galerkin product from the device's copy of the matrix, where
                 // the device holds one (`gpu.galerkin`); the coarser levels on the host.
                 let mut device_error = None;
-                m.set_inverse_diagonal_on_device(pcg.inverts_diagonal());
+                m.set_inverse_diagonal_on_device(pcg.inverts_diagonal() || a.host().is_none());
                 m.setup_with_level1(a, &mut |parent, child_start, child, coords| {
-                    pcg.level1_galerkin(a, parent, child_start, child, coords)
-                        .unwrap_or_else(|e| {
-                            device_error = Some(e);
+                    match pcg.level1_galerkin(a, parent, child_start, child, coords) {
+                        Ok(None) if a.host().is_none() => {
+                            // No host matrix to take it from instead (not reached on the
+                            // neighbour-search cells, whose particles couple to neighbour
+                            // cells only).
+                            device_error = Some(
+                                "the device could not take the level-1 Galerkin product \
+                                 (cells coupled that are not neighbours) and the host formed \
+                                 no matrix: set gpu.refinement Host"
+                                    .to_string(),
+                            );
                             None
-                        })
+                        }
+                        Ok(product) => product,
+                        Err(e) => {
+                            device_error = Some(e.to_string());
+                            None
+                        }
+                    }
                 });
                 if let Some(e) = device_error {
-                    return Err(SolveError::Device(e.to_string()));
+                    return Err(SolveError::Device(e));
                 }
                 match m.export_device() {
                     Some(h) => DevicePreconditioner::Multigrid(h),

@@ -21,7 +21,7 @@ use super::{CellGeometry, Preconditioner};
 use gpu::ComputeBackend;
 use rayon::prelude::*;
 use sim_core::case::{CellOperator, MgCycle, MgShape};
-use sim_core::linalg::CsrMatrix;
+use sim_core::linalg::{CsrMatrix, SystemMatrix};
 use std::hash::{BuildHasherDefault, Hasher};
 
 /// Cell maps are rebuilt every step: a multiply-rotate hash (the Fx hash of rustc) on the
@@ -665,7 +665,7 @@ impl MultigridPreconditioner {
     /// alone, and the classes are found only when asked for ([`Self::level_class`], the
     /// recording's cell levels): the hash maps of the fills and the classes were about a
     /// fifth of the set-up at 1 M particles.
-    fn build_hierarchy(&mut self, a: &CsrMatrix, product: &mut Level1Product<'_>) {
+    fn build_hierarchy(&mut self, a: SystemMatrix<'_>, product: &mut Level1Product<'_>) {
         let g = &self.geometry;
         let dim = g.dimension.clamp(1, 3);
         let rediscretised = self.operator == CellOperator::Rediscretised;
@@ -711,7 +711,13 @@ impl MultigridPreconditioner {
             None
         } else {
             let given = product(&parent0, &cs0, &c0, &coords).filter(|m| m.rows == coords.len());
-            Some(given.unwrap_or_else(|| galerkin(a, &parent0, &cs0, &c0)))
+            match (given, a) {
+                (Some(m), _) => Some(m),
+                (None, SystemMatrix::Host(a)) => Some(galerkin(a, &parent0, &cs0, &c0)),
+                // No product and no host matrix to take it from: no levels (the caller's
+                // product reports why).
+                (None, SystemMatrix::OnDevice { .. }) => return,
+            }
         };
         for level in 1..=self.levels {
             if coords.is_empty() {
@@ -973,16 +979,27 @@ pub type Level1Product<'a> =
 
 impl MultigridPreconditioner {
     /// [`Preconditioner::setup`], with the level-1 Galerkin product taken by `product`
-    /// where it gives one (the re-discretised operator takes no product).
-    pub fn setup_with_level1(&mut self, a: &CsrMatrix, product: &mut Level1Product<'_>) {
-        if self.inverse_diagonal_on_device {
-            self.inv_diag0.clear();
-        } else {
-            inverse_diagonal_into(a, &mut self.inv_diag0);
+    /// where it gives one (the re-discretised operator takes no product). Without the
+    /// host's matrix ([`SystemMatrix::OnDevice`]) D0^-1 must be left to the device
+    /// ([`Self::set_inverse_diagonal_on_device`]) and the Galerkin levels need `product`:
+    /// where it gives none, no levels are built.
+    pub fn setup_with_level1<'m>(
+        &mut self,
+        a: impl Into<SystemMatrix<'m>>,
+        product: &mut Level1Product<'_>,
+    ) {
+        let a = a.into();
+        let rows = a.rows();
+        match a {
+            _ if self.inverse_diagonal_on_device => self.inv_diag0.clear(),
+            SystemMatrix::Host(a) => inverse_diagonal_into(a, &mut self.inv_diag0),
+            SystemMatrix::OnDevice { .. } => {
+                panic!("a multigrid set up without the host's matrix leaves D0^-1 to the device")
+            }
         }
         self.hierarchy.clear();
         self.coarse_factor = None;
-        if self.geometry.cell_of_unknown.len() != a.rows || a.rows == 0 {
+        if self.geometry.cell_of_unknown.len() != rows || rows == 0 {
             return; // no geometry: M = D^-1 (Jacobi)
         }
         self.build_hierarchy(a, product);
@@ -993,7 +1010,7 @@ impl MultigridPreconditioner {
             self.coarse_factor = cholesky(&coarsest.a);
         }
         if self.cycle == MgCycle::Multiplicative {
-            self.t0.resize(a.rows, 0.0);
+            self.t0.resize(rows, 0.0);
         }
     }
 }

@@ -12,7 +12,7 @@ pub use mgcg::{CellClass, Level1Product, MultigridPreconditioner};
 
 use gpu::ComputeBackend;
 use sim_core::case::SolverChoice;
-use sim_core::linalg::CsrMatrix;
+use sim_core::linalg::{CsrMatrix, SystemMatrix};
 use thiserror::Error;
 
 /// Stopping rule and options of an iterative solve.
@@ -113,6 +113,31 @@ pub trait PressureSolver: Send + Sync {
         x: &mut [f64],
         backend: &dyn ComputeBackend,
     ) -> Result<SolveInfo, SolveError>;
+    /// As [`PressureSolver::solve`] for a system given as a [`SystemMatrix`]: a solver that
+    /// [`PressureSolver::solves_without_host_matrix`] also takes one whose matrix only the
+    /// device holds; the others need the host's.
+    fn solve_system(
+        &mut self,
+        a: SystemMatrix<'_>,
+        b: &[f64],
+        x: &mut [f64],
+        backend: &dyn ComputeBackend,
+    ) -> Result<SolveInfo, SolveError> {
+        match a {
+            SystemMatrix::Host(a) => self.solve(a, b, x, backend),
+            SystemMatrix::OnDevice { .. } => Err(SolveError::Device(format!(
+                "{} needs the host's PPE matrix, and the host formed none",
+                self.name()
+            ))),
+        }
+    }
+    /// Whether the next system can be solved with no host matrix (the GPU backend's device
+    /// solve forming the matrix and taking the refinement's residual itself,
+    /// `gpu.refinement: Device`), so that the PPE assembly need not form its rows. Asked
+    /// before the assembly; `closed_domain` is the next system's.
+    fn solves_without_host_matrix(&self, _closed_domain: bool) -> bool {
+        false
+    }
     /// Bytes of scratch memory the solver holds.
     fn memory_bytes(&self) -> usize;
     /// Bytes the solver holds on a GPU device (0 for host solvers).
