@@ -1033,7 +1033,7 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     ] {
         let mut m = isph::gpu::device::DeviceMatrix::new();
         m.max_block_nonzeros = cap;
-        from.assemble(ctx, p, &mut m).expect("assemble");
+        from.assemble(ctx, p, &mut m, None).expect("assemble");
         assert_eq!(
             m.stored_entries(),
             a.col.len(),
@@ -1152,6 +1152,36 @@ fn refinement_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     let info_host = pcg_host
         .solve(a, b, &mut x_host, &pre, tol, 1000)
         .expect("host refinement");
+    // The f64 diagonal, taken in the assembly's pass (`ppe_assemble_f64`) and in a pass of
+    // its own (`ppe_diagonal_f64`, for adapters that bind fewer than 10 buffers): the
+    // host's f64 diagonals, summed from the same f32 coefficients in the same order.
+    {
+        use isph::gpu::device::operator::MatrixFreeOperator;
+        use isph::gpu::device::{DeviceArray, DeviceMatrix};
+        let particles = frozen.particles::<V>();
+        let mut op = MatrixFreeOperator::new();
+        op.upload(ctx, &particles).expect("upload");
+        let (mut one_pass, mut own_pass) = (DeviceArray::new("d"), DeviceArray::new("d"));
+        one_pass.reserve(ctx, 2 * n).expect("d");
+        own_pass.reserve(ctx, 2 * n).expect("d");
+        let mut m = DeviceMatrix::new();
+        op.assemble(ctx, &particles, &mut m, Some(one_pass.view()))
+            .expect("assemble");
+        op.diagonal_f64(ctx, &particles, own_pass.view())
+            .expect("diagonal");
+        let read = |d: &DeviceArray| ctx.read_words::<f64>(d.buffer(), n).expect("read");
+        let (d1, d2) = (read(&one_pass), read(&own_pass));
+        let host = a.diagonal();
+        let worst = d1
+            .iter()
+            .zip(&host)
+            .map(|(d, h)| (d - h).abs() / h)
+            .fold(0.0f64, f64::max);
+        let equal = d1.iter().zip(&host).filter(|(d, h)| d == h).count();
+        println!("{case}: f64 diagonals {equal} of {n} the host's to the bit, worst {worst:.1e}");
+        assert_eq!(d1, d2, "{case}: the two passes' diagonals");
+        assert!(worst < 1e-13, "{case}: diagonal off by {worst:.1e}");
+    }
     let on_device = SystemMatrix::OnDevice { rows: n };
     for blocks in [None, Some(a.nnz() / 3)] {
         for start in ["zero", "bad", "exact"] {

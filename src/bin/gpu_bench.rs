@@ -436,7 +436,7 @@ fn operator_comparison(sim: &Simulation) {
         let mut formed = DeviceMatrix::new();
         let t = Instant::now();
         let done = op
-            .assemble(&ctx, &particles, &mut formed)
+            .assemble(&ctx, &particles, &mut formed, None)
             .and_then(|()| time_launches(&ctx, &[], 1).map(|_| ()));
         match done {
             Ok(()) => println!(

@@ -719,6 +719,7 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
             eta2_m2: eta2,
             renormalised: false,
             min_det: 0.0,
+            coefficients: true,
         };
         let mut dev = PpeTerms::default();
         assert!(CpuBackend.ppe_terms(&query(&list), &mut dev).is_none());
@@ -741,6 +742,23 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
             .unwrap();
         assert_eq!(blocks.coefficients, dev.coefficients);
         assert_eq!(blocks.source, dev.source);
+        // Without the coefficients (the device refinement's assembly): the same sources,
+        // and no coefficients kept.
+        let mut source_only = PpeTerms {
+            coefficients: vec![1.0; 10],
+            source: Vec::new(),
+        };
+        gpu.ppe_terms(
+            &PpeQuery {
+                coefficients: false,
+                ..query(&list)
+            },
+            &mut source_only,
+        )
+        .unwrap()
+        .unwrap();
+        assert!(source_only.coefficients.is_empty());
+        assert_eq!(source_only.source, dev.source);
         let (mut worst_coef, mut worst_div, mut worst_wall) = (0.0f64, 0.0f64, 0.0f64);
         let (mut pairs, mut wall_pairs) = (0usize, 0usize);
         let vel = |i: usize| {
@@ -964,9 +982,11 @@ fn the_transfer_count_is_every_byte_that_crossed() {
 }
 
 /// Every kernel but the device assembly binds at most 8 storage buffers (the least an
-/// adapter may allow), so the GPU backend runs on any adapter; the device assembly (9) is
-/// compiled only where the adapter allows it, and its absence is an error that says so.
-/// lavapipe allows more: every kernel is compiled there.
+/// adapter may allow), so the GPU backend runs on any adapter; the device assembly (9, and
+/// 10 with its f64 diagonal) is compiled only where the adapter allows it, and its absence
+/// is an error that says so. The refinement's f64 kernels are compiled only where the
+/// adapter has f64 in shaders. lavapipe allows more and has f64: every kernel is compiled
+/// there.
 #[test]
 fn kernels_fit_the_smallest_storage_buffer_limit() {
     use gpu::device::shaders::ALL;
@@ -975,17 +995,35 @@ fn kernels_fit_the_smallest_storage_buffer_limit() {
         .filter(|k| k.storage_buffers() > 8)
         .map(|k| (k.name, k.storage_buffers()))
         .collect();
-    assert_eq!(over, vec![("ppe_assemble", 9)]);
+    assert_eq!(over, vec![("ppe_assemble", 9), ("ppe_assemble_f64", 10)]);
+    let f64_kernels: Vec<&str> = ALL
+        .iter()
+        .filter(|k| k.needs_f64())
+        .map(|k| k.name)
+        .collect();
+    assert_eq!(
+        f64_kernels,
+        vec![
+            "ppe_assemble_f64",
+            "ppe_diagonal_f64",
+            "residual_f64",
+            "dot_f64_partial",
+            "scale_f64_to_f32",
+            "axpy_f32_into_f64"
+        ]
+    );
     let Some(gpu) = device() else { return };
     let ctx = gpu.context();
     for k in ALL {
         assert_eq!(
             ctx.has_kernel(k.name),
-            k.storage_buffers() <= ctx.limits.max_storage_buffers_per_shader_stage,
+            k.storage_buffers() <= ctx.limits.max_storage_buffers_per_shader_stage
+                && (ctx.has_f64() || !k.needs_f64()),
             "{}",
             k.name
         );
     }
+    assert!(ctx.has_f64(), "lavapipe has f64 in shaders");
     assert!(
         ctx.has_kernel("ppe_assemble"),
         "lavapipe and GPUs bind more than 8"

@@ -411,9 +411,9 @@ pub struct GpuOptions {
     pub free_surface: StagePlace,
     /// Where the PPE assembly's pair loops (the Laplacian's pair coefficients, the
     /// divergence of u*, the walls' ghost-pressure terms) run under the GPU backend. On the
-    /// device the host keeps the matrix in f64: each diagonal is summed from the device's
-    /// coefficients, so every row keeps its exact row sum, and the right-hand side is
-    /// formed from the device's sums and the density.
+    /// device, where the host forms the matrix (see `refinement`), it keeps it in f64: each
+    /// diagonal is summed from the device's coefficients, so every row keeps its exact row
+    /// sum; the right-hand side is formed from the device's sums and the density.
     #[serde(default)]
     pub ppe_assembly: StagePlace,
     /// Where the multigrid set-up takes its level-1 Galerkin product R A R^T (the largest

@@ -226,6 +226,12 @@ impl GpuContext {
         &self.pipelines[name]
     }
 
+    /// Whether the device has f64 in shaders (`SHADER_F64`), and so the refinement's
+    /// f64 kernels.
+    pub fn has_f64(&self) -> bool {
+        self.device.features().contains(wgpu::Features::SHADER_F64)
+    }
+
     /// Whether kernel `name` was compiled for this adapter (see [`GpuContext::open`]).
     pub fn has_kernel(&self, name: &str) -> bool {
         self.pipelines.contains_key(name)

@@ -291,12 +291,15 @@ impl MatrixFreeOperator {
     /// lengths counted on the device come back, the starts go down) and the lo parts of
     /// the positions (16 bytes per particle), not the 8 bytes per nonzero of an uploaded
     /// matrix. The values are the matrix-free operator's coefficients, from split
-    /// positions.
+    /// positions. With `diag64` (two words per unknown) it also writes each row's diagonal
+    /// summed in f64, in the same pass where the adapter has kernel `ppe_assemble_f64` (f64,
+    /// 10 storage buffers), else in a second pass ([`MatrixFreeOperator::diagonal_f64`]).
     pub fn assemble(
         &mut self,
         ctx: &GpuContext,
         p: &PpeParticles<'_>,
         m: &mut super::DeviceMatrix,
+        diag64: Option<View<'_>>,
     ) -> Result<(), GpuError> {
         use rayon::prelude::*;
         let part_of = p.particle_of_unknown;
@@ -365,6 +368,7 @@ impl MatrixFreeOperator {
             })?);
         }
         let blocks = m.reserve_csr(ctx, &row_start)?;
+        let one_pass = diag64.filter(|_| ctx.has_kernel("ppe_assemble_f64"));
         let mut launches = Vec::new();
         for blk in &blocks {
             let (row0, block_rows) = (blk.row0, blk.rows);
@@ -381,31 +385,40 @@ impl MatrixFreeOperator {
                 if a >= b {
                     continue;
                 }
+                let mut views = vec![
+                    self.assembly_op.view(),
+                    self.positions().view(),
+                    self.positions_lo().view(),
+                    self.code.view(),
+                    nstart,
+                    nindex,
+                    blk.rs,
+                    blk.col,
+                    blk.val,
+                ];
+                views.extend(one_pass);
                 launches.push(Launch::over(
                     ctx,
-                    "ppe_assemble",
+                    if one_pass.is_some() {
+                        "ppe_assemble_f64"
+                    } else {
+                        "ppe_assemble"
+                    },
                     Params::n(b)
                         .with_a(row0 as u32)
                         .with_b(k0 as u32)
                         .with_c(a as u32),
-                    &[
-                        self.assembly_op.view(),
-                        self.positions().view(),
-                        self.positions_lo().view(),
-                        self.code.view(),
-                        nstart,
-                        nindex,
-                        blk.rs,
-                        blk.col,
-                        blk.val,
-                    ],
+                    &views,
                     b - a,
                 ));
             }
         }
         // Submitted, not waited for: the solve's launches follow on the same queue.
         submit(ctx, launches);
-        Ok(())
+        match diag64 {
+            Some(d) if one_pass.is_none() => self.diagonal_f64(ctx, p, d),
+            _ => Ok(()),
+        }
     }
 
     /// The list's blocks, as particle ranges [i0, i1), their first entries and their

@@ -318,11 +318,8 @@ impl DevicePcg {
         if operator != DeviceOperator::Assembled {
             let t = Instant::now();
             self.matrix_free.upload(&self.ctx, p)?;
-            if assemble {
-                self.matrix_free.assemble(&self.ctx, p, &mut self.a0)?;
-                // The CSR arrays serve the vector kernel as they are.
-                self.a0.layout = self.spmv_layout;
-            }
+            // Without the host's matrix the device refines, with the f64 diagonal of the
+            // matrix it forms.
             self.diag64_fresh = false;
             if !p.host_matrix {
                 if !self.refines_on_device() {
@@ -334,10 +331,15 @@ impl DevicePcg {
                 }
                 self.d64
                     .reserve(&self.ctx, 2 * p.particle_of_unknown.len())?;
-                self.matrix_free
-                    .diagonal_f64(&self.ctx, p, self.d64.view())?;
-                self.diag64_fresh = true;
             }
+            if assemble {
+                let diag64 = (!p.host_matrix).then(|| self.d64.view());
+                self.matrix_free
+                    .assemble(&self.ctx, p, &mut self.a0, diag64)?;
+                // The CSR arrays serve the vector kernel as they are.
+                self.a0.layout = self.spmv_layout;
+            }
+            self.diag64_fresh = !p.host_matrix;
             self.particles_fresh = true;
             self.particles_upload_s = t.elapsed().as_secs_f64();
             self.particles_list_uploaded = !self.matrix_free.reads_resident_list();

@@ -1,9 +1,10 @@
 //! The PPE assembly's pair loops on the device (kernels `ppe_coefficients` and
 //! `ppe_source` in `shaders.rs`), as `systems/src/ppe_assembly.rs` computes them on the
 //! host: the Laplacian's pair coefficient F_ij of every neighbour entry, and each fluid
-//! particle's divergence of u* and wall (Neumann ghost-pressure) sum. The host keeps the
-//! matrix in f64: it takes -F_ij as the off-diagonal entries and sums each diagonal from
-//! the same F_ij in f64, so every row sums exactly to its free-surface neighbours' part
+//! particle's divergence of u* and wall (Neumann ghost-pressure) sum. Where the host forms
+//! the matrix (not under the device refinement, which reads no F_ij back) it keeps it in
+//! f64: it takes -F_ij as the off-diagonal entries and sums each diagonal from the same F_ij
+//! in f64, so every row sums exactly to its free-surface neighbours' part
 //! (zero inside the fluid) and the f32 rounding adds no mass term; it forms the right-hand
 //! side from the two sums and the density in f64.
 

@@ -787,6 +787,61 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// The source of [`PPE_ASSEMBLE`], with a binding, and the f64 diagonal's start, sum and
+/// store for [`PPE_ASSEMBLE_F64`] (empty for the f32 kernel).
+macro_rules! ppe_assemble_source {
+    ($binding:literal, $init:literal, $add:literal, $store:literal) => {
+        concat!(
+            r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> code: array<u32>;
+@group(0) @binding(5) var<storage, read> nstart: array<u32>;
+@group(0) @binding(6) var<storage, read> nindex: array<u32>;
+@group(0) @binding(7) var<storage, read> rs: array<u32>;
+@group(0) @binding(8) var<storage, read_write> col: array<u32>;
+@group(0) @binding(9) var<storage, read_write> val: array<f32>;
+"#,
+            $binding,
+            ppe_coefficient!(),
+            split_separation!(),
+            r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    let u = code[i];
+    if (u >= 0xFFFFFFFEu) { return; }
+    let first = rs[u - prm.a];
+    let vi = xhi[i].w;
+    var diag = 0.0;
+"#,
+            $init,
+            r#"    var e = first + 1u;
+    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
+        let j = nindex[k];
+        let c = code[j];
+        if (c == 0xFFFFFFFEu) { continue; }
+        let f = ppe_coefficient(separation(i, j), vi, xhi[j].w, op[0], op[1], op[2]);
+        diag = diag + f;
+"#,
+            $add,
+            r#"        if (c != 0xFFFFFFFFu) {
+            col[e] = c;
+            val[e] = -f;
+            e = e + 1u;
+        }
+    }
+    col[first] = u;
+    val[first] = diag + op[3];
+"#,
+            $store,
+            "}\n"
+        )
+    };
+}
+
 /// The PPE matrix of [`PPE_MATRIX_FREE`]'s operator, formed on the device in CSR: the row
 /// of each unknown holds its diagonal first, then one entry per unknown neighbour in the
 /// neighbour list's order (zero where the pair is past the support), as many as
@@ -800,47 +855,19 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// `prm.b`); walls and free-surface particles own no row.
 pub const PPE_ASSEMBLE: KernelSource = KernelSource {
     name: "ppe_assemble",
-    body: concat!(
-        r#"
-@group(0) @binding(1) var<storage, read> op: array<f32>;
-@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read> code: array<u32>;
-@group(0) @binding(5) var<storage, read> nstart: array<u32>;
-@group(0) @binding(6) var<storage, read> nindex: array<u32>;
-@group(0) @binding(7) var<storage, read> rs: array<u32>;
-@group(0) @binding(8) var<storage, read_write> col: array<u32>;
-@group(0) @binding(9) var<storage, read_write> val: array<f32>;
-"#,
-        ppe_coefficient!(),
-        split_separation!(),
-        r#"
-@compute @workgroup_size(256)
-fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
-    let i = index(g, nw) + prm.c;
-    if (i >= prm.n) { return; }
-    let u = code[i];
-    if (u >= 0xFFFFFFFEu) { return; }
-    let first = rs[u - prm.a];
-    let vi = xhi[i].w;
-    var diag = 0.0;
-    var e = first + 1u;
-    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
-        let j = nindex[k];
-        let c = code[j];
-        if (c == 0xFFFFFFFEu) { continue; }
-        let f = ppe_coefficient(separation(i, j), vi, xhi[j].w, op[0], op[1], op[2]);
-        diag = diag + f;
-        if (c != 0xFFFFFFFFu) {
-            col[e] = c;
-            val[e] = -f;
-            e = e + 1u;
-        }
-    }
-    col[first] = u;
-    val[first] = diag + op[3];
-}
-"#
+    body: ppe_assemble_source!("", "", "", ""),
+};
+
+/// [`PPE_ASSEMBLE`] that also writes each row's diagonal summed in f64 (`diag64[u]`, as
+/// [`PPE_DIAGONAL_F64`] does, in the same pass): for the refinement on the device, where
+/// the adapter has f64 and binds its 10 storage buffers.
+pub const PPE_ASSEMBLE_F64: KernelSource = KernelSource {
+    name: "ppe_assemble_f64",
+    body: ppe_assemble_source!(
+        "@group(0) @binding(10) var<storage, read_write> diag64: array<f64>;\n",
+        "    var d64 = f64(0.0);\n",
+        "        d64 = d64 + f64(f);\n",
+        "    diag64[u] = d64;\n"
     ),
 };
 
@@ -1471,7 +1498,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 35] = [
+pub const ALL: [&KernelSource; 36] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1496,6 +1523,7 @@ pub const ALL: [&KernelSource; 35] = [
     &PPE_MATRIX_FREE,
     &PPE_ROW_LENGTHS,
     &PPE_ASSEMBLE,
+    &PPE_ASSEMBLE_F64,
     &PPE_DIAGONAL_F64,
     &RESIDUAL_F64,
     &DOT_F64_PARTIAL,
