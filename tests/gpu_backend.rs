@@ -1281,6 +1281,17 @@ fn with_the_device_refinement_the_host_forms_no_ppe_rows() {
             assert_eq!(ppe.host_matrix, ppe.matrix.rows == ppe.rhs.len());
             host_rows.push(ppe.host_matrix);
         }
+        // The solver's name (summary.json) says where it refined.
+        let name = sim
+            .world
+            .resource::<isph::systems::pressure_solve::PressureSolverRes>()
+            .0
+            .name();
+        assert_eq!(
+            name.contains("refinement=device"),
+            refinement == "Device",
+            "{name}"
+        );
         let snap_rows = sim.world.resource::<PpeSnapshot>().matrix.rows;
         let pressure = sim.arrays::<DVec2>().pressure.clone();
         (iterations, host_rows, snap_rows, pressure)
@@ -1312,6 +1323,11 @@ fn with_the_device_refinement_the_host_forms_no_ppe_rows() {
     sim.step().expect("step");
     let ppe = sim.world.resource::<PpeSystem>();
     assert!(ppe.closed_domain && ppe.host_matrix);
+    let solver = &sim
+        .world
+        .resource::<isph::systems::pressure_solve::PressureSolverRes>()
+        .0;
+    assert!(!solver.name().contains("refinement"), "{}", solver.name());
 }
 
 /// The corrector's pressure gradient on the device (kernel `pressure_gradient`, f32 from

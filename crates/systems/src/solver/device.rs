@@ -72,6 +72,10 @@ impl PressureSolver for DeviceSolver {
             gpu::device::DeviceOperator::MatrixFree => name += ", operator=matrix-free",
             gpu::device::DeviceOperator::DeviceAssembled => name += ", operator=device-assembled",
         }
+        // The refinement on the device (`gpu.refinement`), for the last system's domain.
+        if self.solves_without_host_matrix(self.pcg.closed_domain) {
+            name += ", refinement=device";
+        }
         name + ")"
     }
 
