@@ -9,8 +9,9 @@
 #      upload's: what ranks gpu.operator);
 #   3. the GPU with MGCG at 1 M with the pair stages (the corrector's gradient, the
 #      viscosity, the shifting, the kernel-sum density, the PPE's pair terms, the
-#      multigrid's level-1 product) on the host (`--stages host`: what those device
-#      stages save; `solve: set-up` is the set-up per solve), then CG at 4 M (the
+#      multigrid's level-1 product, the f64 refinement, which makes the host form the PPE
+#      rows) on the host (`--stages host`: what those device stages save; `solve: set-up`
+#      is the set-up per solve), then CG at 4 M (the
 #      MGCG-against-CG ratio on the device);
 #   4. the a/50 dam break on both backends (compare the front in the two probes.csv);
 #   5. the CPU rows at 1 M, the same machine's baseline.
@@ -27,6 +28,7 @@
 # solve's layout), OPERATOR=auto|assembled|matrix-free|device-assembled (the solve's
 # particle operator; auto, the default, is device-assembled where the adapter can),
 # STAGES=device|host (where parts 2 and 3's CG run compute the pair stages),
+# REFINEMENT=device|host (where they take the solve's f64 refinement residual),
 # and time limits per part: TEST_TIMEOUT_S, GPU_TIMEOUT_S, HOST_STAGES_TIMEOUT_S,
 # CG_TIMEOUT_S, DAM_TIMEOUT_S, CPU_TIMEOUT_S.
 set -uo pipefail
@@ -38,6 +40,7 @@ steps="${STEPS:-3}"
 spmv="${SPMV:-csr}"
 operator="${OPERATOR:-auto}"
 stages="${STAGES:-device}"
+refinement="${REFINEMENT:-device}"
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 command -v nvidia-smi >/dev/null && nvidia-smi | tee "$out/nvidia-smi.txt"
 # 1. The kernels against the CPU on random data, on this device (ISPH_REQUIRE_GPU: fail,
@@ -53,7 +56,7 @@ fi
 # 2. MGCG on the GPU at the issue's counts and the largest that fits.
 timeout "${GPU_TIMEOUT_S:-240}" "$bin/gpu_bench" --particles "${PARTICLES:-1e6,4e6,max}" \
     --backends gpu --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" \
-    --operator "$operator" --stages "$stages" 2>&1 \
+    --operator "$operator" --stages "$stages" --refinement "$refinement" 2>&1 \
     | tee "$out/gpu_bench_gpu_mgcg.txt"
 # 3. The device stages' saving at 1 M (compare forces and corrector with part 2's 1 M row),
 #    then CG on the GPU at 4 M.
@@ -61,8 +64,8 @@ timeout "${HOST_STAGES_TIMEOUT_S:-45}" "$bin/gpu_bench" --particles "${HOST_STAG
     --solvers mgcg --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" \
     --stages host 2>&1 | tee "$out/gpu_bench_gpu_host_stages.txt"
 timeout "${CG_TIMEOUT_S:-80}" "$bin/gpu_bench" --particles "${CG_PARTICLES:-4e6}" --backends gpu --solvers cg \
-    --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" --stages "$stages" 2>&1 \
-    | tee "$out/gpu_bench_gpu_cg.txt"
+    --steps "$steps" --warmup 1 --spmv "$spmv" --operator "$operator" --stages "$stages" \
+    --refinement "$refinement" 2>&1 | tee "$out/gpu_bench_gpu_cg.txt"
 # 4. Correctness of a whole run on the real device: a/50 dam break on both backends.
 for backend in gpu cpu; do
     timeout "${DAM_TIMEOUT_S:-50}" "$bin/isph" run assets/cases/dam_break_2d.ron \
