@@ -1102,7 +1102,7 @@ fn matrix_free_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
 
 /// The refinement on the device (`gpu.refinement: Device`): the solve of the matrix the
 /// device formed, its f64 residual taken there with the f64 diagonal of kernel
-/// `ppe_diagonal_f64`, meets the tolerance measured against the host's f64 matrix (the
+/// `ppe_assemble_f64`, meets the tolerance measured against the host's f64 matrix (the
 /// device's operator is the host's matrix, not its f32 copy, whose 1e-7 per entry is ten
 /// times the tolerance), and gives the host refinement's solution, whole and in row blocks,
 /// from a zero, a bad (dropped) and an exact warm start.
@@ -1152,34 +1152,28 @@ fn refinement_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, step: u64) {
     let info_host = pcg_host
         .solve(a, b, &mut x_host, &pre, tol, 1000)
         .expect("host refinement");
-    // The f64 diagonal, taken in the assembly's pass (`ppe_assemble_f64`) and in a pass of
-    // its own (`ppe_diagonal_f64`, for adapters that bind fewer than 10 buffers): the
-    // host's f64 diagonals, summed from the same f32 coefficients in the same order.
+    // The f64 diagonal the assembly takes in its pass (`ppe_assemble_f64`): the host's f64
+    // diagonals, summed from the same f32 coefficients in the same order.
     {
         use isph::gpu::device::operator::MatrixFreeOperator;
         use isph::gpu::device::{DeviceArray, DeviceMatrix};
         let particles = frozen.particles::<V>();
         let mut op = MatrixFreeOperator::new();
         op.upload(ctx, &particles).expect("upload");
-        let (mut one_pass, mut own_pass) = (DeviceArray::new("d"), DeviceArray::new("d"));
-        one_pass.reserve(ctx, 2 * n).expect("d");
-        own_pass.reserve(ctx, 2 * n).expect("d");
+        let mut diag = DeviceArray::new("d");
+        diag.reserve(ctx, 2 * n).expect("d");
         let mut m = DeviceMatrix::new();
-        op.assemble(ctx, &particles, &mut m, Some(one_pass.view()))
+        op.assemble(ctx, &particles, &mut m, Some(diag.view()))
             .expect("assemble");
-        op.diagonal_f64(ctx, &particles, own_pass.view())
-            .expect("diagonal");
-        let read = |d: &DeviceArray| ctx.read_words::<f64>(d.buffer(), n).expect("read");
-        let (d1, d2) = (read(&one_pass), read(&own_pass));
+        let d = ctx.read_words::<f64>(diag.buffer(), n).expect("read");
         let host = a.diagonal();
-        let worst = d1
+        let worst = d
             .iter()
             .zip(&host)
             .map(|(d, h)| (d - h).abs() / h)
             .fold(0.0f64, f64::max);
-        let equal = d1.iter().zip(&host).filter(|(d, h)| d == h).count();
+        let equal = d.iter().zip(&host).filter(|(d, h)| d == h).count();
         println!("{case}: f64 diagonals {equal} of {n} the host's to the bit, worst {worst:.1e}");
-        assert_eq!(d1, d2, "{case}: the two passes' diagonals");
         assert!(worst < 1e-13, "{case}: diagonal off by {worst:.1e}");
     }
     let on_device = SystemMatrix::OnDevice { rows: n };

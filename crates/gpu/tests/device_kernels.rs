@@ -1005,7 +1005,6 @@ fn kernels_fit_the_smallest_storage_buffer_limit() {
         f64_kernels,
         vec![
             "ppe_assemble_f64",
-            "ppe_diagonal_f64",
             "residual_f64",
             "dot_f64_partial",
             "scale_f64_to_f32",

@@ -424,7 +424,7 @@ pub struct GpuOptions {
     #[serde(default)]
     pub galerkin: StagePlace,
     /// Where the pressure solve's f64 refinement takes its residual r = b - A x under the
-    /// GPU backend: on the device (kernels `ppe_diagonal_f64`, `residual_f64`; the f64
+    /// GPU backend: on the device (kernels `ppe_assemble_f64`, `residual_f64`; the f64
     /// diagonal summed from the device's f32 coefficients in the host's order, so the
     /// operator is the host's matrix), where the device forms the matrix (`operator`
     /// `DeviceAssembled`, `Auto`'s choice), the adapter has f64 in shaders and the domain

@@ -292,8 +292,8 @@ impl MatrixFreeOperator {
     /// the positions (16 bytes per particle), not the 8 bytes per nonzero of an uploaded
     /// matrix. The values are the matrix-free operator's coefficients, from split
     /// positions. With `diag64` (two words per unknown) it also writes each row's diagonal
-    /// summed in f64, in the same pass where the adapter has kernel `ppe_assemble_f64` (f64,
-    /// 10 storage buffers), else in a second pass ([`MatrixFreeOperator::diagonal_f64`]).
+    /// summed in f64 (kernel `ppe_assemble_f64`: f64 in shaders and 10 storage buffers),
+    /// for the refinement on the device.
     pub fn assemble(
         &mut self,
         ctx: &GpuContext,
@@ -367,8 +367,14 @@ impl MatrixFreeOperator {
                 limit: 4 * u32::MAX as u64,
             })?);
         }
+        if diag64.is_some() && !ctx.has_kernel("ppe_assemble_f64") {
+            return Err(GpuError::Device(
+                "the f64 diagonal needs kernel ppe_assemble_f64 (f64 in shaders, 10 storage \
+                 buffers), which this adapter lacks: set gpu.refinement Host"
+                    .into(),
+            ));
+        }
         let blocks = m.reserve_csr(ctx, &row_start)?;
-        let one_pass = diag64.filter(|_| ctx.has_kernel("ppe_assemble_f64"));
         let mut launches = Vec::new();
         for blk in &blocks {
             let (row0, block_rows) = (blk.row0, blk.rows);
@@ -396,10 +402,10 @@ impl MatrixFreeOperator {
                     blk.col,
                     blk.val,
                 ];
-                views.extend(one_pass);
+                views.extend(diag64);
                 launches.push(Launch::over(
                     ctx,
-                    if one_pass.is_some() {
+                    if diag64.is_some() {
                         "ppe_assemble_f64"
                     } else {
                         "ppe_assemble"
@@ -415,10 +421,7 @@ impl MatrixFreeOperator {
         }
         // Submitted, not waited for: the solve's launches follow on the same queue.
         submit(ctx, launches);
-        match diag64 {
-            Some(d) if one_pass.is_none() => self.diagonal_f64(ctx, p, d),
-            _ => Ok(()),
-        }
+        Ok(())
     }
 
     /// The list's blocks, as particle ranges [i0, i1), their first entries and their
@@ -439,48 +442,6 @@ impl MatrixFreeOperator {
                 })
                 .collect(),
         }
-    }
-
-    /// The f64 diagonal of the matrix [`MatrixFreeOperator::assemble`] formed from these
-    /// particles (kernel `ppe_diagonal_f64`), into `diag` (two words per unknown), for the
-    /// refinement's residual on the device; submitted, not waited for. Called after
-    /// `assemble` with the same particles.
-    pub fn diagonal_f64(
-        &self,
-        ctx: &GpuContext,
-        p: &PpeParticles<'_>,
-        diag: View<'_>,
-    ) -> Result<(), GpuError> {
-        if !ctx.has_kernel("ppe_diagonal_f64") {
-            return Err(GpuError::Device(
-                "this adapter has no f64 in shaders (SHADER_F64): the refinement's residual \
-                 needs gpu.refinement Host"
-                    .into(),
-            ));
-        }
-        let launches = self
-            .segments(p.particle_of_unknown)
-            .into_iter()
-            .map(|(i0, i1, k0, nstart, nindex)| {
-                Launch::over(
-                    ctx,
-                    "ppe_diagonal_f64",
-                    Params::n(i1).with_b(k0 as u32).with_c(i0 as u32),
-                    &[
-                        self.assembly_op.view(),
-                        self.positions().view(),
-                        self.positions_lo().view(),
-                        self.code.view(),
-                        nstart,
-                        nindex,
-                        diag,
-                    ],
-                    i1 - i0,
-                )
-            })
-            .collect();
-        submit(ctx, launches);
-        Ok(())
     }
 
     /// Device memory of the operator's own arrays (a resident list and resident records

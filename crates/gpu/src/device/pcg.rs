@@ -17,7 +17,7 @@
 //! `refine_on_device` set (the case's `gpu.refinement: Device`), the refinement runs on the
 //! device instead ([`SystemMatrix::OnDevice`]): x, b and r are f64 arrays there, the
 //! residual is taken in f64 with the device's f32 off-diagonal entries and an f64 diagonal
-//! summed from the same f32 coefficients in the host's order (kernels `ppe_diagonal_f64`,
+//! summed from the same f32 coefficients in the host's order (kernels `ppe_assemble_f64`,
 //! `residual_f64`), so the operator is the host's f64 matrix, and the host forms no rows.
 //! Each pass then reads back 256 partial sums (|r|); b and the warm start go up once and x
 //! comes back once per solve.
@@ -370,7 +370,7 @@ impl DevicePcg {
             && self.resolved_operator() == DeviceOperator::DeviceAssembled
             && self.inverts_diagonal()
             && [
-                "ppe_diagonal_f64",
+                "ppe_assemble_f64",
                 "residual_f64",
                 "dot_f64_partial",
                 "scale_f64_to_f32",

@@ -139,11 +139,28 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw: vec3<
 "#,
 };
 
+/// The end of a partial-sum kernel: the workgroup's 256 sums `s` added as a tree in `acc`,
+/// and workgroup w's total written to `parts[w]` (f32 or f64 alike).
+macro_rules! tree_sum_into_parts {
+    () => {
+        r#"    acc[l] = s;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (l < h) { acc[l] = acc[l] + acc[l + h]; }
+        workgroupBarrier();
+    }
+    if (l == 0u) { parts[w.x] = acc[0]; }
+}
+"#
+    };
+}
+
 /// First stage of a dot product: each workgroup sums a grid-stride share of a . b and writes
 /// one partial sum (a tree reduction in workgroup memory). `prm.a` = number of threads.
 pub const DOT_PARTIAL: KernelSource = KernelSource {
     name: "dot_partial",
-    body: r#"
+    body: concat!(
+        r#"
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> parts: array<f32>;
@@ -153,15 +170,9 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(local_invocation_i
         @builtin(workgroup_id) w: vec3<u32>) {
     var s = 0.0;
     for (var i = g.x; i < prm.n; i = i + prm.a) { s = s + a[i] * b[i]; }
-    acc[l] = s;
-    workgroupBarrier();
-    for (var h = 128u; h > 0u; h = h >> 1u) {
-        if (l < h) { acc[l] = acc[l] + acc[l + h]; }
-        workgroupBarrier();
-    }
-    if (l == 0u) { parts[w.x] = acc[0]; }
-}
 "#,
+        tree_sum_into_parts!()
+    ),
 };
 
 /// Second stage: one workgroup sums `prm.n` partials into `sc[prm.b]`.
@@ -858,9 +869,11 @@ pub const PPE_ASSEMBLE: KernelSource = KernelSource {
     body: ppe_assemble_source!("", "", "", ""),
 };
 
-/// [`PPE_ASSEMBLE`] that also writes each row's diagonal summed in f64 (`diag64[u]`, as
-/// [`PPE_DIAGONAL_F64`] does, in the same pass): for the refinement on the device, where
-/// the adapter has f64 and binds its 10 storage buffers.
+/// [`PPE_ASSEMBLE`] that also writes each row's diagonal summed in f64 (`diag64[u]`: the
+/// same f32 coefficients as the row's, in the same order, summed as the host sums its rows'
+/// diagonals in `ppe_assembly.rs`, so the device's f64 operator is the host's matrix), for
+/// the refinement on the device, where the adapter has f64 and binds its 10 storage
+/// buffers. No closed domain's shift (closed domains refine on the host).
 pub const PPE_ASSEMBLE_F64: KernelSource = KernelSource {
     name: "ppe_assemble_f64",
     body: ppe_assemble_source!(
@@ -871,49 +884,9 @@ pub const PPE_ASSEMBLE_F64: KernelSource = KernelSource {
     ),
 };
 
-/// The f64 diagonal of the matrix [`PPE_ASSEMBLE`] forms, for the refinement's residual on
-/// the device (`pcg.rs`): each unknown's F_ij over its fluid neighbours, the same f32
-/// values in the same order as the assembly's, summed in f64 as the host sums its rows'
-/// diagonals (`ppe_assembly.rs`), so the device's f64 operator is the host's matrix. No
-/// closed domain's shift (closed domains refine on the host). Bindings and launches as for
-/// [`PPE_ASSEMBLE`]; `diag[u]` for the unknown u of each particle.
-pub const PPE_DIAGONAL_F64: KernelSource = KernelSource {
-    name: "ppe_diagonal_f64",
-    body: concat!(
-        r#"
-@group(0) @binding(1) var<storage, read> op: array<f32>;
-@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read> code: array<u32>;
-@group(0) @binding(5) var<storage, read> nstart: array<u32>;
-@group(0) @binding(6) var<storage, read> nindex: array<u32>;
-@group(0) @binding(7) var<storage, read_write> diag: array<f64>;
-"#,
-        ppe_coefficient!(),
-        split_separation!(),
-        r#"
-@compute @workgroup_size(256)
-fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
-    let i = index(g, nw) + prm.c;
-    if (i >= prm.n) { return; }
-    let u = code[i];
-    if (u >= 0xFFFFFFFEu) { return; }
-    let vi = xhi[i].w;
-    var d = f64(0.0);
-    for (var k = nstart[i] - prm.b; k < nstart[i + 1u] - prm.b; k = k + 1u) {
-        let j = nindex[k];
-        if (code[j] == 0xFFFFFFFEu) { continue; }
-        d = d + f64(ppe_coefficient(separation(i, j), vi, xhi[j].w, op[0], op[1], op[2]));
-    }
-    diag[u] = d;
-}
-"#
-    ),
-};
-
 /// The refinement's residual r = b - A x in f64 for one row block of a CSR matrix (row
 /// starts relative to the block, its first row `prm.c`): the off-diagonal entries are the
-/// matrix's f32 values, the diagonal is `diag` (f64, [`PPE_DIAGONAL_F64`]) and x, b and r
+/// matrix's f32 values, the diagonal is `diag` (f64, [`PPE_ASSEMBLE_F64`]) and x, b and r
 /// are f64.
 pub const RESIDUAL_F64: KernelSource = KernelSource {
     name: "residual_f64",
@@ -944,7 +917,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// `prm.n` entries, and workgroup w writes `parts[w]`; the host adds the 256 partials.
 pub const DOT_F64_PARTIAL: KernelSource = KernelSource {
     name: "dot_f64_partial",
-    body: r#"
+    body: concat!(
+        r#"
 @group(0) @binding(1) var<storage, read> r: array<f64>;
 @group(0) @binding(2) var<storage, read_write> parts: array<f64>;
 var<workgroup> acc: array<f64, 256>;
@@ -953,15 +927,9 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(local_invocation_i
         @builtin(workgroup_id) w: vec3<u32>) {
     var s = f64(0.0);
     for (var i = g.x; i < prm.n; i = i + prm.a) { s = s + r[i] * r[i]; }
-    acc[l] = s;
-    workgroupBarrier();
-    for (var h = 128u; h > 0u; h = h >> 1u) {
-        if (l < h) { acc[l] = acc[l] + acc[l + h]; }
-        workgroupBarrier();
-    }
-    if (l == 0u) { parts[w.x] = acc[0]; }
-}
 "#,
+        tree_sum_into_parts!()
+    ),
 };
 
 /// The f32 right-hand side of a refinement pass from the f64 residual: y = f32(r s[0])
@@ -1498,7 +1466,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 36] = [
+pub const ALL: [&KernelSource; 35] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1524,7 +1492,6 @@ pub const ALL: [&KernelSource; 36] = [
     &PPE_ROW_LENGTHS,
     &PPE_ASSEMBLE,
     &PPE_ASSEMBLE_F64,
-    &PPE_DIAGONAL_F64,
     &RESIDUAL_F64,
     &DOT_F64_PARTIAL,
     &SCALE_F64_TO_F32,
