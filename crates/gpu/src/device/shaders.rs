@@ -932,7 +932,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(local_invocation_i
     ),
 };
 
-/// The f32 right-hand side of a refinement pass from the f64 residual: y = f32(r s[0])
+/// The f32 right-hand side of a refinement pass from the f64 residual: `y = f32(r s[0])`
 /// (`s[0]` = 1 / |r|, written by the host as f64).
 pub const SCALE_F64_TO_F32: KernelSource = KernelSource {
     name: "scale_f64_to_f32",
@@ -949,7 +949,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-/// A refinement pass's correction added in f64: x += s[1] f64(e) (`s[1]` = |r|).
+/// A refinement pass's correction added in f64: `x += s[1] f64(e)` (`s[1]` = |r|).
 pub const AXPY_F32_INTO_F64: KernelSource = KernelSource {
     name: "axpy_f32_into_f64",
     body: r#"
