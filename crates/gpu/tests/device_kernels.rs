@@ -743,7 +743,8 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
         assert_eq!(blocks.coefficients, dev.coefficients);
         assert_eq!(blocks.source, dev.source);
         // Without the coefficients (the device refinement's assembly): the same sources,
-        // and no coefficients kept.
+        // and no coefficients kept, on the host or on the device.
+        let with_coefficients = gpu.device_bytes();
         let mut source_only = PpeTerms {
             coefficients: vec![1.0; 10],
             source: Vec::new(),
@@ -759,6 +760,11 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
         .unwrap();
         assert!(source_only.coefficients.is_empty());
         assert_eq!(source_only.source, dev.source);
+        assert!(
+            gpu.device_bytes() + 4 * list.index.len() <= with_coefficients,
+            "the device's coefficients kept: {} against {with_coefficients} bytes",
+            gpu.device_bytes()
+        );
         let (mut worst_coef, mut worst_div, mut worst_wall) = (0.0f64, 0.0f64, 0.0f64);
         let (mut pairs, mut wall_pairs) = (0usize, 0usize);
         let vel = |i: usize| {

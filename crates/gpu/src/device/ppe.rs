@@ -83,8 +83,10 @@ pub fn compute(
             max_block_pairs,
         )?)
     } else {
-        // Released, not kept: 4 bytes per neighbour entry (300 MB at 1 M 3D particles).
+        // Released, not kept, on the host and on the device: 4 bytes per neighbour entry
+        // each (300 MB at 1 M 3D particles).
         out.coefficients = Vec::new();
+        arrays.entry_out.clear();
         None
     };
     let (source, used_source) =
