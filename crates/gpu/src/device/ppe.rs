@@ -43,7 +43,8 @@ pub struct PpeTerms {
 /// The PPE's pair terms of every particle, into `out`: the inputs go up once (48 bytes per
 /// particle, and the particles' records, 32, where no earlier stage left them on the
 /// device) and both kernels read them; 4 bytes per neighbour entry (where `coefficients`
-/// asks for them) and 8 per particle come back. `resident` as for the pressure gradient; the flag says whether it was read.
+/// asks for them) and 8 per particle come back. `resident` as for the pressure gradient;
+/// the flag says whether it was read.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
