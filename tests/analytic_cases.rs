@@ -285,18 +285,17 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
     let list = CpuBackend.neighbour_list(&query);
     // Built into a used list (as every step builds into the last one), longer and holding
     // other indices: the same list, so nothing of the old one survives.
-    let mut reused = isph::sim_core::resources::NeighbourList {
-        start: vec![7; 2 * positions.len()],
-        index: vec![u32::MAX; 2 * list.index.len()],
-        device_tag: 0,
-    };
+    let mut reused = isph::sim_core::resources::NeighbourList::from_parts(
+        vec![7; 2 * positions.len()],
+        vec![u32::MAX; 2 * list.entries()],
+    );
     CpuBackend.neighbour_list_into(&query, &mut reused);
-    assert_eq!((&reused.start, &reused.index), (&list.start, &list.index));
+    assert_eq!((&reused.start, reused.index()), (&list.start, list.index()));
     // And into a shorter one (the list grew since the last step).
     reused.start.truncate(3);
-    reused.index.truncate(5);
+    reused.index_mut().truncate(5);
     CpuBackend.neighbour_list_into(&query, &mut reused);
-    assert_eq!((&reused.start, &reused.index), (&list.start, &list.index));
+    assert_eq!((&reused.start, reused.index()), (&list.start, list.index()));
     let image = |d: f64| d - d.round();
     let mut across = 0;
     for i in 0..positions.len() {

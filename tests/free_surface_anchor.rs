@@ -30,22 +30,18 @@ fn particles(
         free_surface: vec![false; n],
         ..Default::default()
     };
-    let mut list = NeighbourList {
-        start: vec![0],
-        index: Vec::new(),
-        device_tag: 0,
-    };
+    let (mut start, mut index) = (vec![0], Vec::new());
     for i in 0..n {
         if !wall[i] {
             for j in 0..n {
                 if j != i && a.position[i].distance(a.position[j]) < radius {
-                    list.index.push(j as u32);
+                    index.push(j as u32);
                 }
             }
         }
-        list.start.push(list.index.len() as u32);
+        start.push(index.len() as u32);
     }
-    (a, list)
+    (a, NeighbourList::from_parts(start, index))
 }
 
 /// The reference: a serial breadth-first search from the free surface through fluid.

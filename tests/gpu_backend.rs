@@ -1324,6 +1324,228 @@ fn with_the_device_refinement_the_host_forms_no_ppe_rows() {
     assert!(!solver.name().contains("refinement"), "{}", solver.name());
 }
 
+/// Particles at `points` (`wall[i]`: a wall particle; `surface[i]`: flagged free surface)
+/// with their neighbour list within `radius` by brute force (fluid particles only hold one,
+/// as in the schedule).
+fn anchor_scene(
+    points: &[[f64; 2]],
+    wall: &[bool],
+    surface: &[bool],
+    radius: f64,
+) -> (ParticleArrays<DVec2>, NeighbourList) {
+    let n = points.len();
+    let a = ParticleArrays::<DVec2> {
+        position: points.iter().map(|p| DVec2::new(p[0], p[1])).collect(),
+        kind: wall
+            .iter()
+            .map(|&w| {
+                if w {
+                    ParticleKind::Wall
+                } else {
+                    ParticleKind::Fluid
+                }
+            })
+            .collect(),
+        free_surface: surface.to_vec(),
+        ..Default::default()
+    };
+    let (mut start, mut index) = (vec![0u32], Vec::new());
+    for i in 0..n {
+        if !wall[i] {
+            for j in 0..n {
+                if j != i && a.position[i].distance(a.position[j]) < radius {
+                    index.push(j as u32);
+                }
+            }
+        }
+        start.push(index.len() as u32);
+    }
+    (a, NeighbourList::from_parts(start, index))
+}
+
+/// The search for detached fluid on the device (kernels `anchor_sweep`, `anchor_collect`)
+/// marks exactly the particles the host's `anchor_detached_groups` marks (itself checked
+/// against a serial breadth-first search in tests/free_surface_anchor.rs): random points
+/// with walls and gaps (many groups, some cut off), and a chain of 600 particles whose
+/// surface is at its first, so that a pass carries the surface a few particles at most and
+/// the search takes many batches. With the list whole and in blocks of 500 entries; the
+/// CPU backend leaves the search to the host; a closed domain marks nothing.
+#[test]
+fn the_device_search_for_detached_fluid_marks_the_hosts_particles() {
+    use isph::gpu::device::detached::FIRST_BATCH;
+    use isph::gpu::{DetachedQuery, WgpuBackend};
+    use isph::systems::free_surface::{anchor_detached_groups, anchor_on_backend};
+    let Some(ctx) = device() else { return };
+    let mut state = 0x9e3779b97f4a7c15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let n = 3000;
+    let points: Vec<[f64; 2]> = (0..n).map(|_| [40.0 * next(), 40.0 * next()]).collect();
+    let wall: Vec<bool> = (0..n).map(|_| next() < 0.1).collect();
+    let surface: Vec<bool> = (0..n).map(|i| !wall[i] && next() < 0.01).collect();
+    let random = anchor_scene(&points, &wall, &surface, 1.0);
+    // The chain: x = 0..600 along the list's order, a wall between 400 and 401 (particles
+    // past it are cut off), the surface at particle 0.
+    let chain_points: Vec<[f64; 2]> = (0..600).map(|i| [i as f64, 0.0]).collect();
+    let chain_wall: Vec<bool> = (0..600).map(|i| i == 400).collect();
+    let chain_surface: Vec<bool> = (0..600).map(|i| i == 0).collect();
+    let chain = anchor_scene(&chain_points, &chain_wall, &chain_surface, 1.5);
+    for (scene, (a, list), expect_marked) in [("random", random, None), ("chain", chain, Some(199))]
+    {
+        let mut host = a.clone();
+        let marked = anchor_detached_groups(&mut host, &list);
+        if let Some(m) = expect_marked {
+            assert_eq!(marked, m, "{scene}");
+        } else {
+            assert!(marked > 50 && marked < n / 2, "{scene}: {marked} marked");
+        }
+        let expected: Vec<u32> = (0..a.len() as u32)
+            .filter(|&i| host.free_surface[i as usize] && !a.free_surface[i as usize])
+            .collect();
+        for cap in [None, Some(500)] {
+            let mut gpu = WgpuBackend::new(ctx.clone());
+            gpu.max_block_words = cap;
+            let query = DetachedQuery {
+                kind: &a.kind,
+                free_surface: &a.free_surface,
+                neighbours: &list,
+            };
+            let found = isph::gpu::ComputeBackend::detached_fluid(&gpu, &query)
+                .expect("the GPU backend searches")
+                .expect("device search");
+            println!(
+                "{scene}, blocks of {cap:?}: {} marked in {} passes, {} batches",
+                found.particles.len(),
+                found.passes,
+                found.batches
+            );
+            assert_eq!(found.particles, expected, "{scene}, blocks of {cap:?}");
+            if scene == "chain" {
+                assert!(
+                    found.passes > FIRST_BATCH && found.batches >= 2,
+                    "{found:?}"
+                );
+            }
+            // Through the free-surface system's entry point: the same flags.
+            let mut dev = a.clone();
+            let backend = Backend(Box::new(gpu));
+            assert_eq!(
+                anchor_on_backend(&mut dev, &list, &backend, true).unwrap(),
+                marked
+            );
+            assert_eq!(dev.free_surface, host.free_surface, "{scene}");
+        }
+        let mut on_cpu = a.clone();
+        let cpu = Backend(Box::new(CpuBackend));
+        assert!(isph::gpu::ComputeBackend::detached_fluid(
+            &CpuBackend,
+            &DetachedQuery {
+                kind: &a.kind,
+                free_surface: &a.free_surface,
+                neighbours: &list,
+            }
+        )
+        .is_none());
+        assert_eq!(
+            anchor_on_backend(&mut on_cpu, &list, &cpu, true).unwrap(),
+            marked
+        );
+        assert_eq!(on_cpu.free_surface, host.free_surface);
+        // No surface at all: nothing is marked, on the device either.
+        let mut closed = a.clone();
+        closed.free_surface.iter_mut().for_each(|f| *f = false);
+        let gpu = Backend(Box::new(WgpuBackend::new(ctx.clone())));
+        assert_eq!(
+            anchor_on_backend(&mut closed, &list, &gpu, true).unwrap(),
+            0
+        );
+        assert!(closed.free_surface.iter().all(|f| !f));
+    }
+}
+
+/// Under the GPU backend's default stages (the refinement on the device, where the adapter
+/// has f64 in shaders), no stage of a dam-break step reads the neighbour list's index on
+/// the host, so it stays on the device: the search for detached fluid reads the device's
+/// list. With `gpu.free_surface: Host` the host's search reads it every step. The two runs
+/// step alike to the bit (the search is exact), and the index a host reader asks for after
+/// the run is the whole list.
+#[test]
+fn under_the_device_stages_the_neighbour_index_stays_on_the_device() {
+    use isph::gpu::WgpuBackend;
+    let Some(ctx) = device() else { return };
+    let steps = 4;
+    let run = |free_surface: &str| {
+        let case = common::load_case(
+            "dam_break_2d.ron",
+            &[
+                "spacing_m=0.00584",
+                "backend=Gpu",
+                &format!("gpu.free_surface={free_surface}"),
+            ],
+        );
+        let mut sim = Simulation::new(&case);
+        let mut on_host = Vec::new();
+        let mut iterations = Vec::new();
+        for _ in 0..steps {
+            sim.step().expect("step");
+            on_host.push(sim.world.resource::<NeighbourList>().index_on_host());
+            iterations.push(sim.world.resource::<SolverStats>().last_iterations);
+        }
+        let backend = sim.world.resource::<Backend>();
+        let gpu = backend
+            .as_any()
+            .downcast_ref::<WgpuBackend>()
+            .expect("the GPU backend");
+        assert_eq!(gpu.detached_read_resident_list(), free_surface == "Device");
+        (sim, on_host, iterations)
+    };
+    let (dev, on_host_dev, it_dev) = run("Device");
+    let (host, on_host_host, it_host) = run("Host");
+    println!(
+        "index on the host after each step: {on_host_dev:?} (host search {on_host_host:?});          iterations {it_dev:?}, {it_host:?}"
+    );
+    // The first step reads the list back whole (no device stage had asked for it yet).
+    if ctx.has_f64() {
+        assert_eq!(on_host_dev, [true, false, false, false]);
+    } else {
+        println!("no f64 in shaders: the host forms the PPE rows, and reads the index");
+    }
+    assert_eq!(on_host_host, vec![true; steps]);
+    assert_eq!(it_dev, it_host);
+    // The host's run also sums the density in f64 (`free_surface: Host` takes both), so
+    // the runs differ by the device density's f32 rounding (docs/gpu.md, Precision).
+    let (a, b) = (dev.arrays::<DVec2>(), host.arrays::<DVec2>());
+    assert_eq!(a.free_surface, b.free_surface);
+    let worst = |x: &[f64], y: &[f64]| {
+        let scale = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        x.iter()
+            .zip(y)
+            .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()))
+            / scale
+    };
+    let dp = worst(&a.pressure, &b.pressure);
+    let speed = |v: &[DVec2]| v.iter().flat_map(|u| [u.x, u.y]).collect::<Vec<f64>>();
+    let du = worst(&speed(&a.velocity), &speed(&b.velocity));
+    println!("pressures within {dp:.1e} and velocities within {du:.1e} of the largest");
+    assert!(
+        dp < 1e-5 && du < 1e-5,
+        "pressures {dp:.2e}, velocities {du:.2e}"
+    );
+    let (l_dev, l_host) = (
+        dev.world.resource::<NeighbourList>(),
+        host.world.resource::<NeighbourList>(),
+    );
+    assert!(
+        l_dev == l_host,
+        "the index fetched after the run is the list"
+    );
+    assert!(l_dev.index_on_host());
+}
+
 /// The corrector's pressure gradient on the device (kernel `pressure_gradient`, f32 from
 /// split positions and pressures) against the host's f64 (`host_pressure_gradients`, what
 /// the CPU backend's corrector uses): the dam break in 2D and 3D (walls: the ghost

@@ -129,7 +129,7 @@ impl ComputeBackend for CpuBackend {
             first_pair.push(first_pair.last().expect("non-empty") + p.1.len());
         }
         let total = *first_pair.last().expect("non-empty");
-        let (start, index) = (&mut out.start, &mut out.index);
+        let (start, index) = out.start_and_index_mut();
         start.resize(n + 1, 0);
         index.resize(total, 0);
         start[0] = 0;

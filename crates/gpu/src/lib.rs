@@ -12,6 +12,7 @@ pub mod device;
 pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
 pub use device::density::DensityQuery;
+pub use device::detached::{Detached, DetachedQuery};
 pub use device::gradient::GradientQuery;
 pub use device::list::PairParticles;
 pub use device::ppe::{PpeQuery, PpeTerms};
@@ -67,6 +68,13 @@ pub trait ComputeBackend: Send + Sync {
     /// zero for boundary particles) computed by this backend, or `None` where the host
     /// computes the density (the CPU backend). The GPU backend computes it on the device.
     fn kernel_sums(&self, _q: &DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        None
+    }
+    /// The fluid particles that no path of fluid neighbours joins to a free-surface particle
+    /// (what `free_surface::anchor_detached_groups` marks on the host), found by this
+    /// backend from its own copy of the list, or `None` where the host searches (the CPU
+    /// backend). The GPU backend searches on the device.
+    fn detached_fluid(&self, _q: &DetachedQuery<'_>) -> Option<Result<Detached, GpuError>> {
         None
     }
     /// The PPE assembly's pair terms (every neighbour entry's Laplacian coefficient, each

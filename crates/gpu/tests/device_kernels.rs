@@ -325,7 +325,7 @@ fn pairs_a_hair_from_the_radius_far_from_the_origin_are_classed_as_on_the_cpu() 
         let dev = gpu.neighbour_list(&query);
         // The CPU found the pairs placed inside, each from both ends (and those that chance
         // put together, mostly among the pairs at the end).
-        let cpu_pairs = cpu.index.len();
+        let cpu_pairs = cpu.entries();
         assert!(
             cpu_pairs >= 2 * placed[1],
             "periodic {periodic}: {cpu_pairs} list entries for {} pairs inside",
@@ -386,18 +386,58 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         split.max_block_words = Some(3000);
         let blocks = split.neighbour_list(&query);
         assert_eq!(blocks.start, dev.start);
-        assert_eq!(blocks.index, dev.index);
+        assert_eq!(blocks.index(), dev.index());
         // Read back into a used list (as every step builds into the last one), longer and
         // holding other values, or shorter: the same list, nothing of the old one left.
-        for (starts, indices) in [(2 * (n + 1), 2 * dev.index.len()), (3, 5)] {
-            let mut reused = sim_core::resources::NeighbourList {
-                start: vec![7; starts],
-                index: vec![u32::MAX; indices],
-                device_tag: 0,
-            };
+        for (starts, indices) in [(2 * (n + 1), 2 * dev.entries()), (3, 5)] {
+            let mut reused = sim_core::resources::NeighbourList::from_parts(
+                vec![7; starts],
+                vec![u32::MAX; indices],
+            );
             split.neighbour_list_into(&query, &mut reused);
-            assert_eq!((&reused.start, &reused.index), (&dev.start, &dev.index));
+            assert_eq!((&reused.start, reused.index()), (&dev.start, dev.index()));
         }
+        // A backend whose builds a device stage reads (`resident_list` asks, as the
+        // matrix-free operator does) leaves the index on the device: it comes to the host
+        // only on the first read. A build into another list first reads the earlier list's
+        // index to the host (the device's copy is overwritten; without that, the read below
+        // would find another build there); a copy of a deferred list is the whole list.
+        // (Byte counts are checked only from below: other tests share the device.)
+        let kept = WgpuBackend::new(gpu.context().clone());
+        kept.resident_list(&dev);
+        let first = kept.neighbour_list(&query);
+        assert!(
+            !first.index_on_host(),
+            "the index was read back at the build"
+        );
+        assert!(kept.resident_list(&first).is_some());
+        let mut other_wants = wants.clone();
+        other_wants[1] = !other_wants[1];
+        let other = NeighbourQuery {
+            wants: &other_wants,
+            ..query
+        };
+        let second = kept.neighbour_list(&other);
+        assert!(!second.index_on_host() && !first.index_on_host());
+        assert_eq!(
+            first.index(),
+            dev.index(),
+            "the first list, read after the second build"
+        );
+        let second_cpu = CpuBackend.neighbour_list(&other);
+        let before = gpu.context().transferred();
+        let copy = second.clone();
+        let index_bytes = 4 * second.entries() as u64;
+        assert!((gpu.context().transferred() - before).to_host_bytes >= index_bytes);
+        assert!(copy.index_on_host() && second.index_on_host());
+        assert_eq!(copy.start, second_cpu.start);
+        assert_eq!(copy.entries(), second_cpu.entries());
+        assert_eq!(copy, second);
+        // A list built into again drops its deferred index unread.
+        let mut again = kept.neighbour_list(&other);
+        kept.neighbour_list_into(&query, &mut again);
+        assert!(!again.index_on_host());
+        assert_eq!((&again.start, again.index()), (&dev.start, dev.index()));
         let mut pairs = 0;
         let mut borderline = 0;
         for i in 0..n {
@@ -726,7 +766,7 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
         gpu.ppe_terms(&query(&list), &mut dev)
             .expect("the GPU backend computes them")
             .expect("device PPE terms");
-        assert_eq!(dev.coefficients.len(), list.index.len());
+        assert_eq!(dev.coefficients.len(), list.entries());
         assert_eq!(dev.source.len(), 2 * n);
         // The list in blocks of at most 3,000 entries: the same terms, bit for bit.
         let mut split = WgpuBackend::new(gpu.context().clone());
@@ -761,7 +801,7 @@ fn ppe_pair_terms_match_the_cpu_in_f64() {
         assert!(source_only.coefficients.is_empty());
         assert_eq!(source_only.source, dev.source);
         assert!(
-            gpu.device_bytes() + 4 * list.index.len() <= with_coefficients,
+            gpu.device_bytes() + 4 * list.entries() <= with_coefficients,
             "the device's coefficients kept: {} against {with_coefficients} bytes",
             gpu.device_bytes()
         );

@@ -404,9 +404,11 @@ pub struct GpuOptions {
     /// Where the particle shifting (Lind et al. 2012) is computed under the GPU backend.
     #[serde(default)]
     pub shifting: StagePlace,
-    /// Where the kernel-sum density of the free-surface detection is computed under the GPU
-    /// backend (the pair sum; the density, the threshold and the search for detached fluid
-    /// stay on the host in f64).
+    /// Where the kernel-sum density of the free-surface detection and the search for
+    /// detached fluid run under the GPU backend. On the device: the pair sum, and the
+    /// search (kernels `anchor_sweep`, `anchor_collect`: the same particles as the host's
+    /// search, from the device's list, so the list's index does not come to the host for
+    /// it); the density and the threshold stay on the host in f64.
     #[serde(default)]
     pub free_surface: StagePlace,
     /// Where the PPE assembly's pair loops (the Laplacian's pair coefficients, the

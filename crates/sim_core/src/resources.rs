@@ -204,12 +204,33 @@ impl GridIndex {
     }
 }
 
+/// Where a neighbour list's index lies until a host reader first asks for it: a GPU backend
+/// builds the list on its device, and the device stages read it there, so the index comes
+/// to the host only where a host stage, an output or a probe reads it
+/// ([`NeighbourList::index`]).
+pub trait DeferredIndex: Send + Sync {
+    /// Read the index (`entries` words) into `out`, resized to fit. A device that fails to
+    /// read back panics, as a readback at build time would.
+    fn read_into(&self, entries: usize, out: &mut Vec<u32>);
+}
+
 /// Neighbours within the support radius (self excluded), CSR by particle: the neighbours of
-/// particle i are `index[start[i]..start[i + 1]]`. Only fluid particles have neighbours listed.
-#[derive(Resource, Clone, Debug, Default)]
+/// particle i are `index()[start[i]..start[i + 1]]`. Only fluid particles have neighbours
+/// listed.
+///
+/// The starts are always on the host. The index may be left where it was built
+/// ([`NeighbourList::defer_index`]): the first read of it ([`NeighbourList::index`],
+/// [`NeighbourList::of`]) then fetches it, once, so every reader sees the whole list.
+#[derive(Resource, Default)]
 pub struct NeighbourList {
     pub start: Vec<u32>,
-    pub index: Vec<u32>,
+    /// The index on the host, once it is there.
+    index: std::sync::OnceLock<Vec<u32>>,
+    /// Where the index is while `index` is unset.
+    deferred: Option<Box<dyn DeferredIndex>>,
+    /// The last index's allocation, kept for the next fetch or build: a fresh array of this
+    /// size is faulted in page by page (tens of ms per step at 1 M particles).
+    spare: std::sync::Mutex<Vec<u32>>,
     /// Which build of a GPU backend this list is, when that backend keeps the same list on
     /// its device (0: no device copy). Device stages read the resident copy only while
     /// their backend's latest build carries the same tag; a list built or changed anywhere
@@ -217,21 +238,113 @@ pub struct NeighbourList {
     pub device_tag: u64,
 }
 
+/// A copy holds the whole index on the host (it is fetched first where it was deferred).
+impl Clone for NeighbourList {
+    fn clone(&self) -> Self {
+        Self::from_parts(self.start.clone(), self.index().to_vec()).with_tag(self.device_tag)
+    }
+}
+
+impl std::fmt::Debug for NeighbourList {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NeighbourList")
+            .field("particles", &self.start.len().saturating_sub(1))
+            .field("entries", &self.entries())
+            .field("index_on_host", &self.index_on_host())
+            .field("device_tag", &self.device_tag)
+            .finish()
+    }
+}
+
 /// Lists are equal when their neighbours are: where a copy lives is not part of it.
 impl PartialEq for NeighbourList {
     fn eq(&self, other: &Self) -> bool {
-        self.start == other.start && self.index == other.index
+        self.start == other.start && self.index() == other.index()
     }
 }
 
 impl NeighbourList {
+    /// A list held on the host.
+    pub fn from_parts(start: Vec<u32>, index: Vec<u32>) -> Self {
+        let list = Self {
+            start,
+            ..Default::default()
+        };
+        let _ = list.index.set(index);
+        list
+    }
+
+    fn with_tag(mut self, device_tag: u64) -> Self {
+        self.device_tag = device_tag;
+        self
+    }
+
     #[inline]
     pub fn of(&self, i: usize) -> &[u32] {
-        &self.index[self.start[i] as usize..self.start[i + 1] as usize]
+        &self.index()[self.start[i] as usize..self.start[i + 1] as usize]
     }
+
+    /// The whole index, fetched from where it was built on the first call after
+    /// [`NeighbourList::defer_index`].
+    pub fn index(&self) -> &[u32] {
+        self.index.get_or_init(|| {
+            let mut out = std::mem::take(&mut *lock_spare(&self.spare));
+            match &self.deferred {
+                Some(d) => d.read_into(self.entries(), &mut out),
+                None => out.clear(),
+            }
+            out
+        })
+    }
+
+    /// Entries of the index (its length, known from the starts without fetching it).
+    pub fn entries(&self) -> usize {
+        self.start.last().copied().unwrap_or(0) as usize
+    }
+
+    /// Whether the index is on the host (false while it is deferred and no reader has asked
+    /// for it).
+    pub fn index_on_host(&self) -> bool {
+        self.index.get().is_some()
+    }
+
+    /// The index's array for a new build to write, on the host: last build's allocation,
+    /// with last build's entries (not fetched where they were deferred: a deferred index is
+    /// dropped).
+    pub fn index_mut(&mut self) -> &mut Vec<u32> {
+        self.start_and_index_mut().1
+    }
+
+    /// The starts and [`NeighbourList::index_mut`], together.
+    pub fn start_and_index_mut(&mut self) -> (&mut Vec<u32>, &mut Vec<u32>) {
+        self.deferred = None;
+        if self.index.get().is_none() {
+            let spare = std::mem::take(self.spare.get_mut().unwrap_or_else(|p| p.into_inner()));
+            let _ = self.index.set(spare);
+        }
+        (&mut self.start, self.index.get_mut().expect("set above"))
+    }
+
+    /// Leave the index where `source` holds it until a reader asks for it. The host's array
+    /// is kept for that fetch.
+    pub fn defer_index(&mut self, source: Box<dyn DeferredIndex>) {
+        if let Some(v) = self.index.take() {
+            *self.spare.get_mut().unwrap_or_else(|p| p.into_inner()) = v;
+        }
+        self.deferred = Some(source);
+    }
+
+    /// Host memory of the starts and of the index's array (held or kept spare).
     pub fn memory_bytes(&self) -> usize {
-        (self.start.capacity() + self.index.capacity()) * 4
+        let index = self.index.get().map_or(0, |v| v.capacity());
+        let spare = lock_spare(&self.spare).capacity();
+        (self.start.capacity() + index + spare) * 4
     }
+}
+
+/// A lock that a panicked fetch left poisoned still guards a plain array.
+fn lock_spare(m: &std::sync::Mutex<Vec<u32>>) -> std::sync::MutexGuard<'_, Vec<u32>> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// The assembled pressure Poisson system A p = b over the unknown (non-free-surface fluid)

@@ -87,7 +87,13 @@ pub fn detect_free_surface<V: Vector>(
             *rho = rho0 * params.particle_volume_m * sum;
             *fs = *rho < threshold;
         });
-    anchor_detached_groups(a, &list);
+    // The search for detached fluid goes with the kernel sum: on the device where it ran
+    // there (it reads the device's list, so the list's index stays there), else here.
+    let on_device = device_sums.is_some();
+    if let Err(e) = anchor_on_backend(a, &list, &backend, on_device) {
+        crate::fault::report_device(&mut fault, &clock, "free surface", "detached fluid", &e);
+        return;
+    }
     diag.free_surface_particles = a.free_surface.iter().filter(|f| **f).count();
     timers.add(Stage::PpeAssembly, start);
 }
@@ -105,6 +111,46 @@ pub fn backend_kernel_sums<V: Vector>(
     backend.kernel_sums(&gpu::DensityQuery {
         particles: crate::device_stages::pair_particles(a, list, params, origin_m),
     })
+}
+
+/// [`anchor_detached_groups`] on the backend where `on_device` and the backend searches
+/// (the GPU backend: [`gpu::ComputeBackend::detached_fluid`]), else on the host. Both mark
+/// the same particles. Returns how many were marked.
+pub fn anchor_on_backend<V: Vector>(
+    a: &mut ParticleArrays<V>,
+    list: &NeighbourList,
+    backend: &Backend,
+    on_device: bool,
+) -> Result<usize, gpu::GpuError> {
+    let kind = &a.kind;
+    let any_surface = a
+        .free_surface
+        .par_iter()
+        .enumerate()
+        .any(|(i, &fs)| fs && kind[i].is_fluid());
+    if !any_surface {
+        // A closed domain: nothing is anchored (see anchor_detached_groups).
+        return Ok(0);
+    }
+    let found = if on_device {
+        backend.detached_fluid(&gpu::DetachedQuery {
+            kind: &a.kind,
+            free_surface: &a.free_surface,
+            neighbours: list,
+        })
+    } else {
+        None
+    };
+    match found {
+        Some(found) => {
+            let found = found?;
+            for &i in &found.particles {
+                a.free_surface[i as usize] = true;
+            }
+            Ok(found.particles.len())
+        }
+        None => Ok(anchor_detached_groups(a, list)),
+    }
 }
 
 /// The fluid particles joined to a free-surface particle by a path of fluid neighbours are

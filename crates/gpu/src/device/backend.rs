@@ -28,11 +28,16 @@ pub struct WgpuBackend {
     /// The pair stages' device arrays (the kernel-sum density, the corrector's gradient,
     /// the viscosity, the shifting: one set for all, kept between steps).
     pair_arrays: Mutex<PairArrays>,
-    /// Whether the last gradient, viscosity, shifting and kernel sum read the resident list.
-    read_resident: [AtomicBool; 5],
+    /// Whether the last gradient, viscosity, shifting, kernel sum, PPE terms and search for
+    /// detached fluid read the resident list.
+    read_resident: [AtomicBool; 6],
     /// The last neighbour list this backend built, kept on the device for the stages that
     /// run there (the corrector's gradient reads it instead of an upload).
-    resident_list: Mutex<DeviceList>,
+    resident_list: Arc<Mutex<DeviceList>>,
+    /// The index of the latest build, where the host list it was built into left it here
+    /// ([`NeighbourList::defer_index`]): read into that list before the next build
+    /// overwrites the resident list, if the list still lives and has not fetched it.
+    deferred: Mutex<std::sync::Weak<ResidentIndex>>,
     /// Set by the first device stage that reads the list: until then (a run whose corrector
     /// is on the host) the build's device arrays are freed after each build.
     keep_list: AtomicBool,
@@ -44,6 +49,63 @@ static NEXT_LIST_TAG: AtomicU64 = AtomicU64::new(1);
 /// A lock that a panicked holder left poisoned still guards plain device arrays.
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// The index of one neighbour build, left in the backend's resident list for the device
+/// stages, and fetched from it by the host list's first reader.
+struct ResidentIndex {
+    ctx: Arc<GpuContext>,
+    resident: Arc<Mutex<DeviceList>>,
+    tag: u64,
+    /// Words of the index.
+    entries: usize,
+    /// The index, read before the resident list was rebuilt ([`ResidentIndex::rescue`]).
+    rescued: Mutex<Option<Vec<u32>>>,
+}
+
+impl ResidentIndex {
+    /// Read the index from the resident list, which still holds this build.
+    fn read(&self, out: &mut Vec<u32>) {
+        let resident = lock(&self.resident);
+        assert_eq!(
+            resident.tag, self.tag,
+            "a deferred neighbour index outlived its device list (the backend rescues it first)"
+        );
+        out.resize(self.entries, 0);
+        let blocks = resident.blocks();
+        for (k, b) in blocks.iter().enumerate() {
+            let k1 = blocks.get(k + 1).map_or(self.entries, |next| next.k0);
+            if k1 > b.k0 {
+                self.ctx
+                    .read_words_into(b.nindex.buffer(), &mut out[b.k0..k1])
+                    .expect("device readback");
+            }
+        }
+    }
+
+    /// Read the index to the host now: the resident list is about to be rebuilt while a
+    /// host list still defers to it.
+    fn rescue(&self) {
+        let mut rescued = lock(&self.rescued);
+        if rescued.is_none() {
+            let mut v = Vec::new();
+            self.read(&mut v);
+            *rescued = Some(v);
+        }
+    }
+}
+
+/// The host list's handle on a [`ResidentIndex`].
+struct DeferredHandle(Arc<ResidentIndex>);
+
+impl sim_core::resources::DeferredIndex for DeferredHandle {
+    fn read_into(&self, entries: usize, out: &mut Vec<u32>) {
+        debug_assert_eq!(entries, self.0.entries);
+        match lock(&self.0.rescued).take() {
+            Some(v) => *out = v,
+            None => self.0.read(out),
+        }
+    }
 }
 
 /// A buffer made for one call.
@@ -70,6 +132,7 @@ impl WgpuBackend {
             pair_arrays: Default::default(),
             read_resident: Default::default(),
             resident_list: Default::default(),
+            deferred: Default::default(),
             keep_list: AtomicBool::new(false),
         }
     }
@@ -109,8 +172,14 @@ impl WgpuBackend {
         self.read_resident[4].load(Ordering::Relaxed)
     }
 
+    /// As [`WgpuBackend::gradient_read_resident_list`], for the last search for detached
+    /// fluid.
+    pub fn detached_read_resident_list(&self) -> bool {
+        self.read_resident[5].load(Ordering::Relaxed)
+    }
+
     /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum, 4 PPE
-    /// terms) on the shared
+    /// terms, 5 detached fluid) on the shared
     /// arrays with the resident list; from the first call on, neighbour builds stay on the
     /// device.
     fn pair_stage<T>(
@@ -273,6 +342,15 @@ impl ComputeBackend for WgpuBackend {
         }))
     }
 
+    fn detached_fluid(
+        &self,
+        q: &crate::DetachedQuery<'_>,
+    ) -> Option<Result<crate::Detached, GpuError>> {
+        Some(self.pair_stage(5, |a, r, cap| {
+            super::detached::compute(&self.ctx, a, q, Some(r), cap)
+        }))
+    }
+
     fn kernel_sums(&self, q: &crate::DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         Some(self.pair_stage(3, |a, r, cap| {
             super::density::compute(&self.ctx, a, q, Some(r), cap)
@@ -388,6 +466,13 @@ impl ComputeBackend for WgpuBackend {
         } = *q;
         let ctx = &*self.ctx;
         let n = wants.len();
+        // Last build's index is dropped from `out` (unread, if it was deferred), and one that
+        // another host list still defers to is read to the host before it is overwritten.
+        out.index_mut();
+        out.device_tag = 0;
+        if let Some(other) = lock(&self.deferred).upgrade() {
+            other.rescue();
+        }
         // Coordinates relative to the lower corner of each particle's own cell: the kernel
         // takes a pair's separation as the corners' difference (-1, 0 or 1 cell) plus the
         // offsets' difference, so f32 keeps about 1e-7 of a cell. Coordinates relative to the
@@ -449,7 +534,7 @@ impl ComputeBackend for WgpuBackend {
             n,
         );
         self.run(&[l]);
-        let start = &mut out.start;
+        let (start, index) = out.start_and_index_mut();
         start.resize(n + 1, 0);
         start[0] = 0;
         ctx.read_words_into(&counts.buffer, &mut start[1..])
@@ -474,7 +559,12 @@ impl ComputeBackend for WgpuBackend {
         resident
             .plan(ctx, start, cap)
             .expect("neighbour list fits the device");
-        out.index.resize(total, 0);
+        let keep = self.keep_list.load(Ordering::Relaxed);
+        if keep {
+            index.clear();
+        } else {
+            index.resize(total, 0);
+        }
         for b in resident.blocks() {
             let words = (start[b.i1] - start[b.i0]) as usize;
             if words == 0 {
@@ -500,18 +590,31 @@ impl ComputeBackend for WgpuBackend {
                 b.i1 - b.i0,
             );
             self.run(&[l]);
-            let first = start[b.i0] as usize;
-            ctx.read_words_into(b.nindex.buffer(), &mut out.index[first..first + words])
-                .expect("device readback");
+            if !keep {
+                let first = start[b.i0] as usize;
+                ctx.read_words_into(b.nindex.buffer(), &mut index[first..first + words])
+                    .expect("device readback");
+            }
         }
-        if !self.keep_list.load(Ordering::Relaxed) {
-            // No stage on the device reads it: its memory is not held between steps.
+        if !keep {
+            // No stage on the device reads it: its memory is not held between steps, and
+            // the index was read back above.
             *resident = DeviceList::default();
-            out.device_tag = 0;
             return;
         }
+        // The device stages read the list here; the index comes to the host only when a
+        // host reader asks for it (`NeighbourList::index`).
         let device_tag = NEXT_LIST_TAG.fetch_add(1, Ordering::Relaxed);
         resident.tag = device_tag;
         out.device_tag = device_tag;
+        let slot = Arc::new(ResidentIndex {
+            ctx: self.ctx.clone(),
+            resident: self.resident_list.clone(),
+            tag: device_tag,
+            entries: total,
+            rescued: Mutex::new(None),
+        });
+        *lock(&self.deferred) = Arc::downgrade(&slot);
+        out.defer_index(Box::new(DeferredHandle(slot)));
     }
 }

@@ -111,7 +111,7 @@ impl DeviceList {
         self.plan(ctx, &list.start, cap)?;
         for b in &mut self.blocks[..self.block_count] {
             let k1 = list.start[b.i1] as usize;
-            b.nindex.upload(ctx, &list.index[b.k0..k1])?;
+            b.nindex.upload(ctx, &list.index()[b.k0..k1])?;
         }
         self.tag = list.device_tag;
         Ok(())
@@ -190,6 +190,11 @@ pub struct PairArrays {
     /// Per-neighbour-entry results, one array per block of the list (the PPE's pair
     /// coefficients: 4 bytes per entry).
     pub entry_out: Vec<DeviceArray>,
+    /// The search for detached fluid's labels (one word per particle), its per-pass
+    /// counters, and the particles it found ([`super::detached`]).
+    pub labels: DeviceArray,
+    pub counts: DeviceArray,
+    pub marked: DeviceArray,
     pub list: DeviceList,
     /// The host's packed records of the four inputs, kept between calls: arrays of 16-80 B
     /// per particle allocated afresh every call were mapped and faulted in page by page
@@ -278,6 +283,9 @@ impl Default for PairArrays {
             aux: DeviceArray::new("velocities (lo), normals and flags"),
             out: DeviceArray::new("pair stage results"),
             entry_out: Vec::new(),
+            labels: DeviceArray::new("detached-fluid labels"),
+            counts: DeviceArray::new("detached-fluid pass counters"),
+            marked: DeviceArray::new("detached fluid particles"),
             list: DeviceList::default(),
             staging: Staging::default(),
             uploaded: UploadedParticles::default(),
@@ -421,7 +429,7 @@ impl PairArrays {
 
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
     /// (into the block's own array, entry k at k - the block's first), read back into `out`
-    /// in the list's order (`p.neighbours.index.len()` words). `out` is the caller's, kept
+    /// in the list's order (`p.neighbours.entries()` words). `out` is the caller's, kept
     /// between steps: a fresh array's first touch cost more than the copy (0.14 against
     /// 0.03 s for 120 MB on lavapipe, `readback_probe`). The flag says whether the resident
     /// list was read.
@@ -467,7 +475,7 @@ impl PairArrays {
             .unzip();
         super::time_launches(ctx, &launches, 1)?;
         // Every entry is written below (the blocks cover the list): only growth is zeroed.
-        out.resize(list.index.len(), 0.0);
+        out.resize(list.entries(), 0.0);
         for (b, arr) in blocks.iter().zip(&self.entry_out) {
             if entries(b) > 0 {
                 ctx.read_words_into(arr.buffer(), &mut out[b.k0..b.k0 + entries(b)])?;
@@ -478,7 +486,15 @@ impl PairArrays {
 
     pub fn bytes(&self) -> usize {
         [
-            &self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux, &self.out,
+            &self.op,
+            &self.xhi,
+            &self.xlo,
+            &self.uhi,
+            &self.aux,
+            &self.out,
+            &self.labels,
+            &self.counts,
+            &self.marked,
         ]
         .iter()
         .map(|a| a.bytes())

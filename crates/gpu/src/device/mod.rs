@@ -9,6 +9,7 @@
 
 pub mod backend;
 pub mod density;
+pub mod detached;
 pub mod gradient;
 pub mod list;
 pub mod operator;

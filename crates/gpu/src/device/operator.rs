@@ -238,7 +238,7 @@ impl MatrixFreeOperator {
             }
             let b = &mut self.blocks[count];
             (b.u0, b.u1, b.k0) = (u0, u1, k0);
-            b.nindex.upload(ctx, &p.neighbours.index[k0..k1])?;
+            b.nindex.upload(ctx, &p.neighbours.index()[k0..k1])?;
             count += 1;
             u0 = u1;
             if rows == 0 {

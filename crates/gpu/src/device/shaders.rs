@@ -1466,7 +1466,71 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 35] = [
+/// Labels of the search for detached fluid ([`ANCHOR_SWEEP`]): a boundary particle, a fluid
+/// particle not (yet) reached from the free surface, and one reached.
+pub const LABEL_BOUNDARY: u32 = 0;
+pub const LABEL_UNREACHED: u32 = 1;
+pub const LABEL_REACHED: u32 = 2;
+
+/// One pass of the search for fluid joined to the free surface by a path of fluid neighbours
+/// (the host's `anchor_detached_groups`): an unreached fluid particle with a reached
+/// neighbour is reached, and the pass's counter `changed[prm.b]` counts it. Labels as
+/// [`LABEL_BOUNDARY`]; updated in place, so a particle reached early in a pass carries the
+/// surface on within it. The threads take the block's particles from its last down, and the
+/// host launches the blocks from the last: the Morton code grows with each coordinate, so
+/// where the device runs workgroups roughly in order a pass carries the surface down a
+/// water column, as the host's sweep does, and reads each list from its end (the cells
+/// above first). Any order reaches the same set (the closure of the surface); a pass that
+/// reaches nothing means every later one would not either.
+pub const ANCHOR_SWEEP: KernelSource = KernelSource {
+    name: "anchor_sweep",
+    body: r#"
+@group(0) @binding(1) var<storage, read_write> label: array<atomic<u32>>;
+@group(0) @binding(2) var<storage, read> nstart: array<u32>;
+@group(0) @binding(3) var<storage, read> nindex: array<u32>;
+@group(0) @binding(4) var<storage, read_write> changed: array<atomic<u32>>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let t = index(g, nw);
+    if (t >= prm.n - prm.c) { return; }
+    let i = prm.n - 1u - t;
+    if (atomicLoad(&label[i]) != 1u) { return; }
+    let k0 = nstart[i] - prm.a;
+    var k = nstart[i + 1u] - prm.a;
+    loop {
+        if (k == k0) { break; }
+        k = k - 1u;
+        if (atomicLoad(&label[nindex[k]]) == 2u) {
+            atomicStore(&label[i], 2u);
+            atomicAdd(&changed[prm.b], 1u);
+            return;
+        }
+    }
+}
+"#,
+};
+
+/// The fluid particles [`ANCHOR_SWEEP`] left unreached, appended to `marked` in any order;
+/// `counts[prm.b]` counts them.
+pub const ANCHOR_COLLECT: KernelSource = KernelSource {
+    name: "anchor_collect",
+    body: r#"
+@group(0) @binding(1) var<storage, read> label: array<u32>;
+@group(0) @binding(2) var<storage, read_write> counts: array<atomic<u32>>;
+@group(0) @binding(3) var<storage, read_write> marked: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    if (label[i] == 1u) {
+        let slot = atomicAdd(&counts[prm.b], 1u);
+        marked[slot] = i;
+    }
+}
+"#,
+};
+
+pub const ALL: [&KernelSource; 37] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1502,6 +1566,8 @@ pub const ALL: [&KernelSource; 35] = [
     &KERNEL_DENSITY,
     &VISCOSITY,
     &SHIFTING,
+    &ANCHOR_SWEEP,
+    &ANCHOR_COLLECT,
 ];
 
 pub fn source(k: &KernelSource) -> String {
