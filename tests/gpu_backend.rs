@@ -1535,15 +1535,34 @@ fn under_the_device_stages_the_neighbour_index_stays_on_the_device() {
         dp < 1e-5 && du < 1e-5,
         "pressures {dp:.2e}, velocities {du:.2e}"
     );
+    // The run's per-step diagnostic max |div u| is summed on the device while the index is
+    // there, and on the host once it is here: the same figure to f32's rounding.
+    let div_device = isph::output::max_velocity_divergence::<DVec2>(&dev);
+    let gpu = dev.world.resource::<Backend>();
+    let gpu = gpu.as_any().downcast_ref::<WgpuBackend>().unwrap();
+    assert!(gpu.divergence_read_resident_list());
     let (l_dev, l_host) = (
         dev.world.resource::<NeighbourList>(),
         host.world.resource::<NeighbourList>(),
+    );
+    assert!(
+        !l_dev.index_on_host(),
+        "the divergence brought the index to the host"
     );
     assert!(
         l_dev == l_host,
         "the index fetched after the run is the list"
     );
     assert!(l_dev.index_on_host());
+    let div_host = isph::output::max_velocity_divergence::<DVec2>(&dev);
+    let rel = (div_device - div_host).abs() / div_host;
+    println!(
+        "max |div u| {div_host:.6e} 1/s on the host, {div_device:.6e} on the device ({rel:.1e})"
+    );
+    assert!(
+        div_host > 0.0 && rel < 1e-5,
+        "{div_device} against {div_host}"
+    );
 }
 
 /// The corrector's pressure gradient on the device (kernel `pressure_gradient`, f32 from

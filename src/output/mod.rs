@@ -281,6 +281,10 @@ pub fn step_scalars(sim: &Simulation) -> Vec<(&'static str, f64)> {
 
 /// max_i |div u_i| over the fluid, div u_i = sum_j V_j (u_j - u_i) . grad_i W_ij (the
 /// divergence the PPE drives to zero), on the step's neighbour list and end-of-step velocities.
+/// Where the list's index is on the host, the host sums in f64; where it stayed on the
+/// device (the GPU backend's default stages), the device sums (kernel `velocity_divergence`,
+/// f32 from split positions and velocities), so a run that records this every step does
+/// not bring the list to the host for it.
 pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
     let w = &sim.world;
     let a = w.resource::<ParticleArrays<V>>();
@@ -289,6 +293,25 @@ pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
     let kernel = params.kernel;
     if list.start.len() != a.len() + 1 {
         return 0.0;
+    }
+    if !list.index_on_host() {
+        let origin_m = w.resource::<GridIndex>().grid.origin_m;
+        let query = divergence_query(a, list, params, origin_m);
+        match w.resource::<gpu::Backend>().velocity_divergence(&query) {
+            Some(Ok(div)) => {
+                return (0..a.len())
+                    .into_par_iter()
+                    .filter(|&i| a.kind[i].is_fluid())
+                    .map(|i| div[i].abs())
+                    .reduce(|| 0.0, f64::max);
+            }
+            Some(Err(e)) => {
+                eprintln!(
+                    "note: the velocity divergence on the device failed ({e}); the host sums it"
+                )
+            }
+            None => {}
+        }
     }
     (0..a.len())
         .into_par_iter()
@@ -304,6 +327,17 @@ pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
             div.abs()
         })
         .reduce(|| 0.0, f64::max)
+}
+
+fn divergence_query<'a, V: Vector>(
+    a: &'a ParticleArrays<V>,
+    list: &'a NeighbourList,
+    params: &SimParams<V>,
+    origin_m: [f64; 3],
+) -> gpu::DivergenceQuery<'a> {
+    gpu::DivergenceQuery {
+        particles: systems::device_stages::pair_particles(a, list, params, origin_m),
+    }
 }
 
 /// Rewrite `probes.csv` from `rows` (on resume, so the file holds exactly the checkpoint's

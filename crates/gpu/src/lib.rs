@@ -13,6 +13,7 @@ pub use cpu::CpuBackend;
 pub use device::backend::WgpuBackend;
 pub use device::density::DensityQuery;
 pub use device::detached::{Detached, DetachedQuery};
+pub use device::divergence::DivergenceQuery;
 pub use device::gradient::GradientQuery;
 pub use device::list::PairParticles;
 pub use device::ppe::{PpeQuery, PpeTerms};
@@ -75,6 +76,13 @@ pub trait ComputeBackend: Send + Sync {
     /// backend from its own copy of the list, or `None` where the host searches (the CPU
     /// backend). The GPU backend searches on the device.
     fn detached_fluid(&self, _q: &DetachedQuery<'_>) -> Option<Result<Detached, GpuError>> {
+        None
+    }
+    /// The velocity divergence div u_i = sum_j V_j (u_j - u_i) . grad_i W_ij of every
+    /// particle (zero for boundary particles) computed by this backend from its own copy of
+    /// the list, or `None` where the host computes it (the CPU backend): the run's per-step
+    /// diagnostic, so that recording it does not bring the list to the host.
+    fn velocity_divergence(&self, _q: &DivergenceQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
     }
     /// The PPE assembly's pair terms (every neighbour entry's Laplacian coefficient, each

@@ -231,6 +231,10 @@ pub struct NeighbourList {
     /// The last index's allocation, kept for the next fetch or build: a fresh array of this
     /// size is faulted in page by page (tens of ms per step at 1 M particles).
     spare: std::sync::Mutex<Vec<u32>>,
+    /// Whether the last build's index was deferred and dropped unread: then no reader asks
+    /// for it from step to step, and the next deferral frees the allocation instead of
+    /// keeping it.
+    dropped_unread: bool,
     /// Which build of a GPU backend this list is, when that backend keeps the same list on
     /// its device (0: no device copy). Device stages read the resident copy only while
     /// their backend's latest build carries the same tag; a list built or changed anywhere
@@ -317,7 +321,9 @@ impl NeighbourList {
 
     /// The starts and [`NeighbourList::index_mut`], together.
     pub fn start_and_index_mut(&mut self) -> (&mut Vec<u32>, &mut Vec<u32>) {
-        self.deferred = None;
+        if self.deferred.take().is_some() && self.index.get().is_none() {
+            self.dropped_unread = true;
+        }
         if self.index.get().is_none() {
             let spare = std::mem::take(self.spare.get_mut().unwrap_or_else(|p| p.into_inner()));
             let _ = self.index.set(spare);
@@ -326,10 +332,14 @@ impl NeighbourList {
     }
 
     /// Leave the index where `source` holds it until a reader asks for it. The host's array
-    /// is kept for that fetch.
+    /// is kept for that fetch, unless the last build's deferred index was dropped unread:
+    /// no reader asks from step to step, and the array (4 B per entry) is freed.
     pub fn defer_index(&mut self, source: Box<dyn DeferredIndex>) {
-        if let Some(v) = self.index.take() {
-            *self.spare.get_mut().unwrap_or_else(|p| p.into_inner()) = v;
+        let keep = !std::mem::take(&mut self.dropped_unread);
+        let spare = self.spare.get_mut().unwrap_or_else(|p| p.into_inner());
+        match self.index.take() {
+            Some(v) if keep => *spare = v,
+            _ => *spare = Vec::new(),
         }
         self.deferred = Some(source);
     }

@@ -28,9 +28,9 @@ pub struct WgpuBackend {
     /// The pair stages' device arrays (the kernel-sum density, the corrector's gradient,
     /// the viscosity, the shifting: one set for all, kept between steps).
     pair_arrays: Mutex<PairArrays>,
-    /// Whether the last gradient, viscosity, shifting, kernel sum, PPE terms and search for
-    /// detached fluid read the resident list.
-    read_resident: [AtomicBool; 6],
+    /// Whether the last gradient, viscosity, shifting, kernel sum, PPE terms, search for
+    /// detached fluid and velocity divergence read the resident list.
+    read_resident: [AtomicBool; 7],
     /// The last neighbour list this backend built, kept on the device for the stages that
     /// run there (the corrector's gradient reads it instead of an upload).
     resident_list: Arc<Mutex<DeviceList>>,
@@ -178,8 +178,13 @@ impl WgpuBackend {
         self.read_resident[5].load(Ordering::Relaxed)
     }
 
+    /// As [`WgpuBackend::gradient_read_resident_list`], for the last velocity divergence.
+    pub fn divergence_read_resident_list(&self) -> bool {
+        self.read_resident[6].load(Ordering::Relaxed)
+    }
+
     /// Run pair stage `k` (0 gradient, 1 viscosity, 2 shifting, 3 kernel sum, 4 PPE
-    /// terms, 5 detached fluid) on the shared
+    /// terms, 5 detached fluid, 6 velocity divergence) on the shared
     /// arrays with the resident list; from the first call on, neighbour builds stay on the
     /// device.
     fn pair_stage<T>(
@@ -348,6 +353,15 @@ impl ComputeBackend for WgpuBackend {
     ) -> Option<Result<crate::Detached, GpuError>> {
         Some(self.pair_stage(5, |a, r, cap| {
             super::detached::compute(&self.ctx, a, q, Some(r), cap)
+        }))
+    }
+
+    fn velocity_divergence(
+        &self,
+        q: &crate::DivergenceQuery<'_>,
+    ) -> Option<Result<Vec<f64>, GpuError>> {
+        Some(self.pair_stage(6, |a, r, cap| {
+            super::divergence::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
 

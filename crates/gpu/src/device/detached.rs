@@ -76,9 +76,11 @@ pub fn compute(
             (true, true) => LABEL_REACHED,
         })
         .collect();
-    arrays.labels.upload(ctx, &labels)?;
+    // The labels in `uhi` and the particles found in `out`: the stages' per-call arrays,
+    // already as large as these for the kernel sum that ran before.
+    arrays.uhi.upload(ctx, &labels)?;
     arrays.counts.reserve(ctx, MAX_BATCH + 1)?;
-    arrays.marked.reserve(ctx, n)?;
+    arrays.out.reserve(ctx, n)?;
     let (dl, used) = resolve(
         ctx,
         &mut arrays.list,
@@ -86,7 +88,7 @@ pub fn compute(
         q.neighbours,
         max_block_pairs,
     )?;
-    let (labels, counts, marked) = (&arrays.labels, &arrays.counts, &arrays.marked);
+    let (labels, counts, marked) = (&arrays.uhi, &arrays.counts, &arrays.out);
     let mut batch = FIRST_BATCH;
     let mut out = Detached::default();
     let found = loop {

@@ -190,11 +190,10 @@ pub struct PairArrays {
     /// Per-neighbour-entry results, one array per block of the list (the PPE's pair
     /// coefficients: 4 bytes per entry).
     pub entry_out: Vec<DeviceArray>,
-    /// The search for detached fluid's labels (one word per particle), its per-pass
-    /// counters, and the particles it found ([`super::detached`]).
-    pub labels: DeviceArray,
+    /// The search for detached fluid's per-pass counters ([`super::detached`]; its labels
+    /// and the particles it finds are in `uhi` and `out`, which every stage that reads them
+    /// fills in the same call).
     pub counts: DeviceArray,
-    pub marked: DeviceArray,
     pub list: DeviceList,
     /// The host's packed records of the four inputs, kept between calls: arrays of 16-80 B
     /// per particle allocated afresh every call were mapped and faulted in page by page
@@ -283,9 +282,7 @@ impl Default for PairArrays {
             aux: DeviceArray::new("velocities (lo), normals and flags"),
             out: DeviceArray::new("pair stage results"),
             entry_out: Vec::new(),
-            labels: DeviceArray::new("detached-fluid labels"),
             counts: DeviceArray::new("detached-fluid pass counters"),
-            marked: DeviceArray::new("detached fluid particles"),
             list: DeviceList::default(),
             staging: Staging::default(),
             uploaded: UploadedParticles::default(),
@@ -492,9 +489,7 @@ impl PairArrays {
             &self.uhi,
             &self.aux,
             &self.out,
-            &self.labels,
             &self.counts,
-            &self.marked,
         ]
         .iter()
         .map(|a| a.bytes())

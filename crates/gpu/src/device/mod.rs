@@ -10,6 +10,7 @@
 pub mod backend;
 pub mod density;
 pub mod detached;
+pub mod divergence;
 pub mod gradient;
 pub mod list;
 pub mod operator;

@@ -1530,7 +1530,53 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 37] = [
+/// The velocity divergence of each fluid particle (the run's per-step diagnostic
+/// `max_velocity_divergence_1_s`, `src/output/mod.rs`),
+///   div u_i = sum_j V_j (u_j - u_i) . grad_i W_ij,  grad_i W_ij = r_ij dW/dr / r,
+/// over all its neighbours (walls with their own velocity); 0 for boundary particles.
+/// `uhi`/`aux`: the velocities split into two f32 (`aux` one record per particle), so the
+/// differences keep f64's digits; otherwise launched as the kernel sum.
+pub const VELOCITY_DIVERGENCE: KernelSource = KernelSource {
+    name: "velocity_divergence",
+    body: concat!(
+        r#"
+@group(0) @binding(1) var<storage, read> op: array<f32>;
+@group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> uhi: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> aux: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> nstart: array<u32>;
+@group(0) @binding(7) var<storage, read> nindex: array<u32>;
+@group(0) @binding(8) var<storage, read_write> div: array<f32>;
+"#,
+        split_separation!(),
+        r#"
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw) + prm.c;
+    if (i >= prm.n) { return; }
+    if (xlo[i].w == 0.0) { div[i] = 0.0; return; }
+    let support = op[0];
+    let c20 = op[1];
+    let ui_hi = uhi[i].xyz;
+    let ui_lo = aux[i].xyz;
+    var s = 0.0;
+    for (var k = nstart[i] - prm.a; k < nstart[i + 1u] - prm.a; k = k + 1u) {
+        let j = nindex[k];
+        let d = separation(i, j);
+        let q = length(d) / support;
+        if (q >= 1.0) { continue; }
+        let t = 1.0 - q;
+        let du = (uhi[j].xyz - ui_hi) + (aux[j].xyz - ui_lo);
+        s = s + xhi[j].w * (-c20 * t * t * t) * dot(du, d);
+    }
+    div[i] = s;
+}
+"#
+    ),
+};
+
+pub const ALL: [&KernelSource; 38] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1568,6 +1614,7 @@ pub const ALL: [&KernelSource; 37] = [
     &SHIFTING,
     &ANCHOR_SWEEP,
     &ANCHOR_COLLECT,
+    &VELOCITY_DIVERGENCE,
 ];
 
 pub fn source(k: &KernelSource) -> String {

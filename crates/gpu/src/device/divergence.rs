@@ -1,0 +1,45 @@
+//! The velocity divergence on the device (kernel `velocity_divergence` in `shaders.rs`),
+//! for the run's per-step diagnostic max_i |div u_i| (`src/output/mod.rs`,
+//! `max_velocity_divergence`). It reads the neighbour list where the neighbour search left
+//! it on the device, so a run that records the diagnostic every step does not bring the
+//! list's index to the host for it: the velocities go up split (32 bytes per particle, and
+//! the particles' records where no stage uploaded these positions) and one f32 per
+//! particle comes back.
+
+use super::list::{pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::{GpuContext, GpuError};
+
+/// What the divergence reads: the particles, with their velocities (the walls' own).
+pub struct DivergenceQuery<'a> {
+    pub particles: PairParticles<'a>,
+}
+
+/// div u_i of every particle (0 for boundary particles). `resident` as for the pressure
+/// gradient.
+pub fn compute(
+    ctx: &GpuContext,
+    arrays: &mut PairArrays,
+    q: &DivergenceQuery<'_>,
+    resident: Option<&DeviceList>,
+    max_block_pairs: Option<usize>,
+) -> Result<(Vec<f64>, bool), GpuError> {
+    let p = &q.particles;
+    let dim = p.dim;
+    let op = pair_constants(p, 13);
+    arrays.upload_inputs(ctx, &op, p, 1, |i, u, w| {
+        for k in 0..dim {
+            (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
+        }
+    })?;
+    let (v, used) = arrays.run_reading(
+        ctx,
+        "velocity_divergence",
+        p,
+        5,
+        1,
+        resident,
+        max_block_pairs,
+    )?;
+    use rayon::prelude::*;
+    Ok((v.par_iter().map(|&s| s as f64).collect(), used))
+}
