@@ -122,14 +122,13 @@ impl ComputeBackend for CpuBackend {
         // Last step's arrays are reused (their pages are already mapped): only growth is
         // zero-filled. Each chunk's counts and neighbours are then copied into their own
         // stretch on all threads (a serial copy of the list was 0.06 s per step at 1 M).
-        out.device_tag = 0;
         let mut first_pair = Vec::with_capacity(parts.len() + 1);
         first_pair.push(0usize);
         for p in &parts {
             first_pair.push(first_pair.last().expect("non-empty") + p.1.len());
         }
         let total = *first_pair.last().expect("non-empty");
-        let (start, index) = out.start_and_index_mut();
+        let (start, index) = out.rebuild_parts();
         start.resize(n + 1, 0);
         index.resize(total, 0);
         start[0] = 0;

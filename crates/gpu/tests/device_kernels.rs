@@ -438,6 +438,12 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         kept.neighbour_list_into(&query, &mut again);
         assert!(!again.index_on_host());
         assert_eq!((&again.start, again.index()), (&dev.start, dev.index()));
+        // A list changed in place is fetched first, and no longer claims a device copy.
+        let mut changed = kept.neighbour_list(&query);
+        assert!(changed.device_tag != 0 && !changed.index_on_host());
+        assert_eq!(changed.index_mut().as_slice(), dev.index());
+        assert_eq!(changed.device_tag, 0);
+        assert!(kept.resident_list(&changed).is_none());
         let mut pairs = 0;
         let mut borderline = 0;
         for i in 0..n {

@@ -312,15 +312,19 @@ impl NeighbourList {
         self.index.get().is_some()
     }
 
-    /// The index's array for a new build to write, on the host: last build's allocation,
-    /// with last build's entries (not fetched where they were deferred: a deferred index is
-    /// dropped).
+    /// The index to change in place, on the host (fetched first where it was deferred).
+    /// The list then differs from any device copy, so its tag is cleared.
     pub fn index_mut(&mut self) -> &mut Vec<u32> {
-        self.start_and_index_mut().1
+        self.index();
+        self.deferred = None;
+        self.device_tag = 0;
+        self.index.get_mut().expect("fetched above")
     }
 
-    /// The starts and [`NeighbourList::index_mut`], together.
-    pub fn start_and_index_mut(&mut self) -> (&mut Vec<u32>, &mut Vec<u32>) {
+    /// The starts' and the index's arrays for a new build to write over: last build's
+    /// allocations, their contents unspecified (a deferred index is dropped unread). The
+    /// tag is cleared; a builder that keeps a device copy sets it again.
+    pub fn rebuild_parts(&mut self) -> (&mut Vec<u32>, &mut Vec<u32>) {
         if self.deferred.take().is_some() && self.index.get().is_none() {
             self.dropped_unread = true;
         }
@@ -328,6 +332,7 @@ impl NeighbourList {
             let spare = std::mem::take(self.spare.get_mut().unwrap_or_else(|p| p.into_inner()));
             let _ = self.index.set(spare);
         }
+        self.device_tag = 0;
         (&mut self.start, self.index.get_mut().expect("set above"))
     }
 

@@ -482,8 +482,7 @@ impl ComputeBackend for WgpuBackend {
         let n = wants.len();
         // Last build's index is dropped from `out` (unread, if it was deferred), and one that
         // another host list still defers to is read to the host before it is overwritten.
-        out.index_mut();
-        out.device_tag = 0;
+        out.rebuild_parts();
         if let Some(other) = lock(&self.deferred).upgrade() {
             other.rescue();
         }
@@ -548,7 +547,7 @@ impl ComputeBackend for WgpuBackend {
             n,
         );
         self.run(&[l]);
-        let (start, index) = out.start_and_index_mut();
+        let (start, index) = out.rebuild_parts();
         start.resize(n + 1, 0);
         start[0] = 0;
         ctx.read_words_into(&counts.buffer, &mut start[1..])
