@@ -23,7 +23,7 @@ pub struct Summary {
     pub ecs_bookkeeping_s: f64,
     pub us_per_particle_step: f64,
     pub solver: String,
-    /// Where the kernels ran: "cpu", or "gpu: <adapter> (<driver>, <API>, <device type>)".
+    /// Where the kernels ran: "cpu", or `"gpu: <adapter> (<driver>, <API>, <device type>)"`.
     pub backend: String,
     /// Device memory held at the end by the pressure solver and the backend (the corrector's
     /// arrays), bytes (0 on the CPU).

@@ -308,7 +308,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-/// Restriction R (sum over a cell's children): out[i] = sum (b[c] - t[c]); prm.a = 0 leaves
+/// Restriction R (sum over a cell's children): `out[i] = sum (b[c] - t[c])`; prm.a = 0 leaves
 /// t out (out = R b).
 pub const RESTRICT: KernelSource = KernelSource {
     name: "restrict",
@@ -332,7 +332,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-/// Prolongation P = R^T, added: x[i] += xc[parent[i]] (no parent: no correction).
+/// Prolongation P = R^T, added: `x[i] += xc[parent[i]]` (no parent: no correction).
 pub const PROLONG_ADD: KernelSource = KernelSource {
     name: "prolong_add",
     body: r#"
@@ -349,7 +349,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-/// The multigrid's particle-level inverse diagonal from the device's CSR matrix: d[r] =
+/// The multigrid's particle-level inverse diagonal from the device's CSR matrix: d_r =
 /// 1 / A_rr, 0 where A_rr <= 0 or the row has no diagonal entry (the CPU multigrid's rule).
 /// Row blocks as for `spmv` (`prm.c` the block's first row).
 pub const INVERSE_DIAGONAL: KernelSource = KernelSource {
@@ -515,9 +515,9 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// image cell's corner is its unwrapped coordinate times the cell size), so f32 keeps about
 /// 1e-7 of a cell, where coordinates relative to the grid origin kept 1e-7 of the grid. Cell ranges are (first,
 /// end) pairs of the cell-sorted particles. The fill runs over particle blocks whose lists
-/// fit one binding: thread t handles particle t + prm.c and writes at start[i] -
-/// start[prm.c] of the block's output. prm.b = dimension, prm.f0 = radius^2; `grid` holds
-/// dims[3], periodic flags[3] and, as f32 bits, the periods[3] and the cell size.
+/// fit one binding: thread t handles particle t + prm.c and writes at `start[i] -
+/// start[prm.c]` of the block's output. prm.b = dimension, prm.f0 = radius^2; `grid` holds
+/// the 3 dims, 3 periodic flags and, as f32 bits, the 3 periods and the cell size.
 pub const NEIGHBOURS: KernelSource = KernelSource {
     name: "neighbours",
     body: r#"
@@ -858,7 +858,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// neighbour list's order (zero where the pair is past the support), as many as
 /// [`PPE_ROW_LENGTHS`] counted into the row starts `rs` (relative to the matrix block's
 /// first entry; the block starts at row `prm.a`). The separations come from positions
-/// split into two f32 (`xhi` with the volume in w, `xlo`; see [`split_separation!`]), so
+/// split into two f32 (`xhi` with the volume in w, `xlo`; see `split_separation!`), so
 /// each coefficient keeps about 1e-7 of itself, as an uploaded f32 copy of the host's f64
 /// matrix does. `op` is in the pair stages' layout (0 the support radius, 1 20 alpha / R^2,
 /// 2 eta^2, 3 the diagonal shift, 4..13 the split periods and the periodic flags). A
@@ -1209,7 +1209,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 
 /// The PPE's pair coefficients (`ppe_assembly.rs`, Cummins & Rudman 1999 eq. 13 / Shao &
 /// Lo 2003): for every neighbour entry k = (i, j) of a fluid particle i,
-///   coef[k] = F_ij = -(V_i + V_j) (dW/dr / r) r^2 / (r^2 + eta^2),
+///   `coef[k]` = F_ij = -(V_i + V_j) (dW/dr / r) r^2 / (r^2 + eta^2),
 /// 0 past the support. The host takes them as the matrix's off-diagonal entries -F_ij and
 /// sums each diagonal from them in f64, so every row keeps the Laplacian's row sum. The
 /// separations come from the split positions, so each coefficient keeps about 1e-7 of
@@ -1249,13 +1249,13 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 };
 
 /// The PPE source's pair sums (`ppe_assembly.rs`) of every fluid particle i, two words:
-///   src[2i]     = div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij over fluid j (or, with
+///   `src[2i]` = div u*_i = sum_j V_j (u*_j - u*_i) . grad_i W_ij over fluid j (or, with
 ///                 the renormalised flag and no wall neighbour, the trace of M^-1 sum_j
 ///                 V_j grad_i W_ij (x) (u*_j - u*_i), M = sum_j V_j grad_i W_ij (x)
 ///                 (r_j - r_i), Bonet & Lok 1999 eq. 36, where det M > min_det);
-///   src[2i + 1] = sum_b F_ib ((u*_i - u_b) . n_b) (n_b . (r_b - r_i)) over wall particles
+///   `src[2i + 1]` = sum_b F_ib ((u*_i - u_b) . n_b) (n_b . (r_b - r_i)) over wall particles
 ///                 b: the Neumann ghost pressures' term without its factor rho0 / dt.
-/// The host forms b_i = rho0/dt (src[2i + 1] - src[2i]) + the relaxation term in f64.
+/// The host forms b_i = rho0/dt (`src[2i + 1] - src[2i]`) + the relaxation term in f64.
 /// Positions and velocities come split into two f32, so the differences keep about 1e-7
 /// of their own size. `xhi`: position hi and volume; `xlo`: position lo and 1 for fluid;
 /// `uhi`: u* (fluid) or the wall's velocity, hi; `aux[2i]`: the same, lo; `aux[2i + 1]`:
