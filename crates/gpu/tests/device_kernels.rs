@@ -595,6 +595,149 @@ fn kernel_sums_match_the_cpu_in_f64() {
     }
 }
 
+/// The velocity divergence (kernel `velocity_divergence`, the run's max |div u| where the
+/// list stays on the device) against the host's f64 sum, with velocities of 10 m/s that
+/// differ by 1 cm/s (an f32 velocity would lose 1e-4 of each difference; the split ones
+/// keep its digits), and the search for
+/// detached fluid (kernels `anchor_sweep`, `anchor_collect`) against a serial
+/// breadth-first search, on a sparse list of the same particles (many groups, some cut
+/// off). Each with the list whole and in blocks of 3,000 entries, to the same bits.
+#[test]
+fn velocity_divergence_and_detached_fluid_match_the_cpu() {
+    use gpu::{DetachedQuery, DivergenceQuery, PairParticles};
+    use std::collections::VecDeque;
+    let Some(gpu) = device() else { return };
+    let mut split = WgpuBackend::new(gpu.context().clone());
+    split.max_block_words = Some(3000);
+    let mut rng = Rng(17);
+    let h = 0.1;
+    for (grid, pos, list, kind) in pair_stage_cases(&mut rng, h) {
+        let (dim, n) = (grid.dim, kind.len());
+        let velocity: Vec<f64> = (0..dim * n)
+            .map(|e| if e % dim == 0 { 10.0 } else { 0.0 } + 0.01 * (2.0 * rng.next() - 1.0))
+            .collect();
+        let zeros = vec![0.0; dim * n];
+        let volume: Vec<f64> = (0..n).map(|_| 0.5 + rng.next()).collect();
+        let c20 = 3.0;
+        let particles = |list| PairParticles {
+            dim,
+            positions_m: &pos,
+            origin_m: grid.origin_m,
+            velocity_m_s: &velocity,
+            volume_m3: &volume,
+            kind: &kind,
+            normal: &zeros,
+            neighbours: list,
+            support_m: h,
+            kernel_c20: c20,
+            periodic: grid.periodic,
+        };
+        let query = DivergenceQuery {
+            particles: particles(&list),
+        };
+        assert!(CpuBackend.velocity_divergence(&query).is_none());
+        let dev = gpu.velocity_divergence(&query).unwrap().unwrap();
+        assert_eq!(split.velocity_divergence(&query).unwrap().unwrap(), dev);
+        let mut worst = 0.0f64;
+        for i in 0..n {
+            if !kind[i].is_fluid() {
+                assert_eq!(dev[i], 0.0, "wall particle {i}");
+                continue;
+            }
+            let (mut div, mut scale) = (0.0, 0.0);
+            for &j in list.of(i) {
+                let j = j as usize;
+                let d = separation(&grid, &pos, i, j);
+                let q = d.iter().map(|x| x * x).sum::<f64>().sqrt() / h;
+                if q >= 1.0 {
+                    continue;
+                }
+                let du: f64 = (0..dim)
+                    .map(|k| (velocity[j * dim + k] - velocity[i * dim + k]) * d[k])
+                    .sum();
+                let term = volume[j] * (-c20 * (1.0 - q).powi(3)) * du;
+                div += term;
+                scale += term.abs();
+            }
+            worst = worst.max((dev[i] - div).abs() / scale.max(1e-30));
+        }
+        println!("{dim}D divergence: worst error {worst:.2e} of the terms' magnitudes");
+        assert!(worst < 2e-6, "{dim}D: divergence differs by {worst:.2e}");
+
+        // A sparse list of the same fluid particles (about six neighbours each, a little
+        // above the random graph's percolation threshold): one large group and many small
+        // ones.
+        let cells: Vec<u32> = (0..n)
+            .map(|i| {
+                let p: Vec<f64> = pos[i * dim..(i + 1) * dim].to_vec();
+                let c = match dim {
+                    2 => grid.cell_of(glam::DVec2::new(p[0], p[1])),
+                    _ => grid.cell_of(glam::DVec3::new(p[0], p[1], p[2])),
+                };
+                grid.linear(c) as u32
+            })
+            .collect();
+        let mut ranges = vec![(0u32, 0u32); grid.cell_count()];
+        for (i, &c) in cells.iter().enumerate() {
+            let r = &mut ranges[c as usize];
+            if r.1 == 0 {
+                r.0 = i as u32;
+            }
+            r.1 = i as u32 + 1;
+        }
+        let wants: Vec<bool> = kind.iter().map(|k| k.is_fluid()).collect();
+        let radius = if dim == 2 { 0.022 } else { 0.028 };
+        let sparse = CpuBackend.neighbour_list(&NeighbourQuery {
+            positions: &pos,
+            dim,
+            cell_of: &cells,
+            wants: &wants,
+            grid: &grid,
+            cell_range: &ranges,
+            radius_m: radius,
+        });
+        let surface: Vec<bool> = (0..n).map(|i| wants[i] && rng.next() < 0.02).collect();
+        let mut reached: Vec<bool> = surface.clone();
+        let mut queue: VecDeque<usize> = (0..n).filter(|&i| reached[i]).collect();
+        while let Some(i) = queue.pop_front() {
+            for &j in sparse.of(i) {
+                let j = j as usize;
+                if wants[j] && !reached[j] {
+                    reached[j] = true;
+                    queue.push_back(j);
+                }
+            }
+        }
+        let expected: Vec<u32> = (0..n as u32)
+            .filter(|&i| wants[i as usize] && !reached[i as usize])
+            .collect();
+        let query = DetachedQuery {
+            kind: &kind,
+            free_surface: &surface,
+            neighbours: &sparse,
+        };
+        assert!(CpuBackend.detached_fluid(&query).is_none());
+        let found = gpu.detached_fluid(&query).unwrap().unwrap();
+        let fluid = wants.iter().filter(|w| **w).count();
+        println!(
+            "{dim}D detached fluid: {} of {fluid} fluid particles in {} passes, {} batches",
+            found.particles.len(),
+            found.passes,
+            found.batches
+        );
+        assert!(
+            expected.len() >= 10 && expected.len() < fluid / 2,
+            "a test with groups of both kinds: {} of {fluid}",
+            expected.len()
+        );
+        assert_eq!(found.particles, expected, "{dim}D");
+        assert_eq!(
+            split.detached_fluid(&query).unwrap().unwrap().particles,
+            expected
+        );
+    }
+}
+
 /// The pair stages share the particles' records on the device (split positions, volumes,
 /// fluid flags): a stage given the particles of the last upload uploads none of them (32
 /// bytes per particle fewer, counted on a context of its own), and one given particles
