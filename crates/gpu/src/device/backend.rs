@@ -66,12 +66,17 @@ struct ResidentIndex {
 impl ResidentIndex {
     /// Read the index from the resident list, which still holds this build.
     fn read(&self, out: &mut Vec<u32>) {
+        out.resize(self.entries, 0);
+        if self.entries == 0 {
+            // Nothing to read (no particles, or none with neighbours): the resident list is
+            // not locked, so a stage that holds it may take this list's empty index.
+            return;
+        }
         let resident = lock(&self.resident);
         assert_eq!(
             resident.tag, self.tag,
             "a deferred neighbour index outlived its device list (the backend rescues it first)"
         );
-        out.resize(self.entries, 0);
         let blocks = resident.blocks();
         for (k, b) in blocks.iter().enumerate() {
             let k1 = blocks.get(k + 1).map_or(self.entries, |next| next.k0);
