@@ -1433,10 +1433,10 @@ fn the_device_search_for_detached_fluid_marks_the_hosts_particles() {
             // Through the free-surface system's entry point: the same flags.
             let mut dev = a.clone();
             let backend = Backend(Box::new(gpu));
-            assert_eq!(
-                anchor_on_backend(&mut dev, &list, &backend, true).unwrap(),
-                marked
-            );
+            let anchored = anchor_on_backend(&mut dev, &list, &backend, true).unwrap();
+            assert_eq!(anchored.marked, marked);
+            // (The passes are the device's order of work: counted, not compared.)
+            assert!(anchored.device_passes >= 1);
             assert_eq!(dev.free_surface, host.free_surface, "{scene}");
         }
         let mut on_cpu = a.clone();
@@ -1450,19 +1450,15 @@ fn the_device_search_for_detached_fluid_marks_the_hosts_particles() {
             }
         )
         .is_none());
-        assert_eq!(
-            anchor_on_backend(&mut on_cpu, &list, &cpu, true).unwrap(),
-            marked
-        );
+        let on_host = anchor_on_backend(&mut on_cpu, &list, &cpu, true).unwrap();
+        assert_eq!((on_host.marked, on_host.device_passes), (marked, 0));
         assert_eq!(on_cpu.free_surface, host.free_surface);
         // No surface at all: nothing is marked, on the device either.
         let mut closed = a.clone();
         closed.free_surface.iter_mut().for_each(|f| *f = false);
         let gpu = Backend(Box::new(WgpuBackend::new(ctx.clone())));
-        assert_eq!(
-            anchor_on_backend(&mut closed, &list, &gpu, true).unwrap(),
-            0
-        );
+        let none = anchor_on_backend(&mut closed, &list, &gpu, true).unwrap();
+        assert_eq!((none.marked, none.device_passes), (0, 0));
         assert!(closed.free_surface.iter().all(|f| !f));
     }
 }
@@ -1494,6 +1490,12 @@ fn under_the_device_stages_the_neighbour_index_stays_on_the_device() {
             sim.step().expect("step");
             on_host.push(sim.world.resource::<NeighbourList>().index_on_host());
             iterations.push(sim.world.resource::<SolverStats>().last_iterations);
+            // The device's sweep passes are recorded (at least the batch that settled).
+            let passes = sim
+                .world
+                .resource::<StepDiagnostics>()
+                .detached_search_passes;
+            assert_eq!(passes > 0, free_surface == "Device", "{passes} passes");
         }
         let backend = sim.world.resource::<Backend>();
         let gpu = backend

@@ -92,8 +92,13 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     let t0 = sim.world.resource::<StageTimers>().clone();
     let it0 = sim.world.resource::<SolverStats>().iterations_total;
     let wall = Instant::now();
+    let mut detached_passes = 0;
     for _ in 0..steps {
         sim.step().expect("step");
+        detached_passes += sim
+            .world
+            .resource::<StepDiagnostics>()
+            .detached_search_passes;
     }
     let wall_s = wall.elapsed().as_secs_f64();
     let t1 = sim.world.resource::<StageTimers>().clone();
@@ -139,6 +144,12 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
             " to device B/particle-step {:.0}  to host B/particle-step {:.0} |",
             link.iter().map(|l| l[0]).sum::<f64>(),
             link.iter().map(|l| l[1]).sum::<f64>()
+        );
+    }
+    if detached_passes > 0 {
+        print!(
+            " detached-fluid search: {:.1} passes/step |",
+            detached_passes as f64 / steps as f64
         );
     }
     if stats.refinement_passes > 0 {

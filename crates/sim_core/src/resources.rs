@@ -553,6 +553,10 @@ pub struct StepDiagnostics {
     pub max_speed_m_s: f64,
     pub kinetic_energy_j: f64,
     pub free_surface_particles: usize,
+    /// Sweep passes of the last step's search for detached fluid on the device (0 where the
+    /// host searched): a real GPU's order of work sets it, and its cost is a pass over the
+    /// unreached particles' lists each.
+    pub detached_search_passes: usize,
 }
 
 /// Per-particle fields and scalars that systems add to the outputs (Rerun recording, VTK

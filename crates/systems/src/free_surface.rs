@@ -90,9 +90,13 @@ pub fn detect_free_surface<V: Vector>(
     // The search for detached fluid goes with the kernel sum: on the device where it ran
     // there (it reads the device's list, so the list's index stays there), else here.
     let on_device = device_sums.is_some();
-    if let Err(e) = anchor_on_backend(a, &list, &backend, on_device) {
-        crate::fault::report_device(&mut fault, &clock, "free surface", "detached fluid", &e);
-        return;
+    match anchor_on_backend(a, &list, &backend, on_device) {
+        Ok(anchored) => diag.detached_search_passes = anchored.device_passes,
+        Err(e) => {
+            let what = "detached fluid";
+            crate::fault::report_device(&mut fault, &clock, "free surface", what, &e);
+            return;
+        }
     }
     diag.free_surface_particles = a.free_surface.iter().filter(|f| **f).count();
     timers.add(Stage::PpeAssembly, start);
@@ -113,15 +117,23 @@ pub fn backend_kernel_sums<V: Vector>(
     })
 }
 
+/// What [`anchor_on_backend`] did: the particles it marked, and the device search's sweep
+/// passes (0 where the host searched).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Anchored {
+    pub marked: usize,
+    pub device_passes: usize,
+}
+
 /// [`anchor_detached_groups`] on the backend where `on_device` and the backend searches
 /// (the GPU backend: [`gpu::ComputeBackend::detached_fluid`]), else on the host. Both mark
-/// the same particles. Returns how many were marked.
+/// the same particles.
 pub fn anchor_on_backend<V: Vector>(
     a: &mut ParticleArrays<V>,
     list: &NeighbourList,
     backend: &Backend,
     on_device: bool,
-) -> Result<usize, gpu::GpuError> {
+) -> Result<Anchored, gpu::GpuError> {
     let kind = &a.kind;
     let any_surface = a
         .free_surface
@@ -130,7 +142,10 @@ pub fn anchor_on_backend<V: Vector>(
         .any(|(i, &fs)| fs && kind[i].is_fluid());
     if !any_surface {
         // A closed domain: nothing is anchored (see anchor_detached_groups).
-        return Ok(0);
+        return Ok(Anchored {
+            marked: 0,
+            device_passes: 0,
+        });
     }
     let found = if on_device {
         backend.detached_fluid(&gpu::DetachedQuery {
@@ -147,9 +162,15 @@ pub fn anchor_on_backend<V: Vector>(
             for &i in &found.particles {
                 a.free_surface[i as usize] = true;
             }
-            Ok(found.particles.len())
+            Ok(Anchored {
+                marked: found.particles.len(),
+                device_passes: found.passes,
+            })
         }
-        None => Ok(anchor_detached_groups(a, list)),
+        None => Ok(Anchored {
+            marked: anchor_detached_groups(a, list),
+            device_passes: 0,
+        }),
     }
 }
 
