@@ -3,45 +3,19 @@
 //! path of fluid neighbours joins to a free-surface particle, walls do not join groups, and
 //! the result is a serial breadth-first search's on any number of threads.
 
+mod common;
 use isph::prelude::*;
 use isph::systems::free_surface::anchor_detached_groups;
 use std::collections::VecDeque;
 
-/// Particles at `points` (`wall[i]`: a wall particle), with their neighbour list within
-/// `radius` by brute force (fluid particles only hold a list, as in the schedule).
+/// Particles at `points` (`wall[i]`: a wall particle), none flagged free surface, with
+/// their neighbour list within `radius` by brute force.
 fn particles(
     points: &[[f64; 2]],
     wall: &[bool],
     radius: f64,
 ) -> (ParticleArrays<DVec2>, NeighbourList) {
-    let n = points.len();
-    let a = ParticleArrays::<DVec2> {
-        position: points.iter().map(|p| DVec2::new(p[0], p[1])).collect(),
-        kind: wall
-            .iter()
-            .map(|&w| {
-                if w {
-                    ParticleKind::Wall
-                } else {
-                    ParticleKind::Fluid
-                }
-            })
-            .collect(),
-        free_surface: vec![false; n],
-        ..Default::default()
-    };
-    let (mut start, mut index) = (vec![0], Vec::new());
-    for i in 0..n {
-        if !wall[i] {
-            for j in 0..n {
-                if j != i && a.position[i].distance(a.position[j]) < radius {
-                    index.push(j as u32);
-                }
-            }
-        }
-        start.push(index.len() as u32);
-    }
-    (a, NeighbourList::from_parts(start, index))
+    common::anchor_scene(points, wall, &vec![false; points.len()], radius)
 }
 
 /// The reference: a serial breadth-first search from the free surface through fluid.

@@ -1324,45 +1324,6 @@ fn with_the_device_refinement_the_host_forms_no_ppe_rows() {
     assert!(!solver.name().contains("refinement"), "{}", solver.name());
 }
 
-/// Particles at `points` (`wall[i]`: a wall particle; `surface[i]`: flagged free surface)
-/// with their neighbour list within `radius` by brute force (fluid particles only hold one,
-/// as in the schedule).
-fn anchor_scene(
-    points: &[[f64; 2]],
-    wall: &[bool],
-    surface: &[bool],
-    radius: f64,
-) -> (ParticleArrays<DVec2>, NeighbourList) {
-    let n = points.len();
-    let a = ParticleArrays::<DVec2> {
-        position: points.iter().map(|p| DVec2::new(p[0], p[1])).collect(),
-        kind: wall
-            .iter()
-            .map(|&w| {
-                if w {
-                    ParticleKind::Wall
-                } else {
-                    ParticleKind::Fluid
-                }
-            })
-            .collect(),
-        free_surface: surface.to_vec(),
-        ..Default::default()
-    };
-    let (mut start, mut index) = (vec![0u32], Vec::new());
-    for i in 0..n {
-        if !wall[i] {
-            for j in 0..n {
-                if j != i && a.position[i].distance(a.position[j]) < radius {
-                    index.push(j as u32);
-                }
-            }
-        }
-        start.push(index.len() as u32);
-    }
-    (a, NeighbourList::from_parts(start, index))
-}
-
 /// The search for detached fluid on the device (kernels `anchor_sweep`, `anchor_collect`)
 /// marks exactly the particles the host's `anchor_detached_groups` marks (itself checked
 /// against a serial breadth-first search in tests/free_surface_anchor.rs): random points
@@ -1387,13 +1348,13 @@ fn the_device_search_for_detached_fluid_marks_the_hosts_particles() {
     let points: Vec<[f64; 2]> = (0..n).map(|_| [40.0 * next(), 40.0 * next()]).collect();
     let wall: Vec<bool> = (0..n).map(|_| next() < 0.1).collect();
     let surface: Vec<bool> = (0..n).map(|i| !wall[i] && next() < 0.01).collect();
-    let random = anchor_scene(&points, &wall, &surface, 1.0);
+    let random = common::anchor_scene(&points, &wall, &surface, 1.0);
     // The chain: x = 0..600 along the list's order, a wall between 400 and 401 (particles
     // past it are cut off), the surface at particle 0.
     let chain_points: Vec<[f64; 2]> = (0..600).map(|i| [i as f64, 0.0]).collect();
     let chain_wall: Vec<bool> = (0..600).map(|i| i == 400).collect();
     let chain_surface: Vec<bool> = (0..600).map(|i| i == 0).collect();
-    let chain = anchor_scene(&chain_points, &chain_wall, &chain_surface, 1.5);
+    let chain = common::anchor_scene(&chain_points, &chain_wall, &chain_surface, 1.5);
     for (scene, (a, list), expect_marked) in [("random", random, None), ("chain", chain, Some(199))]
     {
         let mut host = a.clone();

@@ -60,3 +60,42 @@ pub fn interpolate(rows: &[Vec<f64>], col: usize, t: f64) -> Option<f64> {
     let (a, b) = (&rows[k - 1], &rows[k]);
     Some(a[col] + (b[col] - a[col]) * (t - a[0]) / (b[0] - a[0]))
 }
+
+/// Particles at `points` (`wall[i]`: a wall particle; `surface[i]`: flagged free surface)
+/// with their neighbour list within `radius` by brute force (fluid particles only hold one,
+/// as in the schedule).
+pub fn anchor_scene(
+    points: &[[f64; 2]],
+    wall: &[bool],
+    surface: &[bool],
+    radius: f64,
+) -> (ParticleArrays<DVec2>, NeighbourList) {
+    let n = points.len();
+    let a = ParticleArrays::<DVec2> {
+        position: points.iter().map(|p| DVec2::new(p[0], p[1])).collect(),
+        kind: wall
+            .iter()
+            .map(|&w| {
+                if w {
+                    ParticleKind::Wall
+                } else {
+                    ParticleKind::Fluid
+                }
+            })
+            .collect(),
+        free_surface: surface.to_vec(),
+        ..Default::default()
+    };
+    let (mut start, mut index) = (vec![0u32], Vec::new());
+    for i in 0..n {
+        if !wall[i] {
+            for j in 0..n {
+                if j != i && a.position[i].distance(a.position[j]) < radius {
+                    index.push(j as u32);
+                }
+            }
+        }
+        start.push(index.len() as u32);
+    }
+    (a, NeighbourList::from_parts(start, index))
+}
