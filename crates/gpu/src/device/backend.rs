@@ -192,12 +192,19 @@ impl WgpuBackend {
     /// terms, 5 detached fluid, 6 velocity divergence) on the shared
     /// arrays with the resident list; from the first call on, neighbour builds stay on the
     /// device.
+    /// `list` is the stage's list: where the resident copy is not it, the stage uploads it
+    /// from the host, so a deferred index is fetched first, before the resident list is
+    /// locked (a fetch of this backend's own build locks it).
     fn pair_stage<T>(
         &self,
         k: usize,
+        list: &NeighbourList,
         run: impl FnOnce(&mut PairArrays, &DeviceList, Option<usize>) -> Result<(T, bool), GpuError>,
     ) -> Result<T, GpuError> {
         self.keep_list.store(true, Ordering::Relaxed);
+        if !list.index_on_host() && !lock(&self.resident_list).holds(list) {
+            list.index();
+        }
         let resident = lock(&self.resident_list);
         let mut arrays = lock(&self.pair_arrays);
         let (out, used) = run(&mut arrays, &resident, self.max_block_words)?;
@@ -337,7 +344,7 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::ViscosityQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
-        Some(self.pair_stage(1, |a, r, cap| {
+        Some(self.pair_stage(1, q.particles.neighbours, |a, r, cap| {
             super::viscosity::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
@@ -347,7 +354,7 @@ impl ComputeBackend for WgpuBackend {
         q: &crate::PpeQuery<'_>,
         out: &mut crate::PpeTerms,
     ) -> Option<Result<(), GpuError>> {
-        Some(self.pair_stage(4, |a, r, cap| {
+        Some(self.pair_stage(4, q.particles.neighbours, |a, r, cap| {
             super::ppe::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
@@ -356,7 +363,7 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::DetachedQuery<'_>,
     ) -> Option<Result<crate::Detached, GpuError>> {
-        Some(self.pair_stage(5, |a, r, cap| {
+        Some(self.pair_stage(5, q.neighbours, |a, r, cap| {
             super::detached::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
@@ -365,19 +372,19 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::DivergenceQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
-        Some(self.pair_stage(6, |a, r, cap| {
+        Some(self.pair_stage(6, q.particles.neighbours, |a, r, cap| {
             super::divergence::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
 
     fn kernel_sums(&self, q: &crate::DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
-        Some(self.pair_stage(3, |a, r, cap| {
+        Some(self.pair_stage(3, q.particles.neighbours, |a, r, cap| {
             super::density::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
 
     fn shift(&self, q: &crate::ShiftQuery<'_>) -> Option<Result<(Vec<f64>, Vec<f64>), GpuError>> {
-        Some(self.pair_stage(2, |a, r, cap| {
+        Some(self.pair_stage(2, q.particles.neighbours, |a, r, cap| {
             super::shifting::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
@@ -386,7 +393,7 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::GradientQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
-        Some(self.pair_stage(0, |a, r, cap| {
+        Some(self.pair_stage(0, q.particles.neighbours, |a, r, cap| {
             super::gradient::compute(&self.ctx, a, q, Some(r), cap)
         }))
     }
