@@ -178,6 +178,7 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
             print!(" {} {up:.0}/{down:.0}", s.name());
         }
         println!();
+        diagnostic_divergence_bytes(&sim);
         operator_comparison(&sim);
     }
     Row {
@@ -362,6 +363,29 @@ fn host_memory_bytes() -> f64 {
 /// The PPE operator on the device, assembled (CSR, f32 values) against matrix-free (from the
 /// particles and the neighbour list), on the last warm-up step's system: time per product and the
 /// bytes each keeps on the device.
+/// What the run's per-step diagnostic max |div u| (the Rerun recording's scalar) moves
+/// across the host link after the last step: on the device while the list's index is there,
+/// against the index the host would fetch to sum it.
+fn diagnostic_divergence_bytes(sim: &Simulation) {
+    let ctx = isph::gpu::GpuContext::shared().expect("device");
+    let list = sim.world.resource::<NeighbourList>();
+    if list.index_on_host() {
+        println!("  max |div u|: summed on the host (the step's index is already there)");
+        return;
+    }
+    let fluid = sim.particle_counts.fluid as f64;
+    let index_bytes = 4.0 * list.entries() as f64;
+    let before = ctx.transferred();
+    let div = isph::output::max_velocity_divergence::<DVec3>(sim);
+    let moved = ctx.transferred() - before;
+    println!(
+        "  max |div u| {div:.3e} 1/s on the device: {:.0} B/fluid particle to device, {:.0} to host (the index it leaves there: {:.0} B/fluid particle)",
+        moved.to_device_bytes as f64 / fluid,
+        moved.to_host_bytes as f64 / fluid,
+        index_bytes / fluid
+    );
+}
+
 fn operator_comparison(sim: &Simulation) {
     use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
     use isph::gpu::device::{time_launches, DeviceArray, DeviceMatrix, GpuContext, SpmvLayout};
