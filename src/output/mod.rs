@@ -296,7 +296,9 @@ pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
     }
     if !list.index_on_host() {
         let origin_m = w.resource::<GridIndex>().grid.origin_m;
-        let query = divergence_query(a, list, params, origin_m);
+        let query = gpu::DivergenceQuery {
+            particles: systems::device_stages::pair_particles(a, list, params, origin_m),
+        };
         match w.resource::<gpu::Backend>().velocity_divergence(&query) {
             Some(Ok(div)) => {
                 return (0..a.len())
@@ -327,17 +329,6 @@ pub fn max_velocity_divergence<V: Vector>(sim: &Simulation) -> f64 {
             div.abs()
         })
         .reduce(|| 0.0, f64::max)
-}
-
-fn divergence_query<'a, V: Vector>(
-    a: &'a ParticleArrays<V>,
-    list: &'a NeighbourList,
-    params: &SimParams<V>,
-    origin_m: [f64; 3],
-) -> gpu::DivergenceQuery<'a> {
-    gpu::DivergenceQuery {
-        particles: systems::device_stages::pair_particles(a, list, params, origin_m),
-    }
 }
 
 /// Rewrite `probes.csv` from `rows` (on resume, so the file holds exactly the checkpoint's
