@@ -82,13 +82,7 @@ fn groups_cut_off_from_the_surface_are_marked_and_walls_join_nothing() {
 #[test]
 fn the_parallel_search_marks_what_a_serial_search_leaves_unreached() {
     // Random points in a box with gaps: many groups, long thin paths, some surface flags.
-    let mut state = 0x2545f4914f6cdd1du64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = common::xorshift(0x2545f4914f6cdd1du64);
     for threads in [1, 2, 4] {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)

@@ -1337,13 +1337,7 @@ fn the_device_search_for_detached_fluid_marks_the_hosts_particles() {
     use isph::gpu::{DetachedQuery, WgpuBackend};
     use isph::systems::free_surface::{anchor_detached_groups, anchor_on_backend};
     let Some(ctx) = device() else { return };
-    let mut state = 0x9e3779b97f4a7c15u64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = common::xorshift(0x9e3779b97f4a7c15u64);
     let n = 3000;
     let points: Vec<[f64; 2]> = (0..n).map(|_| [40.0 * next(), 40.0 * next()]).collect();
     let wall: Vec<bool> = (0..n).map(|_| next() < 0.1).collect();

@@ -99,3 +99,14 @@ pub fn anchor_scene(
     }
     (a, NeighbourList::from_parts(start, index))
 }
+
+/// Reproducible uniform numbers in [0, 1) from `seed` (xorshift64), without a dependency.
+pub fn xorshift(seed: u64) -> impl FnMut() -> f64 {
+    let mut state = seed;
+    move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    }
+}

@@ -667,24 +667,11 @@ fn velocity_divergence_and_detached_fluid_match_the_cpu() {
         // A sparse list of the same fluid particles (about six neighbours each, a little
         // above the random graph's percolation threshold): one large group and many small
         // ones.
-        let cells: Vec<u32> = (0..n)
-            .map(|i| {
-                let p: Vec<f64> = pos[i * dim..(i + 1) * dim].to_vec();
-                let c = match dim {
-                    2 => grid.cell_of(glam::DVec2::new(p[0], p[1])),
-                    _ => grid.cell_of(glam::DVec3::new(p[0], p[1], p[2])),
-                };
-                grid.linear(c) as u32
-            })
-            .collect();
-        let mut ranges = vec![(0u32, 0u32); grid.cell_count()];
-        for (i, &c) in cells.iter().enumerate() {
-            let r = &mut ranges[c as usize];
-            if r.1 == 0 {
-                r.0 = i as u32;
-            }
-            r.1 = i as u32 + 1;
-        }
+        // The particles are cell-sorted already: the stable sort keeps their order and
+        // gives their cells and the cells' ranges.
+        let (sorted, cells, ranges) =
+            sorted_points(&grid, pos.chunks(dim).map(|p| p.to_vec()).collect());
+        assert_eq!(sorted, pos);
         let wants: Vec<bool> = kind.iter().map(|k| k.is_fluid()).collect();
         let radius = if dim == 2 { 0.022 } else { 0.028 };
         let sparse = CpuBackend.neighbour_list(&NeighbourQuery {
