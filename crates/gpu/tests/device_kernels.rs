@@ -730,7 +730,10 @@ fn velocity_divergence_and_detached_fluid_match_the_cpu() {
 /// bytes per particle fewer, counted on a context of its own), and one given particles
 /// that moved, or whose volumes or kinds changed, with the same neighbour list uploads
 /// them again. Each result is compared bit for bit with a fresh backend's, which has no
-/// records to reuse: a record kept stale would give the last particles' answer.
+/// records to reuse: a record kept stale would give the last particles' answer. Only the
+/// fluid particles' results come back (the device packs them, from an index it builds for
+/// each upload of the records), and the walls' read zero; a changed kind rebuilds the index
+/// (a stale one would place a result on the wrong particle).
 #[test]
 fn pair_stages_upload_the_particles_only_when_they_changed() {
     use gpu::device::GpuContext;
@@ -777,23 +780,29 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     };
     let backend = WgpuBackend::new(ctx.clone());
     let uploaded = |f: &dyn Fn() -> Vec<f64>| {
-        let before = ctx.transferred().to_device_bytes;
+        let before = ctx.transferred();
         let out = f();
-        (out, ctx.transferred().to_device_bytes - before)
+        let moved = ctx.transferred() - before;
+        (out, moved.to_device_bytes, moved.to_host_bytes)
     };
     let fresh_viscosity = |p| {
         let b = WgpuBackend::new(ctx.clone());
         b.viscous_acceleration(&viscosity(p)).unwrap().unwrap()
     };
     let records = (32 * n) as u64;
+    // The first readback of these records builds the fluid particles' index on the device:
+    // three launches' parameters go up for it, and nothing else.
+    let index_params = 3 * std::mem::size_of::<gpu::device::Params>() as u64;
+    let fluid = kind.iter().filter(|k| k.is_fluid()).count();
+    assert!(0 < fluid && fluid < n, "a case of fluid and walls");
 
-    let (first, first_bytes) = uploaded(&|| {
+    let (first, first_bytes, _) = uploaded(&|| {
         backend
             .viscous_acceleration(&viscosity(base))
             .unwrap()
             .unwrap()
     });
-    let (again, again_bytes) = uploaded(&|| {
+    let (again, again_bytes, again_back) = uploaded(&|| {
         backend
             .viscous_acceleration(&viscosity(base))
             .unwrap()
@@ -802,11 +811,20 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     assert_eq!(again, first);
     assert_eq!(
         first_bytes - again_bytes,
-        records,
+        records + index_params,
         "the unchanged particles went up again"
     );
+    // Only the fluid particles' accelerations come back (one four-word record each), and
+    // the walls' are zero.
+    assert_eq!(again_back, (16 * fluid) as u64, "the walls' results came back");
+    for (i, k) in kind.iter().enumerate() {
+        if !k.is_fluid() {
+            assert_eq!(&again[dim * i..dim * (i + 1)], &[0.0; 3][..dim], "wall {i}");
+        }
+    }
     // Another stage on the same particles reads the same records.
-    let (grad, _) = uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
+    let (grad, _, _) =
+        uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
     let fresh = WgpuBackend::new(ctx.clone());
     assert_eq!(
         grad,
@@ -842,7 +860,7 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
         (grown_p, "changed volumes"),
         (walls_p, "a changed kind"),
     ] {
-        let (out, bytes) = uploaded(&|| {
+        let (out, bytes, _) = uploaded(&|| {
             let q = viscosity(p);
             backend.viscous_acceleration(&q).unwrap().unwrap()
         });

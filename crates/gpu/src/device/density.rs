@@ -4,7 +4,7 @@
 //! the Wendland C2 kernel's shape, sum_j (1 - q)^4 (1 + 4 q) with q = r_ij / R; the host
 //! takes the normalisation, W(0), the density and the threshold in f64.
 
-use super::list::{pair_constants, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid, pair_constants, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// What the kernel sum reads: the particles (positions, and which are fluid).
@@ -28,7 +28,5 @@ pub fn compute(
     arrays.upload_positions(ctx, &op, p)?;
     let (v, used) =
         arrays.run_reading(ctx, "kernel_density", p, 3, 1, resident, max_block_pairs)?;
-    // On all threads, as `unpack` does for the other stages (1.9 M values at 1 M fluid).
-    use rayon::prelude::*;
-    Ok((v.par_iter().map(|&s| s as f64).collect(), used))
+    Ok((expand_fluid(&v, p.kind, 1, 0..1)?, used))
 }

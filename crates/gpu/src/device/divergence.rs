@@ -6,7 +6,7 @@
 //! the particles' records where no stage uploaded these positions) and one f32 per
 //! particle comes back.
 
-use super::list::{pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// What the divergence reads: the particles, with their velocities (the walls' own).
@@ -40,6 +40,5 @@ pub fn compute(
         resident,
         max_block_pairs,
     )?;
-    use rayon::prelude::*;
-    Ok((v.par_iter().map(|&s| s as f64).collect(), used))
+    Ok((expand_fluid(&v, p.kind, 1, 0..1)?, used))
 }

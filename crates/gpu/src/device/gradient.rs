@@ -7,7 +7,7 @@
 //! Positions and pressures are uploaded split into two f32 each (`hi` + `lo`), so that the
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
-use super::list::{pair_constants, split_f32, unpack, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// What the gradient reads: the particles, and the pressure and u* of the kick.
@@ -54,5 +54,5 @@ pub fn compute(
         }
     })?;
     let (v, used) = arrays.run(ctx, "pressure_gradient", p, 1, resident, max_block_pairs)?;
-    Ok((unpack(&v, dim, 1, 0), used))
+    Ok((expand_fluid(&v, p.kind, 4, 0..dim)?, used))
 }

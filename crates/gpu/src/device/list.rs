@@ -13,6 +13,10 @@ use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
 use sim_core::resources::NeighbourList;
 
+/// Words per fluid particle of the largest pair stage's results (the shifting's shift and
+/// velocity correction, two four-word records): the packed readback's array is sized for it.
+const PACKED_WORDS: usize = 8;
+
 /// A value split into its f32 rounding and the f32 of the remainder: hi + lo carries about
 /// 48 bits.
 #[inline]
@@ -195,6 +199,17 @@ pub struct PairArrays {
     /// fills in the same call).
     pub counts: DeviceArray,
     pub list: DeviceList,
+    /// The fluid particles' index (rank to particle) of the records on the device, built
+    /// there from their fluid flags ([`super::shaders::FLUID_INDEX`]) on the first readback
+    /// after the records went up, with the workgroups' counts it is built from.
+    fluid_index: DeviceArray,
+    fluid_groups: DeviceArray,
+    /// How many fluid particles `fluid_index` holds; `None` until it is built for the
+    /// records now on the device.
+    fluid_count: Option<usize>,
+    /// The fluid particles' results, packed for the readback
+    /// ([`super::shaders::GATHER_FLUID`]).
+    packed: DeviceArray,
     /// The host's packed records of the four inputs, kept between calls: arrays of 16-80 B
     /// per particle allocated afresh every call were mapped and faulted in page by page
     /// each time (at 1 M particles, tens of ms per stage).
@@ -284,6 +299,10 @@ impl Default for PairArrays {
             entry_out: Vec::new(),
             counts: DeviceArray::new("detached-fluid pass counters"),
             list: DeviceList::default(),
+            fluid_index: DeviceArray::new("fluid particles' index"),
+            fluid_groups: DeviceArray::new("fluid particles per workgroup"),
+            fluid_count: None,
+            packed: DeviceArray::new("pair stage results of the fluid particles"),
             staging: Staging::default(),
             uploaded: UploadedParticles::default(),
         }
@@ -361,6 +380,7 @@ impl PairArrays {
             });
         // Forgotten first: a failed upload leaves no key that claims the device holds them.
         self.uploaded.clear();
+        self.fluid_count = None;
         self.xhi.upload(ctx, words(&st.xhi))?;
         self.xlo.upload(ctx, words(&st.xlo))?;
         self.uploaded.set(p);
@@ -380,7 +400,8 @@ impl PairArrays {
 
     /// Launch pair kernel `kernel` over every block of the list (the resident copy where it
     /// holds `list`, else an upload into `self.list`) and read back `out_per` four-word
-    /// records per particle; the flag says whether the resident copy was read.
+    /// records per fluid particle, in the particles' order (see
+    /// [`PairArrays::run_reading`]); the flag says whether the resident copy was read.
     pub fn run(
         &mut self,
         ctx: &GpuContext,
@@ -395,7 +416,11 @@ impl PairArrays {
 
     /// As [`PairArrays::run`] for a kernel that binds the first `inputs` of `op`, `xhi`,
     /// `xlo`, `uhi`, `aux` (3: a stage of [`PairArrays::upload_positions`]) and writes
-    /// `out_words` words per particle.
+    /// `out_words` words per particle. Only the fluid particles' words come back, packed in
+    /// their order (every pair stage's result is zero for a boundary particle; walls were
+    /// 0.48 of the particles of the 1 M dam break and 0.75 at 28,830): [`expand_fluid`]
+    /// spreads them over the particles. The packing runs on the device, from an index it
+    /// builds there once per upload of the records.
     #[allow(clippy::too_many_arguments)]
     pub fn run_reading(
         &mut self,
@@ -420,8 +445,66 @@ impl PairArrays {
             launch_blocks(ctx, kernel, dim, dl, &views, &[self.out.view()])
                 .into_iter()
                 .unzip();
-        super::time_launches(ctx, &launches, 1)?;
-        Ok((ctx.read_words(self.out.buffer(), out_words * n)?, used))
+        let fluid = self.fluid_launches(ctx, p)?;
+        let (nf, (index_launches, _index_uniforms)) = fluid;
+        // Room for the largest stage's results at once (the shifting's two records), so
+        // the array is not grown stage by stage, by half again each time.
+        self.packed.reserve(ctx, PACKED_WORDS.max(out_words) * nf)?;
+        let (gather, _gather_uniform) = Launch::over(
+            ctx,
+            "gather_fluid",
+            Params::n(nf).with_a(out_words as u32),
+            &[self.fluid_index.view(), self.out.view(), self.packed.view()],
+            nf,
+        );
+        let all: Vec<Launch> = index_launches
+            .into_iter()
+            .chain(launches)
+            .chain([gather])
+            .collect();
+        super::time_launches(ctx, &all, 1)?;
+        self.fluid_count = Some(nf);
+        if nf == 0 {
+            return Ok((Vec::new(), used));
+        }
+        Ok((ctx.read_words(self.packed.buffer(), out_words * nf)?, used))
+    }
+
+    /// The fluid particles' count, and the launches that build their index on the device
+    /// where it is not built for these records yet (none where it is).
+    #[allow(clippy::type_complexity)]
+    fn fluid_launches(
+        &mut self,
+        ctx: &GpuContext,
+        p: &PairParticles<'_>,
+    ) -> Result<(usize, (Vec<Launch>, Vec<wgpu::Buffer>)), GpuError> {
+        use rayon::prelude::*;
+        if let Some(nf) = self.fluid_count {
+            return Ok((nf, (Vec::new(), Vec::new())));
+        }
+        let n = p.kind.len();
+        let nf = p.kind.par_iter().filter(|k| k.is_fluid()).count();
+        let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
+        self.fluid_groups.reserve(ctx, groups)?;
+        self.fluid_index.reserve(ctx, nf)?;
+        let views = [
+            self.xlo.view(),
+            self.fluid_groups.view(),
+            self.fluid_index.view(),
+        ];
+        let launches = vec![
+            Launch::over(ctx, "fluid_index", Params::n(n), &views, n),
+            Launch::groups(
+                ctx,
+                "scan",
+                Params::n(groups),
+                &[self.fluid_groups.view()],
+                1,
+            ),
+            Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &views, n),
+        ];
+        // Counted as built (`fluid_count`) by the caller once its launches ran.
+        Ok((nf, launches.into_iter().unzip()))
     }
 
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
@@ -490,6 +573,9 @@ impl PairArrays {
             &self.aux,
             &self.out,
             &self.counts,
+            &self.fluid_index,
+            &self.fluid_groups,
+            &self.packed,
         ]
         .iter()
         .map(|a| a.bytes())
@@ -532,18 +618,57 @@ fn check_list(stage: &str, list: &NeighbourList, n: usize) -> Result<(), GpuErro
     Ok(())
 }
 
-/// Record `record` of each particle's `per` four-word records, as `dim` f64 per particle.
-pub fn unpack(v: &[f32], dim: usize, per: usize, record: usize) -> Vec<f64> {
+/// Every particle's values from the fluid particles' packed results `packed` ([`PairArrays::run_reading`]:
+/// `per` words per fluid particle, in the particles' order): words `take` of each fluid
+/// particle's, and zeros for a boundary particle, `take.len()` values per particle. An
+/// error where `packed` does not hold `per` words for each fluid particle of `kind`.
+pub fn expand_fluid<T>(
+    packed: &[f32],
+    kind: &[ParticleKind],
+    per: usize,
+    take: std::ops::Range<usize>,
+) -> Result<Vec<T>, GpuError>
+where
+    T: From<f32> + Copy + Default + Send + Sync,
+{
     use rayon::prelude::*;
-    let mut out = vec![0.0; dim * (v.len() / (4 * per).max(1))];
-    out.par_chunks_mut(dim.max(1))
-        .zip(v.par_chunks(4 * per))
-        .for_each(|(o, w)| {
-            for k in 0..o.len() {
-                o[k] = w[4 * record + k] as f64;
+    // Particles per parallel chunk; each chunk's first fluid rank from a serial sum of the
+    // chunks' counts (n / 4096 of them).
+    const CHUNK: usize = 4096;
+    let m = take.len();
+    let mut first_rank: Vec<usize> = kind
+        .par_chunks(CHUNK)
+        .map(|c| c.iter().filter(|k| k.is_fluid()).count())
+        .collect();
+    let mut run = 0;
+    for r in &mut first_rank {
+        (*r, run) = (run, run + *r);
+    }
+    if run * per != packed.len() || take.end > per {
+        return Err(GpuError::Device(format!(
+            "{} words of packed results for {run} fluid particles of {per} words (words {take:?} taken)",
+            packed.len()
+        )));
+    }
+    let mut out = vec![T::default(); kind.len() * m];
+    if m == 0 {
+        return Ok(out);
+    }
+    out.par_chunks_mut(CHUNK * m)
+        .zip(kind.par_chunks(CHUNK))
+        .zip(first_rank)
+        .for_each(|((o, kinds), mut r)| {
+            for (o, k) in o.chunks_mut(m).zip(kinds) {
+                if k.is_fluid() {
+                    let w = &packed[r * per + take.start..r * per + take.end];
+                    for (o, &w) in o.iter_mut().zip(w) {
+                        *o = T::from(w);
+                    }
+                    r += 1;
+                }
             }
         });
-    out
+    Ok(out)
 }
 
 /// The list a pair stage reads: `resident` where it holds `list`, else `own` with `list`

@@ -8,7 +8,7 @@
 //! (zero inside the fluid) and the f32 rounding adds no mass term; it forms the right-hand
 //! side from the two sums and the density in f64.
 
-use super::list::{pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// What the PPE's pair loops read: the particles (the walls' velocities and normals), u*,
@@ -92,6 +92,6 @@ pub fn compute(
     };
     let (source, used_source) =
         arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
-    out.source = source;
+    out.source = expand_fluid(&source, p.kind, 2, 0..2)?;
     Ok(used.unwrap_or(used_source))
 }

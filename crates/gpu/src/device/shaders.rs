@@ -1576,7 +1576,67 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-pub const ALL: [&KernelSource; 38] = [
+/// The fluid particles' index, rank to particle, in the particles' order, from the fluid
+/// flags of the pair stages' records (`xlo`'s w: 1 fluid, 0 boundary), in two launches over
+/// the particles: with `prm.a == 0` each workgroup writes its count of fluid particles to
+/// `group`; [`SCAN`] turns the counts into offsets; with `prm.a == 1` each fluid particle
+/// writes its index at its workgroup's offset plus its rank within the workgroup (an
+/// inclusive Hillis-Steele scan of the 256 flags in workgroup memory). Built on the device
+/// so that nothing crosses the link for it ([`GATHER_FLUID`] reads it).
+pub const FLUID_INDEX: KernelSource = KernelSource {
+    name: "fluid_index",
+    body: r#"
+@group(0) @binding(1) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> group: array<u32>;
+@group(0) @binding(3) var<storage, read_write> fluid: array<u32>;
+var<workgroup> flags: array<u32, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
+        @builtin(local_invocation_index) l: u32) {
+    let i = index(g, nw);
+    // index() runs along the workgroups in order: thread i is in workgroup i / 256.
+    let w = i / 256u;
+    var f = 0u;
+    if (i < prm.n && xlo[i].w != 0.0) { f = 1u; }
+    flags[l] = f;
+    workgroupBarrier();
+    for (var s = 1u; s < 256u; s = s * 2u) {
+        var add = 0u;
+        if (l >= s) { add = flags[l - s]; }
+        workgroupBarrier();
+        flags[l] = flags[l] + add;
+        workgroupBarrier();
+    }
+    if (prm.a == 0u) {
+        if (l == 255u) { group[w] = flags[255]; }
+        return;
+    }
+    if (f == 1u) { fluid[group[w] + flags[l] - 1u] = i; }
+}
+"#,
+};
+
+/// The fluid particles' `prm.a` words each of a pair stage's results `src` (one record per
+/// particle), packed into `dst` in the fluid particles' order ([`FLUID_INDEX`]): every pair
+/// stage's result is zero for a boundary particle, so only the fluid particles' come back
+/// (`prm.n` of them).
+pub const GATHER_FLUID: KernelSource = KernelSource {
+    name: "gather_fluid",
+    body: r#"
+@group(0) @binding(1) var<storage, read> fluid: array<u32>;
+@group(0) @binding(2) var<storage, read> src: array<f32>;
+@group(0) @binding(3) var<storage, read_write> dst: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let r = index(g, nw);
+    if (r >= prm.n) { return; }
+    let i = fluid[r];
+    for (var k = 0u; k < prm.a; k = k + 1u) { dst[r * prm.a + k] = src[i * prm.a + k]; }
+}
+"#,
+};
+
+pub const ALL: [&KernelSource; 40] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1615,6 +1675,8 @@ pub const ALL: [&KernelSource; 38] = [
     &ANCHOR_SWEEP,
     &ANCHOR_COLLECT,
     &VELOCITY_DIVERGENCE,
+    &FLUID_INDEX,
+    &GATHER_FLUID,
 ];
 
 pub fn source(k: &KernelSource) -> String {

@@ -3,7 +3,7 @@
 //! tensile term and the velocity correction). The device returns each particle's shift and
 //! velocity correction; the host adds them to the f64 positions and velocities.
 
-use super::list::{pair_constants, split_f32, unpack, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// Each particle's shift (m) and velocity correction (m/s), flattened, `dim` entries each.
@@ -62,5 +62,6 @@ pub fn compute(
         }
     })?;
     let (v, used) = arrays.run(ctx, "shifting", p, 2, resident, max_block_pairs)?;
-    Ok(((unpack(&v, dim, 2, 0), unpack(&v, dim, 2, 1)), used))
+    let shift = expand_fluid(&v, p.kind, 8, 0..dim)?;
+    Ok(((shift, expand_fluid(&v, p.kind, 8, 4..4 + dim)?), used))
 }

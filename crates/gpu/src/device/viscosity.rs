@@ -3,7 +3,7 @@
 //! for the `Morris` and `Normalised` Laplacians. The device returns the viscous
 //! acceleration only; the host adds it to the particles' f64 accelerations.
 
-use super::list::{pair_constants, split_f32, unpack, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// What the viscosity reads: the particles and the Laplacian's settings.
@@ -48,5 +48,5 @@ pub fn compute(
         }
     })?;
     let (v, used) = arrays.run(ctx, "viscosity", p, 1, resident, max_block_pairs)?;
-    Ok((unpack(&v, dim, 1, 0), used))
+    Ok((expand_fluid(&v, p.kind, 4, 0..dim)?, used))
 }
