@@ -730,10 +730,12 @@ fn velocity_divergence_and_detached_fluid_match_the_cpu() {
 /// bytes per particle fewer, counted on a context of its own), and one given particles
 /// that moved, or whose volumes or kinds changed, with the same neighbour list uploads
 /// them again. Each result is compared bit for bit with a fresh backend's, which has no
-/// records to reuse: a record kept stale would give the last particles' answer. Only the
-/// fluid particles' results come back (the device packs them, from an index it builds for
-/// each upload of the records), and the walls' read zero; a changed kind rebuilds the index
-/// (a stale one would place a result on the wrong particle).
+/// records to reuse: a record kept stale would give the last particles' answer. Of the
+/// records and inputs that go up, the walls' go only when they changed (fluid moved with the
+/// walls still; the walls' velocities changed). Only the fluid particles' results come back
+/// (the device packs them, from an index it builds for each upload of the records), and the
+/// walls' read zero; a changed kind rebuilds the index (a stale one would place a result on
+/// the wrong particle).
 #[test]
 fn pair_stages_upload_the_particles_only_when_they_changed() {
     use gpu::device::GpuContext;
@@ -789,12 +791,16 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
         let b = WgpuBackend::new(ctx.clone());
         b.viscous_acceleration(&viscosity(p)).unwrap().unwrap()
     };
-    let records = (32 * n) as u64;
-    // The first readback of these records builds the fluid particles' index on the device:
-    // three launches' parameters go up for it, and nothing else.
-    let index_params = 3 * std::mem::size_of::<gpu::device::Params>() as u64;
     let fluid = kind.iter().filter(|k| k.is_fluid()).count();
+    let walls_n = n - fluid;
     assert!(0 < fluid && fluid < n, "a case of fluid and walls");
+    // An upload of the records sends one kind bit per particle, the fluid particles' two
+    // records, and launches the building of the two indices (three launches) and the
+    // scatter: their parameters. The walls' two records and their three records of a
+    // stage's inputs go up only when they are not on the device already.
+    let params = std::mem::size_of::<gpu::device::Params>() as u64;
+    let records_upload = (4 * n.div_ceil(32) + 32 * fluid) as u64 + 4 * params;
+    let (wall_records, wall_inputs) = ((32 * walls_n) as u64, (48 * walls_n) as u64);
 
     let (first, first_bytes, _) = uploaded(&|| {
         backend
@@ -811,26 +817,73 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     assert_eq!(again, first);
     assert_eq!(
         first_bytes - again_bytes,
-        records + index_params,
+        records_upload + wall_records + wall_inputs,
         "the unchanged particles went up again"
     );
     // Only the fluid particles' accelerations come back (one four-word record each), and
     // the walls' are zero.
-    assert_eq!(again_back, (16 * fluid) as u64, "the walls' results came back");
+    assert_eq!(
+        again_back,
+        (16 * fluid) as u64,
+        "the walls' results came back"
+    );
     for (i, k) in kind.iter().enumerate() {
         if !k.is_fluid() {
             assert_eq!(&again[dim * i..dim * (i + 1)], &[0.0; 3][..dim], "wall {i}");
         }
     }
     // Another stage on the same particles reads the same records.
-    let (grad, _, _) =
-        uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
+    let (grad, _, _) = uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
     let fresh = WgpuBackend::new(ctx.clone());
     assert_eq!(
         grad,
         fresh.pressure_gradient(&gradient(base)).unwrap().unwrap()
     );
     assert!(grad.iter().any(|&g| g != 0.0));
+
+    // The fluid moved and the walls did not: only the fluid's records go up. Then the
+    // walls' velocities changed (their positions did not): only their inputs go up. A wall
+    // store kept stale would give the earlier walls' answer.
+    let fluid_moved: Vec<f64> = pos
+        .chunks(dim)
+        .zip(&kind)
+        .flat_map(|(x, k)| {
+            let shift = if k.is_fluid() { 1e-4 * h } else { 0.0 };
+            x.iter().map(move |x| x + shift).collect::<Vec<_>>()
+        })
+        .collect();
+    let fluid_moved_p = PairParticles {
+        positions_m: &fluid_moved,
+        ..base
+    };
+    let wall_velocity: Vec<f64> = velocity
+        .chunks(dim)
+        .zip(&kind)
+        .flat_map(|(u, k)| {
+            let f = if k.is_fluid() { 1.0 } else { -2.0 };
+            u.iter().map(move |u| f * u).collect::<Vec<_>>()
+        })
+        .collect();
+    let walls_moving_p = PairParticles {
+        velocity_m_s: &wall_velocity,
+        ..fluid_moved_p
+    };
+    for (p, expected, what) in [
+        (fluid_moved_p, records_upload, "the fluid moved"),
+        (walls_moving_p, wall_inputs, "the walls' velocities changed"),
+    ] {
+        let (out, bytes, _) = uploaded(&|| {
+            let q = viscosity(p);
+            backend.viscous_acceleration(&q).unwrap().unwrap()
+        });
+        assert_eq!(
+            bytes - again_bytes,
+            expected,
+            "{what}: the bytes that went up"
+        );
+        assert_eq!(out, fresh_viscosity(p), "{what}");
+        assert_ne!(out, first, "{what}");
+    }
 
     // The same list with the particles moved (by up to 1e-3 of the support), then their
     // volumes changed too, then one kind too (a fluid particle made a wall): each is
@@ -855,16 +908,19 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
         kind: &walls,
         ..grown_p
     };
-    for (p, what) in [
-        (moved_p, "moved particles"),
-        (grown_p, "changed volumes"),
-        (walls_p, "a changed kind"),
+    // Every particle moved: the walls' records go up again, their inputs do not (the
+    // walls' velocities are base's again, which the store no longer holds: they do). A
+    // changed kind changes which particles the walls are: all of it goes up, as at first.
+    for (p, expected, what) in [
+        (moved_p, first_bytes, "moved particles"),
+        (grown_p, first_bytes - wall_inputs, "changed volumes"),
+        (walls_p, first_bytes, "a changed kind"),
     ] {
         let (out, bytes, _) = uploaded(&|| {
             let q = viscosity(p);
             backend.viscous_acceleration(&q).unwrap().unwrap()
         });
-        assert_eq!(bytes, first_bytes, "{what}: not uploaded");
+        assert_eq!(bytes, expected, "{what}: the bytes that went up");
         assert_eq!(out, fresh_viscosity(p), "{what}");
         assert_ne!(out, first, "{what}");
     }

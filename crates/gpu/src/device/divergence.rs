@@ -6,7 +6,9 @@
 //! the particles' records where no stage uploaded these positions) and one f32 per
 //! particle comes back.
 
-use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{
+    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+};
 use super::{GpuContext, GpuError};
 
 /// What the divergence reads: the particles, with their velocities (the walls' own).
@@ -26,7 +28,7 @@ pub fn compute(
     let p = &q.particles;
     let dim = p.dim;
     let op = pair_constants(p, 13);
-    arrays.upload_inputs(ctx, &op, p, 1, |i, u, w| {
+    arrays.upload_inputs(ctx, &op, p, 1, WallLayout::Velocity, None, |i, u, w| {
         for k in 0..dim {
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }

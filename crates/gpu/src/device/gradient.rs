@@ -7,7 +7,9 @@
 //! Positions and pressures are uploaded split into two f32 each (`hi` + `lo`), so that the
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
-use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{
+    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+};
 use super::{GpuContext, GpuError};
 
 /// What the gradient reads: the particles, and the pressure and u* of the kick.
@@ -38,19 +40,13 @@ pub fn compute(
     let mut op = pair_constants(p, 13);
     op[2] = q.rho0_over_dt as f32;
     op[3] = q.min_det as f32;
-    arrays.upload_inputs(ctx, &op, p, 1, |i, u, m| {
+    // A wall's u is its own velocity and its record of `aux` its normal; the kernel reads no
+    // wall's pressure (its ghost pressure jump is formed from u* and the normal).
+    let layout = WallLayout::Normal;
+    arrays.upload_inputs(ctx, &op, p, 1, layout, None, |i, u, m| {
         (u[3], m[0][3]) = split_f32(q.pressure_pa[i]);
-        let fluid = p.kind[i].is_fluid();
-        let v = if fluid {
-            q.velocity_star_m_s
-        } else {
-            p.velocity_m_s
-        };
         for k in 0..dim {
-            u[k] = v[i * dim + k] as f32;
-            if !fluid {
-                m[0][k] = p.normal[i * dim + k] as f32;
-            }
+            u[k] = q.velocity_star_m_s[i * dim + k] as f32;
         }
     })?;
     let (v, used) = arrays.run(ctx, "pressure_gradient", p, 1, resident, max_block_pairs)?;

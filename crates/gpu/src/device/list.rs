@@ -13,10 +13,6 @@ use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
 use sim_core::resources::NeighbourList;
 
-/// Words per fluid particle of the largest pair stage's results (the shifting's shift and
-/// velocity correction, two four-word records): the packed readback's array is sized for it.
-const PACKED_WORDS: usize = 8;
-
 /// A value split into its f32 rounding and the f32 of the remainder: hi + lo carries about
 /// 48 bits.
 #[inline]
@@ -184,6 +180,13 @@ pub struct PairParticles<'a> {
 /// and the list it uploads when the backend holds none. The stages run one after another,
 /// so the backend keeps one set for all of them: the device holds the largest stage's
 /// arrays, not their sum.
+///
+/// Only the fluid particles' data goes up every step: the boundary particles' (their
+/// records, velocities, normals and depths) are kept on the device in their own order
+/// ([`WallStore`]) and go up only when they change, and kernels on the device place both in
+/// the particles' order ([`super::shaders::SCATTER_RECORDS`],
+/// [`super::shaders::SCATTER_INPUTS`]) from one bit per particle that says which is which.
+/// Likewise only the fluid particles' results come back ([`PairArrays::run_reading`]).
 pub struct PairArrays {
     pub op: DeviceArray,
     pub xhi: DeviceArray,
@@ -199,24 +202,168 @@ pub struct PairArrays {
     /// fills in the same call).
     pub counts: DeviceArray,
     pub list: DeviceList,
-    /// The fluid particles' index (rank to particle) of the records on the device, built
-    /// there from their fluid flags ([`super::shaders::FLUID_INDEX`]) on the first readback
-    /// after the records went up, with the workgroups' counts it is built from.
+    /// One bit per particle of the records on the device: 1 fluid, 0 boundary.
+    kinds: DeviceArray,
+    /// The fluid and the boundary particles' indices (rank to particle) of the records on
+    /// the device, built there from `kinds` ([`super::shaders::FLUID_INDEX`]) with each
+    /// upload of the records, and the workgroups' counts they are built from.
     fluid_index: DeviceArray,
+    wall_index: DeviceArray,
     fluid_groups: DeviceArray,
-    /// How many fluid particles `fluid_index` holds; `None` until it is built for the
-    /// records now on the device.
+    /// How many fluid particles `fluid_index` holds; `None` until the records are up.
     fluid_count: Option<usize>,
-    /// The fluid particles' results, packed for the readback
-    /// ([`super::shaders::GATHER_FLUID`]).
+    /// The fluid particles' inputs on their way up, and their results on the way back
+    /// ([`super::shaders::GATHER_FLUID`]): one array, as a stage uses it for one, then the
+    /// other.
     packed: DeviceArray,
-    /// The host's packed records of the four inputs, kept between calls: arrays of 16-80 B
-    /// per particle allocated afresh every call were mapped and faulted in page by page
-    /// each time (at 1 M particles, tens of ms per stage).
+    walls: WallStore,
+    /// The host's packed records, kept between calls: arrays of 16-80 B per particle
+    /// allocated afresh every call were mapped and faulted in page by page each time (at
+    /// 1 M particles, tens of ms per stage).
     staging: Staging,
     /// What `xhi`/`xlo` hold on the device, kept on the host to compare the next stage's
     /// particles with.
     uploaded: UploadedParticles,
+}
+
+/// Words per fluid particle of `packed`: the largest stage's inputs (`uhi` and two `aux`
+/// records: 12 words) and results (the shifting's shift and velocity correction, 8).
+const PACKED_WORDS: usize = 12;
+
+/// Reserve `packed` for `nf` fluid particles' `words` words (at least the largest stage's,
+/// [`PACKED_WORDS`], so that it is not grown stage by stage, and one record: the kernels bind
+/// it as records).
+fn reserve_packed(
+    ctx: &GpuContext,
+    packed: &mut DeviceArray,
+    words: usize,
+    nf: usize,
+) -> Result<(), GpuError> {
+    packed.reserve(ctx, (PACKED_WORDS.max(words) * nf).max(4))
+}
+
+/// Where a stage's kernel reads a boundary particle's data in `uhi` and `aux`
+/// ([`super::shaders::SCATTER_INPUTS`]); `uhi` holds the velocity's f32 rounding in each.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WallLayout {
+    /// The velocity's remainder in the first `aux` record (the velocity divergence).
+    Velocity = 0,
+    /// The wall normal in the first `aux` record (the pressure gradient).
+    Normal = 1,
+    /// The remainder in the first, the normal and the depth outside the tank in the second
+    /// (the viscosity, the PPE's pair terms, the shifting).
+    VelocityAndNormal = 2,
+}
+
+/// The boundary particles' data on the device, in their order among the boundary particles
+/// (the particles' order with the fluid left out), with the host's copy of what it holds.
+/// A tank's walls do not move, and their order among themselves stays from step to step
+/// while the fluid's changes, so their data goes up once instead of with every upload of
+/// the records and every stage. A wall that moves goes up again with its change.
+struct WallStore {
+    /// Two records per wall: the position's f32 rounding (relative to the origin) and the
+    /// volume; the remainder and 0 (the fluid flag).
+    records: DeviceArray,
+    /// Three records per wall: the velocity's rounding, its remainder, and the normal with
+    /// the depth outside the tank (the last depth a stage gave, 0 before any did).
+    inputs: DeviceArray,
+    records_kept: Vec<[f32; 4]>,
+    inputs_kept: Vec<[f32; 4]>,
+    staged: Vec<[f32; 4]>,
+}
+
+impl Default for WallStore {
+    fn default() -> Self {
+        Self {
+            records: DeviceArray::new("walls' positions and volumes"),
+            inputs: DeviceArray::new("walls' velocities, normals and depths"),
+            records_kept: Vec::new(),
+            inputs_kept: Vec::new(),
+            staged: Vec::new(),
+        }
+    }
+}
+
+/// Upload `staged` into `device` unless `kept` says the device holds the same records, bit
+/// for bit (the f32 values the device would get; a NaN's bits match); `staged` is then what
+/// `kept` holds. Returns whether it went up.
+fn upload_if_changed(
+    ctx: &GpuContext,
+    device: &mut DeviceArray,
+    kept: &mut Vec<[f32; 4]>,
+    staged: &mut Vec<[f32; 4]>,
+) -> Result<bool, GpuError> {
+    use rayon::prelude::*;
+    let bits = |r: &[f32; 4]| bytemuck::cast::<[f32; 4], [u32; 4]>(*r);
+    if device.buffer.is_some()
+        && kept.len() == staged.len()
+        && kept
+            .par_iter()
+            .zip(&*staged)
+            .all(|(a, b)| bits(a) == bits(b))
+    {
+        return Ok(false);
+    }
+    // Forgotten first: a failed upload leaves nothing that claims the device holds them.
+    kept.clear();
+    // One record at least: a kernel binds the array as records (16 bytes) with no walls too.
+    device.reserve(ctx, (4 * staged.len()).max(4))?;
+    if !staged.is_empty() {
+        ctx.write(device.buffer(), words(staged));
+    }
+    std::mem::swap(kept, staged);
+    Ok(true)
+}
+
+/// Particles per chunk of the parallel passes that need each particle's rank among its
+/// kind (fluid or boundary).
+const RANK_CHUNK: usize = 4096;
+
+/// Call `on_fluid(i, records)` for each fluid particle i with its `fluid_per` records of
+/// `fluid` (in the fluid particles' order), and `on_wall(i, rank, records)` for each
+/// boundary particle with its rank among them and its `wall_per` records of `walls`, on all
+/// threads. `fluid` and `walls` hold exactly that many records.
+fn for_each_ranked<R: Send>(
+    kind: &[ParticleKind],
+    fluid: &mut [R],
+    fluid_per: usize,
+    walls: &mut [R],
+    wall_per: usize,
+    on_fluid: impl Fn(usize, &mut [R]) + Sync,
+    on_wall: impl Fn(usize, usize, &mut [R]) + Sync,
+) {
+    use rayon::prelude::*;
+    let counts: Vec<usize> = kind
+        .par_chunks(RANK_CHUNK)
+        .map(|c| c.iter().filter(|k| k.is_fluid()).count())
+        .collect();
+    let mut parts = Vec::with_capacity(counts.len());
+    let (mut f, mut w, mut wall_rank) = (fluid, walls, 0);
+    for (c, &nf) in counts.iter().enumerate() {
+        let nw = kind[c * RANK_CHUNK..].len().min(RANK_CHUNK) - nf;
+        let (fa, fb) = std::mem::take(&mut f).split_at_mut(nf * fluid_per);
+        let (wa, wb) = std::mem::take(&mut w).split_at_mut(nw * wall_per);
+        (f, w) = (fb, wb);
+        parts.push((fa, wa, wall_rank));
+        wall_rank += nw;
+    }
+    parts
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(c, (mut fa, mut wa, mut rank))| {
+            let first = c * RANK_CHUNK;
+            for (i, k) in (first..).zip(&kind[first..(first + RANK_CHUNK).min(kind.len())]) {
+                if k.is_fluid() {
+                    let (a, b) = std::mem::take(&mut fa).split_at_mut(fluid_per);
+                    on_fluid(i, a);
+                    fa = b;
+                } else {
+                    let (a, b) = std::mem::take(&mut wa).split_at_mut(wall_per);
+                    on_wall(i, rank, a);
+                    (wa, rank) = (b, rank + 1);
+                }
+            }
+        });
 }
 
 /// The host's copy of what the particles' records on the device were made from.
@@ -278,13 +425,12 @@ impl UploadedParticles {
     }
 }
 
-/// Host staging of [`PairArrays`]'s inputs (`aux` holds `aux_per` records per particle).
+/// Host staging of [`PairArrays`]'s uploads: the fluid particles' packed records, and the
+/// particles' kind bits.
 #[derive(Default)]
 struct Staging {
-    xhi: Vec<[f32; 4]>,
-    xlo: Vec<[f32; 4]>,
-    uhi: Vec<[f32; 4]>,
-    aux: Vec<[f32; 4]>,
+    fluid: Vec<[f32; 4]>,
+    kinds: Vec<u32>,
 }
 
 impl Default for PairArrays {
@@ -299,47 +445,104 @@ impl Default for PairArrays {
             entry_out: Vec::new(),
             counts: DeviceArray::new("detached-fluid pass counters"),
             list: DeviceList::default(),
+            kinds: DeviceArray::new("particles' kind bits"),
             fluid_index: DeviceArray::new("fluid particles' index"),
+            wall_index: DeviceArray::new("boundary particles' index"),
             fluid_groups: DeviceArray::new("fluid particles per workgroup"),
             fluid_count: None,
-            packed: DeviceArray::new("pair stage results of the fluid particles"),
+            packed: DeviceArray::new("pair stage inputs and results of the fluid particles"),
+            walls: WallStore::default(),
             staging: Staging::default(),
             uploaded: UploadedParticles::default(),
         }
     }
 }
 
+/// The split position (relative to `origin_m`) and volume of particle i, as its two
+/// records `xhi`, `xlo` (the fluid flag, w of the second, left 0).
+fn particle_records(p: &PairParticles<'_>, i: usize, r: &mut [[f32; 4]]) {
+    (r[0], r[1]) = ([0.0; 4], [0.0; 4]);
+    for k in 0..p.dim {
+        (r[0][k], r[1][k]) = split_f32(p.positions_m[i * p.dim + k] - p.origin_m[k]);
+    }
+    r[0][3] = p.volume_m3[i] as f32;
+}
+
 impl PairArrays {
     /// Pack and upload one stage's inputs: `op` (its constants; see [`pair_constants`]), the
     /// particles' records `xhi`/`xlo` ([`PairArrays::upload_positions`]: uploaded only when
-    /// they changed since the last stage), and what `fill(i, uhi, aux)` sets of particle i's
-    /// own records (`uhi`, and `aux_per` records of `aux`).
+    /// they changed since the last stage), and what `fill(i, uhi, aux)` sets of fluid
+    /// particle i's own records (`uhi`, and `aux_per` records of `aux`; zero on entry). A
+    /// boundary particle's records are its velocity, normal and `wall_depth_m` (kept by the
+    /// last stage that gave one) in the stage's `layout`, from the data kept on the device,
+    /// which goes up only where it changed.
     pub fn upload_inputs(
         &mut self,
         ctx: &GpuContext,
         op: &[f32],
         p: &PairParticles<'_>,
         aux_per: usize,
+        layout: WallLayout,
+        wall_depth_m: Option<&[f64]>,
         fill: impl Fn(usize, &mut [f32; 4], &mut [[f32; 4]]) + Sync,
     ) -> Result<(), GpuError> {
-        use rayon::prelude::*;
         self.upload_positions(ctx, op, p)?;
-        let n = p.kind.len();
+        let nf = self.fluid_count.ok_or_else(|| {
+            GpuError::Device("the fluid particles' index was not built with the records".into())
+        })?;
+        let (dim, n) = (p.dim, p.kind.len());
         let per = aux_per.max(1);
-        let st = &mut self.staging;
-        st.uhi.resize(n, [0.0; 4]);
-        st.aux.resize(per * n, [0.0; 4]);
-        (&mut st.uhi, st.aux.par_chunks_mut(per))
-            .into_par_iter()
-            .enumerate()
-            .for_each(|(i, (u, w))| {
-                // The records hold the last stage's values: every slot is set or zeroed.
-                *u = [0.0; 4];
-                w.fill([0.0; 4]);
-                fill(i, u, w);
-            });
-        self.uhi.upload(ctx, words(&st.uhi))?;
-        self.aux.upload(ctx, words(&st.aux))?;
+        let (st, walls) = (&mut self.staging, &mut self.walls);
+        st.fluid.resize((1 + per) * nf, [0.0; 4]);
+        walls.staged.resize(3 * (n - nf), [0.0; 4]);
+        let kept = &walls.inputs_kept;
+        let kept_depth = |rank: usize| kept.get(3 * rank + 2).map_or(0.0, |r| r[3]);
+        for_each_ranked(
+            p.kind,
+            &mut st.fluid,
+            1 + per,
+            &mut walls.staged,
+            3,
+            |i, r| {
+                r.fill([0.0; 4]);
+                let (u, a) = r.split_at_mut(1);
+                fill(i, &mut u[0], a);
+            },
+            |i, rank, r| {
+                r.fill([0.0; 4]);
+                for k in 0..dim {
+                    (r[0][k], r[1][k]) = split_f32(p.velocity_m_s[i * dim + k]);
+                    r[2][k] = p.normal[i * dim + k] as f32;
+                }
+                r[2][3] = wall_depth_m.map_or_else(|| kept_depth(rank), |d| d[i] as f32);
+            },
+        );
+        reserve_packed(ctx, &mut self.packed, 4 * (1 + per), nf)?;
+        if nf > 0 {
+            ctx.write(self.packed.buffer(), words(&st.fluid));
+        }
+        upload_if_changed(
+            ctx,
+            &mut walls.inputs,
+            &mut walls.inputs_kept,
+            &mut walls.staged,
+        )?;
+        self.uhi.reserve(ctx, 4 * n.max(1))?;
+        self.aux.reserve(ctx, 4 * per * n.max(1))?;
+        let prm = Params::n(n)
+            .with_a(nf as u32)
+            .with_b(per as u32)
+            .with_c(layout as u32);
+        let views = [
+            self.fluid_index.view(),
+            self.wall_index.view(),
+            self.packed.view(),
+            self.walls.inputs.view(),
+            self.uhi.view(),
+            self.aux.view(),
+        ];
+        let (l, _uniform) = Launch::over(ctx, "scatter_inputs", prm, &views, n);
+        super::submit_launches(ctx, &[l]);
         Ok(())
     }
 
@@ -350,7 +553,10 @@ impl PairArrays {
     /// (compared on the host, bit for bit): the kernel sum, the viscosity, the PPE's pair
     /// terms and the corrector's gradient all read the positions of one neighbour search,
     /// so a step uploads them once, and again after the position update for the shifting.
-    /// 32 of the 64-80 bytes per particle of each later stage's upload are saved.
+    /// 32 of the 64-80 bytes per particle of each later stage's upload are saved. Of those
+    /// that go up, the boundary particles' go only where they differ from the walls' records
+    /// kept on the device ([`WallStore`]); one bit per particle says which is which, and the
+    /// device builds the fluid and boundary particles' indices from it.
     pub fn upload_positions(
         &mut self,
         ctx: &GpuContext,
@@ -362,27 +568,85 @@ impl PairArrays {
         if self.holds_records(p) {
             return Ok(());
         }
-        let (dim, positions_m, origin_m) = (p.dim, p.positions_m, p.origin_m);
-        let n = p.kind.len();
-        let st = &mut self.staging;
-        st.xhi.resize(n, [0.0; 4]);
-        st.xlo.resize(n, [0.0; 4]);
-        (&mut st.xhi, &mut st.xlo)
-            .into_par_iter()
-            .enumerate()
-            .for_each(|(i, (h, l))| {
-                (*h, *l) = ([0.0; 4], [0.0; 4]);
-                for k in 0..dim {
-                    (h[k], l[k]) = split_f32(positions_m[i * dim + k] - origin_m[k]);
-                }
-                h[3] = p.volume_m3[i] as f32;
-                l[3] = if p.kind[i].is_fluid() { 1.0 } else { 0.0 };
-            });
         // Forgotten first: a failed upload leaves no key that claims the device holds them.
         self.uploaded.clear();
         self.fluid_count = None;
-        self.xhi.upload(ctx, words(&st.xhi))?;
-        self.xlo.upload(ctx, words(&st.xlo))?;
+        let n = p.kind.len();
+        let nf = p.kind.par_iter().filter(|k| k.is_fluid()).count();
+        let (st, walls) = (&mut self.staging, &mut self.walls);
+        st.kinds.clear();
+        st.kinds.par_extend(p.kind.par_chunks(32).map(|c| {
+            c.iter().enumerate().fold(0u32, |bits, (k, kind)| {
+                bits | (u32::from(kind.is_fluid()) << k)
+            })
+        }));
+        st.fluid.resize(2 * nf, [0.0; 4]);
+        walls.staged.resize(2 * (n - nf), [0.0; 4]);
+        for_each_ranked(
+            p.kind,
+            &mut st.fluid,
+            2,
+            &mut walls.staged,
+            2,
+            |i, r| {
+                particle_records(p, i, r);
+                r[1][3] = 1.0;
+            },
+            |i, _, r| particle_records(p, i, r),
+        );
+        self.kinds.upload(ctx, &st.kinds)?;
+        reserve_packed(ctx, &mut self.packed, 0, nf)?;
+        if nf > 0 {
+            ctx.write(self.packed.buffer(), words(&st.fluid));
+        }
+        upload_if_changed(
+            ctx,
+            &mut walls.records,
+            &mut walls.records_kept,
+            &mut walls.staged,
+        )?;
+        let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
+        self.fluid_groups.reserve(ctx, groups)?;
+        self.fluid_index.reserve(ctx, nf)?;
+        self.wall_index.reserve(ctx, n - nf)?;
+        self.xhi.reserve(ctx, 4 * n.max(1))?;
+        self.xlo.reserve(ctx, 4 * n.max(1))?;
+        let index_views = [
+            self.kinds.view(),
+            self.fluid_groups.view(),
+            self.fluid_index.view(),
+            self.wall_index.view(),
+        ];
+        let scatter_views = [
+            self.fluid_index.view(),
+            self.wall_index.view(),
+            self.packed.view(),
+            self.walls.records.view(),
+            self.xhi.view(),
+            self.xlo.view(),
+        ];
+        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = [
+            Launch::over(ctx, "fluid_index", Params::n(n), &index_views, n),
+            Launch::groups(
+                ctx,
+                "scan",
+                Params::n(groups),
+                &[self.fluid_groups.view()],
+                1,
+            ),
+            Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &index_views, n),
+            Launch::over(
+                ctx,
+                "scatter_records",
+                Params::n(n).with_a(nf as u32),
+                &scatter_views,
+                n,
+            ),
+        ]
+        .into_iter()
+        .unzip();
+        super::submit_launches(ctx, &launches);
+        self.fluid_count = Some(nf);
         self.uploaded.set(p);
         Ok(())
     }
@@ -445,11 +709,12 @@ impl PairArrays {
             launch_blocks(ctx, kernel, dim, dl, &views, &[self.out.view()])
                 .into_iter()
                 .unzip();
-        let fluid = self.fluid_launches(ctx, p)?;
-        let (nf, (index_launches, _index_uniforms)) = fluid;
-        // Room for the largest stage's results at once (the shifting's two records), so
-        // the array is not grown stage by stage, by half again each time.
-        self.packed.reserve(ctx, PACKED_WORDS.max(out_words) * nf)?;
+        let nf = self.fluid_count.ok_or_else(|| {
+            GpuError::Device(format!(
+                "{kernel}: the particles' records are not on the device"
+            ))
+        })?;
+        reserve_packed(ctx, &mut self.packed, out_words, nf)?;
         let (gather, _gather_uniform) = Launch::over(
             ctx,
             "gather_fluid",
@@ -457,54 +722,12 @@ impl PairArrays {
             &[self.fluid_index.view(), self.out.view(), self.packed.view()],
             nf,
         );
-        let all: Vec<Launch> = index_launches
-            .into_iter()
-            .chain(launches)
-            .chain([gather])
-            .collect();
+        let all: Vec<Launch> = launches.into_iter().chain([gather]).collect();
         super::time_launches(ctx, &all, 1)?;
-        self.fluid_count = Some(nf);
         if nf == 0 {
             return Ok((Vec::new(), used));
         }
         Ok((ctx.read_words(self.packed.buffer(), out_words * nf)?, used))
-    }
-
-    /// The fluid particles' count, and the launches that build their index on the device
-    /// where it is not built for these records yet (none where it is).
-    #[allow(clippy::type_complexity)]
-    fn fluid_launches(
-        &mut self,
-        ctx: &GpuContext,
-        p: &PairParticles<'_>,
-    ) -> Result<(usize, (Vec<Launch>, Vec<wgpu::Buffer>)), GpuError> {
-        use rayon::prelude::*;
-        if let Some(nf) = self.fluid_count {
-            return Ok((nf, (Vec::new(), Vec::new())));
-        }
-        let n = p.kind.len();
-        let nf = p.kind.par_iter().filter(|k| k.is_fluid()).count();
-        let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
-        self.fluid_groups.reserve(ctx, groups)?;
-        self.fluid_index.reserve(ctx, nf)?;
-        let views = [
-            self.xlo.view(),
-            self.fluid_groups.view(),
-            self.fluid_index.view(),
-        ];
-        let launches = vec![
-            Launch::over(ctx, "fluid_index", Params::n(n), &views, n),
-            Launch::groups(
-                ctx,
-                "scan",
-                Params::n(groups),
-                &[self.fluid_groups.view()],
-                1,
-            ),
-            Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &views, n),
-        ];
-        // Counted as built (`fluid_count`) by the caller once its launches ran.
-        Ok((nf, launches.into_iter().unzip()))
     }
 
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
@@ -573,9 +796,13 @@ impl PairArrays {
             &self.aux,
             &self.out,
             &self.counts,
+            &self.kinds,
             &self.fluid_index,
+            &self.wall_index,
             &self.fluid_groups,
             &self.packed,
+            &self.walls.records,
+            &self.walls.inputs,
         ]
         .iter()
         .map(|a| a.bytes())

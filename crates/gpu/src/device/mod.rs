@@ -999,6 +999,17 @@ pub fn encode(ctx: &GpuContext, pass: &mut wgpu::ComputePass<'_>, launches: &[La
     }
 }
 
+/// Record `launches` into one compute pass and submit them without waiting: what the queue
+/// runs after them (a later submission, a readback) sees their results.
+pub fn submit_launches(ctx: &GpuContext, launches: &[Launch]) {
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        encode(ctx, &mut pass, launches);
+    }
+    ctx.queue.submit([enc.finish()]);
+}
+
 /// Run `launches` `repeats` times in one submission and wait: seconds of device time per
 /// repeat, as the host sees it (includes one submission and wait).
 pub fn time_launches(

@@ -8,7 +8,9 @@
 //! (zero inside the fluid) and the f32 rounding adds no mass term; it forms the right-hand
 //! side from the two sums and the density in f64.
 
-use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{
+    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+};
 use super::{GpuContext, GpuError};
 
 /// What the PPE's pair loops read: the particles (the walls' velocities and normals), u*,
@@ -59,18 +61,11 @@ pub fn compute(
     op[2] = q.eta2_m2 as f32;
     op[3] = q.min_det as f32;
     op[13] = if q.renormalised { 1.0 } else { 0.0 };
-    arrays.upload_inputs(ctx, &op, p, 2, |i, u, w| {
-        let fluid = p.kind[i].is_fluid();
-        let v = if fluid {
-            q.velocity_star_m_s
-        } else {
-            p.velocity_m_s
-        };
+    // The walls enter with their own velocity and their normal.
+    let layout = WallLayout::VelocityAndNormal;
+    arrays.upload_inputs(ctx, &op, p, 2, layout, None, |i, u, w| {
         for k in 0..dim {
-            (u[k], w[0][k]) = split_f32(v[i * dim + k]);
-            if !fluid {
-                w[1][k] = p.normal[i * dim + k] as f32;
-            }
+            (u[k], w[0][k]) = split_f32(q.velocity_star_m_s[i * dim + k]);
         }
     })?;
     let used = if q.coefficients {

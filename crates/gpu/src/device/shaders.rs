@@ -1576,19 +1576,21 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
-/// The fluid particles' index, rank to particle, in the particles' order, from the fluid
-/// flags of the pair stages' records (`xlo`'s w: 1 fluid, 0 boundary), in two launches over
-/// the particles: with `prm.a == 0` each workgroup writes its count of fluid particles to
-/// `group`; [`SCAN`] turns the counts into offsets; with `prm.a == 1` each fluid particle
-/// writes its index at its workgroup's offset plus its rank within the workgroup (an
-/// inclusive Hillis-Steele scan of the 256 flags in workgroup memory). Built on the device
-/// so that nothing crosses the link for it ([`GATHER_FLUID`] reads it).
+/// The fluid particles' index and the boundary particles' index, rank to particle, in the
+/// particles' order, from one bit per particle (`kinds`: 1 fluid, 0 boundary, 32 particles a
+/// word), in two launches over the particles: with `prm.a == 0` each workgroup writes its
+/// count of fluid particles to `group`; [`SCAN`] turns the counts into offsets; with
+/// `prm.a == 1` each particle writes its index at its rank among its kind (the fluid
+/// particles before it from its workgroup's offset and an inclusive Hillis-Steele scan of
+/// the workgroup's 256 bits in workgroup memory; a boundary particle's rank is its index
+/// less those). [`SCATTER_RECORDS`], [`SCATTER_INPUTS`] and [`GATHER_FLUID`] read them.
 pub const FLUID_INDEX: KernelSource = KernelSource {
     name: "fluid_index",
     body: r#"
-@group(0) @binding(1) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> kinds: array<u32>;
 @group(0) @binding(2) var<storage, read_write> group: array<u32>;
 @group(0) @binding(3) var<storage, read_write> fluid: array<u32>;
+@group(0) @binding(4) var<storage, read_write> wall: array<u32>;
 var<workgroup> flags: array<u32, 256>;
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
@@ -1597,7 +1599,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     // index() runs along the workgroups in order: thread i is in workgroup i / 256.
     let w = i / 256u;
     var f = 0u;
-    if (i < prm.n && xlo[i].w != 0.0) { f = 1u; }
+    if (i < prm.n) { f = (kinds[i >> 5u] >> (i & 31u)) & 1u; }
     flags[l] = f;
     workgroupBarrier();
     for (var s = 1u; s < 256u; s = s * 2u) {
@@ -1611,7 +1613,84 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
         if (l == 255u) { group[w] = flags[255]; }
         return;
     }
-    if (f == 1u) { fluid[group[w] + flags[l] - 1u] = i; }
+    if (i >= prm.n) { return; }
+    let before = group[w] + flags[l] - f;
+    if (f == 1u) { fluid[before] = i; } else { wall[i - before] = i; }
+}
+"#,
+};
+
+/// The pair stages' shared records `xhi`/`xlo` (see [`PRESSURE_GRADIENT`]) of every
+/// particle, from the fluid particles' own (`pin`, two per fluid particle in their order,
+/// uploaded) and the boundary particles' kept on the device (`wrec`, two per boundary
+/// particle in theirs, uploaded only when they change): threads [0, `prm.a`) place the
+/// fluid particles' and threads [`prm.a`, `prm.n`) the boundary particles'.
+pub const SCATTER_RECORDS: KernelSource = KernelSource {
+    name: "scatter_records",
+    body: r#"
+@group(0) @binding(1) var<storage, read> fluid: array<u32>;
+@group(0) @binding(2) var<storage, read> wall: array<u32>;
+@group(0) @binding(3) var<storage, read> pin: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> wrec: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> xhi: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> xlo: array<vec4<f32>>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let t = index(g, nw);
+    if (t >= prm.n) { return; }
+    if (t < prm.a) {
+        let i = fluid[t];
+        xhi[i] = pin[2u * t];
+        xlo[i] = pin[2u * t + 1u];
+        return;
+    }
+    let r = t - prm.a;
+    let i = wall[r];
+    xhi[i] = wrec[2u * r];
+    xlo[i] = wrec[2u * r + 1u];
+}
+"#,
+};
+
+/// A pair stage's own inputs `uhi` and `aux` (`prm.b` records per particle) of every
+/// particle, from the fluid particles' (`pin`, 1 + `prm.b` records each in their order,
+/// uploaded) and the boundary particles' data kept on the device (`winp`, three records each
+/// in their order: the velocity's f32 rounding, its remainder, and the wall normal with the
+/// depth outside the tank in w), laid out as the stage's kernel reads a wall (`prm.c`): 0,
+/// the velocity's remainder in `aux[b i]`; 1, the normal there (the pressure gradient); 2,
+/// the remainder there and the normal and depth in `aux[b i + 1]`. A wall's `uhi` is its
+/// velocity's rounding, and every slot not named is zero.
+pub const SCATTER_INPUTS: KernelSource = KernelSource {
+    name: "scatter_inputs",
+    body: r#"
+@group(0) @binding(1) var<storage, read> fluid: array<u32>;
+@group(0) @binding(2) var<storage, read> wall: array<u32>;
+@group(0) @binding(3) var<storage, read> pin: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> winp: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> uhi: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> aux: array<vec4<f32>>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let t = index(g, nw);
+    if (t >= prm.n) { return; }
+    let per = prm.b;
+    if (t < prm.a) {
+        let i = fluid[t];
+        let s = (1u + per) * t;
+        uhi[i] = pin[s];
+        for (var k = 0u; k < per; k = k + 1u) { aux[per * i + k] = pin[s + 1u + k]; }
+        return;
+    }
+    let r = t - prm.a;
+    let i = wall[r];
+    uhi[i] = vec4<f32>(winp[3u * r].xyz, 0.0);
+    for (var k = 0u; k < per; k = k + 1u) { aux[per * i + k] = vec4<f32>(0.0); }
+    if (prm.c == 1u) {
+        aux[per * i] = vec4<f32>(winp[3u * r + 2u].xyz, 0.0);
+    } else {
+        aux[per * i] = vec4<f32>(winp[3u * r + 1u].xyz, 0.0);
+        if (prm.c == 2u) { aux[per * i + 1u] = winp[3u * r + 2u]; }
+    }
 }
 "#,
 };
@@ -1636,7 +1715,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 40] = [
+pub const ALL: [&KernelSource; 42] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1676,6 +1755,8 @@ pub const ALL: [&KernelSource; 40] = [
     &ANCHOR_COLLECT,
     &VELOCITY_DIVERGENCE,
     &FLUID_INDEX,
+    &SCATTER_RECORDS,
+    &SCATTER_INPUTS,
     &GATHER_FLUID,
 ];
 

@@ -3,7 +3,9 @@
 //! tensile term and the velocity correction). The device returns each particle's shift and
 //! velocity correction; the host adds them to the f64 positions and velocities.
 
-use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{
+    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+};
 use super::{GpuContext, GpuError};
 
 /// Each particle's shift (m) and velocity correction (m/s), flattened, `dim` entries each.
@@ -48,18 +50,13 @@ pub fn compute(
     op[14] = (t_dx.powi(4) * (1.0 + 4.0 * q_dx)) as f32;
     op[15] = q.min_det as f32;
     op[16] = if q.correct_velocity { 1.0 } else { 0.0 };
-    arrays.upload_inputs(ctx, &op, p, 2, |i, u, w| {
+    let layout = WallLayout::VelocityAndNormal;
+    arrays.upload_inputs(ctx, &op, p, 2, layout, None, |i, u, w| {
         for k in 0..dim {
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
-        if p.kind[i].is_fluid() {
-            u[3] = q.coefficient_m2[i] as f32;
-            w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
-        } else {
-            for k in 0..dim {
-                w[1][k] = p.normal[i * dim + k] as f32;
-            }
-        }
+        u[3] = q.coefficient_m2[i] as f32;
+        w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
     })?;
     let (v, used) = arrays.run(ctx, "shifting", p, 2, resident, max_block_pairs)?;
     let shift = expand_fluid(&v, p.kind, 8, 0..dim)?;

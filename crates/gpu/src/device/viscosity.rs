@@ -3,7 +3,9 @@
 //! for the `Morris` and `Normalised` Laplacians. The device returns the viscous
 //! acceleration only; the host adds it to the particles' f64 accelerations.
 
-use super::list::{expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles};
+use super::list::{
+    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+};
 use super::{GpuContext, GpuError};
 
 /// What the viscosity reads: the particles and the Laplacian's settings.
@@ -36,15 +38,11 @@ pub fn compute(
     op[3] = (2.0 * q.nu_m2_s) as f32;
     op[13] = if q.wall_depth_m.is_some() { 1.0 } else { 0.0 };
     op[14] = if q.normalised { 1.0 } else { 0.0 };
-    arrays.upload_inputs(ctx, &op, p, 2, |i, u, w| {
+    // The walls' normals and depths are read only with the extrapolated no-slip.
+    let layout = WallLayout::VelocityAndNormal;
+    arrays.upload_inputs(ctx, &op, p, 2, layout, q.wall_depth_m, |i, u, w| {
         for k in 0..dim {
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
-        }
-        if let (false, Some(depth)) = (p.kind[i].is_fluid(), q.wall_depth_m) {
-            for k in 0..dim {
-                w[1][k] = p.normal[i * dim + k] as f32;
-            }
-            w[1][3] = depth[i] as f32;
         }
     })?;
     let (v, used) = arrays.run(ctx, "viscosity", p, 1, resident, max_block_pairs)?;
