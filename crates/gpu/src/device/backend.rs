@@ -244,6 +244,20 @@ impl WgpuBackend {
         Temp { buffer, words }
     }
 
+    /// A temporary array of `words` zeros: made on the device (wgpu zeroes a new buffer),
+    /// so nothing crosses the link for it.
+    fn zeros(&self, what: &'static str, words: usize) -> Temp {
+        let buffer = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(what),
+            size: (words.max(1) * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Temp { buffer, words }
+    }
+
     fn f32s(&self, what: &'static str, x: &[f64]) -> Temp {
         let v: Vec<f32> = x.iter().map(|&v| v as f32).collect();
         self.temp(what, &v)
@@ -517,7 +531,15 @@ impl ComputeBackend for WgpuBackend {
             .collect();
         let tp = self.temp("positions", &rel);
         let tcell = self.temp("cells", cell_of);
-        let w: Vec<u32> = wants.par_iter().map(|&b| b as u32).collect();
+        // One bit per particle (32 a word): the kernel tests bit i.
+        let w: Vec<u32> = wants
+            .par_chunks(32)
+            .map(|c| {
+                c.iter()
+                    .enumerate()
+                    .fold(0u32, |bits, (k, &b)| bits | (u32::from(b) << k))
+            })
+            .collect();
         let tw = self.temp("wants", &w);
         let ranges: Vec<u32> = cell_range
             .par_iter()
@@ -538,7 +560,7 @@ impl ComputeBackend for WgpuBackend {
             (cell_m as f32).to_bits(),
         ];
         let tg = self.temp("grid", &g);
-        let counts = self.temp("neighbour counts", &vec![0u32; n]);
+        let counts = self.zeros("neighbour counts", n);
         let r2 = (radius_m * radius_m) as f32;
         let prm = Params::n(n).with_b(dim as u32).with_f0(r2);
         // Count pass: the start buffer is unused, a one-word stand-in is bound.
@@ -558,15 +580,26 @@ impl ComputeBackend for WgpuBackend {
             ],
             n,
         );
-        self.run(&[l]);
+        // The starts formed on the device, into the resident list's (kernel `prefix_sum`),
+        // and read back: nothing goes up for them.
+        let mut resident = lock(&self.resident_list);
+        // Its starts are overwritten here: it is no longer the copy of the list it was.
+        resident.tag = 0;
+        resident
+            .nstart
+            .reserve(ctx, n + 1)
+            .expect("neighbour starts fit the device");
+        let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
+        let group_sums = self.zeros("neighbour counts per workgroup", groups);
+        let sum_views = [counts.view(), group_sums.view(), resident.nstart.view()];
+        let (p1, _u1) = Launch::over(ctx, "prefix_sum", Params::n(n), &sum_views, n);
+        let (p2, _u2) = Launch::groups(ctx, "scan", Params::n(groups), &[group_sums.view()], 1);
+        let (p3, _u3) = Launch::over(ctx, "prefix_sum", Params::n(n).with_a(1), &sum_views, n);
+        self.run(&[l, p1, p2, p3]);
         let (start, index) = out.rebuild_parts();
         start.resize(n + 1, 0);
-        start[0] = 0;
-        ctx.read_words_into(&counts.buffer, &mut start[1..])
+        ctx.read_words_into(resident.nstart.buffer(), &mut start[..])
             .expect("device readback");
-        for i in 1..=n {
-            start[i] += start[i - 1];
-        }
         let total = start[n] as usize;
         // Fill in particle blocks whose lists fit one binding (a 30 M-particle 3D list is
         // about 9 GB; Vulkan binds at most 4 GiB), into the device list that stays resident
@@ -576,11 +609,6 @@ impl ComputeBackend for WgpuBackend {
             .unwrap_or(usize::MAX)
             .min((ctx.max_binding_bytes() / 4) as usize)
             .max(1);
-        let mut resident = lock(&self.resident_list);
-        resident
-            .nstart
-            .upload(ctx, start)
-            .expect("neighbour starts fit the device");
         resident
             .plan(ctx, start, cap)
             .expect("neighbour list fits the device");

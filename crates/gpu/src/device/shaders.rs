@@ -517,7 +517,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// end) pairs of the cell-sorted particles. The fill runs over particle blocks whose lists
 /// fit one binding: thread t handles particle t + prm.c and writes at `start[i] -
 /// start[prm.c]` of the block's output. prm.b = dimension, prm.f0 = radius^2; `grid` holds
-/// the 3 dims, 3 periodic flags and, as f32 bits, the 3 periods and the cell size.
+/// the 3 dims, 3 periodic flags and, as f32 bits, the 3 periods and the cell size; `wants`
+/// one bit per particle (bit i % 32 of word i / 32): whether particle i's list is built.
 pub const NEIGHBOURS: KernelSource = KernelSource {
     name: "neighbours",
     body: r#"
@@ -536,7 +537,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     var count = 0u;
     var w = 0u;
     if (prm.a == 1u) { w = start[i] - start[prm.c]; }
-    if (wants[i] != 0u) {
+    if (((wants[i >> 5u] >> (i & 31u)) & 1u) != 0u) {
         let dims = vec3<i32>(i32(grid[0]), i32(grid[1]), i32(grid[2]));
         let per = vec3<bool>(grid[3] != 0u, grid[4] != 0u, grid[5] != 0u);
         let len = vec3<f32>(bitcast<f32>(grid[6]), bitcast<f32>(grid[7]), bitcast<f32>(grid[8]));
@@ -1620,6 +1621,45 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// The neighbour list's starts from its counts on the device: `dst[0]` = 0 and `dst[i + 1]`
+/// = `src[0]` + ... + `src[i]` for the `prm.n` counts, in two launches as [`FLUID_INDEX`]
+/// (`prm.a == 0`: each workgroup's total into `group`; [`SCAN`]; `prm.a == 1`: each
+/// workgroup's inclusive Hillis-Steele scan plus its offset). So the starts are formed where
+/// the list's fill reads them, and only they come back: the host neither sums them nor
+/// uploads them.
+pub const PREFIX_SUM: KernelSource = KernelSource {
+    name: "prefix_sum",
+    body: r#"
+@group(0) @binding(1) var<storage, read> src: array<u32>;
+@group(0) @binding(2) var<storage, read_write> group: array<u32>;
+@group(0) @binding(3) var<storage, read_write> dst: array<u32>;
+var<workgroup> part: array<u32, 256>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
+        @builtin(local_invocation_index) l: u32) {
+    let i = index(g, nw);
+    let w = i / 256u;
+    var v = 0u;
+    if (i < prm.n) { v = src[i]; }
+    part[l] = v;
+    workgroupBarrier();
+    for (var s = 1u; s < 256u; s = s * 2u) {
+        var add = 0u;
+        if (l >= s) { add = part[l - s]; }
+        workgroupBarrier();
+        part[l] = part[l] + add;
+        workgroupBarrier();
+    }
+    if (prm.a == 0u) {
+        if (l == 255u) { group[w] = part[255]; }
+        return;
+    }
+    if (i == 0u) { dst[0] = 0u; }
+    if (i < prm.n) { dst[i + 1u] = group[w] + part[l]; }
+}
+"#,
+};
+
 /// The pair stages' shared records `xhi`/`xlo` (see [`PRESSURE_GRADIENT`]) of every
 /// particle, from the fluid particles' own (`pin`, two per fluid particle in their order,
 /// uploaded) and the boundary particles' kept on the device (`wrec`, two per boundary
@@ -1715,7 +1755,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 42] = [
+pub const ALL: [&KernelSource; 43] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1755,6 +1795,7 @@ pub const ALL: [&KernelSource; 42] = [
     &ANCHOR_COLLECT,
     &VELOCITY_DIVERGENCE,
     &FLUID_INDEX,
+    &PREFIX_SUM,
     &SCATTER_RECORDS,
     &SCATTER_INPUTS,
     &GATHER_FLUID,
