@@ -14,7 +14,6 @@
 //! (4 bytes) per particle up, the counters and the detached particles' numbers back.
 
 use super::list::{resolve, DeviceList, PairArrays};
-use super::shaders::{LABEL_BOUNDARY, LABEL_REACHED, LABEL_UNREACHED};
 use super::{encode, GpuContext, GpuError, Launch, Params};
 use sim_core::components::ParticleKind;
 use sim_core::resources::NeighbourList;
@@ -66,21 +65,36 @@ pub fn compute(
     if n == 0 {
         return Ok((Detached::default(), false));
     }
-    let labels: Vec<u32> = q
-        .kind
-        .par_iter()
-        .zip(q.free_surface)
-        .map(|(k, &fs)| match (k.is_fluid(), fs) {
-            (false, _) => LABEL_BOUNDARY,
-            (true, false) => LABEL_UNREACHED,
-            (true, true) => LABEL_REACHED,
-        })
-        .collect();
-    // The labels in `uhi` and the particles found in `out`: the stages' per-call arrays,
+    // Two bits per particle go up (fluid; on the free surface), 32 particles a word, and
+    // the device forms the labels from them (kernel `anchor_labels`): 0.25 B per particle
+    // where the labels were 4. The bits pass through `out`, which the collect overwrites
+    // with the particles found; the labels are in `uhi`: the stages' per-call arrays,
     // already as large as these for the kernel sum that ran before.
-    arrays.uhi.upload(ctx, &labels)?;
+    let words = n.div_ceil(32);
+    let mut masks = vec![0u32; 2 * words];
+    let (fluid_bits, surface_bits) = masks.split_at_mut(words);
+    (fluid_bits, surface_bits)
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(w, (fb, sb))| {
+            for i in 32 * w..(32 * w + 32).min(n) {
+                *fb |= u32::from(q.kind[i].is_fluid()) << (i % 32);
+                *sb |= u32::from(q.free_surface[i]) << (i % 32);
+            }
+        });
+    arrays.out.reserve(ctx, n.max(2 * words))?;
+    ctx.write(arrays.out.buffer(), &masks);
+    arrays.uhi.reserve(ctx, n)?;
+    let (l, _uniform) = Launch::over(
+        ctx,
+        "anchor_labels",
+        Params::n(n).with_a(words as u32),
+        &[arrays.out.view(), arrays.uhi.view()],
+        n,
+    );
+    super::submit_launches(ctx, &[l]);
     arrays.counts.reserve(ctx, MAX_BATCH + 1)?;
-    arrays.out.reserve(ctx, n)?;
+    arrays.out.reserve(ctx, n.max(2 * words))?;
     let (dl, used) = resolve(
         ctx,
         &mut arrays.list,

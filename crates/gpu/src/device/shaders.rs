@@ -1472,6 +1472,29 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 pub const LABEL_BOUNDARY: u32 = 0;
 pub const LABEL_UNREACHED: u32 = 1;
 pub const LABEL_REACHED: u32 = 2;
+// `ANCHOR_LABELS` forms these values as fluid * (1 + surface).
+const _: () = assert!(LABEL_BOUNDARY == 0 && LABEL_UNREACHED == 1 && LABEL_REACHED == 2);
+
+/// The search's labels (see [`LABEL_BOUNDARY`]) from two bits per particle, `bits[0..prm.a)`
+/// fluid and `bits[prm.a..2 prm.a)` on the free surface (bit i % 32 of word i / 32): a
+/// boundary particle, an unreached fluid particle, or a reached one (a free-surface
+/// particle, where the search starts).
+pub const ANCHOR_LABELS: KernelSource = KernelSource {
+    name: "anchor_labels",
+    body: r#"
+@group(0) @binding(1) var<storage, read> bits: array<u32>;
+@group(0) @binding(2) var<storage, read_write> label: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    let fluid = (bits[i >> 5u] >> (i & 31u)) & 1u;
+    let surface = (bits[prm.a + (i >> 5u)] >> (i & 31u)) & 1u;
+    // 0 boundary, 1 unreached fluid, 2 reached (LABEL_BOUNDARY, _UNREACHED, _REACHED).
+    label[i] = fluid * (1u + surface);
+}
+"#,
+};
 
 /// One pass of the search for fluid joined to the free surface by a path of fluid neighbours
 /// (the host's `anchor_detached_groups`): an unreached fluid particle with a reached
@@ -1755,7 +1778,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 43] = [
+pub const ALL: [&KernelSource; 44] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1791,6 +1814,7 @@ pub const ALL: [&KernelSource; 43] = [
     &KERNEL_DENSITY,
     &VISCOSITY,
     &SHIFTING,
+    &ANCHOR_LABELS,
     &ANCHOR_SWEEP,
     &ANCHOR_COLLECT,
     &VELOCITY_DIVERGENCE,
