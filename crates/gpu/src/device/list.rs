@@ -183,7 +183,7 @@ pub struct PairParticles<'a> {
 ///
 /// Only the fluid particles' data goes up every step: the boundary particles' (their
 /// records, velocities, normals and depths) are kept on the device in their own order
-/// ([`WallStore`]) and go up only when they change, and kernels on the device place both in
+/// (`WallStore`) and go up only when they change, and kernels on the device place both in
 /// the particles' order ([`super::shaders::SCATTER_RECORDS`],
 /// [`super::shaders::SCATTER_INPUTS`]) from one bit per particle that says which is which.
 /// Likewise only the fluid particles' results come back ([`PairArrays::run_reading`]).
@@ -240,6 +240,21 @@ fn reserve_packed(
     nf: usize,
 ) -> Result<(), GpuError> {
     packed.reserve(ctx, (PACKED_WORDS.max(words) * nf).max(4))
+}
+
+/// Reserve `packed` for `nf` fluid particles ([`reserve_packed`]) and write their `records`
+/// at its start.
+fn upload_packed(
+    ctx: &GpuContext,
+    packed: &mut DeviceArray,
+    records: &[[f32; 4]],
+    nf: usize,
+) -> Result<(), GpuError> {
+    reserve_packed(ctx, packed, 4 * records.len() / nf.max(1), nf)?;
+    if !records.is_empty() {
+        ctx.write(packed.buffer(), words(records));
+    }
+    Ok(())
 }
 
 /// Where a stage's kernel reads a boundary particle's data in `uhi` and `aux`
@@ -517,10 +532,7 @@ impl PairArrays {
                 r[2][3] = wall_depth_m.map_or_else(|| kept_depth(rank), |d| d[i] as f32);
             },
         );
-        reserve_packed(ctx, &mut self.packed, 4 * (1 + per), nf)?;
-        if nf > 0 {
-            ctx.write(self.packed.buffer(), words(&st.fluid));
-        }
+        upload_packed(ctx, &mut self.packed, &st.fluid, nf)?;
         upload_if_changed(
             ctx,
             &mut walls.inputs,
@@ -555,7 +567,7 @@ impl PairArrays {
     /// so a step uploads them once, and again after the position update for the shifting.
     /// 32 of the 64-80 bytes per particle of each later stage's upload are saved. Of those
     /// that go up, the boundary particles' go only where they differ from the walls' records
-    /// kept on the device ([`WallStore`]); one bit per particle says which is which, and the
+    /// kept on the device (`WallStore`); one bit per particle says which is which, and the
     /// device builds the fluid and boundary particles' indices from it.
     pub fn upload_positions(
         &mut self,
@@ -595,10 +607,7 @@ impl PairArrays {
             |i, _, r| particle_records(p, i, r),
         );
         self.kinds.upload(ctx, &st.kinds)?;
-        reserve_packed(ctx, &mut self.packed, 0, nf)?;
-        if nf > 0 {
-            ctx.write(self.packed.buffer(), words(&st.fluid));
-        }
+        upload_packed(ctx, &mut self.packed, &st.fluid, nf)?;
         upload_if_changed(
             ctx,
             &mut walls.records,

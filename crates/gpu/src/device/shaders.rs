@@ -1600,6 +1600,28 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
+/// The inclusive prefix sum of a workgroup's 256 values in workgroup memory (Hillis-Steele,
+/// 8 steps): each thread stores its value in `part[l]` and calls `scan_workgroup(l)`, after
+/// which `part[l]` holds the sum of threads 0..=l's values. Every thread of the workgroup
+/// calls it (it holds barriers). Shared by [`FLUID_INDEX`] and [`PREFIX_SUM`].
+macro_rules! workgroup_scan {
+    () => {
+        r#"
+var<workgroup> part: array<u32, 256>;
+fn scan_workgroup(l: u32) {
+    workgroupBarrier();
+    for (var s = 1u; s < 256u; s = s * 2u) {
+        var add = 0u;
+        if (l >= s) { add = part[l - s]; }
+        workgroupBarrier();
+        part[l] = part[l] + add;
+        workgroupBarrier();
+    }
+}
+"#
+    };
+}
+
 /// The fluid particles' index and the boundary particles' index, rank to particle, in the
 /// particles' order, from one bit per particle (`kinds`: 1 fluid, 0 boundary, 32 particles a
 /// word), in two launches over the particles: with `prm.a == 0` each workgroup writes its
@@ -1610,12 +1632,15 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// less those). [`SCATTER_RECORDS`], [`SCATTER_INPUTS`] and [`GATHER_FLUID`] read them.
 pub const FLUID_INDEX: KernelSource = KernelSource {
     name: "fluid_index",
-    body: r#"
+    body: concat!(
+        r#"
 @group(0) @binding(1) var<storage, read> kinds: array<u32>;
 @group(0) @binding(2) var<storage, read_write> group: array<u32>;
 @group(0) @binding(3) var<storage, read_write> fluid: array<u32>;
 @group(0) @binding(4) var<storage, read_write> wall: array<u32>;
-var<workgroup> flags: array<u32, 256>;
+"#,
+        workgroup_scan!(),
+        r#"
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
         @builtin(local_invocation_index) l: u32) {
@@ -1624,24 +1649,18 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     let w = i / 256u;
     var f = 0u;
     if (i < prm.n) { f = (kinds[i >> 5u] >> (i & 31u)) & 1u; }
-    flags[l] = f;
-    workgroupBarrier();
-    for (var s = 1u; s < 256u; s = s * 2u) {
-        var add = 0u;
-        if (l >= s) { add = flags[l - s]; }
-        workgroupBarrier();
-        flags[l] = flags[l] + add;
-        workgroupBarrier();
-    }
+    part[l] = f;
+    scan_workgroup(l);
     if (prm.a == 0u) {
-        if (l == 255u) { group[w] = flags[255]; }
+        if (l == 255u) { group[w] = part[255]; }
         return;
     }
     if (i >= prm.n) { return; }
-    let before = group[w] + flags[l] - f;
+    let before = group[w] + part[l] - f;
     if (f == 1u) { fluid[before] = i; } else { wall[i - before] = i; }
 }
-"#,
+"#
+    ),
 };
 
 /// The neighbour list's starts from its counts on the device: `dst[0]` = 0 and `dst[i + 1]`
@@ -1652,11 +1671,14 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// uploads them.
 pub const PREFIX_SUM: KernelSource = KernelSource {
     name: "prefix_sum",
-    body: r#"
+    body: concat!(
+        r#"
 @group(0) @binding(1) var<storage, read> src: array<u32>;
 @group(0) @binding(2) var<storage, read_write> group: array<u32>;
 @group(0) @binding(3) var<storage, read_write> dst: array<u32>;
-var<workgroup> part: array<u32, 256>;
+"#,
+        workgroup_scan!(),
+        r#"
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>,
         @builtin(local_invocation_index) l: u32) {
@@ -1665,14 +1687,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     var v = 0u;
     if (i < prm.n) { v = src[i]; }
     part[l] = v;
-    workgroupBarrier();
-    for (var s = 1u; s < 256u; s = s * 2u) {
-        var add = 0u;
-        if (l >= s) { add = part[l - s]; }
-        workgroupBarrier();
-        part[l] = part[l] + add;
-        workgroupBarrier();
-    }
+    scan_workgroup(l);
     if (prm.a == 0u) {
         if (l == 255u) { group[w] = part[255]; }
         return;
@@ -1680,7 +1695,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     if (i == 0u) { dst[0] = 0u; }
     if (i < prm.n) { dst[i + 1u] = group[w] + part[l]; }
 }
-"#,
+"#
+    ),
 };
 
 /// The pair stages' shared records `xhi`/`xlo` (see [`PRESSURE_GRADIENT`]) of every
