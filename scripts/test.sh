@@ -12,7 +12,10 @@ have_vulkan_driver() {
     local f
     for f in /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json; do
         if [ -e "$f" ]; then
-            ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1'
+            # grep reads all of ldconfig's output: `grep -q` stops at the first match, and
+            # under pipefail the SIGPIPE that ldconfig then takes failed the test now and then
+            # (seen in one CI run of two, which installed the driver again).
+            ldconfig -p 2>/dev/null | grep 'libvulkan\.so\.1' >/dev/null
             return
         fi
     done
