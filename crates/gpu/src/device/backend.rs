@@ -531,15 +531,9 @@ impl ComputeBackend for WgpuBackend {
             .collect();
         let tp = self.temp("positions", &rel);
         let tcell = self.temp("cells", cell_of);
-        // One bit per particle (32 a word): the kernel tests bit i.
-        let w: Vec<u32> = wants
-            .par_chunks(32)
-            .map(|c| {
-                c.iter()
-                    .enumerate()
-                    .fold(0u32, |bits, (k, &b)| bits | (u32::from(b) << k))
-            })
-            .collect();
+        // One bit per particle: the kernel tests bit i.
+        let mut w = Vec::new();
+        super::pack_bits(&mut w, n, |i| wants[i]);
         let tw = self.temp("wants", &w);
         let ranges: Vec<u32> = cell_range
             .par_iter()

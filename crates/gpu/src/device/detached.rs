@@ -10,11 +10,12 @@
 //! batches, as CG's iterations do: one submission of `batch` passes, then the batch's
 //! counters (one word per pass) come back; a batch whose last pass reached nothing is done.
 //! The batch's last launch collects the particles still unreached, so the finished batch's
-//! readback also says how many there are, and only they come back. What crosses: one label
-//! (4 bytes) per particle up, the counters and the detached particles' numbers back.
+//! readback also says how many there are, and only they come back. What crosses: two bits
+//! per particle up (fluid; free surface; kernel `anchor_labels` forms the labels from them),
+//! the counters and the detached particles' numbers back.
 
 use super::list::{resolve, DeviceList, PairArrays};
-use super::{encode, GpuContext, GpuError, Launch, Params};
+use super::{encode, pack_bits, GpuContext, GpuError, Launch, Params};
 use sim_core::components::ParticleKind;
 use sim_core::resources::NeighbourList;
 
@@ -71,17 +72,9 @@ pub fn compute(
     // with the particles found; the labels are in `uhi`: the stages' per-call arrays,
     // already as large as these for the kernel sum that ran before.
     let words = n.div_ceil(32);
-    let mut masks = vec![0u32; 2 * words];
-    let (fluid_bits, surface_bits) = masks.split_at_mut(words);
-    (fluid_bits, surface_bits)
-        .into_par_iter()
-        .enumerate()
-        .for_each(|(w, (fb, sb))| {
-            for i in 32 * w..(32 * w + 32).min(n) {
-                *fb |= u32::from(q.kind[i].is_fluid()) << (i % 32);
-                *sb |= u32::from(q.free_surface[i]) << (i % 32);
-            }
-        });
+    let mut masks = Vec::with_capacity(2 * words);
+    pack_bits(&mut masks, n, |i| q.kind[i].is_fluid());
+    pack_bits(&mut masks, n, |i| q.free_surface[i]);
     arrays.out.reserve(ctx, n.max(2 * words))?;
     ctx.write(arrays.out.buffer(), &masks);
     arrays.uhi.reserve(ctx, n)?;

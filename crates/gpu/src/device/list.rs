@@ -587,11 +587,7 @@ impl PairArrays {
         let nf = p.kind.par_iter().filter(|k| k.is_fluid()).count();
         let (st, walls) = (&mut self.staging, &mut self.walls);
         st.kinds.clear();
-        st.kinds.par_extend(p.kind.par_chunks(32).map(|c| {
-            c.iter().enumerate().fold(0u32, |bits, (k, kind)| {
-                bits | (u32::from(kind.is_fluid()) << k)
-            })
-        }));
+        super::pack_bits(&mut st.kinds, n, |i| p.kind[i].is_fluid());
         st.fluid.resize(2 * nf, [0.0; 4]);
         walls.staged.resize(2 * (n - nf), [0.0; 4]);
         for_each_ranked(

@@ -999,6 +999,16 @@ pub fn encode(ctx: &GpuContext, pass: &mut wgpu::ComputePass<'_>, launches: &[La
     }
 }
 
+/// Append `f(0)`, ..., `f(n - 1)` to `out` as bits, 32 a word (bit i % 32 of word i / 32,
+/// the layout the kernels test: the neighbour search's wants, the particles' kinds, the
+/// free-surface flags), on all threads.
+pub fn pack_bits(out: &mut Vec<u32>, n: usize, f: impl Fn(usize) -> bool + Sync) {
+    use rayon::prelude::*;
+    out.par_extend((0..n.div_ceil(32)).into_par_iter().map(|w| {
+        (32 * w..(32 * w + 32).min(n)).fold(0u32, |bits, i| bits | (u32::from(f(i)) << (i % 32)))
+    }));
+}
+
 /// Record `launches` into one compute pass and submit them without waiting: what the queue
 /// runs after them (a later submission, a readback) sees their results.
 pub fn submit_launches(ctx: &GpuContext, launches: &[Launch]) {
