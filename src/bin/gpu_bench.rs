@@ -6,7 +6,7 @@
 //! `cargo run --release --bin gpu_bench [-- --particles 1e6,4e6,max] [--steps N]
 //!  [--backends cpu,gpu] [--solvers cg,mgcg] [--spmv csr|sell|vector]
 //!  [--operator auto|assembled|matrix-free|device-assembled] [--stages device|host]
-//!  [--refinement device|host]`
+//!  [--refinement device|host] [--sync-submits]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
 //! is timed on the last warm-up step's PPE matrix either way. `--operator matrix-free` runs the
@@ -27,6 +27,13 @@
 //! the PPE in f64).
 //! Timings from a software adapter (lavapipe) prove correctness only; the adapter is named
 //! in the output.
+//!
+//! Each GPU row also splits the stages' time into the host's own work and the time spent
+//! in the device's submits and readback waits: the host's share is what a faster device
+//! does not shorten (the step's floor on a GPU machine, at that machine's host speed).
+//! `--sync-submits` makes every submit wait, so the split is exact; a software adapter
+//! always waits (its device work runs on the host's cores, and would otherwise be counted
+//! as the host's wherever it overlaps host work).
 
 use isph::gpu::{Backend, CpuBackend, WgpuBackend};
 use isph::prelude::*;
@@ -139,11 +146,24 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
                 .map(|k| (t1.link_bytes[s as usize][k] - t0.link_bytes[s as usize][k]) as f64 / per)
         })
         .collect();
+    // Of each stage's time, the host's own work: the stage's wall less the time spent in
+    // the device's submits and readback waits. A faster device does not shorten it, so on a
+    // GPU machine it is the step's floor (on lavapipe the device's work is the same cores').
+    let host_s: Vec<f64> = Stage::ALL
+        .iter()
+        .map(|&s| {
+            let i = s as usize;
+            let wall = t1.seconds[i] - t0.seconds[i];
+            let wait = t1.device_wait_s[i] - t0.device_wait_s[i];
+            (wall - wait).max(0.0)
+        })
+        .collect();
     if on_gpu {
         print!(
-            " to device B/particle-step {:.0}  to host B/particle-step {:.0} |",
+            " to device B/particle-step {:.0}  to host B/particle-step {:.0}  host's own work us/particle-step {:.3} |",
             link.iter().map(|l| l[0]).sum::<f64>(),
-            link.iter().map(|l| l[1]).sum::<f64>()
+            link.iter().map(|l| l[1]).sum::<f64>(),
+            host_s.iter().sum::<f64>() * 1e6 / per,
         );
     }
     if detached_passes > 0 {
@@ -176,6 +196,11 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         print!("  host link, B per particle-step to device / to host:");
         for (s, [up, down]) in Stage::ALL.iter().zip(&link) {
             print!(" {} {up:.0}/{down:.0}", s.name());
+        }
+        println!();
+        print!("  host's own work, ms per step:");
+        for (s, h) in Stage::ALL.iter().zip(&host_s) {
+            print!(" {} {:.1}", s.name(), 1e3 * h / steps as f64);
         }
         println!();
         diagnostic_divergence_bytes(&sim);
@@ -226,6 +251,11 @@ struct Args {
     /// Device memory for `max`, GB (else what nvidia-smi reports).
     #[arg(long, value_name = "GB")]
     device_memory_gb: Option<f64>,
+    /// Make every device submit wait for its work, so that each stage's time splits exactly
+    /// into the device's and the host's own (`GpuContext::set_sync_submits`). Always on for
+    /// a software adapter, whose device work runs on the host's cores.
+    #[arg(long)]
+    sync_submits: bool,
 }
 
 /// A count: `max` or a positive number of fluid particles.
@@ -266,6 +296,7 @@ fn main() {
     match &gpu {
         Ok(g) => {
             let c = g.context();
+            c.set_sync_submits(args.sync_submits || c.is_software());
             println!(
                 "device: {}; largest storage binding {:.2} GB{}",
                 c.describe(),

@@ -48,7 +48,13 @@ fn reductions_and_vector_updates_match_the_cpu() {
     for n in [1, 255, 257, 100_003, 5_000_001] {
         let (a, b) = (rng.vec(n), rng.vec(n));
         let scale: f64 = a.iter().zip(&b).map(|(x, y)| (x * y).abs()).sum();
+        let waited_s = gpu.context().device_wait_s();
         let (d_gpu, d_cpu) = (gpu.dot(&a, &b), cpu.dot(&a, &b));
+        // The dot's submit and readback are counted as time in the device's hands.
+        assert!(
+            gpu.context().device_wait_s() > waited_s,
+            "n = {n}: no wait counted"
+        );
         assert!(
             (d_gpu - d_cpu).abs() <= 1e-5 * scale,
             "n = {n}: dot {d_gpu} against {d_cpu} (scale {scale})"

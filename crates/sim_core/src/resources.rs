@@ -470,8 +470,9 @@ impl Stage {
 /// measured on its own so its share of a step can be reported.
 ///
 /// With a GPU backend they also count what crossed the host link in each stage
-/// (`link_bytes`): the bytes that crossed since the previous [`StageTimers::add`] are the
-/// stage's that adds now (the stages run one after another, and each ends with an add).
+/// (`link_bytes`) and how long the host spent in the device's hands (`device_wait_s`):
+/// what the device counted since the previous [`StageTimers::add`] is the stage's that adds
+/// now (the stages run one after another, and each ends with an add).
 #[derive(Resource, Clone, Debug, Default)]
 pub struct StageTimers {
     pub seconds: [f64; 7],
@@ -479,40 +480,55 @@ pub struct StageTimers {
     /// Bytes written to the device and read back from it, per stage ([to device, to
     /// host]; zero without a device).
     pub link_bytes: [[u64; 2]; 7],
-    link: Option<LinkCounter>,
-    link_last: [u64; 2],
+    /// Of `seconds`, the time spent inside the device's submits and readback waits, per
+    /// stage (zero without a device): the rest is the host's own work, which a faster
+    /// device does not shorten.
+    pub device_wait_s: [f64; 7],
+    device: Option<DeviceCounter>,
+    device_last: DeviceCount,
 }
 
-/// The device's running count of the bytes that crossed the host link, [to device, to
-/// host] (the GPU backend's `GpuContext::transferred`).
-#[derive(Clone)]
-pub struct LinkCounter(pub std::sync::Arc<dyn Fn() -> [u64; 2] + Send + Sync>);
+/// What a device has counted since it opened: the bytes that crossed the host link and the
+/// host's time in its submits and readback waits (the GPU backend's
+/// `GpuContext::transferred` and `GpuContext::device_wait_s`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DeviceCount {
+    /// [to device, to host], bytes.
+    pub link_bytes: [u64; 2],
+    pub wait_s: f64,
+}
 
-impl std::fmt::Debug for LinkCounter {
+/// The device's running [`DeviceCount`].
+#[derive(Clone)]
+pub struct DeviceCounter(pub std::sync::Arc<dyn Fn() -> DeviceCount + Send + Sync>);
+
+impl std::fmt::Debug for DeviceCounter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "LinkCounter({:?})", (self.0)())
+        write!(f, "DeviceCounter({:?})", (self.0)())
     }
 }
 
 impl StageTimers {
-    /// Timers that also attribute the device's link traffic to the stages.
-    pub fn with_link(link: LinkCounter) -> Self {
-        let link_last = (link.0)();
+    /// Timers that also attribute the device's link traffic and waits to the stages.
+    pub fn with_device(device: DeviceCounter) -> Self {
+        let device_last = (device.0)();
         Self {
-            link: Some(link),
-            link_last,
+            device: Some(device),
+            device_last,
             ..Default::default()
         }
     }
 
     pub fn add(&mut self, stage: Stage, since: Instant) {
         self.seconds[stage as usize] += since.elapsed().as_secs_f64();
-        if let Some(link) = &self.link {
-            let now = (link.0)();
+        if let Some(device) = &self.device {
+            let now = (device.0)();
             for k in 0..2 {
-                self.link_bytes[stage as usize][k] += now[k] - self.link_last[k];
+                self.link_bytes[stage as usize][k] +=
+                    now.link_bytes[k] - self.device_last.link_bytes[k];
             }
-            self.link_last = now;
+            self.device_wait_s[stage as usize] += now.wait_s - self.device_last.wait_s;
+            self.device_last = now;
         }
     }
     pub fn total_s(&self) -> f64 {
@@ -591,5 +607,50 @@ impl ParticleFields {
             Some((_, v)) => *v = value,
             None => self.scalars.push((name, value)),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+    use std::sync::Arc;
+
+    /// Each stage gets what the device counted between the previous add and its own: the
+    /// bytes and the waits of a stage are never another's, and none is lost.
+    #[test]
+    fn stage_timers_give_each_stage_the_device_counts_since_the_last_add() {
+        let (bytes, wait_us) = (Arc::new(AtomicU64::new(7)), Arc::new(AtomicU64::new(3)));
+        let (b, w) = (bytes.clone(), wait_us.clone());
+        let mut timers = StageTimers::with_device(DeviceCounter(Arc::new(move || DeviceCount {
+            link_bytes: [b.load(Relaxed), 2 * b.load(Relaxed)],
+            wait_s: w.load(Relaxed) as f64 * 1e-6,
+        })));
+        // What was counted before the timers started (7 B, 3 µs) belongs to no stage.
+        bytes.fetch_add(100, Relaxed);
+        wait_us.fetch_add(40, Relaxed);
+        timers.add(Stage::NeighbourSearch, Instant::now());
+        timers.add(Stage::Forces, Instant::now());
+        bytes.fetch_add(5, Relaxed);
+        wait_us.fetch_add(2, Relaxed);
+        timers.add(Stage::PressureSolve, Instant::now());
+        bytes.fetch_add(1, Relaxed);
+        timers.add(Stage::NeighbourSearch, Instant::now());
+        let (ns, f, ps) = (
+            Stage::NeighbourSearch as usize,
+            Stage::Forces as usize,
+            Stage::PressureSolve as usize,
+        );
+        assert_eq!(timers.link_bytes[ns], [101, 202]);
+        assert_eq!(timers.link_bytes[f], [0, 0]);
+        assert_eq!(timers.link_bytes[ps], [5, 10]);
+        assert!((timers.device_wait_s[ns] - 40e-6).abs() < 1e-12);
+        assert_eq!(timers.device_wait_s[f], 0.0);
+        assert!((timers.device_wait_s[ps] - 2e-6).abs() < 1e-12);
+        // Without a device nothing is counted.
+        let mut plain = StageTimers::default();
+        plain.add(Stage::PressureSolve, Instant::now());
+        assert_eq!(plain.link_bytes, [[0; 2]; 7]);
+        assert_eq!(plain.device_wait_s, [0.0; 7]);
     }
 }

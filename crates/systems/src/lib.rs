@@ -146,13 +146,17 @@ impl Simulation {
             None => solver::solver_from_choice(&case.solver),
         };
         if let Some(ctx) = backend.device() {
-            // Each stage's share of what crosses the host link (gpu_bench reports it).
-            world.insert_resource(StageTimers::with_link(LinkCounter(std::sync::Arc::new(
-                move || {
+            // Each stage's share of what crosses the host link and of the device's time
+            // (gpu_bench reports them).
+            world.insert_resource(StageTimers::with_device(DeviceCounter(
+                std::sync::Arc::new(move || {
                     let t = ctx.transferred();
-                    [t.to_device_bytes, t.to_host_bytes]
-                },
-            ))));
+                    DeviceCount {
+                        link_bytes: [t.to_device_bytes, t.to_host_bytes],
+                        wait_s: ctx.device_wait_s(),
+                    }
+                }),
+            )));
         }
         world.insert_resource(backend);
         world.insert_resource(case.gpu);

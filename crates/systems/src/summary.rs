@@ -36,6 +36,10 @@ pub struct Summary {
     /// other device work at the same time adds its bytes too.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub host_link_bytes: Option<BTreeMap<String, LinkBytes>>,
+    /// GPU backends: of each stage's wall time, the seconds spent inside the device's
+    /// submits and readback waits (absent on the CPU); the rest is the host's own work.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device_wait_s: Option<BTreeMap<String, f64>>,
     pub solver_iterations_mean: f64,
     pub solver_iterations_max: u64,
     pub solver_failures: u64,
@@ -137,6 +141,12 @@ impl Summary {
                         let [to_device, to_host] = timers.link_bytes[*s as usize];
                         (s.name().to_string(), LinkBytes { to_device, to_host })
                     })
+                    .collect()
+            }),
+            device_wait_s: w.resource::<gpu::Backend>().device().map(|_| {
+                Stage::ALL
+                    .iter()
+                    .map(|s| (s.name().to_string(), timers.device_wait_s[*s as usize]))
                     .collect()
             }),
             device_solve: (stats.refinement_passes > 0).then(|| DeviceSolveSummary {

@@ -269,7 +269,7 @@ impl WgpuBackend {
             let mut pass = enc.begin_compute_pass(&Default::default());
             super::encode(&self.ctx, &mut pass, launches);
         }
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
     }
 
     fn read_f64(&self, t: &Temp, out: &mut [f64]) {

@@ -137,7 +137,7 @@ pub fn compute(
             let mut pass = enc.begin_compute_pass(&Default::default());
             encode(ctx, &mut pass, &launches);
         }
-        ctx.queue.submit([enc.finish()]);
+        ctx.submit(enc);
         let c: Vec<u32> = ctx.read_words(counts.buffer(), batch + 1)?;
         out.passes += batch;
         out.batches += 1;

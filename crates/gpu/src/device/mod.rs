@@ -93,6 +93,13 @@ pub struct GpuContext {
     /// (kernel parameters included) and every readback, the traffic of the host link that
     /// a step pays whatever the device's own speed ([`GpuContext::transferred`]).
     transferred_bytes: [std::sync::atomic::AtomicU64; 2],
+    /// Nanoseconds the host spent in the device's hands since it opened: inside
+    /// [`GpuContext::submit`] (a driver that runs the work in the submitting thread, as
+    /// lavapipe does, spends it there) and waiting for a readback's copy. A stage's wall
+    /// time less its share of this is the host's own work ([`GpuContext::device_wait_s`]).
+    device_wait_ns: std::sync::atomic::AtomicU64,
+    /// Whether [`GpuContext::submit`] waits for its work ([`GpuContext::set_sync_submits`]).
+    sync_submits: std::sync::atomic::AtomicBool,
     /// The staging buffer of every readback, kept between calls (see [`READBACK_CHUNK_BYTES`]).
     readback: std::sync::Mutex<Option<wgpu::Buffer>>,
 }
@@ -179,6 +186,8 @@ impl GpuContext {
             limits,
             pipelines,
             transferred_bytes: Default::default(),
+            device_wait_ns: Default::default(),
+            sync_submits: Default::default(),
             readback: Default::default(),
         })
     }
@@ -191,6 +200,46 @@ impl GpuContext {
             to_device_bytes: self.transferred_bytes[0].load(Relaxed),
             to_host_bytes: self.transferred_bytes[1].load(Relaxed),
         }
+    }
+
+    /// Seconds the host has spent inside submits and readback waits since the device opened
+    /// (one count for the whole process: take differences around what is measured).
+    pub fn device_wait_s(&self) -> f64 {
+        self.device_wait_ns
+            .load(std::sync::atomic::Ordering::Relaxed) as f64
+            * 1e-9
+    }
+
+    fn count_wait(&self, since: std::time::Instant) {
+        let ns = since.elapsed().as_nanos() as u64;
+        self.device_wait_ns
+            .fetch_add(ns, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Make every [`GpuContext::submit`] wait for its work to finish (`true`), or return at
+    /// once, the work overlapping what the host does next (`false`, the default). Waiting
+    /// separates the device's time from the host's in [`GpuContext::device_wait_s`]: on a
+    /// software adapter (lavapipe) the device's work runs on the host's own cores, so
+    /// without it the two overlap and slow each other, and the host's share of a stage's
+    /// time means nothing. The total is the same either way there (28,830 fluid particles:
+    /// 194.7 against 194.1 µs per particle-step).
+    pub fn set_sync_submits(&self, on: bool) {
+        self.sync_submits
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Submit one encoder's commands, the time counted in [`GpuContext::device_wait_s`].
+    pub fn submit(&self, enc: wgpu::CommandEncoder) {
+        let start = std::time::Instant::now();
+        let index = self.queue.submit([enc.finish()]);
+        if self.sync_submits.load(std::sync::atomic::Ordering::Relaxed) {
+            // A failed wait surfaces at the next readback, which waits again.
+            let _ = self.device.poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: None,
+            });
+        }
+        self.count_wait(start);
     }
 
     /// Count `bytes` written to the device by a path that does not go through
@@ -340,12 +389,13 @@ impl GpuContext {
             let (offset, len) = (c as u64 * READBACK_CHUNK_BYTES, part.len() as u64);
             let mut enc = self.device.create_command_encoder(&Default::default());
             enc.copy_buffer_to_buffer(src, offset, staging, 0, len);
-            self.queue.submit([enc.finish()]);
+            self.submit(enc);
             let slice = staging.slice(..len);
             let (tx, rx) = std::sync::mpsc::channel();
             slice.map_async(wgpu::MapMode::Read, move |r| {
                 let _ = tx.send(r);
             });
+            let waited = std::time::Instant::now();
             self.device
                 .poll(wgpu::PollType::Wait {
                     submission_index: None,
@@ -355,6 +405,7 @@ impl GpuContext {
             rx.recv()
                 .map_err(|e| GpuError::Device(e.to_string()))?
                 .map_err(|e| GpuError::Device(e.to_string()))?;
+            self.count_wait(waited);
             part.copy_from_slice(&slice.get_mapped_range());
             staging.unmap();
         }
@@ -474,7 +525,7 @@ impl DeviceArray {
         self.reserve(ctx, len)?;
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         enc.clear_buffer(self.buffer(), 0, Some((self.len_words * 4) as u64));
-        ctx.queue.submit([enc.finish()]);
+        ctx.submit(enc);
         Ok(())
     }
 
@@ -1017,7 +1068,7 @@ pub fn submit_launches(ctx: &GpuContext, launches: &[Launch]) {
         let mut pass = enc.begin_compute_pass(&Default::default());
         encode(ctx, &mut pass, launches);
     }
-    ctx.queue.submit([enc.finish()]);
+    ctx.submit(enc);
 }
 
 /// Run `launches` `repeats` times in one submission and wait: seconds of device time per
@@ -1035,7 +1086,7 @@ pub fn time_launches(
             encode(ctx, &mut pass, launches);
         }
     }
-    ctx.queue.submit([enc.finish()]);
+    ctx.submit(enc);
     ctx.device
         .poll(wgpu::PollType::Wait {
             submission_index: None,

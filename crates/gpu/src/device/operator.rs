@@ -472,5 +472,5 @@ fn submit(ctx: &GpuContext, launches: Vec<(Launch, wgpu::Buffer)>) {
         let mut pass = enc.begin_compute_pass(&Default::default());
         super::encode(ctx, &mut pass, &recorded);
     }
-    ctx.queue.submit([enc.finish()]);
+    ctx.submit(enc);
 }

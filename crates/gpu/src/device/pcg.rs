@@ -549,7 +549,7 @@ impl DevicePcg {
                         0,
                         (8 * n) as u64,
                     );
-                    self.ctx.queue.submit([enc.finish()]);
+                    self.ctx.submit(enc);
                 } else {
                     x.iter_mut().for_each(|v| *v = 0.0);
                     r.copy_from_slice(b);
@@ -726,7 +726,7 @@ impl DevicePcg {
             let mut pass = enc.begin_compute_pass(&Default::default());
             encode(&ctx, &mut pass, &rec.start);
         }
-        ctx.queue.submit([enc.finish()]);
+        ctx.submit(enc);
         let z: Vec<f32> = ctx.read_words(self.z.buffer(), n)?;
         Ok(z.into_iter().map(|v| v as f64).collect())
     }
@@ -1384,7 +1384,7 @@ impl DevicePcg {
             let mut pass = enc.begin_compute_pass(&Default::default());
             encode(&ctx, &mut pass, &rec.start);
         }
-        ctx.queue.submit([enc.finish()]);
+        ctx.submit(enc);
         let mut done = 0usize;
         let batch = self.sync_every.max(1);
         while done < budget {
@@ -1396,7 +1396,7 @@ impl DevicePcg {
                     encode(&ctx, &mut pass, &rec.iteration);
                 }
             }
-            ctx.queue.submit([enc.finish()]);
+            ctx.submit(enc);
             let sc: Vec<f32> = ctx.read_words(self.sc.buffer(), SC_LEN)?;
             let hist: Vec<f32> = ctx.read_words(self.hist.buffer(), done + k)?;
             let first_breakdown = sc[shaders::SC_BREAKDOWN as usize] != 0.0;
@@ -1447,7 +1447,7 @@ fn submit_recorded(ctx: &GpuContext, launches: &[Launch]) {
         let mut pass = enc.begin_compute_pass(&Default::default());
         encode(ctx, &mut pass, launches);
     }
-    ctx.queue.submit([enc.finish()]);
+    ctx.submit(enc);
 }
 
 enum PassOutcome {
@@ -1510,5 +1510,5 @@ fn submit_launches(ctx: &GpuContext, launches: Vec<(Launch, wgpu::Buffer)>) {
         let mut pass = enc.begin_compute_pass(&Default::default());
         encode(ctx, &mut pass, &recorded);
     }
-    ctx.queue.submit([enc.finish()]);
+    ctx.submit(enc);
 }
