@@ -1465,9 +1465,9 @@ fn under_the_device_stages_the_neighbour_index_stays_on_the_device() {
     println!(
         "index on the host after each step: {on_host_dev:?} (host search {on_host_host:?});          iterations {it_dev:?}, {it_host:?}"
     );
-    // The first step reads the list back whole (no device stage had asked for it yet).
+    // The device stages said so at set-up: the first step's list stays there too.
     if ctx.has_f64() {
-        assert_eq!(on_host_dev, [true, false, false, false]);
+        assert_eq!(on_host_dev, [false; 4]);
     } else {
         println!("no f64 in shaders: the host forms the PPE rows, and reads the index");
     }

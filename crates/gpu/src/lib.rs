@@ -117,6 +117,12 @@ pub trait ComputeBackend: Send + Sync {
     fn resident_list(&self, _list: &NeighbourList) -> Option<device::list::DeviceList> {
         None
     }
+    /// Keep every neighbour build's list on the device from now on, its index coming to the
+    /// host only when a host reader asks (`NeighbourList::index`), as after the first
+    /// device stage that reads it: a run whose stages read the list on the device says so
+    /// at set-up, so that its first step's build is not read back whole and each stage's
+    /// copy uploaded again. No effect on a backend without a device.
+    fn keep_neighbour_lists(&self) {}
     /// Handles on this backend's device records of the particles `p` (the pair stages'
     /// shared `xhi`/`xlo`: the split positions with the volumes and with the fluid flags,
     /// [`device::list::PairArrays::upload_positions`]), where the last upload was of these

@@ -436,6 +436,23 @@ pub struct GpuOptions {
     pub refinement: StagePlace,
 }
 
+impl GpuOptions {
+    /// Whether a stage or the solve's operator reads the neighbour list on the device: the
+    /// pair stages placed there, or an operator formed from the particles (every choice but
+    /// `Assembled`).
+    pub fn reads_list_on_device(&self) -> bool {
+        [
+            self.corrector,
+            self.viscosity,
+            self.shifting,
+            self.free_surface,
+            self.ppe_assembly,
+        ]
+        .contains(&StagePlace::Device)
+            || self.operator != DeviceOperator::Assembled
+    }
+}
+
 /// Where a stage runs under the GPU backend (`gpu.corrector`, `gpu.viscosity`,
 /// `gpu.shifting`, `gpu.free_surface`, `gpu.ppe_assembly`, `gpu.galerkin`,
 /// `gpu.refinement`).

@@ -158,6 +158,9 @@ impl Simulation {
                 }),
             )));
         }
+        if case.gpu.reads_list_on_device() {
+            backend.keep_neighbour_lists();
+        }
         world.insert_resource(backend);
         world.insert_resource(case.gpu);
         world.init_resource::<kick_drift_kick::CarriedPressure>();

@@ -38,8 +38,10 @@ pub struct WgpuBackend {
     /// ([`NeighbourList::defer_index`]): read into that list before the next build
     /// overwrites the resident list, if the list still lives and has not fetched it.
     deferred: Mutex<std::sync::Weak<ResidentIndex>>,
-    /// Set by the first device stage that reads the list: until then (a run whose corrector
-    /// is on the host) the build's device arrays are freed after each build.
+    /// Set at set-up where the case's stages read the list on the device
+    /// (`ComputeBackend::keep_neighbour_lists`), else by the first device stage that reads
+    /// it: until then (a run whose stages are all on the host) the build's device arrays
+    /// are freed after each build and its index read back.
     keep_list: AtomicBool,
 }
 
@@ -338,6 +340,10 @@ impl ComputeBackend for WgpuBackend {
 
     fn device(&self) -> Option<Arc<GpuContext>> {
         Some(self.ctx.clone())
+    }
+
+    fn keep_neighbour_lists(&self) {
+        self.keep_list.store(true, Ordering::Relaxed);
     }
 
     fn resident_list(&self, list: &NeighbourList) -> Option<DeviceList> {

@@ -1087,11 +1087,13 @@ pub fn time_launches(
         }
     }
     ctx.submit(enc);
+    let waited = std::time::Instant::now();
     ctx.device
         .poll(wgpu::PollType::Wait {
             submission_index: None,
             timeout: None,
         })
         .map_err(|e| GpuError::Device(e.to_string()))?;
+    ctx.count_wait(waited);
     Ok(start.elapsed().as_secs_f64() / repeats.max(1) as f64)
 }
