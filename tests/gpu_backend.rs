@@ -476,8 +476,7 @@ fn every_spmv_layout_solves_the_dam_break_ppe_like_csr() {
 /// the 2D and 3D dam break and the closed Taylor-Green box (its diagonal shift included),
 /// run side by side from the same start, each step's solve meets the case's f64 tolerance,
 /// the iterations match to within a sync batch per step, and the pressures agree to f32
-/// rounding; the matrix-free device holds less. Only the first step's operator uploads a
-/// neighbour list. Without the particles of the system, the solve is an error, not a stale
+/// rounding; the matrix-free device holds less. No step's operator uploads a neighbour list. Without the particles of the system, the solve is an error, not a stale
 /// operator.
 #[test]
 fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
@@ -549,11 +548,12 @@ fn the_matrix_free_operator_solves_each_step_like_the_uploaded_matrix() {
                 worst_pressure[k] = worst_pressure[k].max(diff / scale);
             }
         }
-        // Only the first step's operator uploads a list: from then on the backend keeps
-        // each build on the device and the operator reads it.
+        // No step's operator uploads a list: an operator that reads the list on the device
+        // tells the backend at set-up, which keeps every build there from the first step on
+        // (before it did, the first step's was read back whole and uploaded again).
         let uploads = |sim: &Simulation| sim.world.resource::<SolverStats>().operator_list_uploads;
-        assert_eq!(uploads(&free), 1, "{case}: matrix-free list uploads");
-        assert_eq!(uploads(&formed), 1, "{case}: device-assembled list uploads");
+        assert_eq!(uploads(&free), 0, "{case}: matrix-free list uploads");
+        assert_eq!(uploads(&formed), 0, "{case}: device-assembled list uploads");
         assert_eq!(uploads(&assembled), 0, "{case}: assembled list uploads");
         // Nor do the operators upload positions: the pair stages before the solve (the
         // kernel sum and the PPE's pair terms) left their records of the same particles on
@@ -1743,8 +1743,8 @@ fn the_device_stages_step_like_the_host_stages() {
             dev.step().expect("step");
             dens.step().expect("step");
             all.step().expect("step");
-            // From the second step on, the scheduled stages read the device copy of the
-            // step's neighbour list (the first step's build did not know a stage wanted it).
+            // Every step's scheduled stages read the device copy of the step's neighbour
+            // list, the first's too (the case's device stages said so at set-up).
             let wgpu_of = |sim: &Simulation| {
                 let backend = sim.world.resource::<isph::gpu::Backend>();
                 let wgpu = backend.0.as_any().downcast_ref::<isph::gpu::WgpuBackend>();
@@ -1757,7 +1757,7 @@ fn the_device_stages_step_like_the_host_stages() {
                     wgpu.ppe_read_resident_list(),
                 )
             };
-            let r = step > 1;
+            let r = true;
             assert_eq!(
                 wgpu_of(&dev),
                 (r, r, r, false, false),
