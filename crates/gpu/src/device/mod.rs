@@ -112,6 +112,13 @@ pub struct GpuContext {
 /// allocation of mappable memory is slow on a GPU too.
 pub const READBACK_CHUNK_BYTES: u64 = 64 << 20;
 
+/// Uploads go to the device in writes of at most this many bytes. wgpu stages each write
+/// in memory of its own: a small one is placed in memory it keeps from earlier writes, a
+/// large one gets a fresh allocation, whose pages the host then faults in one by one. On
+/// lavapipe 120 MB went up in 0.080 s as one write and in 0.013-0.016 s as writes of
+/// 1-32 MiB, the time of a memcpy (`cargo run --release -p gpu --example readback_probe`).
+pub const WRITE_CHUNK_BYTES: usize = 16 << 20;
+
 /// Bytes that crossed between host and device ([`GpuContext::transferred`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Transferred {
@@ -248,11 +255,15 @@ impl GpuContext {
         self.transferred_bytes[0].fetch_add(bytes as u64, std::sync::atomic::Ordering::Relaxed);
     }
 
-    /// Write `data` at the start of `buffer`, counted in [`GpuContext::transferred`].
+    /// Write `data` at the start of `buffer`, counted in [`GpuContext::transferred`], in
+    /// writes of at most [`WRITE_CHUNK_BYTES`].
     pub fn write<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, data: &[T]) {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         self.count_upload(bytes.len());
-        self.queue.write_buffer(buffer, 0, bytes);
+        for (c, part) in bytes.chunks(WRITE_CHUNK_BYTES).enumerate() {
+            self.queue
+                .write_buffer(buffer, (c * WRITE_CHUNK_BYTES) as u64, part);
+        }
     }
 
     /// "name (driver, backend)" of the adapter, for logs and benchmark records.
