@@ -94,9 +94,10 @@ pub struct GpuContext {
     /// a step pays whatever the device's own speed ([`GpuContext::transferred`]).
     transferred_bytes: [std::sync::atomic::AtomicU64; 2],
     /// Nanoseconds the host spent in the device's hands since it opened: inside
-    /// [`GpuContext::submit`] (a driver that runs the work in the submitting thread, as
-    /// lavapipe does, spends it there) and waiting for a readback's copy. A stage's wall
-    /// time less its share of this is the host's own work ([`GpuContext::device_wait_s`]).
+    /// [`GpuContext::submit`] (with the wait for its work where
+    /// [`GpuContext::set_sync_submits`] asks for it) and waiting for a readback or a timed
+    /// launch. A stage's wall time less its share of this is the host's own work
+    /// ([`GpuContext::device_wait_s`]).
     device_wait_ns: std::sync::atomic::AtomicU64,
     /// Whether [`GpuContext::submit`] waits for its work ([`GpuContext::set_sync_submits`]).
     sync_submits: std::sync::atomic::AtomicBool,
