@@ -230,7 +230,8 @@ impl GpuContext {
     /// software adapter (lavapipe) the device's work runs on the host's own cores, so
     /// without it the two overlap and slow each other, and the host's share of a stage's
     /// time means nothing. The total is the same either way there (28,830 fluid particles:
-    /// 194.7 against 194.1 µs per particle-step).
+    /// 194.7 against 194.1 µs per particle-step, the second from `gpu_bench` at 5568bbd,
+    /// before it made them wait).
     pub fn set_sync_submits(&self, on: bool) {
         self.sync_submits
             .store(on, std::sync::atomic::Ordering::Relaxed);
