@@ -1556,11 +1556,14 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     let host = host_pressure_gradients(a, list, params, rho0_over_dt);
     let q = gradient_query(a, list, params, origin_m, rho0_over_dt);
     let mut arrays = PairArrays::default();
-    let (dev, _) = gradient::compute(ctx, &mut arrays, &q, None, None).expect("device gradient");
+    let mut dev = Vec::new();
+    gradient::compute(ctx, &mut arrays, &q, &mut dev, None, None).expect("device gradient");
     // With the neighbour index split into blocks of at most 5,000 entries (as past one
-    // binding): the same gradients, bit for bit.
-    let (dev_split, _) =
-        gradient::compute(ctx, &mut arrays, &q, None, Some(5000)).expect("device gradient, split");
+    // binding): the same gradients, bit for bit, into an array that held NaN (a kept
+    // array's earlier values are all overwritten).
+    let mut dev_split = vec![f64::NAN; dev.len()];
+    gradient::compute(ctx, &mut arrays, &q, &mut dev_split, None, Some(5000))
+        .expect("device gradient, split");
     let blocks = arrays.uploaded_blocks();
     assert!(blocks > 1, "{case}: {blocks} blocks");
     assert_eq!(dev_split, dev, "{case}: split neighbour index");
@@ -1593,8 +1596,16 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         }
         assert_ne!(built.device_tag, 0);
         let q = gradient_query(a, &built, params, origin_m, rho0_over_dt);
-        let (expected, read) = gradient::compute(ctx, &mut PairArrays::default(), &q, None, None)
-            .expect("device gradient");
+        let mut expected = Vec::new();
+        let read = gradient::compute(
+            ctx,
+            &mut PairArrays::default(),
+            &q,
+            &mut expected,
+            None,
+            None,
+        )
+        .expect("device gradient");
         assert!(!read);
         let resident = backend
             .pressure_gradient(&q)
@@ -1851,11 +1862,15 @@ fn density_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, steps: u64) {
     let origin_m = sim.world.resource::<GridIndex>().grid.origin_m;
     let a = sim.arrays::<V>();
     let cpu = Backend(Box::new(CpuBackend));
-    assert!(backend_kernel_sums(&cpu, a, list, params, origin_m).is_none());
+    let mut sums = Vec::new();
+    assert!(backend_kernel_sums(&cpu, a, list, params, origin_m, &mut sums).is_none());
     let dev = Backend(Box::new(isph::gpu::WgpuBackend::new(ctx.clone())));
-    let sums = backend_kernel_sums(&dev, a, list, params, origin_m)
+    // A kept array from an earlier step is written whole: every value, the walls' zeros too.
+    sums = vec![f64::NAN; a.len() + 7];
+    backend_kernel_sums(&dev, a, list, params, origin_m, &mut sums)
         .expect("the GPU backend computes it")
         .expect("device kernel sums");
+    assert_eq!(sums.len(), a.len(), "{case}: one sum per particle");
     let (kernel, w0) = (params.kernel, params.kernel.w(0.0));
     let mass_term = params.rest_density_kg_m3 * params.particle_volume_m;
     let threshold = params.free_surface_threshold * params.lattice_density_kg_m3;
@@ -2071,7 +2086,7 @@ fn the_device_viscosity_matches_the_host() {
 
 fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
     use isph::systems::forces::morris1997_viscosity::{
-        backend_viscous_accelerations, host_viscous_accelerations,
+        backend_viscous_accelerations, host_viscous_accelerations, DeviceViscosity,
     };
     let mut sim = Simulation::new(&common::load_case(case, overrides));
     for _ in 0..steps {
@@ -2083,22 +2098,27 @@ fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&st
     let a = sim.arrays::<V>();
     let host = host_viscous_accelerations(a, list, params);
     let mut backend = isph::gpu::WgpuBackend::new(ctx.clone());
-    let dev =
-        backend_viscous_accelerations(&Backend(Box::new(CpuBackend)), a, list, params, origin_m);
+    let mut out = DeviceViscosity::default();
+    let cpu = Backend(Box::new(CpuBackend));
+    let dev = backend_viscous_accelerations(&cpu, a, list, params, origin_m, &mut out);
     assert!(dev.is_none(), "the CPU backend leaves it to the host");
     let dev = {
         let b = Backend(Box::new(isph::gpu::WgpuBackend::new(ctx.clone())));
-        backend_viscous_accelerations(&b, a, list, params, origin_m)
+        backend_viscous_accelerations(&b, a, list, params, origin_m, &mut out)
             .expect("the GPU backend computes it")
-            .expect("device viscosity")
+            .expect("device viscosity");
+        std::mem::take(&mut out.acceleration)
     };
-    // The list split into blocks of at most 5,000 entries: the same, bit for bit.
+    // The list split into blocks of at most 5,000 entries: the same, bit for bit, into a
+    // kept array of an earlier step's values (NaN here: every value must be written).
     backend.max_block_words = Some(5000);
+    out.acceleration = vec![f64::NAN; dev.len()];
     let split = {
         let b = Backend(Box::new(backend));
-        backend_viscous_accelerations(&b, a, list, params, origin_m)
+        backend_viscous_accelerations(&b, a, list, params, origin_m, &mut out)
             .expect("computed")
-            .expect("device viscosity")
+            .expect("device viscosity");
+        out.acceleration
     };
     assert_eq!(split, dev, "{case}: split neighbour index");
     let scale = host.iter().fold(0.0f64, |m, g| m.max(g.norm()));
@@ -2146,7 +2166,9 @@ fn the_device_shifting_matches_the_host() {
 }
 
 fn shifting_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str], steps: u64) {
-    use isph::systems::lind2012_shifting::{backend_shifts, host_shifts, ShiftSettings};
+    use isph::systems::lind2012_shifting::{
+        backend_shifts, host_shifts, DeviceShifts, ShiftSettings,
+    };
     let mut sim = Simulation::new(&common::load_case(case, overrides));
     for _ in 0..steps {
         sim.step().expect("step");
@@ -2159,13 +2181,30 @@ fn shifting_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     let st = ShiftSettings::of(a, params, dt_s).expect("the case shifts");
     let (shifts, corrected) = host_shifts(a, list, params, &st);
     let cpu = Backend(Box::new(CpuBackend));
-    assert!(backend_shifts(&cpu, a, list, params, &st, origin_m).is_none());
-    let run = |cap: Option<usize>| {
+    let mut out = DeviceShifts::default();
+    assert!(backend_shifts(&cpu, a, list, params, &st, origin_m, &mut out).is_none());
+    let mut run = |cap: Option<usize>| {
         let mut b = isph::gpu::WgpuBackend::new(ctx.clone());
         b.max_block_words = cap;
-        backend_shifts(&Backend(Box::new(b)), a, list, params, &st, origin_m)
-            .expect("the GPU backend computes it")
-            .expect("device shifting")
+        backend_shifts(
+            &Backend(Box::new(b)),
+            a,
+            list,
+            params,
+            &st,
+            origin_m,
+            &mut out,
+        )
+        .expect("the GPU backend computes it")
+        .expect("device shifting");
+        // The next call's arrays hold this one's values, and NaN past them: each call
+        // must write every value.
+        let taken = std::mem::take(&mut out.shifts);
+        out.shifts = (
+            vec![f64::NAN; taken.0.len() + 3],
+            vec![f64::NAN; taken.1.len()],
+        );
+        taken
     };
     let (dr, du) = run(None);
     // The list split into blocks of at most 5,000 entries: the same, bit for bit.

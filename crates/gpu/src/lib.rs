@@ -71,6 +71,15 @@ pub trait ComputeBackend: Send + Sync {
     fn kernel_sums(&self, _q: &DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
     }
+    /// As [`ComputeBackend::kernel_sums`], into `out` (the caller's, kept between steps, so
+    /// that no step maps a fresh array).
+    fn kernel_sums_into(
+        &self,
+        q: &DensityQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
+        Some(self.kernel_sums(q)?.map(|v| *out = v))
+    }
     /// The fluid particles that no path of fluid neighbours joins to a free-surface particle
     /// (what `free_surface::anchor_detached_groups` marks on the host), found by this
     /// backend from its own copy of the list, or `None` where the host searches (the CPU
@@ -84,6 +93,15 @@ pub trait ComputeBackend: Send + Sync {
     /// diagnostic, so that recording it does not bring the list to the host.
     fn velocity_divergence(&self, _q: &DivergenceQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
+    }
+    /// As [`ComputeBackend::velocity_divergence`], into `out` (the caller's, kept between
+    /// steps).
+    fn velocity_divergence_into(
+        &self,
+        q: &DivergenceQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
+        Some(self.velocity_divergence(q)?.map(|v| *out = v))
     }
     /// The PPE assembly's pair terms (every neighbour entry's Laplacian coefficient, each
     /// particle's divergence of u* and wall sum) computed by this backend into `out` (the
@@ -99,16 +117,38 @@ pub trait ComputeBackend: Send + Sync {
     fn pressure_gradient(&self, _q: &GradientQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
     }
+    /// As [`ComputeBackend::pressure_gradient`], into `out` (the caller's, kept between
+    /// steps: at 1 M 3D fluid particles the gradient over all the particles is 46 MB).
+    fn pressure_gradient_into(
+        &self,
+        q: &GradientQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
+        Some(self.pressure_gradient(q)?.map(|v| *out = v))
+    }
     /// The laminar viscous acceleration of every particle (`dim` entries each, zero for
     /// boundary particles) computed by this backend, or `None` where the host computes it.
     fn viscous_acceleration(&self, _q: &ViscosityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
+    }
+    /// As [`ComputeBackend::viscous_acceleration`], into `out` (the caller's, kept between
+    /// steps).
+    fn viscous_acceleration_into(
+        &self,
+        q: &ViscosityQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
+        Some(self.viscous_acceleration(q)?.map(|v| *out = v))
     }
     /// Each particle's shift and velocity correction (particle shifting; `dim` entries each,
     /// zero for boundary particles) computed by this backend, or `None` where the host
     /// computes them.
     fn shift(&self, _q: &ShiftQuery<'_>) -> Option<Result<Shifts, GpuError>> {
         None
+    }
+    /// As [`ComputeBackend::shift`], into `out` (the caller's, kept between steps).
+    fn shift_into(&self, q: &ShiftQuery<'_>, out: &mut Shifts) -> Option<Result<(), GpuError>> {
+        Some(self.shift(q)?.map(|v| *out = v))
     }
     /// Handles on this backend's device copy of `list` (its latest neighbour build, kept on
     /// the device), for a reader on the same device that would otherwise upload the list

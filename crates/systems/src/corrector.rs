@@ -191,7 +191,8 @@ pub fn gradient_query<'a, V: Vector>(
 
 /// The ISPH pressure gradient of every particle from the backend where it computes it (the
 /// GPU backend: kernel `pressure_gradient`, in f32 from split positions and pressures),
-/// flattened, `DIM` entries per particle; `None` leaves it to the host.
+/// flattened, `DIM` entries per particle, into `out` (the caller's, kept between steps);
+/// `None` leaves it to the host.
 pub fn backend_pressure_gradients<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
@@ -199,8 +200,12 @@ pub fn backend_pressure_gradients<V: Vector>(
     params: &SimParams<V>,
     origin_m: [f64; 3],
     rho0_over_dt: f64,
-) -> Option<Result<Vec<f64>, gpu::GpuError>> {
-    backend.pressure_gradient(&gradient_query(a, list, params, origin_m, rho0_over_dt))
+    out: &mut Vec<f64>,
+) -> Option<Result<(), gpu::GpuError>> {
+    backend.pressure_gradient_into(
+        &gradient_query(a, list, params, origin_m, rho0_over_dt),
+        out,
+    )
 }
 
 /// rho0 / dt of the corrector's kick: dt halved under KickDriftKick. The walls' ghost
@@ -221,6 +226,7 @@ pub fn correct_velocity_and_position<V: Vector>(
     grid: Res<GridIndex>,
     mut fault: ResMut<RunFault>,
     mut timers: ResMut<StageTimers>,
+    mut device_gradient: Local<Vec<f64>>,
 ) {
     let start = Instant::now();
     let dt = clock.dt_s;
@@ -241,6 +247,7 @@ pub fn correct_velocity_and_position<V: Vector>(
             &params,
             grid.grid.origin_m,
             rho0_over_dt,
+            &mut device_gradient,
         )
     } else {
         None
@@ -249,11 +256,14 @@ pub fn correct_velocity_and_position<V: Vector>(
     let scale = kick * dt / rho0;
     let (vs, kind) = (&a.velocity_star, &a.kind);
     match from_device {
-        Some(Ok(g)) => a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
-            if kind[i].is_fluid() {
-                *u = vs[i] - V::from_slice(&g[i * V::DIM..]) * scale;
-            }
-        }),
+        Some(Ok(())) => {
+            let g = &*device_gradient;
+            a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
+                if kind[i].is_fluid() {
+                    *u = vs[i] - V::from_slice(&g[i * V::DIM..]) * scale;
+                }
+            })
+        }
         Some(Err(e)) => {
             crate::fault::report_device(&mut fault, &clock, "corrector", "pressure gradient", &e);
             timers.add(Stage::Corrector, start);

@@ -21,6 +21,7 @@ pub fn detect_free_surface<V: Vector>(
     mut fault: ResMut<RunFault>,
     mut diag: ResMut<StepDiagnostics>,
     mut timers: ResMut<StageTimers>,
+    mut kept_sums: Local<Vec<f64>>,
 ) {
     let start = Instant::now();
     let a = &mut *arrays;
@@ -34,12 +35,19 @@ pub fn detect_free_surface<V: Vector>(
     // The neighbours' kernel sum from the device (`gpu.free_surface`), in units of the
     // kernel's normalisation W(0); `None`: the host sums in f64.
     let device_sums = if gpu_options.free_surface == StagePlace::Device {
-        backend_kernel_sums(&backend, a, &list, &params, grid.grid.origin_m)
+        backend_kernel_sums(
+            &backend,
+            a,
+            &list,
+            &params,
+            grid.grid.origin_m,
+            &mut kept_sums,
+        )
     } else {
         None
     };
     let device_sums = match device_sums {
-        Some(Ok(s)) => Some(s),
+        Some(Ok(())) => Some(&*kept_sums),
         Some(Err(e)) => {
             let what = "kernel-sum density";
             crate::fault::report_device(&mut fault, &clock, "free surface", what, &e);
@@ -103,18 +111,20 @@ pub fn detect_free_surface<V: Vector>(
 }
 
 /// The neighbours' kernel sums sum_j (1 - q_ij)^4 (1 + 4 q_ij) of every particle from the
-/// backend where it computes them (the GPU backend, kernel `kernel_density`), or `None`
-/// where the host does.
+/// backend where it computes them (the GPU backend, kernel `kernel_density`) into `out`
+/// (the caller's, kept between steps), or `None` where the host does.
 pub fn backend_kernel_sums<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
     list: &NeighbourList,
     params: &SimParams<V>,
     origin_m: [f64; 3],
-) -> Option<Result<Vec<f64>, gpu::GpuError>> {
-    backend.kernel_sums(&gpu::DensityQuery {
+    out: &mut Vec<f64>,
+) -> Option<Result<(), gpu::GpuError>> {
+    let q = gpu::DensityQuery {
         particles: crate::device_stages::pair_particles(a, list, params, origin_m),
-    })
+    };
+    backend.kernel_sums_into(&q, out)
 }
 
 /// What [`anchor_on_backend`] did: the particles it marked, and the device search's sweep

@@ -200,8 +200,20 @@ pub fn host_shifts<V: Vector>(
     (shifts, corrected)
 }
 
+/// What [`backend_shifts`] fills: each particle's coefficient and surface flag it sends,
+/// and the shifts and velocity corrections it reads back, kept by the caller between steps.
+#[derive(Default)]
+pub struct DeviceShifts {
+    /// Each particle's shift (m) and velocity correction (m/s), flattened, `DIM` entries
+    /// each (zero for boundary particles).
+    pub shifts: gpu::Shifts,
+    pub coefficient_m2: Vec<f64>,
+    pub near_surface: Vec<bool>,
+}
+
 /// The shifts and velocity corrections from the backend where it computes them (the GPU
-/// backend, kernel `shifting`), flattened; `None` leaves them to the host.
+/// backend, kernel `shifting`), flattened, into `out.shifts`; `None` leaves them to the
+/// host.
 pub fn backend_shifts<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
@@ -209,27 +221,33 @@ pub fn backend_shifts<V: Vector>(
     params: &SimParams<V>,
     st: &ShiftSettings,
     origin_m: [f64; 3],
-) -> Option<Result<gpu::Shifts, gpu::GpuError>> {
-    let (coefficient_m2, near_surface): (Vec<f64>, Vec<bool>) = (0..a.len())
-        .into_par_iter()
-        .map(|i| {
-            if a.kind[i].is_fluid() {
+    out: &mut DeviceShifts,
+) -> Option<Result<(), gpu::GpuError>> {
+    let n = a.len();
+    out.coefficient_m2.resize(n, 0.0);
+    out.near_surface.resize(n, false);
+    out.coefficient_m2
+        .par_iter_mut()
+        .zip(out.near_surface.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, (c, near))| {
+            (*c, *near) = if a.kind[i].is_fluid() {
                 (st.coefficient_of(a, i), st.near_surface(a, i))
             } else {
                 (0.0, false)
-            }
-        })
-        .unzip();
-    backend.shift(&gpu::ShiftQuery {
+            };
+        });
+    let q = gpu::ShiftQuery {
         particles: crate::device_stages::pair_particles(a, list, params, origin_m),
-        coefficient_m2: &coefficient_m2,
-        near_surface: &near_surface,
+        coefficient_m2: &out.coefficient_m2,
+        near_surface: &out.near_surface,
         spacing_m: params.spacing_m,
         max_shift_m: st.max_shift_m,
         tensile_correction: st.tensile_correction,
         correct_velocity: st.correct_velocity,
         min_det: min_renormalisation_det(V::DIM),
-    })
+    };
+    backend.shift_into(&q, &mut out.shifts)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -243,19 +261,30 @@ pub fn shift_particles<V: Vector>(
     grid: Res<GridIndex>,
     mut fault: ResMut<RunFault>,
     mut timers: ResMut<StageTimers>,
+    mut device: Local<DeviceShifts>,
 ) {
     let Some(st) = ShiftSettings::of(&arrays, &params, clock.dt_s) else {
         return;
     };
     let start = Instant::now();
     let from_device = if gpu_options.shifting == StagePlace::Device {
-        backend_shifts(&backend, &arrays, &list, &params, &st, grid.grid.origin_m)
+        let origin_m = grid.grid.origin_m;
+        backend_shifts(
+            &backend,
+            &arrays,
+            &list,
+            &params,
+            &st,
+            origin_m,
+            &mut device,
+        )
     } else {
         None
     };
     let a = &mut *arrays;
     match from_device {
-        Some(Ok((dr, du))) => {
+        Some(Ok(())) => {
+            let (dr, du) = &device.shifts;
             // The f64 positions and velocities take the device's f32 shifts and corrections.
             let d = V::DIM;
             let kind = &a.kind;

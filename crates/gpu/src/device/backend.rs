@@ -364,8 +364,17 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::ViscosityQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut out = Vec::new();
+        Some(self.viscous_acceleration_into(q, &mut out)?.map(|()| out))
+    }
+
+    fn viscous_acceleration_into(
+        &self,
+        q: &crate::ViscosityQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(1, q.particles.neighbours, |a, r, cap| {
-            super::viscosity::compute(&self.ctx, a, q, Some(r), cap)
+            super::viscosity::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 
@@ -392,20 +401,47 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::DivergenceQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut out = Vec::new();
+        Some(self.velocity_divergence_into(q, &mut out)?.map(|()| out))
+    }
+
+    fn velocity_divergence_into(
+        &self,
+        q: &crate::DivergenceQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(6, q.particles.neighbours, |a, r, cap| {
-            super::divergence::compute(&self.ctx, a, q, Some(r), cap)
+            super::divergence::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 
     fn kernel_sums(&self, q: &crate::DensityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut out = Vec::new();
+        Some(self.kernel_sums_into(q, &mut out)?.map(|()| out))
+    }
+
+    fn kernel_sums_into(
+        &self,
+        q: &crate::DensityQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(3, q.particles.neighbours, |a, r, cap| {
-            super::density::compute(&self.ctx, a, q, Some(r), cap)
+            super::density::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 
-    fn shift(&self, q: &crate::ShiftQuery<'_>) -> Option<Result<(Vec<f64>, Vec<f64>), GpuError>> {
+    fn shift(&self, q: &crate::ShiftQuery<'_>) -> Option<Result<crate::Shifts, GpuError>> {
+        let mut out = crate::Shifts::default();
+        Some(self.shift_into(q, &mut out)?.map(|()| out))
+    }
+
+    fn shift_into(
+        &self,
+        q: &crate::ShiftQuery<'_>,
+        out: &mut crate::Shifts,
+    ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(2, q.particles.neighbours, |a, r, cap| {
-            super::shifting::compute(&self.ctx, a, q, Some(r), cap)
+            super::shifting::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 
@@ -413,8 +449,17 @@ impl ComputeBackend for WgpuBackend {
         &self,
         q: &crate::GradientQuery<'_>,
     ) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut out = Vec::new();
+        Some(self.pressure_gradient_into(q, &mut out)?.map(|()| out))
+    }
+
+    fn pressure_gradient_into(
+        &self,
+        q: &crate::GradientQuery<'_>,
+        out: &mut Vec<f64>,
+    ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(0, q.particles.neighbours, |a, r, cap| {
-            super::gradient::compute(&self.ctx, a, q, Some(r), cap)
+            super::gradient::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 

@@ -4,7 +4,7 @@
 //! the Wendland C2 kernel's shape, sum_j (1 - q)^4 (1 + 4 q) with q = r_ij / R; the host
 //! takes the normalisation, W(0), the density and the threshold in f64.
 
-use super::list::{expand_fluid, pair_constants, DeviceList, PairArrays, PairParticles};
+use super::list::{expand_fluid_into, pair_constants, DeviceList, PairArrays, PairParticles};
 use super::{GpuContext, GpuError};
 
 /// What the kernel sum reads: the particles (positions, and which are fluid).
@@ -15,18 +15,20 @@ pub struct DensityQuery<'a> {
 /// sum_j (1 - q_ij)^4 (1 + 4 q_ij) over each fluid particle's neighbours (0 for boundary
 /// particles), one value per particle. Only the split positions go up (32 bytes per
 /// particle, none when an earlier stage of the step uploaded them) and one f32 per
-/// particle comes back. `resident` as for the pressure gradient.
+/// particle comes back, into `out` (the caller's, kept between steps). `resident` as for
+/// the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &DensityQuery<'_>,
+    out: &mut Vec<f64>,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
-) -> Result<(Vec<f64>, bool), GpuError> {
+) -> Result<bool, GpuError> {
     let p = &q.particles;
     let op = pair_constants(p, 13);
     arrays.upload_positions(ctx, &op, p)?;
-    let (v, used) =
-        arrays.run_reading(ctx, "kernel_density", p, 3, 1, resident, max_block_pairs)?;
-    Ok((expand_fluid(&v, p.kind, 1, 0..1)?, used))
+    let used = arrays.run_reading(ctx, "kernel_density", p, 3, 1, resident, max_block_pairs)?;
+    expand_fluid_into(arrays.results(), p.kind, 1, 0..1, out)?;
+    Ok(used)
 }

@@ -7,7 +7,7 @@
 //! particle comes back.
 
 use super::list::{
-    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -16,15 +16,16 @@ pub struct DivergenceQuery<'a> {
     pub particles: PairParticles<'a>,
 }
 
-/// div u_i of every particle (0 for boundary particles). `resident` as for the pressure
-/// gradient.
+/// div u_i of every particle (0 for boundary particles), into `out` (the caller's, kept
+/// between steps). `resident` as for the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &DivergenceQuery<'_>,
+    out: &mut Vec<f64>,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
-) -> Result<(Vec<f64>, bool), GpuError> {
+) -> Result<bool, GpuError> {
     let p = &q.particles;
     let dim = p.dim;
     let op = pair_constants(p, 13);
@@ -33,7 +34,7 @@ pub fn compute(
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
     })?;
-    let (v, used) = arrays.run_reading(
+    let used = arrays.run_reading(
         ctx,
         "velocity_divergence",
         p,
@@ -42,5 +43,6 @@ pub fn compute(
         resident,
         max_block_pairs,
     )?;
-    Ok((expand_fluid(&v, p.kind, 1, 0..1)?, used))
+    expand_fluid_into(arrays.results(), p.kind, 1, 0..1, out)?;
+    Ok(used)
 }

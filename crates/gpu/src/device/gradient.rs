@@ -8,7 +8,7 @@
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
 use super::list::{
-    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -24,7 +24,8 @@ pub struct GradientQuery<'a> {
     pub min_det: f64,
 }
 
-/// The gradient of every particle, `dim` entries each (zero for boundary particles).
+/// The gradient of every particle, `dim` entries each (zero for boundary particles), into
+/// `out` (the caller's, kept between steps).
 /// `resident` is the backend's device copy of the neighbour list: it is read when it holds
 /// `q.neighbours`, and otherwise the list is uploaded into `arrays.list` in blocks of at
 /// most `max_block_pairs` entries; the flag says whether the resident copy was read.
@@ -32,9 +33,10 @@ pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &GradientQuery<'_>,
+    out: &mut Vec<f64>,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
-) -> Result<(Vec<f64>, bool), GpuError> {
+) -> Result<bool, GpuError> {
     let p = &q.particles;
     let dim = p.dim;
     let mut op = pair_constants(p, 13);
@@ -49,6 +51,7 @@ pub fn compute(
             u[k] = q.velocity_star_m_s[i * dim + k] as f32;
         }
     })?;
-    let (v, used) = arrays.run(ctx, "pressure_gradient", p, 1, resident, max_block_pairs)?;
-    Ok((expand_fluid(&v, p.kind, 4, 0..dim)?, used))
+    let used = arrays.run(ctx, "pressure_gradient", p, 1, resident, max_block_pairs)?;
+    expand_fluid_into(arrays.results(), p.kind, 4, 0..dim, out)?;
+    Ok(used)
 }

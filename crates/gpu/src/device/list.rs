@@ -446,6 +446,8 @@ impl UploadedParticles {
 struct Staging {
     fluid: Vec<[f32; 4]>,
     kinds: Vec<u32>,
+    /// The fluid particles' packed results of the last `run_reading`, read back here.
+    results: Vec<f32>,
 }
 
 impl Default for PairArrays {
@@ -669,8 +671,8 @@ impl PairArrays {
 
     /// Launch pair kernel `kernel` over every block of the list (the resident copy where it
     /// holds `list`, else an upload into `self.list`) and read back `out_per` four-word
-    /// records per fluid particle, in the particles' order (see
-    /// [`PairArrays::run_reading`]); the flag says whether the resident copy was read.
+    /// records per fluid particle, in the particles' order, into [`PairArrays::results`]
+    /// (see [`PairArrays::run_reading`]); the flag says whether the resident copy was read.
     pub fn run(
         &mut self,
         ctx: &GpuContext,
@@ -679,8 +681,14 @@ impl PairArrays {
         out_per: usize,
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
-    ) -> Result<(Vec<f32>, bool), GpuError> {
+    ) -> Result<bool, GpuError> {
         self.run_reading(ctx, kernel, p, 5, 4 * out_per, resident, max_block_pairs)
+    }
+
+    /// The fluid particles' packed results of the last [`PairArrays::run_reading`] (or
+    /// [`PairArrays::run`]), `out_words` per fluid particle in the particles' order.
+    pub fn results(&self) -> &[f32] {
+        &self.staging.results
     }
 
     /// As [`PairArrays::run`] for a kernel that binds the first `inputs` of `op`, `xhi`,
@@ -689,7 +697,9 @@ impl PairArrays {
     /// their order (every pair stage's result is zero for a boundary particle; walls were
     /// 0.48 of the particles of the 1 M dam break and 0.75 at 28,830): [`expand_fluid`]
     /// spreads them over the particles. The packing runs on the device, from an index it
-    /// builds there once per upload of the records.
+    /// builds there once per upload of the records. They come back into
+    /// [`PairArrays::results`], kept between calls: a fresh array of 16 B per fluid particle
+    /// was faulted in page by page every call.
     #[allow(clippy::too_many_arguments)]
     pub fn run_reading(
         &mut self,
@@ -700,7 +710,7 @@ impl PairArrays {
         out_words: usize,
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
-    ) -> Result<(Vec<f32>, bool), GpuError> {
+    ) -> Result<bool, GpuError> {
         let (dim, list) = (p.dim, p.neighbours);
         let n = p.kind.len();
         check_list(kernel, list, n)?;
@@ -729,10 +739,13 @@ impl PairArrays {
         );
         let all: Vec<Launch> = launches.into_iter().chain([gather]).collect();
         super::time_launches(ctx, &all, 1)?;
-        if nf == 0 {
-            return Ok((Vec::new(), used));
+        let results = &mut self.staging.results;
+        // Every word is read back below: only growth is zeroed.
+        results.resize(out_words * nf, 0.0);
+        if nf > 0 {
+            ctx.read_words_into(self.packed.buffer(), results)?;
         }
-        Ok((ctx.read_words(self.packed.buffer(), out_words * nf)?, used))
+        Ok(used)
     }
 
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
@@ -863,6 +876,25 @@ pub fn expand_fluid<T>(
 where
     T: From<f32> + Copy + Default + Send + Sync,
 {
+    let mut out = Vec::new();
+    expand_fluid_into(packed, kind, per, take, &mut out)?;
+    Ok(out)
+}
+
+/// As [`expand_fluid`], into `out` (the caller's, kept between steps: at 1 M 3D fluid
+/// particles one f64 vector field over all the particles is 46 MB, which glibc maps afresh
+/// for every allocation of 32 MB or more, so each step faulted its pages in again). Every
+/// value is written, the boundary particles' zeros included.
+pub fn expand_fluid_into<T>(
+    packed: &[f32],
+    kind: &[ParticleKind],
+    per: usize,
+    take: std::ops::Range<usize>,
+    out: &mut Vec<T>,
+) -> Result<(), GpuError>
+where
+    T: From<f32> + Copy + Default + Send + Sync,
+{
     use rayon::prelude::*;
     // Particles per parallel chunk; each chunk's first fluid rank from a serial sum of the
     // chunks' counts (n / 4096 of them).
@@ -882,9 +914,10 @@ where
             packed.len()
         )));
     }
-    let mut out = vec![T::default(); kind.len() * m];
+    // Only growth is filled here; every value is written below.
+    out.resize(kind.len() * m, T::default());
     if m == 0 {
-        return Ok(out);
+        return Ok(());
     }
     out.par_chunks_mut(CHUNK * m)
         .zip(kind.par_chunks(CHUNK))
@@ -897,10 +930,12 @@ where
                         *o = T::from(w);
                     }
                     r += 1;
+                } else {
+                    o.fill(T::default());
                 }
             }
         });
-    Ok(out)
+    Ok(())
 }
 
 /// The list a pair stage reads: `resident` where it holds `list`, else `own` with `list`

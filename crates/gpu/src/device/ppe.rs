@@ -9,7 +9,7 @@
 //! side from the two sums and the density in f64.
 
 use super::list::{
-    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -85,8 +85,7 @@ pub fn compute(
         arrays.entry_out.clear();
         None
     };
-    let (source, used_source) =
-        arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
-    out.source = expand_fluid(&source, p.kind, 2, 0..2)?;
+    let used_source = arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
+    expand_fluid_into(arrays.results(), p.kind, 2, 0..2, &mut out.source)?;
     Ok(used.unwrap_or(used_source))
 }

@@ -4,7 +4,7 @@
 //! velocity correction; the host adds them to the f64 positions and velocities.
 
 use super::list::{
-    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -30,15 +30,16 @@ pub struct ShiftQuery<'a> {
 }
 
 /// Each particle's shift and velocity correction, `dim` entries each (zero for boundary
-/// particles, and the correction zero when it is not wanted). `resident` as for the
-/// pressure gradient.
+/// particles, and the correction zero when it is not wanted), into `out` (the caller's,
+/// kept between steps). `resident` as for the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &ShiftQuery<'_>,
+    out: &mut Shifts,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
-) -> Result<(Shifts, bool), GpuError> {
+) -> Result<bool, GpuError> {
     let p = &q.particles;
     let dim = p.dim;
     let q_dx = q.spacing_m / p.support_m;
@@ -58,7 +59,9 @@ pub fn compute(
         u[3] = q.coefficient_m2[i] as f32;
         w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
     })?;
-    let (v, used) = arrays.run(ctx, "shifting", p, 2, resident, max_block_pairs)?;
-    let shift = expand_fluid(&v, p.kind, 8, 0..dim)?;
-    Ok(((shift, expand_fluid(&v, p.kind, 8, 4..4 + dim)?), used))
+    let used = arrays.run(ctx, "shifting", p, 2, resident, max_block_pairs)?;
+    let v = arrays.results();
+    expand_fluid_into(v, p.kind, 8, 0..dim, &mut out.0)?;
+    expand_fluid_into(v, p.kind, 8, 4..4 + dim, &mut out.1)?;
+    Ok(used)
 }

@@ -4,7 +4,7 @@
 //! acceleration only; the host adds it to the particles' f64 accelerations.
 
 use super::list::{
-    expand_fluid, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -23,14 +23,16 @@ pub struct ViscosityQuery<'a> {
 }
 
 /// The viscous acceleration of every particle, `dim` entries each (zero for boundary
-/// particles). `resident` as for the pressure gradient.
+/// particles), into `out` (the caller's, kept between steps). `resident` as for the
+/// pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &ViscosityQuery<'_>,
+    out: &mut Vec<f64>,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
-) -> Result<(Vec<f64>, bool), GpuError> {
+) -> Result<bool, GpuError> {
     let p = &q.particles;
     let dim = p.dim;
     let mut op = pair_constants(p, 15);
@@ -45,6 +47,7 @@ pub fn compute(
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
     })?;
-    let (v, used) = arrays.run(ctx, "viscosity", p, 1, resident, max_block_pairs)?;
-    Ok((expand_fluid(&v, p.kind, 4, 0..dim)?, used))
+    let used = arrays.run(ctx, "viscosity", p, 1, resident, max_block_pairs)?;
+    expand_fluid_into(arrays.results(), p.kind, 4, 0..dim, out)?;
+    Ok(used)
 }

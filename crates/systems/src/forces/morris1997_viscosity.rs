@@ -145,39 +145,52 @@ pub fn host_viscous_accelerations<V: Vector>(
 }
 
 /// The viscous acceleration of every particle from the backend where it computes it (the
-/// GPU backend, kernel `viscosity`; not the `Corrected` Laplacian), flattened; `None`
-/// leaves it to the host. The walls' depths outside the tank are taken here, in f64.
+/// GPU backend, kernel `viscosity`; not the `Corrected` Laplacian), flattened, into
+/// `out.acceleration`; `None` leaves it to the host. The walls' depths outside the tank are
+/// taken here, in f64, into `out.wall_depth_m`. `out` is the caller's, kept between steps.
 pub fn backend_viscous_accelerations<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
     list: &NeighbourList,
     params: &SimParams<V>,
     origin_m: [f64; 3],
-) -> Option<Result<Vec<f64>, gpu::GpuError>> {
+    out: &mut DeviceViscosity,
+) -> Option<Result<(), gpu::GpuError>> {
     if params.viscous_laplacian == ViscousLaplacian::Corrected {
         return None;
     }
-    let depth: Vec<f64> = if params.no_slip == NoSlip::Extrapolated {
-        (0..a.len())
-            .into_par_iter()
-            .map(|i| {
-                if a.kind[i].is_fluid() {
-                    0.0
-                } else {
-                    depth_outside(params, a.position[i])
-                }
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
-    backend.viscous_acceleration(&gpu::ViscosityQuery {
+    let extrapolated = params.no_slip == NoSlip::Extrapolated;
+    let depth = &mut out.wall_depth_m;
+    if extrapolated {
+        depth.resize(a.len(), 0.0);
+        depth.par_iter_mut().enumerate().for_each(|(i, d)| {
+            *d = if a.kind[i].is_fluid() {
+                0.0
+            } else {
+                depth_outside(params, a.position[i])
+            };
+        });
+    }
+    let q = gpu::ViscosityQuery {
         particles: crate::device_stages::pair_particles(a, list, params, origin_m),
         eta2_m2: 0.01 * params.spacing_m * params.spacing_m,
         nu_m2_s: params.kinematic_viscosity_m2_s,
         normalised: params.viscous_laplacian == ViscousLaplacian::Normalised,
-        wall_depth_m: (params.no_slip == NoSlip::Extrapolated).then_some(depth.as_slice()),
-    })
+        wall_depth_m: extrapolated.then_some(depth.as_slice()),
+    };
+    backend.viscous_acceleration_into(&q, &mut out.acceleration)
+}
+
+/// What [`backend_viscous_accelerations`] fills: the walls' depths it sends and the
+/// accelerations it reads back, kept by the caller between steps.
+#[derive(Default)]
+pub struct DeviceViscosity {
+    /// Each particle's viscous acceleration, `DIM` entries each (zero for boundary
+    /// particles), m/s^2.
+    pub acceleration: Vec<f64>,
+    /// Each boundary particle's depth outside the tank (0 for fluid), m; empty unless the
+    /// no-slip is extrapolated.
+    pub wall_depth_m: Vec<f64>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -191,17 +204,19 @@ pub fn apply_viscosity<V: Vector>(
     clock: Res<SimClock>,
     mut fault: ResMut<RunFault>,
     mut timers: ResMut<StageTimers>,
+    mut device: Local<DeviceViscosity>,
 ) {
     let start = Instant::now();
     let a = &mut *arrays;
     let from_device = if gpu_options.viscosity == StagePlace::Device {
-        backend_viscous_accelerations(&backend, a, &list, &params, grid.grid.origin_m)
+        let origin_m = grid.grid.origin_m;
+        backend_viscous_accelerations(&backend, a, &list, &params, origin_m, &mut device)
     } else {
         None
     };
     match from_device {
-        Some(Ok(v)) => {
-            let kind = &a.kind;
+        Some(Ok(())) => {
+            let (kind, v) = (&a.kind, &device.acceleration);
             a.acceleration
                 .par_iter_mut()
                 .enumerate()
