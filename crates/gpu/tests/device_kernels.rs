@@ -370,7 +370,17 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
             6000,
             [0.6, 0.5, 0.4],
         ),
+        (
+            CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.3, 0.3, 0.2], h),
+            1500,
+            [0.3, 0.3, 0.2],
+        ),
     ];
+    // One backend that keeps its builds' lists, and so the search's input and count
+    // arrays, for all three cases in turn: they grow (4,000 2D particles, then 6,000 3D)
+    // and shrink (1,500, on a smaller grid), and each build must be this case's alone.
+    let across = WgpuBackend::new(gpu.context().clone());
+    across.keep_neighbour_lists();
     for (grid, n, size) in cases {
         let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
         let wants: Vec<bool> = (0..n).map(|i| i % 5 != 0).collect();
@@ -387,6 +397,12 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         let cpu = CpuBackend.neighbour_list(&query);
         let dev = gpu.neighbour_list(&query);
         assert_eq!(dev.start.len(), n + 1);
+        let kept_arrays = across.neighbour_list(&query);
+        assert_eq!(
+            (&kept_arrays.start, kept_arrays.index()),
+            (&dev.start, dev.index()),
+            "{n} particles: a build into the search arrays of earlier builds"
+        );
         // Filled in blocks of at most 3,000 indices: the same list.
         let mut split = WgpuBackend::new(gpu.context().clone());
         split.max_block_words = Some(3000);

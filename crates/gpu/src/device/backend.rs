@@ -5,7 +5,7 @@
 //! device-resident neighbour search.
 
 use super::list::{DeviceList, PairArrays};
-use super::{GpuContext, GpuError, Launch, Params, View};
+use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
 use crate::{ComputeBackend, NeighbourQuery};
 use rayon::prelude::*;
 use sim_core::linalg::CsrMatrix;
@@ -43,6 +43,65 @@ pub struct WgpuBackend {
     /// it: until then (a run whose stages are all on the host) the build's device arrays
     /// are freed after each build and its index read back.
     keep_list: AtomicBool,
+    /// The neighbour build's inputs and counts on the device, and their host staging, kept
+    /// between builds (see [`SearchArrays`]).
+    search_arrays: Mutex<SearchArrays>,
+}
+
+/// What a neighbour build uploads and counts in, kept between builds: fresh buffers made
+/// from fresh host arrays every step were allocated, filled and faulted in page by page
+/// (at 1 M 3D fluid particles, 1.9 M particles: 23 MB of positions, 7.6 MB of cells, 0.2 MB
+/// of wants, the cells' ranges, 7.6 MB of counts).
+struct SearchArrays {
+    positions: DeviceArray,
+    cells: DeviceArray,
+    wants: DeviceArray,
+    ranges: DeviceArray,
+    grid: DeviceArray,
+    counts: DeviceArray,
+    group_sums: DeviceArray,
+    /// The count pass's stand-in for the starts, which it does not bind.
+    unused: DeviceArray,
+    /// Host staging: the cell-relative f32 coordinates, the wants' bits, the cells' ranges.
+    relative_m: Vec<f32>,
+    wants_bits: Vec<u32>,
+    ranges_host: Vec<u32>,
+}
+
+impl Default for SearchArrays {
+    fn default() -> Self {
+        Self {
+            positions: DeviceArray::new("positions"),
+            cells: DeviceArray::new("cells"),
+            wants: DeviceArray::new("wants"),
+            ranges: DeviceArray::new("cell ranges"),
+            grid: DeviceArray::new("grid"),
+            counts: DeviceArray::new("neighbour counts"),
+            group_sums: DeviceArray::new("neighbour counts per workgroup"),
+            unused: DeviceArray::new("unused"),
+            relative_m: Vec::new(),
+            wants_bits: Vec::new(),
+            ranges_host: Vec::new(),
+        }
+    }
+}
+
+impl SearchArrays {
+    fn bytes(&self) -> usize {
+        [
+            &self.positions,
+            &self.cells,
+            &self.wants,
+            &self.ranges,
+            &self.grid,
+            &self.counts,
+            &self.group_sums,
+            &self.unused,
+        ]
+        .iter()
+        .map(|a| a.bytes())
+        .sum()
+    }
 }
 
 /// Tags of device-resident neighbour lists, unique in the process.
@@ -141,6 +200,7 @@ impl WgpuBackend {
             resident_list: Default::default(),
             deferred: Default::default(),
             keep_list: AtomicBool::new(false),
+            search_arrays: Default::default(),
         }
     }
 
@@ -246,20 +306,6 @@ impl WgpuBackend {
         Temp { buffer, words }
     }
 
-    /// A temporary array of `words` zeros: made on the device (wgpu zeroes a new buffer),
-    /// so nothing crosses the link for it.
-    fn zeros(&self, what: &'static str, words: usize) -> Temp {
-        let buffer = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(what),
-            size: (words.max(1) * 4) as u64,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        Temp { buffer, words }
-    }
-
     fn f32s(&self, what: &'static str, x: &[f64]) -> Temp {
         let v: Vec<f32> = x.iter().map(|&v| v as f32).collect();
         self.temp(what, &v)
@@ -357,7 +403,9 @@ impl ComputeBackend for WgpuBackend {
     }
 
     fn device_bytes(&self) -> usize {
-        lock(&self.pair_arrays).bytes() + lock(&self.resident_list).bytes()
+        lock(&self.pair_arrays).bytes()
+            + lock(&self.resident_list).bytes()
+            + lock(&self.search_arrays).bytes()
     }
 
     fn viscous_acceleration(
@@ -570,29 +618,46 @@ impl ComputeBackend for WgpuBackend {
         // of it could be classed differently from the CPU's f64.
         let cell_m = grid.cell_size_m;
         let (dx, dy) = (grid.dims[0].max(1), grid.dims[1].max(1));
-        let rel: Vec<f32> = positions
-            .par_iter()
+        let mut search = lock(&self.search_arrays);
+        let SearchArrays {
+            positions: tp,
+            cells: tcell,
+            wants: tw,
+            ranges: tr,
+            grid: tg,
+            counts,
+            group_sums,
+            unused,
+            relative_m,
+            wants_bits,
+            ranges_host,
+        } = &mut *search;
+        let fits = "the neighbour search's inputs fit the device";
+        relative_m.resize(positions.len(), 0.0);
+        relative_m
+            .par_iter_mut()
+            .zip(positions.par_iter())
             .enumerate()
-            .map(|(e, &x)| {
+            .for_each(|(e, (r, &x))| {
                 let (i, k) = (e / dim, e % dim);
                 let lin = cell_of[i] as usize;
                 let c = [lin % dx, (lin / dx) % dy, lin / (dx * dy)][k];
-                (x - grid.origin_m[k] - c as f64 * cell_m) as f32
-            })
-            .collect();
-        let tp = self.temp("positions", &rel);
-        let tcell = self.temp("cells", cell_of);
+                *r = (x - grid.origin_m[k] - c as f64 * cell_m) as f32;
+            });
+        tp.upload(ctx, relative_m).expect(fits);
+        tcell.upload(ctx, cell_of).expect(fits);
         // One bit per particle: the kernel tests bit i.
-        let mut w = Vec::new();
-        super::pack_bits(&mut w, n, |i| wants[i]);
-        let tw = self.temp("wants", &w);
-        let ranges: Vec<u32> = cell_range
-            .par_iter()
-            .flat_map_iter(|&(a, b)| [a, b])
-            .collect();
-        let tr = self.temp("cell ranges", &ranges);
+        wants_bits.clear();
+        super::pack_bits(wants_bits, n, |i| wants[i]);
+        tw.upload(ctx, wants_bits).expect(fits);
+        ranges_host.resize(2 * cell_range.len(), 0);
+        ranges_host
+            .par_chunks_mut(2)
+            .zip(cell_range.par_iter())
+            .for_each(|(r, &(a, b))| (r[0], r[1]) = (a, b));
+        tr.upload(ctx, ranges_host).expect(fits);
         let per = grid.periodic;
-        let g: Vec<u32> = vec![
+        let g: [u32; 10] = [
             grid.dims[0] as u32,
             grid.dims[1] as u32,
             grid.dims[2] as u32,
@@ -604,12 +669,14 @@ impl ComputeBackend for WgpuBackend {
             (per.period_m[2] as f32).to_bits(),
             (cell_m as f32).to_bits(),
         ];
-        let tg = self.temp("grid", &g);
-        let counts = self.zeros("neighbour counts", n);
+        tg.upload(ctx, &g).expect(fits);
+        // Every count is written by the count pass (and every workgroup's sum by the first
+        // prefix pass below): neither is zeroed, and nothing crosses the link for them.
+        counts.reserve(ctx, n).expect(fits);
         let r2 = (radius_m * radius_m) as f32;
         let prm = Params::n(n).with_b(dim as u32).with_f0(r2);
         // Count pass: the start buffer is unused, a one-word stand-in is bound.
-        let dummy = self.temp("unused", &[0u32]);
+        unused.reserve(ctx, 1).expect(fits);
         let (l, _u) = Launch::over(
             ctx,
             "neighbours",
@@ -620,7 +687,7 @@ impl ComputeBackend for WgpuBackend {
                 tw.view(),
                 tr.view(),
                 tg.view(),
-                dummy.view(),
+                unused.view(),
                 counts.view(),
             ],
             n,
@@ -635,7 +702,7 @@ impl ComputeBackend for WgpuBackend {
             .reserve(ctx, n + 1)
             .expect("neighbour starts fit the device");
         let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
-        let group_sums = self.zeros("neighbour counts per workgroup", groups);
+        group_sums.reserve(ctx, groups).expect(fits);
         let sum_views = [counts.view(), group_sums.view(), resident.nstart.view()];
         let (p1, _u1) = Launch::over(ctx, "prefix_sum", Params::n(n), &sum_views, n);
         let (p2, _u2) = Launch::groups(ctx, "scan", Params::n(groups), &[group_sums.view()], 1);
@@ -695,9 +762,10 @@ impl ComputeBackend for WgpuBackend {
             }
         }
         if !keep {
-            // No stage on the device reads it: its memory is not held between steps, and
-            // the index was read back above.
+            // No stage on the device reads it: its memory is not held between steps (nor
+            // the search's inputs), and the index was read back above.
             *resident = DeviceList::default();
+            *search = SearchArrays::default();
             return;
         }
         // The device stages read the list here; the index comes to the host only when a
