@@ -695,7 +695,7 @@ impl PairArrays {
     /// `xlo`, `uhi`, `aux` (3: a stage of [`PairArrays::upload_positions`]) and writes
     /// `out_words` words per particle. Only the fluid particles' words come back, packed in
     /// their order (every pair stage's result is zero for a boundary particle; walls were
-    /// 0.48 of the particles of the 1 M dam break and 0.75 at 28,830): [`expand_fluid`]
+    /// 0.48 of the particles of the 1 M dam break and 0.75 at 28,830): [`expand_fluid_into`]
     /// spreads them over the particles. The packing runs on the device, from an index it
     /// builds there once per upload of the records. They come back into
     /// [`PairArrays::results`], kept between calls: a fresh array of 16 B per fluid particle
@@ -865,26 +865,12 @@ fn check_list(stage: &str, list: &NeighbourList, n: usize) -> Result<(), GpuErro
 
 /// Every particle's values from the fluid particles' packed results `packed` ([`PairArrays::run_reading`]:
 /// `per` words per fluid particle, in the particles' order): words `take` of each fluid
-/// particle's, and zeros for a boundary particle, `take.len()` values per particle. An
-/// error where `packed` does not hold `per` words for each fluid particle of `kind`.
-pub fn expand_fluid<T>(
-    packed: &[f32],
-    kind: &[ParticleKind],
-    per: usize,
-    take: std::ops::Range<usize>,
-) -> Result<Vec<T>, GpuError>
-where
-    T: From<f32> + Copy + Default + Send + Sync,
-{
-    let mut out = Vec::new();
-    expand_fluid_into(packed, kind, per, take, &mut out)?;
-    Ok(out)
-}
-
-/// As [`expand_fluid`], into `out` (the caller's, kept between steps: at 1 M 3D fluid
+/// particle's, and zeros for a boundary particle, `take.len()` values per particle, into
+/// `out` (the caller's, kept between steps: at 1 M 3D fluid
 /// particles one f64 vector field over all the particles is 46 MB, which glibc maps afresh
 /// for every allocation of 32 MB or more, so each step faulted its pages in again). Every
-/// value is written, the boundary particles' zeros included.
+/// value is written, the boundary particles' zeros included. An error where `packed` does
+/// not hold `per` words for each fluid particle of `kind`.
 pub fn expand_fluid_into<T>(
     packed: &[f32],
     kind: &[ParticleKind],
