@@ -149,3 +149,107 @@ fn neighbour_search_matches_brute_force_3d_periodic_in_z() {
         13,
     );
 }
+
+/// Every sorted array holds, at each place, the components of the entity at that place: the
+/// gather reads each component from the ECS tables (walls, which carry a normal, and fluid,
+/// which does not, are separate tables) straight into its sorted place. The order is
+/// ascending along the Morton curve of the cells, ties by entity. Checked again after the
+/// particles move, some are despawned and more are spawned (last step's order is the sort's
+/// start, and the arrays shrink and grow).
+#[test]
+fn the_gather_puts_every_component_in_its_sorted_place() {
+    type V = DVec2;
+    let case = common::load_case("hydrostatic_2d.ron", &[]);
+    let mut world = World::new();
+    isph::systems::setup::populate_world::<V>(&mut world, &case);
+    let grid = world.resource::<GridIndex>().grid.clone();
+    let size = case.tank.size_m;
+    let mut rng = Lcg(11);
+    let random_fluid = |world: &mut World, count: usize, rng: &mut Lcg| {
+        for _ in 0..count {
+            let x = V::new(rng.next() * size[0], rng.next() * size[1]);
+            world.spawn((
+                ParticleKind::Fluid,
+                Position(x),
+                Velocity(V::new(rng.next(), -rng.next())),
+                Pressure(1e3 * rng.next()),
+                Density(990.0 + 20.0 * rng.next()),
+                Volume(1e-6 * (1.0 + rng.next())),
+                FreeSurface(false),
+            ));
+        }
+    };
+    random_fluid(&mut world, 2000, &mut rng);
+    let mut schedule = Schedule::default();
+    schedule.add_systems(gather_particles::<V>);
+    let check = |world: &mut World, label: &str| {
+        let a = world.resource::<ParticleArrays<V>>();
+        let mut query = world
+            .try_query::<(
+                &ParticleKind,
+                &Position<V>,
+                &Velocity<V>,
+                &Pressure,
+                &Density,
+                &Volume,
+                Option<&WallNormal<V>>,
+            )>()
+            .expect("particles");
+        assert_eq!(
+            a.len(),
+            query.iter(world).count(),
+            "{label}: every particle"
+        );
+        let mut walls = 0;
+        for r in 0..a.len() {
+            let (kind, x, u, p, rho, vol, normal) =
+                query.get(world, a.entity[r]).expect("a particle's entity");
+            assert_eq!(a.kind[r], *kind, "{label}: kind at {r}");
+            assert_eq!(a.position[r], x.0, "{label}: position at {r}");
+            assert_eq!(a.velocity[r], u.0, "{label}: velocity at {r}");
+            assert_eq!(a.velocity_star[r], u.0, "{label}: u* at {r}");
+            assert_eq!(a.pressure[r], p.0, "{label}: pressure at {r}");
+            assert_eq!(a.density[r], rho.0, "{label}: density at {r}");
+            assert_eq!(a.volume[r], vol.0, "{label}: volume at {r}");
+            assert_eq!(
+                a.normal[r],
+                normal.map_or(V::zero(), |n| n.0),
+                "{label}: normal at {r}"
+            );
+            walls += normal.is_some() as usize;
+            let c = grid.cell_of(x.0);
+            assert_eq!(a.cell[r] as usize, grid.linear(c), "{label}: cell at {r}");
+            if r > 0 {
+                let before = (
+                    grid.morton(grid.cell_of(a.position[r - 1])),
+                    a.entity[r - 1].to_bits(),
+                );
+                assert!(
+                    before < (grid.morton(c), a.entity[r].to_bits()),
+                    "{label}: {r} is out of order"
+                );
+            }
+        }
+        assert!(walls > 100, "{label}: walls and fluid are both gathered");
+    };
+    schedule.run(&mut world);
+    check(&mut world, "first gather");
+    // Move every fluid particle a little, despawn a quarter of them, spawn some more.
+    let mut moved = world.query::<(Entity, &ParticleKind, &mut Position<V>)>();
+    let mut fluid = Vec::new();
+    for (e, kind, mut x) in moved.iter_mut(&mut world) {
+        if kind.is_fluid() {
+            x.0 += V::new(0.01 * (rng.next() - 0.5), 0.01 * (rng.next() - 0.5));
+            x.0 = x.0.clamp(V::ZERO, V::new(size[0], size[1]));
+            fluid.push(e);
+        }
+    }
+    for e in fluid.iter().step_by(4) {
+        world.despawn(*e);
+    }
+    schedule.run(&mut world);
+    check(&mut world, "after the move and the despawns");
+    random_fluid(&mut world, 1000, &mut rng);
+    schedule.run(&mut world);
+    check(&mut world, "after more spawns");
+}
