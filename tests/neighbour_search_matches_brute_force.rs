@@ -150,12 +150,11 @@ fn neighbour_search_matches_brute_force_3d_periodic_in_z() {
     );
 }
 
-/// Every sorted array holds, at each place, the components of the entity at that place: the
-/// gather reads each component from the ECS tables (walls, which carry a normal, and fluid,
-/// which does not, are separate tables) straight into its sorted place. The order is
-/// ascending along the Morton curve of the cells, ties by entity. Checked again after the
-/// particles move, some are despawned and more are spawned (last step's order is the sort's
-/// start, and the arrays shrink and grow).
+/// Every sorted array holds, at each place, the components of the entity at that place,
+/// gathered from more than one ECS table (walls, which carry a normal, and fluid, which does
+/// not). The order is ascending along the Morton curve of the cells, ties by entity. Checked
+/// again after the particles move, some are despawned and more are spawned (last step's
+/// order is the sort's start, and the arrays shrink and grow).
 #[test]
 fn the_gather_puts_every_component_in_its_sorted_place() {
     type V = DVec2;

@@ -22,60 +22,52 @@ type ParticleQuery<'w, 's, V> = Query<
     ),
 >;
 
-/// One particle's sort key: the Morton code of its cell, its entity's bits and its index in
-/// the query's order (the tables one after another), which sort it, then its cell's linear
-/// index, carried in what would be the tuple's padding (never compared: the entity is unique).
-type SortKey = (u64, u64, u32, u32);
-
 /// The gather's per-step buffers, kept between steps: the sort keys (this step's in the ECS
-/// tables' order, and last step's sorted ones) and the sorted order as query indices. Fresh
-/// arrays of this size cost more than their copy here (the pages are faulted in one by one:
-/// about 0.5 s per step at 1 M particles).
+/// tables' order, and last step's sorted ones) and one spare array of each component type.
+/// Fresh arrays of this size cost more than their copy here (the pages are faulted in one
+/// by one: about 0.5 s per step at 1 M particles), and these are about a third of the size
+/// of a copy of every component.
 #[derive(Default)]
-pub struct GatherScratch {
-    keys: Vec<SortKey>,
-    table_keys: Vec<SortKey>,
-    order: Vec<u32>,
+pub struct GatherScratch<V: Vector> {
+    keys: Vec<(u64, u64, u32)>,
+    table_keys: Vec<(u64, u64, u32)>,
+    entity: Vec<Entity>,
+    kind: Vec<ParticleKind>,
+    vector: Vec<V>,
+    scalar: Vec<f64>,
+    cell: Vec<u32>,
 }
 
-/// `dst[r] = component(t, row)` for every sorted particle r, on all threads, where particle r
-/// is row `row` of table `t` (`starts[t]`: the query index of table t's first row). Each
-/// component goes from the ECS tables into its sorted place in one pass; `dst` keeps its
-/// memory from last step (only growth past last step's length is filled with `fill`).
-fn gather<U: Send + Copy>(
-    dst: &mut Vec<U>,
-    fill: U,
-    order: &[u32],
-    starts: &[usize],
-    component: impl Fn(usize, usize) -> U + Sync,
+/// `field[r] = field[keys[r].2]` for every r, on all threads: the gather into the spare
+/// array, which then takes the field's place (the field's buffer becomes the spare).
+fn permute<T: Copy + Send + Sync>(
+    field: &mut Vec<T>,
+    spare: &mut Vec<T>,
+    keys: &[(u64, u64, u32)],
 ) {
-    dst.resize(order.len(), fill);
+    spare.clear();
+    spare.par_extend(keys.par_iter().map(|k| field[k.2 as usize]));
+    std::mem::swap(field, spare);
+}
+
+/// Copy `src` (one table's components) into `dst` on all threads.
+fn copy_in<T: Send + Sync, U: Send>(dst: &mut [U], src: &[T], f: impl Fn(&T) -> U + Sync) {
     dst.par_iter_mut()
-        .zip(order.par_iter())
-        .for_each(|(d, &g)| {
-            let g = g as usize;
-            // A handful of tables (fluid, walls): a scan from the last is cheaper than a search,
-            // and runs of one kind along the curve keep its branch predicted.
-            let t = starts.iter().rposition(|&first| first <= g).unwrap_or(0);
-            *d = component(t, g - starts[t]);
-        });
+        .zip(src.par_iter())
+        .for_each(|(d, s)| *d = f(s));
 }
 
 /// ECS -> packed arrays, renumbered along the Z-order curve of the cells (research item B of
 /// the source report: space-filling-curve renumbering for memory locality).
 ///
-/// The sort keys are formed table by table (bevy's contiguous access: each table's
-/// components as slices) and sorted; then each component is read from the tables straight
-/// into its sorted place in last step's array, all on all threads. No step faults in fresh
-/// pages, no component is copied twice and no spare arrays are kept (a copy in the tables'
-/// order, then a permutation through spares, held 80 B more per fluid particle at 1 M).
-/// The time is the same: the reads along the curve, scattered over the tables, bound it
-/// (about 100 ms per step at 1 M fluid particles, 1.9 M in all, on 2 threads, either way).
+/// The components are copied table by table (bevy's contiguous access: each table's
+/// components as slices) into last step's arrays, then each array is permuted into Morton
+/// order, both on all threads. No step faults in fresh pages.
 pub fn gather_particles<V: Vector>(
     particles: ParticleQuery<V>,
     mut grid_index: ResMut<GridIndex>,
     mut arrays: ResMut<ParticleArrays<V>>,
-    mut scratch: Local<GatherScratch>,
+    mut scratch: Local<GatherScratch<V>>,
     mut timers: ResMut<StageTimers>,
 ) {
     let start = Instant::now();
@@ -86,30 +78,47 @@ pub fn gather_particles<V: Vector>(
         .contiguous_iter()
         .expect("the particle components are table components (dense queries)")
         .collect();
-    let mut starts = Vec::with_capacity(tables.len());
-    let mut n = 0;
-    for t in &tables {
-        starts.push(n);
-        n += t.0.len();
-    }
+    let n: usize = tables.iter().map(|t| t.0.len()).sum();
     // Only growth past last step's length is filled here; every entry is written below.
-    s.table_keys.resize(n, (0, 0, 0, 0));
-    for (t, (entity, _, pos, ..)) in tables.iter().enumerate() {
-        let first = starts[t];
+    s.table_keys.resize(n, (0, 0, 0));
+    a.entity.resize(n, Entity::PLACEHOLDER);
+    a.kind.resize(n, ParticleKind::Fluid);
+    a.position.resize(n, V::zero());
+    a.velocity.resize(n, V::zero());
+    a.pressure.resize(n, 0.0);
+    a.volume.resize(n, 0.0);
+    a.normal.resize(n, V::zero());
+    a.cell.resize(n, 0);
+    a.density.resize(n, 0.0);
+    let mut first = 0;
+    for (entity, kind, pos, vel, p, rho, vol, normal) in tables {
+        let r = first..first + entity.len();
         // (morton code, entity bits, query order) is unique, so the order is the same on
         // any number of threads.
-        s.table_keys[first..first + entity.len()]
+        s.table_keys[r.clone()]
             .par_iter_mut()
+            .zip(a.cell[r.clone()].par_iter_mut())
             .enumerate()
-            .for_each(|(k, key)| {
+            .for_each(|(k, (key, cell))| {
                 let c = grid.cell_of(pos[k].0);
-                *key = (
-                    grid.morton(c),
-                    entity[k].to_bits(),
-                    (first + k) as u32,
-                    grid.linear(c) as u32,
-                );
+                *key = (grid.morton(c), entity[k].to_bits(), (first + k) as u32);
+                *cell = grid.linear(c) as u32;
             });
+        copy_in(&mut a.entity[r.clone()], entity, |e| *e);
+        copy_in(&mut a.kind[r.clone()], kind, |k| *k);
+        copy_in(&mut a.position[r.clone()], pos, |x| x.0);
+        copy_in(&mut a.velocity[r.clone()], vel, |u| u.0);
+        copy_in(&mut a.pressure[r.clone()], p, |p| p.0);
+        copy_in(&mut a.volume[r.clone()], vol, |v| v.0);
+        match normal {
+            Some(normal) => copy_in(&mut a.normal[r.clone()], normal, |n| n.0),
+            None => a.normal[r.clone()]
+                .par_iter_mut()
+                .for_each(|n| *n = V::zero()),
+        }
+        // The density is state under WCSPH (continuity equation); ISPH recomputes it.
+        copy_in(&mut a.density[r.clone()], rho, |d| d.0);
+        first = r.end;
     }
     // The keys are put in last step's sorted order before they are sorted: particles move
     // little in a step, so that order is nearly this step's, and a merge sort of it takes
@@ -125,36 +134,16 @@ pub fn gather_particles<V: Vector>(
         s.keys.extend_from_slice(&s.table_keys);
     }
     s.keys.par_sort();
-    s.order.resize(n, 0);
-    a.cell.resize(n, 0);
-    s.order
-        .par_iter_mut()
-        .zip(a.cell.par_iter_mut())
-        .zip(s.keys.par_iter())
-        .for_each(|((g, cell), k)| {
-            *g = k.2;
-            *cell = k.3;
-        });
-    let (order, starts) = (&s.order, &starts[..]);
-    gather(&mut a.entity, Entity::PLACEHOLDER, order, starts, |t, r| {
-        tables[t].0[r]
-    });
-    gather(&mut a.kind, ParticleKind::Fluid, order, starts, |t, r| {
-        tables[t].1[r]
-    });
-    gather(&mut a.position, V::zero(), order, starts, |t, r| {
-        tables[t].2[r].0
-    });
-    gather(&mut a.velocity, V::zero(), order, starts, |t, r| {
-        tables[t].3[r].0
-    });
-    gather(&mut a.pressure, 0.0, order, starts, |t, r| tables[t].4[r].0);
-    // The density is state under WCSPH (continuity equation); ISPH recomputes it.
-    gather(&mut a.density, 0.0, order, starts, |t, r| tables[t].5[r].0);
-    gather(&mut a.volume, 0.0, order, starts, |t, r| tables[t].6[r].0);
-    gather(&mut a.normal, V::zero(), order, starts, |t, r| {
-        tables[t].7.map_or(V::zero(), |normal| normal[r].0)
-    });
+    let keys = &s.keys;
+    permute(&mut a.entity, &mut s.entity, keys);
+    permute(&mut a.kind, &mut s.kind, keys);
+    permute(&mut a.position, &mut s.vector, keys);
+    permute(&mut a.velocity, &mut s.vector, keys);
+    permute(&mut a.normal, &mut s.vector, keys);
+    permute(&mut a.pressure, &mut s.scalar, keys);
+    permute(&mut a.volume, &mut s.scalar, keys);
+    permute(&mut a.density, &mut s.scalar, keys);
+    permute(&mut a.cell, &mut s.cell, keys);
     a.velocity_star.clear();
     a.velocity_star.par_extend(a.velocity.par_iter().copied());
     a.acceleration.clear();
