@@ -282,19 +282,23 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
         cell_range: &ranges,
         radius_m: radius,
     };
-    let list = CpuBackend.neighbour_list(&query);
+    let list = CpuBackend.neighbour_list(&query).expect("the search fits");
     // Built into a used list (as every step builds into the last one), longer and holding
     // other indices: the same list, so nothing of the old one survives.
     let mut reused = isph::sim_core::resources::NeighbourList::from_parts(
         vec![7; 2 * positions.len()],
         vec![u32::MAX; 2 * list.entries()],
     );
-    CpuBackend.neighbour_list_into(&query, &mut reused);
+    CpuBackend
+        .neighbour_list_into(&query, &mut reused)
+        .expect("the search fits");
     assert_eq!((&reused.start, reused.index()), (&list.start, list.index()));
     // And into a shorter one (the list grew since the last step).
     reused.start.truncate(3);
     reused.index_mut().truncate(5);
-    CpuBackend.neighbour_list_into(&query, &mut reused);
+    CpuBackend
+        .neighbour_list_into(&query, &mut reused)
+        .expect("the search fits");
     assert_eq!((&reused.start, reused.index()), (&list.start, list.index()));
     let image = |d: f64| d - d.round();
     let mut across = 0;

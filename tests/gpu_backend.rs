@@ -1575,15 +1575,17 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         backend.max_block_words = cap;
         let grid = &sim.world.resource::<GridIndex>();
         let wants: Vec<bool> = a.kind.iter().map(|k| k.is_fluid()).collect();
-        let built = backend.neighbour_list(&isph::gpu::NeighbourQuery {
-            positions: V::flatten(&a.position),
-            dim: V::DIM,
-            cell_of: &a.cell,
-            wants: &wants,
-            grid: &grid.grid,
-            cell_range: &grid.cell_range,
-            radius_m: params.kernel.support_m,
-        });
+        let built = backend
+            .neighbour_list(&isph::gpu::NeighbourQuery {
+                positions: V::flatten(&a.position),
+                dim: V::DIM,
+                cell_of: &a.cell,
+                wants: &wants,
+                grid: &grid.grid,
+                cell_range: &grid.cell_range,
+                radius_m: params.kernel.support_m,
+            })
+            .expect("the search fits");
         if round == 0 {
             // A backend that no device stage has read from yet keeps no list.
             assert_eq!(built.device_tag, 0);
@@ -2327,4 +2329,48 @@ fn a_failing_device_stage_stops_the_run_naming_the_stage() {
         assert_eq!(sim.steps(), 1);
         assert!(sim.step().is_err(), "a faulted simulation stays stopped");
     }
+}
+
+/// A device too small for the neighbour search's arrays (a context of its own, its binding
+/// limit lowered to 16 KiB, as a large case meets a real device's memory) stops the run at
+/// its first step with a fault that names the stage, the array and the limit, not a panic.
+/// The particles keep their starting state (the last good output), and the simulation stays
+/// stopped.
+#[test]
+fn a_device_too_small_for_the_neighbour_search_stops_the_run() {
+    use isph::gpu::WgpuBackend;
+    if device().is_none() {
+        return;
+    }
+    let mut ctx = GpuContext::open().expect("a context of its own");
+    ctx.limits.max_storage_buffer_binding_size = 16 << 10;
+    let backend = Backend(Box::new(WgpuBackend::new(Arc::new(ctx))));
+    let case = common::load_case("dam_break_2d.ron", &["backend=Gpu"]);
+    let mut sim = Simulation::with_backend(&case, backend);
+    let positions = |sim: &mut Simulation| -> Vec<DVec2> {
+        let mut q = sim.world.query::<&Position<DVec2>>();
+        q.iter(&sim.world).map(|p| p.0).collect()
+    };
+    let before = positions(&mut sim);
+    assert!(
+        8 * before.len() > 16 << 10,
+        "{} particles fit the binding",
+        before.len()
+    );
+    let fault = sim.step().expect_err("the search does not fit");
+    assert_eq!((fault.step, fault.stage), (1, "neighbour search"));
+    assert!(
+        fault
+            .message
+            .contains("neighbour search's cell-relative positions")
+            && fault
+                .message
+                .contains(&format!("{} bytes", 8 * before.len()))
+            && fault.message.contains("limit of 16384 bytes"),
+        "{}",
+        fault.message
+    );
+    assert_eq!(positions(&mut sim), before);
+    assert_eq!(sim.steps(), 0);
+    assert!(sim.step().is_err(), "a faulted simulation stays stopped");
 }

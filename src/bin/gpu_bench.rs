@@ -84,7 +84,9 @@ struct Row {
     host_bytes_per_particle: f64,
 }
 
-fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Row {
+/// One configuration's timed steps, printed as a row; `None` (with the fault printed) where
+/// a step stopped, as a count too large for the device's memory does.
+fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Option<Row> {
     let on_gpu = backend.device().is_some();
     let mut sim = Simulation::with_backend(case, backend);
     sim.initialize().expect("schedule");
@@ -93,15 +95,28 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     sim.world
         .resource_mut::<isph::systems::ppe_assembly::PpeDumpRequest>()
         .0 = Some(warmup.max(1) as u64);
+    let fluid_count = sim.particle_counts.fluid;
+    let stopped = |f: Fault| {
+        println!(
+            "{label:<16} fluid {fluid_count:>9}  stopped at step {} in {}: {}",
+            f.step, f.stage, f.message
+        );
+    };
     for _ in 0..warmup {
-        sim.step().expect("warm-up step");
+        if let Err(f) = sim.step() {
+            stopped(f);
+            return None;
+        }
     }
     let t0 = sim.world.resource::<StageTimers>().clone();
     let it0 = sim.world.resource::<SolverStats>().iterations_total;
     let wall = Instant::now();
     let mut detached_passes = 0;
     for _ in 0..steps {
-        sim.step().expect("step");
+        if let Err(f) = sim.step() {
+            stopped(f);
+            return None;
+        }
         detached_passes += sim
             .world
             .resource::<StepDiagnostics>()
@@ -206,10 +221,10 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         diagnostic_divergence_bytes(&sim);
         operator_comparison(&sim);
     }
-    Row {
+    Some(Row {
         device_bytes_per_particle: device_bytes / fluid,
         host_bytes_per_particle: peak_rss.max(host_bytes) / fluid,
-    }
+    })
 }
 
 /// The report's options: every value is checked before anything runs, and a bad one stops
@@ -313,6 +328,7 @@ fn main() {
     println!("CPU threads: {}", rayon::current_num_threads());
     let device_memory_gb: Option<f64> = args.device_memory_gb.or_else(nvidia_smi_memory_gb);
     let mut measured: Option<Row> = None;
+    let mut stopped = 0;
     for count in &args.particles {
         let n = if count == "max" {
             let (Some(row), Some(gb)) = (&measured, device_memory_gb) else {
@@ -341,12 +357,21 @@ fn main() {
                     },
                     _ => Backend(Box::new(CpuBackend)),
                 };
-                let row = run(&label, &c, b, warmup, steps);
+                let Some(row) = run(&label, &c, b, warmup, steps) else {
+                    stopped += 1;
+                    continue;
+                };
                 if backend == "gpu" && solver == "mgcg" && measured.is_none() {
                     measured = Some(row);
                 }
             }
         }
+    }
+    if stopped > 0 {
+        eprintln!(
+            "error: {stopped} configuration(s) stopped before their timed steps ended (above)"
+        );
+        std::process::exit(1);
     }
 }
 

@@ -1,7 +1,7 @@
 //! The CPU backend: rayon over fixed-size chunks. Every reduction sums fixed chunks in order,
 //! so results do not depend on how many threads run.
 
-use crate::{ComputeBackend, NeighbourQuery};
+use crate::{ComputeBackend, GpuError, NeighbourQuery};
 use rayon::prelude::*;
 use sim_core::linalg::CsrMatrix;
 use sim_core::resources::NeighbourList;
@@ -99,13 +99,17 @@ impl ComputeBackend for CpuBackend {
             .for_each(|(c, ys)| rows(c * (CHUNK / 4), ys));
     }
 
-    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList {
+    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> Result<NeighbourList, GpuError> {
         let mut out = NeighbourList::default();
-        self.neighbour_list_into(q, &mut out);
-        out
+        self.neighbour_list_into(q, &mut out)?;
+        Ok(out)
     }
 
-    fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
+    fn neighbour_list_into(
+        &self,
+        q: &NeighbourQuery<'_>,
+        out: &mut NeighbourList,
+    ) -> Result<(), GpuError> {
         let n = q.wants.len();
         let r2 = q.radius_m * q.radius_m;
         let chunk = 1024;
@@ -151,6 +155,7 @@ impl ComputeBackend for CpuBackend {
                 }
                 x.copy_from_slice(idx);
             });
+        Ok(())
     }
 }
 

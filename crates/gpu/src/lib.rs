@@ -56,14 +56,21 @@ pub trait ComputeBackend: Send + Sync {
     fn hadamard(&self, d: &[f64], x: &[f64], y: &mut [f64]);
     /// `y = A x`
     fn spmv(&self, a: &CsrMatrix, x: &[f64], y: &mut [f64]);
-    /// Neighbours within `q.radius_m` of every particle with `q.wants[i]`.
-    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList;
+    /// Neighbours within `q.radius_m` of every particle with `q.wants[i]`. A device backend
+    /// fails where the search's arrays do not fit the device (the CPU backend never fails).
+    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> Result<NeighbourList, GpuError>;
     /// As [`ComputeBackend::neighbour_list`], written into `out` (last step's list). The
     /// default frees `out` before the new list is built, so two lists are never alive at
-    /// once; the CPU backend also reuses its allocation.
-    fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
+    /// once; the CPU backend also reuses its allocation. After an error `out` is an empty
+    /// list: nothing half-built is left for a stage to read.
+    fn neighbour_list_into(
+        &self,
+        q: &NeighbourQuery<'_>,
+        out: &mut NeighbourList,
+    ) -> Result<(), GpuError> {
         *out = NeighbourList::default();
-        *out = self.neighbour_list(q);
+        *out = self.neighbour_list(q)?;
+        Ok(())
     }
     /// The kernel-sum density's pair sum of every particle (sum_j (1 - q_ij)^4 (1 + 4 q_ij),
     /// zero for boundary particles) computed by this backend, or `None` where the host

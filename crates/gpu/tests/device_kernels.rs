@@ -327,8 +327,8 @@ fn pairs_a_hair_from_the_radius_far_from_the_origin_are_classed_as_on_the_cpu() 
             cell_range: &ranges,
             radius_m: h,
         };
-        let cpu = CpuBackend.neighbour_list(&query);
-        let dev = gpu.neighbour_list(&query);
+        let cpu = CpuBackend.neighbour_list(&query).expect("the search fits");
+        let dev = gpu.neighbour_list(&query).expect("the search fits");
         // The CPU found the pairs placed inside, each from both ends (and those that chance
         // put together, mostly among the pairs at the end).
         let cpu_pairs = cpu.entries();
@@ -394,10 +394,10 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
             cell_range: &ranges,
             radius_m: h,
         };
-        let cpu = CpuBackend.neighbour_list(&query);
-        let dev = gpu.neighbour_list(&query);
+        let cpu = CpuBackend.neighbour_list(&query).expect("the search fits");
+        let dev = gpu.neighbour_list(&query).expect("the search fits");
         assert_eq!(dev.start.len(), n + 1);
-        let kept_arrays = across.neighbour_list(&query);
+        let kept_arrays = across.neighbour_list(&query).expect("the search fits");
         assert_eq!(
             (&kept_arrays.start, kept_arrays.index()),
             (&dev.start, dev.index()),
@@ -406,7 +406,7 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         // Filled in blocks of at most 3,000 indices: the same list.
         let mut split = WgpuBackend::new(gpu.context().clone());
         split.max_block_words = Some(3000);
-        let blocks = split.neighbour_list(&query);
+        let blocks = split.neighbour_list(&query).expect("the search fits");
         assert_eq!(blocks.start, dev.start);
         assert_eq!(blocks.index(), dev.index());
         // Read back into a used list (as every step builds into the last one), longer and
@@ -416,7 +416,9 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
                 vec![7; starts],
                 vec![u32::MAX; indices],
             );
-            split.neighbour_list_into(&query, &mut reused);
+            split
+                .neighbour_list_into(&query, &mut reused)
+                .expect("the search fits");
             assert_eq!((&reused.start, reused.index()), (&dev.start, dev.index()));
         }
         // A backend whose builds a device stage reads (`resident_list` asks, as the
@@ -427,7 +429,7 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         // (Byte counts are checked only from below: other tests share the device.)
         let kept = WgpuBackend::new(gpu.context().clone());
         kept.resident_list(&dev);
-        let first = kept.neighbour_list(&query);
+        let first = kept.neighbour_list(&query).expect("the search fits");
         assert!(
             !first.index_on_host(),
             "the index was read back at the build"
@@ -439,14 +441,14 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
             wants: &other_wants,
             ..query
         };
-        let second = kept.neighbour_list(&other);
+        let second = kept.neighbour_list(&other).expect("the search fits");
         assert!(!second.index_on_host() && !first.index_on_host());
         assert_eq!(
             first.index(),
             dev.index(),
             "the first list, read after the second build"
         );
-        let second_cpu = CpuBackend.neighbour_list(&other);
+        let second_cpu = CpuBackend.neighbour_list(&other).expect("the search fits");
         let before = gpu.context().transferred();
         let copy = second.clone();
         let index_bytes = 4 * second.entries() as u64;
@@ -456,12 +458,13 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
         assert_eq!(copy.entries(), second_cpu.entries());
         assert_eq!(copy, second);
         // A list built into again drops its deferred index unread.
-        let mut again = kept.neighbour_list(&other);
-        kept.neighbour_list_into(&query, &mut again);
+        let mut again = kept.neighbour_list(&other).expect("the search fits");
+        kept.neighbour_list_into(&query, &mut again)
+            .expect("the search fits");
         assert!(!again.index_on_host());
         assert_eq!((&again.start, again.index()), (&dev.start, dev.index()));
         // A list changed in place is fetched first, and no longer claims a device copy.
-        let mut changed = kept.neighbour_list(&query);
+        let mut changed = kept.neighbour_list(&query).expect("the search fits");
         assert!(changed.device_tag != 0 && !changed.index_on_host());
         assert_eq!(changed.index_mut().as_slice(), dev.index());
         assert_eq!(changed.device_tag, 0);
@@ -505,6 +508,83 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
     }
 }
 
+/// A device too small for the search's arrays (a context of its own, its binding limit
+/// lowered to 8 KiB) gives an error naming the array and the limit, not a panic. The list it
+/// was to be built into is left empty, and the search keeps nothing on the device. Then a
+/// search that fits, on the same backend, is the unrestricted device's list (nothing of the
+/// failed build is left), filled in blocks of the lowered binding and kept for the stages.
+#[test]
+fn a_search_too_large_for_the_device_is_an_error_that_leaves_nothing_behind() {
+    use gpu::device::{GpuContext, GpuError};
+    use sim_core::resources::NeighbourList;
+    let Some(gpu) = device() else { return };
+    let mut ctx = GpuContext::open().expect("a context of its own");
+    let limit = 8192;
+    ctx.limits.max_storage_buffer_binding_size = limit;
+    assert_eq!(ctx.max_binding_bytes(), limit);
+    let small = WgpuBackend::new(std::sync::Arc::new(ctx));
+    small.keep_neighbour_lists();
+    let mut rng = Rng(17);
+    let h = 0.1;
+    let grid = CellGrid::new(2, &[0.0, 0.0], &[1.0, 1.0], h);
+    let search = |pos: &[f64], cells: &[u32], ranges: &[(u32, u32)], wants: &[bool]| {
+        let query = NeighbourQuery {
+            positions: pos,
+            dim: 2,
+            cell_of: cells,
+            wants,
+            grid: &grid,
+            cell_range: ranges,
+            radius_m: h,
+        };
+        let want = gpu.neighbour_list(&query).expect("the shared device fits");
+        let mut list = NeighbourList::from_parts(vec![7; 9], vec![3; 20]);
+        let got = small.neighbour_list_into(&query, &mut list);
+        (got, list, want)
+    };
+    // 500 particles fit every input; their list, about 7,800 indices, goes in blocks of at
+    // most 2,048. The backend keeps it and its inputs on the device.
+    let n = 500;
+    let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, [1.0, 1.0, 0.0]);
+    let fits = |list: &NeighbourList, want: &NeighbourList| {
+        assert!(want.entries() > 2 * 2048, "{} indices", want.entries());
+        assert_eq!((&list.start, list.index()), (&want.start, want.index()));
+        assert!(small.resident_list(list).is_some());
+        assert!(small.device_bytes() > 4 * want.entries());
+    };
+    let (got, list, want) = search(&pos, &cells, &ranges, &vec![true; n]);
+    got.expect("500 particles fit");
+    fits(&list, &want);
+    // 2,000 particles: 16,000 bytes of f32 coordinates, over the limit.
+    let big = 2000;
+    let (big_pos, big_cells, big_ranges) = sorted_particles(&mut rng, &grid, big, [1.0, 1.0, 0.0]);
+    let (got, failed, _) = search(&big_pos, &big_cells, &big_ranges, &vec![true; big]);
+    match got {
+        Err(GpuError::TooLarge {
+            what,
+            bytes,
+            limit: l,
+        }) => {
+            assert!(what.contains("neighbour search"), "{what}");
+            assert_eq!((bytes, l), (8 * big as u64, limit));
+        }
+        other => panic!("2,000 particles under an 8 KiB binding: {other:?}"),
+    }
+    assert!(
+        failed.start.is_empty() && failed.entries() == 0,
+        "{failed:?}"
+    );
+    assert_eq!(
+        small.device_bytes(),
+        0,
+        "the failed search kept device arrays"
+    );
+    // The 500 again, after the failure: the same list, kept again.
+    let (got, list, want) = search(&pos, &cells, &ranges, &vec![true; n]);
+    got.expect("500 particles fit after the failure");
+    fits(&list, &want);
+}
+
 /// The pair stages' random particles: 5,000 in 2D periodic in x with the grid 100 m from
 /// the origin, and 8,000 in 3D; cell-sorted, with their neighbour lists within `h`, and
 /// every fifth a wall.
@@ -534,15 +614,17 @@ fn pair_stage_cases(
         .into_iter()
         .map(|(grid, n, size)| {
             let (pos, cells, ranges) = sorted_particles(rng, &grid, n, size);
-            let list = CpuBackend.neighbour_list(&NeighbourQuery {
-                positions: &pos,
-                dim: grid.dim,
-                cell_of: &cells,
-                wants: &vec![true; n],
-                grid: &grid,
-                cell_range: &ranges,
-                radius_m: h,
-            });
+            let list = CpuBackend
+                .neighbour_list(&NeighbourQuery {
+                    positions: &pos,
+                    dim: grid.dim,
+                    cell_of: &cells,
+                    wants: &vec![true; n],
+                    grid: &grid,
+                    cell_range: &ranges,
+                    radius_m: h,
+                })
+                .expect("the search fits");
             let kind = (0..n)
                 .map(|i| {
                     if i % 5 == 2 {
@@ -696,15 +778,17 @@ fn velocity_divergence_and_detached_fluid_match_the_cpu() {
         assert_eq!(sorted, pos);
         let wants: Vec<bool> = kind.iter().map(|k| k.is_fluid()).collect();
         let radius = if dim == 2 { 0.022 } else { 0.028 };
-        let sparse = CpuBackend.neighbour_list(&NeighbourQuery {
-            positions: &pos,
-            dim,
-            cell_of: &cells,
-            wants: &wants,
-            grid: &grid,
-            cell_range: &ranges,
-            radius_m: radius,
-        });
+        let sparse = CpuBackend
+            .neighbour_list(&NeighbourQuery {
+                positions: &pos,
+                dim,
+                cell_of: &cells,
+                wants: &wants,
+                grid: &grid,
+                cell_range: &ranges,
+                radius_m: radius,
+            })
+            .expect("the search fits");
         let surface: Vec<bool> = (0..n).map(|i| wants[i] && rng.next() < 0.02).collect();
         let mut reached: Vec<bool> = surface.clone();
         let mut queue: VecDeque<usize> = (0..n).filter(|&i| reached[i]).collect();

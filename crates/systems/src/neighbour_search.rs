@@ -206,13 +206,18 @@ pub fn update_cells<V: Vector>(
     timers.ecs_sync_s += elapsed;
 }
 
-/// Neighbour list of the fluid particles (all kinds of neighbour), through the backend.
+/// Neighbour list of the fluid particles (all kinds of neighbour), through the backend. A
+/// device that cannot hold the search's arrays stops the run with a fault naming the array
+/// and the limit; the particles keep the last good step.
+#[allow(clippy::too_many_arguments)]
 pub fn build_neighbour_list<V: Vector>(
     arrays: Res<ParticleArrays<V>>,
     grid_index: Res<GridIndex>,
     params: Res<SimParams<V>>,
     backend: Res<Backend>,
+    clock: Res<SimClock>,
     mut list: ResMut<NeighbourList>,
+    mut fault: ResMut<RunFault>,
     mut timers: ResMut<StageTimers>,
 ) {
     let start = Instant::now();
@@ -226,6 +231,14 @@ pub fn build_neighbour_list<V: Vector>(
         cell_range: &grid_index.cell_range,
         radius_m: params.kernel.support_m,
     };
-    backend.neighbour_list_into(&query, &mut list);
+    if let Err(e) = backend.neighbour_list_into(&query, &mut list) {
+        crate::fault::report_device(
+            &mut fault,
+            &clock,
+            "neighbour search",
+            "neighbour search",
+            &e,
+        );
+    }
     timers.add(Stage::NeighbourSearch, start);
 }

@@ -71,14 +71,14 @@ struct SearchArrays {
 impl Default for SearchArrays {
     fn default() -> Self {
         Self {
-            positions: DeviceArray::new("positions"),
-            cells: DeviceArray::new("cells"),
-            wants: DeviceArray::new("wants"),
-            ranges: DeviceArray::new("cell ranges"),
-            grid: DeviceArray::new("grid"),
+            positions: DeviceArray::new("neighbour search's cell-relative positions"),
+            cells: DeviceArray::new("neighbour search's cell of each particle"),
+            wants: DeviceArray::new("neighbour search's particles that want a list"),
+            ranges: DeviceArray::new("neighbour search's cell ranges"),
+            grid: DeviceArray::new("neighbour search's grid"),
             counts: DeviceArray::new("neighbour counts"),
             group_sums: DeviceArray::new("neighbour counts per workgroup"),
-            unused: DeviceArray::new("unused"),
+            unused: DeviceArray::new("neighbour search's stand-in"),
             relative_m: Vec::new(),
             wants_bits: Vec::new(),
             ranges_host: Vec::new(),
@@ -585,15 +585,41 @@ impl ComputeBackend for WgpuBackend {
         self.read_f64(&ty, y);
     }
 
-    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> NeighbourList {
+    fn neighbour_list(&self, q: &NeighbourQuery<'_>) -> Result<NeighbourList, GpuError> {
         let mut out = NeighbourList::default();
-        self.neighbour_list_into(q, &mut out);
-        out
+        self.neighbour_list_into(q, &mut out)?;
+        Ok(out)
     }
 
     /// The count and fill passes on the device; the counts and the list are read back into
-    /// `out`'s arrays (last step's, so no step allocates the list afresh).
-    fn neighbour_list_into(&self, q: &NeighbourQuery<'_>, out: &mut NeighbourList) {
+    /// `out`'s arrays (last step's, so no step allocates the list afresh). Where an array
+    /// does not fit the device, `out` is left an empty list and the search's device arrays
+    /// are freed (the run stops with the error: it is not retried).
+    fn neighbour_list_into(
+        &self,
+        q: &NeighbourQuery<'_>,
+        out: &mut NeighbourList,
+    ) -> Result<(), GpuError> {
+        let built = self.search_on_device(q, out);
+        if built.is_err() {
+            let (start, index) = out.rebuild_parts();
+            start.clear();
+            index.clear();
+            *lock(&self.resident_list) = DeviceList::default();
+            *lock(&self.search_arrays) = SearchArrays::default();
+        }
+        built
+    }
+}
+
+impl WgpuBackend {
+    /// [`ComputeBackend::neighbour_list_into`]'s passes; an error leaves `out` and the
+    /// device arrays part-written.
+    fn search_on_device(
+        &self,
+        q: &NeighbourQuery<'_>,
+        out: &mut NeighbourList,
+    ) -> Result<(), GpuError> {
         let NeighbourQuery {
             positions,
             dim,
@@ -632,7 +658,6 @@ impl ComputeBackend for WgpuBackend {
             wants_bits,
             ranges_host,
         } = &mut *search;
-        let fits = "the neighbour search's inputs fit the device";
         relative_m.resize(positions.len(), 0.0);
         relative_m
             .par_iter_mut()
@@ -644,18 +669,18 @@ impl ComputeBackend for WgpuBackend {
                 let c = [lin % dx, (lin / dx) % dy, lin / (dx * dy)][k];
                 *r = (x - grid.origin_m[k] - c as f64 * cell_m) as f32;
             });
-        tp.upload(ctx, relative_m).expect(fits);
-        tcell.upload(ctx, cell_of).expect(fits);
+        tp.upload(ctx, relative_m)?;
+        tcell.upload(ctx, cell_of)?;
         // One bit per particle: the kernel tests bit i.
         wants_bits.clear();
         super::pack_bits(wants_bits, n, |i| wants[i]);
-        tw.upload(ctx, wants_bits).expect(fits);
+        tw.upload(ctx, wants_bits)?;
         ranges_host.resize(2 * cell_range.len(), 0);
         ranges_host
             .par_chunks_mut(2)
             .zip(cell_range.par_iter())
             .for_each(|(r, &(a, b))| (r[0], r[1]) = (a, b));
-        tr.upload(ctx, ranges_host).expect(fits);
+        tr.upload(ctx, ranges_host)?;
         let per = grid.periodic;
         let g: [u32; 10] = [
             grid.dims[0] as u32,
@@ -669,14 +694,14 @@ impl ComputeBackend for WgpuBackend {
             (per.period_m[2] as f32).to_bits(),
             (cell_m as f32).to_bits(),
         ];
-        tg.upload(ctx, &g).expect(fits);
+        tg.upload(ctx, &g)?;
         // Every count is written by the count pass (and every workgroup's sum by the first
         // prefix pass below): neither is zeroed, and nothing crosses the link for them.
-        counts.reserve(ctx, n).expect(fits);
+        counts.reserve(ctx, n)?;
         let r2 = (radius_m * radius_m) as f32;
         let prm = Params::n(n).with_b(dim as u32).with_f0(r2);
         // Count pass: the start buffer is unused, a one-word stand-in is bound.
-        unused.reserve(ctx, 1).expect(fits);
+        unused.reserve(ctx, 1)?;
         let (l, _u) = Launch::over(
             ctx,
             "neighbours",
@@ -697,12 +722,9 @@ impl ComputeBackend for WgpuBackend {
         let mut resident = lock(&self.resident_list);
         // Its starts are overwritten here: it is no longer the copy of the list it was.
         resident.tag = 0;
-        resident
-            .nstart
-            .reserve(ctx, n + 1)
-            .expect("neighbour starts fit the device");
+        resident.nstart.reserve(ctx, n + 1)?;
         let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
-        group_sums.reserve(ctx, groups).expect(fits);
+        group_sums.reserve(ctx, groups)?;
         let sum_views = [counts.view(), group_sums.view(), resident.nstart.view()];
         let (p1, _u1) = Launch::over(ctx, "prefix_sum", Params::n(n), &sum_views, n);
         let (p2, _u2) = Launch::groups(ctx, "scan", Params::n(groups), &[group_sums.view()], 1);
@@ -710,8 +732,7 @@ impl ComputeBackend for WgpuBackend {
         self.run(&[l, p1, p2, p3]);
         let (start, index) = out.rebuild_parts();
         start.resize(n + 1, 0);
-        ctx.read_words_into(resident.nstart.buffer(), &mut start[..])
-            .expect("device readback");
+        ctx.read_words_into(resident.nstart.buffer(), &mut start[..])?;
         let total = start[n] as usize;
         // Fill in particle blocks whose lists fit one binding (a 30 M-particle 3D list is
         // about 9 GB; Vulkan binds at most 4 GiB), into the device list that stays resident
@@ -721,9 +742,7 @@ impl ComputeBackend for WgpuBackend {
             .unwrap_or(usize::MAX)
             .min((ctx.max_binding_bytes() / 4) as usize)
             .max(1);
-        resident
-            .plan(ctx, start, cap)
-            .expect("neighbour list fits the device");
+        resident.plan(ctx, start, cap)?;
         let keep = self.keep_list.load(Ordering::Relaxed);
         if keep {
             index.clear();
@@ -757,8 +776,7 @@ impl ComputeBackend for WgpuBackend {
             self.run(&[l]);
             if !keep {
                 let first = start[b.i0] as usize;
-                ctx.read_words_into(b.nindex.buffer(), &mut index[first..first + words])
-                    .expect("device readback");
+                ctx.read_words_into(b.nindex.buffer(), &mut index[first..first + words])?;
             }
         }
         if !keep {
@@ -766,7 +784,7 @@ impl ComputeBackend for WgpuBackend {
             // the search's inputs), and the index was read back above.
             *resident = DeviceList::default();
             *search = SearchArrays::default();
-            return;
+            return Ok(());
         }
         // The device stages read the list here; the index comes to the host only when a
         // host reader asks for it (`NeighbourList::index`).
@@ -782,5 +800,6 @@ impl ComputeBackend for WgpuBackend {
         });
         *lock(&self.deferred) = Arc::downgrade(&slot);
         out.defer_index(Box::new(DeferredHandle(slot)));
+        Ok(())
     }
 }
