@@ -252,3 +252,136 @@ fn the_gather_puts_every_component_in_its_sorted_place() {
     schedule.run(&mut world);
     check(&mut world, "after more spawns");
 }
+
+/// Marks one wall particle's position changed every step without changing it: the gather of
+/// a run with it copies the components every step, as it did before it read the arrays.
+fn touch_a_wall(mut q: Query<(&ParticleKind, &mut Position<DVec2>)>) {
+    if let Some((_, mut x)) = q.iter_mut().find(|(k, _)| !k.is_fluid()) {
+        x.set_changed();
+    }
+}
+
+/// A user's force system that writes a component the scatter does not (a wall's volume)
+/// in the middle of step 5.
+fn shrink_a_wall_in_step_5(mut q: Query<(&ParticleKind, &mut Volume)>, clock: Res<SimClock>) {
+    if clock.step + 1 == 5 {
+        if let Some((_, mut v)) = q.iter_mut().find(|(k, _)| !k.is_fluid()) {
+            v.0 *= 0.9;
+        }
+    }
+}
+
+/// Equal arrays, or the first place where they differ.
+fn same<T: PartialEq + std::fmt::Debug>(at: &str, what: &str, a: &[T], b: &[T]) {
+    assert_eq!(a.len(), b.len(), "{at}: {what}' lengths");
+    if let Some(i) = (0..a.len()).find(|&i| a[i] != b[i]) {
+        panic!("{at}: {what} differ at {i}: {:?} against {:?}", a[i], b[i]);
+    }
+}
+
+fn first_of(sim: &mut Simulation, fluid: bool) -> Entity {
+    let mut q = sim.world.query::<(Entity, &ParticleKind)>();
+    let mut all: Vec<Entity> = q
+        .iter(&sim.world)
+        .filter(|(_, k)| k.is_fluid() == fluid)
+        .map(|(e, _)| e)
+        .collect();
+    all.sort();
+    all[all.len() / 2]
+}
+
+/// After the first step the scatter has written the arrays' values to the components, and a
+/// gather finds them already in the arrays: it permutes the arrays from last step's order
+/// instead of copying the components out of the ECS tables. Every way a user changes the
+/// particles makes it copy them again: a fluid particle's velocity or a wall's position
+/// written between steps, a wall's normal removed, a despawn with a spawn (the same count),
+/// and a component the scatter does not write (a wall's volume) written by a system in the
+/// middle of a step. In each, every step's arrays are bit for bit those of the same run
+/// whose gather copies the components every step.
+#[test]
+fn a_gather_from_the_arrays_is_the_copy_from_the_components() {
+    use isph::systems::neighbour_search::GatherCounts;
+    type V = DVec2;
+    let case = common::load_case("dam_break_2d.ron", &["spacing_m=0.00584"]);
+    type Change = fn(&mut Simulation);
+    let nothing: Change = |_| {};
+    let fluid_velocity: Change = |sim| {
+        let e = first_of(sim, true);
+        sim.world.get_mut::<Velocity<V>>(e).expect("fluid").0 += V::new(0.01, 0.0);
+    };
+    let wall_position: Change = |sim| {
+        let e = first_of(sim, false);
+        sim.world.get_mut::<Position<V>>(e).expect("wall").0 += V::new(0.0, -1e-4);
+    };
+    let wall_normal: Change = |sim| {
+        let e = first_of(sim, false);
+        assert!(sim.world.entity_mut(e).take::<WallNormal<V>>().is_some());
+    };
+    let respawn: Change = |sim| {
+        let e = first_of(sim, true);
+        let x = sim.world.get::<Position<V>>(e).expect("fluid").0;
+        sim.world.despawn(e);
+        sim.world.spawn((
+            ParticleKind::Fluid,
+            Position(x + V::new(1e-4, 0.0)),
+            Velocity(V::ZERO),
+            Pressure(0.0),
+            Density(1000.0),
+            Volume(0.00584 * 0.00584),
+            FreeSurface(false),
+        ));
+    };
+    let cases: [(&str, Change, bool); 6] = [
+        ("nothing", nothing, false),
+        ("a fluid particle's velocity", fluid_velocity, false),
+        ("a wall's position", wall_position, false),
+        ("a wall's normal removed", wall_normal, false),
+        ("a despawn and a spawn", respawn, false),
+        ("a wall's volume in step 5", nothing, true),
+    ];
+    let steps = 10;
+    for (label, change, in_step) in cases {
+        let mut fast = Simulation::new(&case);
+        let mut copies = Simulation::new(&case);
+        copies.add_kinematic_system(touch_a_wall);
+        if in_step {
+            fast.add_force_system(shrink_a_wall_in_step_5);
+            copies.add_force_system(shrink_a_wall_in_step_5);
+        }
+        for step in 1..=steps {
+            if step == 5 {
+                change(&mut fast);
+                change(&mut copies);
+            }
+            fast.step().expect("a good step");
+            copies.step().expect("a good step");
+            let (a, b) = (fast.arrays::<V>(), copies.arrays::<V>());
+            let at = format!("{label}, step {step}");
+            same(&at, "order", &a.entity, &b.entity);
+            same(&at, "kinds", &a.kind, &b.kind);
+            same(&at, "positions", &a.position, &b.position);
+            same(&at, "velocities", &a.velocity, &b.velocity);
+            same(&at, "pressures", &a.pressure, &b.pressure);
+            same(&at, "densities", &a.density, &b.density);
+            same(&at, "volumes", &a.volume, &b.volume);
+            same(&at, "normals", &a.normal, &b.normal);
+        }
+        let changed = label != "nothing";
+        // The first gather copies; so does the one after each change (the change in step 5
+        // is copied by step 6's gather).
+        let want_copies = 1 + changed as u64;
+        assert_eq!(
+            *fast.world.resource::<GatherCounts>(),
+            GatherCounts {
+                from_components: want_copies,
+                from_arrays: steps - want_copies,
+            },
+            "{label}"
+        );
+        assert_eq!(
+            copies.world.resource::<GatherCounts>().from_components,
+            steps,
+            "{label}: the reference run copies every step"
+        );
+    }
+}

@@ -206,6 +206,12 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
             1e3 * (t1.seconds[s as usize] - t0.seconds[s as usize]) / steps as f64
         );
     }
+    // Of the stages' time, the copies between the ECS components and the arrays (the
+    // gather, the cells' update and the scatter).
+    print!(
+        " | ECS sync {:.1}ms",
+        1e3 * (t1.ecs_sync_s - t0.ecs_sync_s) / steps as f64
+    );
     println!("  (wall {wall_s:.1} s, {steps} steps)");
     if on_gpu {
         print!("  host link, B per particle-step to device / to host:");

@@ -7,20 +7,35 @@ use rayon::prelude::*;
 use sim_core::prelude::*;
 use std::time::Instant;
 
+/// The gathered components, with their change ticks (read to tell whether anything but the
+/// scatter wrote them since the last gather).
 type ParticleQuery<'w, 's, V> = Query<
     'w,
     's,
     (
         Entity,
-        &'static ParticleKind,
-        &'static Position<V>,
-        &'static Velocity<V>,
-        &'static Pressure,
-        &'static Density,
-        &'static Volume,
-        Option<&'static WallNormal<V>>,
+        Ref<'static, ParticleKind>,
+        Ref<'static, Position<V>>,
+        Ref<'static, Velocity<V>>,
+        Ref<'static, Pressure>,
+        Ref<'static, Density>,
+        Ref<'static, Volume>,
+        Option<Ref<'static, WallNormal<V>>>,
     ),
 >;
+
+/// The change tick of the last scatter of the arrays to the components
+/// ([`crate::output::scatter_particles`]): its writes hold the arrays' own values, so the
+/// next gather need not read them back.
+#[derive(Resource, Default, Clone, Copy, Debug)]
+pub struct ScatterTick(pub Option<bevy_ecs::change_detection::Tick>);
+
+/// How many gathers copied the components and how many found them already in the arrays.
+#[derive(Resource, Default, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GatherCounts {
+    pub from_components: u64,
+    pub from_arrays: u64,
+}
 
 /// The gather's per-step buffers, kept between steps: the sort keys (this step's in the ECS
 /// tables' order, and last step's sorted ones) and one spare array of each component type.
@@ -60,11 +75,22 @@ fn copy_in<T: Send + Sync, U: Send>(dst: &mut [U], src: &[T], f: impl Fn(&T) -> 
 /// ECS -> packed arrays, renumbered along the Z-order curve of the cells (research item B of
 /// the source report: space-filling-curve renumbering for memory locality).
 ///
-/// The components are copied table by table (bevy's contiguous access: each table's
-/// components as slices) into last step's arrays, then each array is permuted into Morton
-/// order, both on all threads. No step faults in fresh pages.
+/// Where no component was written since the last gather but by the scatter (which wrote the
+/// arrays' own values back), no particle was spawned or despawned and no wall lost its
+/// normal, the arrays already hold the components, in last step's curve order: only the
+/// new keys are formed, and each array is permuted from that nearly sorted order, a nearly
+/// sequential pass. Otherwise (the first step, a kinematic system moving walls, a user's
+/// write, spawns) the components are copied table by table (bevy's contiguous access:
+/// each table's components as slices) into last step's arrays, then each array is permuted
+/// into Morton order. Both paths give the same arrays, on all threads, and no step faults
+/// in fresh pages.
+#[allow(clippy::too_many_arguments)]
 pub fn gather_particles<V: Vector>(
     particles: ParticleQuery<V>,
+    mut normals_removed: RemovedComponents<WallNormal<V>>,
+    scatter: Res<ScatterTick>,
+    ticks: bevy_ecs::system::SystemChangeTick,
+    mut counts: ResMut<GatherCounts>,
     mut grid_index: ResMut<GridIndex>,
     mut arrays: ResMut<ParticleArrays<V>>,
     mut scratch: Local<GatherScratch<V>>,
@@ -79,6 +105,51 @@ pub fn gather_particles<V: Vector>(
         .expect("the particle components are table components (dense queries)")
         .collect();
     let n: usize = tables.iter().map(|t| t.0.len()).sum();
+    // Every removal is read (and so cleared) whichever path is taken.
+    let normal_removed = normals_removed.read().count() > 0;
+    let (last_run, this_run) = (ticks.last_run(), ticks.this_run());
+    let written_since = |changed: &[bevy_ecs::change_detection::Tick]| {
+        changed
+            .par_iter()
+            .any(|t| t.is_newer_than(last_run, this_run) && Some(*t) != scatter.0)
+    };
+    let in_arrays = n > 0
+        && n == a.entity.len()
+        && scatter.0.is_some()
+        && !normal_removed
+        && tables.iter().all(|(_, kind, x, u, p, rho, vol, normal)| {
+            !(written_since(kind.changed_ticks_slice())
+                || written_since(x.changed_ticks_slice())
+                || written_since(u.changed_ticks_slice())
+                || written_since(p.changed_ticks_slice())
+                || written_since(rho.changed_ticks_slice())
+                || written_since(vol.changed_ticks_slice())
+                || normal
+                    .as_ref()
+                    .is_some_and(|m| written_since(m.changed_ticks_slice())))
+        });
+    if in_arrays {
+        // (morton code, entity bits, index in last step's order): the same unique keys as
+        // the copy's below, so the same order.
+        s.keys.resize(n, (0, 0, 0));
+        s.keys
+            .par_iter_mut()
+            .zip(a.cell.par_iter_mut())
+            .zip(a.position.par_iter().zip(a.entity.par_iter()))
+            .enumerate()
+            .for_each(|(i, ((key, cell), (x, e)))| {
+                let c = grid.cell_of(*x);
+                *key = (grid.morton(c), e.to_bits(), i as u32);
+                *cell = grid.linear(c) as u32;
+            });
+        s.keys.par_sort();
+        finish_gather(a, s, &mut grid_index, n);
+        counts.from_arrays += 1;
+        let elapsed = start.elapsed().as_secs_f64();
+        timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
+        timers.ecs_sync_s += elapsed;
+        return;
+    }
     // Only growth past last step's length is filled here; every entry is written below.
     s.table_keys.resize(n, (0, 0, 0));
     a.entity.resize(n, Entity::PLACEHOLDER);
@@ -92,6 +163,14 @@ pub fn gather_particles<V: Vector>(
     a.density.resize(n, 0.0);
     let mut first = 0;
     for (entity, kind, pos, vel, p, rho, vol, normal) in tables {
+        let (kind, pos, vel, p) = (
+            kind.into_inner(),
+            pos.into_inner(),
+            vel.into_inner(),
+            p.into_inner(),
+        );
+        let (rho, vol) = (rho.into_inner(), vol.into_inner());
+        let normal = normal.map(|m| m.into_inner());
         let r = first..first + entity.len();
         // (morton code, entity bits, query order) is unique, so the order is the same on
         // any number of threads.
@@ -134,6 +213,21 @@ pub fn gather_particles<V: Vector>(
         s.keys.extend_from_slice(&s.table_keys);
     }
     s.keys.par_sort();
+    finish_gather(a, s, &mut grid_index, n);
+    counts.from_components += 1;
+    let elapsed = start.elapsed().as_secs_f64();
+    timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
+    timers.ecs_sync_s += elapsed;
+}
+
+/// Both gathers' end: every array permuted into the sorted keys' order (`keys[r].2` is each
+/// particle's place before), the step's fresh fields, and the cells' ranges.
+fn finish_gather<V: Vector>(
+    a: &mut ParticleArrays<V>,
+    s: &mut GatherScratch<V>,
+    grid_index: &mut GridIndex,
+    n: usize,
+) {
     let keys = &s.keys;
     permute(&mut a.entity, &mut s.entity, keys);
     permute(&mut a.kind, &mut s.kind, keys);
@@ -150,9 +244,6 @@ pub fn gather_particles<V: Vector>(
     a.acceleration.resize(n, V::zero());
     a.free_surface.resize(n, false);
     index_cell_ranges(&mut grid_index.cell_range, &a.cell);
-    let elapsed = start.elapsed().as_secs_f64();
-    timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
-    timers.ecs_sync_s += elapsed;
 }
 
 /// Cell ranges of particles sorted by cell: the particles of a cell are one contiguous run.

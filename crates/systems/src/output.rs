@@ -1,6 +1,7 @@
 //! Stage 7, output: advance the clock, sample the probes, and scatter the packed arrays back to
 //! the particle components (the ECS state between steps).
 
+use crate::neighbour_search::ScatterTick;
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
 use sim_core::prelude::*;
@@ -155,9 +156,14 @@ type ScatterQuery<'w, 's, V> = Query<
 /// place in the arrays through `slot` (the arrays' index by entity index, rebuilt each
 /// step and kept), where a lookup of each entity's table row was one thread's work
 /// (about 90 ms per step at 1 M particles).
+///
+/// Its change tick is recorded ([`ScatterTick`]): what it marked changed holds the arrays'
+/// values, so the next gather reads nothing back from components only it wrote.
 pub fn scatter_particles<V: Vector>(
     arrays: Res<ParticleArrays<V>>,
     mut particles: ScatterQuery<V>,
+    ticks: bevy_ecs::system::SystemChangeTick,
+    mut scatter_tick: ResMut<ScatterTick>,
     mut slot: Local<Vec<AtomicU32>>,
     mut timers: ResMut<StageTimers>,
 ) {
@@ -213,6 +219,7 @@ pub fn scatter_particles<V: Vector>(
             fs.mark_all_as_changed();
         }
     }
+    scatter_tick.0 = Some(ticks.this_run());
     let elapsed = start.elapsed().as_secs_f64();
     timers.seconds[Stage::Output as usize] += elapsed;
     timers.ecs_sync_s += elapsed;
