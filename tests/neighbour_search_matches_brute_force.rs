@@ -253,11 +253,10 @@ fn the_gather_puts_every_component_in_its_sorted_place() {
     check(&mut world, "after more spawns");
 }
 
-/// Marks one wall particle's position changed every step without changing it: the gather of
-/// a run with it copies the components every step, as it did before it read the arrays.
-fn touch_a_wall(mut q: Query<(&ParticleKind, &mut Position<DVec2>)>) {
+/// A kinematic system that moves one wall particle a little every step.
+fn move_a_wall(mut q: Query<(&ParticleKind, &mut Position<DVec2>)>) {
     if let Some((_, mut x)) = q.iter_mut().find(|(k, _)| !k.is_fluid()) {
-        x.set_changed();
+        x.0.y -= 1e-5;
     }
 }
 
@@ -279,6 +278,19 @@ fn same<T: PartialEq + std::fmt::Debug>(at: &str, what: &str, a: &[T], b: &[T]) 
     }
 }
 
+/// A user's force system that moves a wall particle without a normal (one that shares the
+/// fluid's ECS table) in the middle of step 5.
+fn move_the_wall_without_a_normal_in_step_5(
+    mut q: Query<(&ParticleKind, &mut Position<DVec2>), Without<WallNormal<DVec2>>>,
+    clock: Res<SimClock>,
+) {
+    if clock.step + 1 == 5 {
+        if let Some((_, mut x)) = q.iter_mut().find(|(k, _)| !k.is_fluid()) {
+            x.0.y -= 1e-4;
+        }
+    }
+}
+
 fn first_of(sim: &mut Simulation, fluid: bool) -> Entity {
     let mut q = sim.world.query::<(Entity, &ParticleKind)>();
     let mut all: Vec<Entity> = q
@@ -292,12 +304,14 @@ fn first_of(sim: &mut Simulation, fluid: bool) -> Entity {
 
 /// After the first step the scatter has written the arrays' values to the components, and a
 /// gather finds them already in the arrays: it permutes the arrays from last step's order
-/// instead of copying the components out of the ECS tables. Every way a user changes the
-/// particles makes it copy them again: a fluid particle's velocity or a wall's position
-/// written between steps, a wall's normal removed, a despawn with a spawn (the same count),
-/// and a component the scatter does not write (a wall's volume) written by a system in the
-/// middle of a step. In each, every step's arrays are bit for bit those of the same run
-/// whose gather copies the components every step.
+/// instead of copying the components out of the ECS tables. The particles a user wrote
+/// since are copied into their places first: a fluid particle's velocity or a wall's
+/// position written between steps, a wall moved by a kinematic system every step, and a
+/// component the scatter does not write (a wall's volume) written by a system in the middle
+/// of a step. A wall's normal removed and a despawn with a spawn (the same count) make it
+/// copy every component again. In each, every step's arrays are bit for bit those of the
+/// same run whose gather copies the components every step (one wall's normal is taken and
+/// put back before each of its steps).
 #[test]
 fn a_gather_from_the_arrays_is_the_copy_from_the_components() {
     use isph::systems::neighbour_search::GatherCounts;
@@ -331,28 +345,81 @@ fn a_gather_from_the_arrays_is_the_copy_from_the_components() {
             FreeSurface(false),
         ));
     };
-    let cases: [(&str, Change, bool); 6] = [
-        ("nothing", nothing, false),
-        ("a fluid particle's velocity", fluid_velocity, false),
-        ("a wall's position", wall_position, false),
-        ("a wall's normal removed", wall_normal, false),
-        ("a despawn and a spawn", respawn, false),
-        ("a wall's volume in step 5", nothing, true),
+    let force_a_copy = |sim: &mut Simulation| {
+        let mut q = sim.world.query_filtered::<Entity, With<WallNormal<V>>>();
+        let e = q.iter(&sim.world).min().expect("a wall");
+        let normal = sim.world.entity_mut(e).take::<WallNormal<V>>();
+        sim.world
+            .entity_mut(e)
+            .insert(normal.expect("a wall's normal"));
+    };
+    #[derive(Clone, Copy, PartialEq)]
+    enum Extra {
+        None,
+        VolumeInStep5,
+        MovingWall,
+        WallInTheFluidsTable,
+    }
+    // (what changes, the system that changes it, gathers that copy, particles patched)
+    let cases: [(&str, Change, Extra, u64, u64); 8] = [
+        ("nothing", nothing, Extra::None, 1, 0),
+        (
+            "a fluid particle's velocity",
+            fluid_velocity,
+            Extra::None,
+            1,
+            1,
+        ),
+        ("a wall's position", wall_position, Extra::None, 1, 1),
+        ("a wall moved every step", nothing, Extra::MovingWall, 1, 9),
+        (
+            "a wall's volume in step 5",
+            nothing,
+            Extra::VolumeInStep5,
+            1,
+            1,
+        ),
+        ("a wall's normal removed", wall_normal, Extra::None, 2, 0),
+        ("a despawn and a spawn", respawn, Extra::None, 2, 0),
+        // The scatter marks the fluid's table whole, this wall's rows too: every gather
+        // copies, so the move inside step 5 is not hidden by the mark.
+        (
+            "a wall in the fluid's table moved in step 5",
+            nothing,
+            Extra::WallInTheFluidsTable,
+            10,
+            0,
+        ),
     ];
     let steps = 10;
-    for (label, change, in_step) in cases {
+    for (label, change, extra, want_copies, want_patched) in cases {
         let mut fast = Simulation::new(&case);
         let mut copies = Simulation::new(&case);
-        copies.add_kinematic_system(touch_a_wall);
-        if in_step {
-            fast.add_force_system(shrink_a_wall_in_step_5);
-            copies.add_force_system(shrink_a_wall_in_step_5);
+        for sim in [&mut fast, &mut copies] {
+            match extra {
+                Extra::None => {}
+                Extra::VolumeInStep5 => sim.add_force_system(shrink_a_wall_in_step_5),
+                Extra::MovingWall => sim.add_kinematic_system(move_a_wall),
+                Extra::WallInTheFluidsTable => {
+                    sim.world.spawn((
+                        ParticleKind::Wall,
+                        Position(V::new(0.3, -0.003)),
+                        Velocity(V::ZERO),
+                        Pressure(0.0),
+                        Density(1000.0),
+                        Volume(0.00584 * 0.00584),
+                        FreeSurface(false),
+                    ));
+                    sim.add_force_system(move_the_wall_without_a_normal_in_step_5);
+                }
+            }
         }
         for step in 1..=steps {
             if step == 5 {
                 change(&mut fast);
                 change(&mut copies);
             }
+            force_a_copy(&mut copies);
             fast.step().expect("a good step");
             copies.step().expect("a good step");
             let (a, b) = (fast.arrays::<V>(), copies.arrays::<V>());
@@ -366,15 +433,13 @@ fn a_gather_from_the_arrays_is_the_copy_from_the_components() {
             same(&at, "volumes", &a.volume, &b.volume);
             same(&at, "normals", &a.normal, &b.normal);
         }
-        let changed = label != "nothing";
-        // The first gather copies; so does the one after each change (the change in step 5
-        // is copied by step 6's gather).
-        let want_copies = 1 + changed as u64;
+        // The first gather copies; the change in step 5 is the next gather's.
         assert_eq!(
             *fast.world.resource::<GatherCounts>(),
             GatherCounts {
                 from_components: want_copies,
                 from_arrays: steps - want_copies,
+                rows_patched: want_patched,
             },
             "{label}"
         );

@@ -30,11 +30,31 @@ type ParticleQuery<'w, 's, V> = Query<
 #[derive(Resource, Default, Clone, Copy, Debug)]
 pub struct ScatterTick(pub Option<bevy_ecs::change_detection::Tick>);
 
-/// How many gathers copied the components and how many found them already in the arrays.
+/// How many gathers copied the components and how many found them already in the arrays,
+/// and how many particles those took from their components (written since the scatter:
+/// walls a kinematic system moved, a user's writes).
 #[derive(Resource, Default, Clone, Copy, Debug, PartialEq, Eq)]
 pub struct GatherCounts {
     pub from_components: u64,
     pub from_arrays: u64,
+    pub rows_patched: u64,
+}
+
+/// Each particle's place in the arrays by entity index, as the scatter left them
+/// (`u32::MAX`: none): the scatter's map to the arrays, and the next gather's for the
+/// particles whose components were written since.
+#[derive(Resource, Default)]
+pub struct ArraySlots(pub Vec<std::sync::atomic::AtomicU32>);
+
+impl ArraySlots {
+    /// The arrays' place of `e`, where the arrays hold it.
+    pub fn place_of(&self, e: Entity, entities: &[Entity]) -> Option<usize> {
+        let i = self
+            .0
+            .get(e.index_u32() as usize)?
+            .load(std::sync::atomic::Ordering::Relaxed);
+        (i != u32::MAX && entities.get(i as usize) == Some(&e)).then_some(i as usize)
+    }
 }
 
 /// The gather's per-step buffers, kept between steps: the sort keys (this step's in the ECS
@@ -89,6 +109,7 @@ pub fn gather_particles<V: Vector>(
     particles: ParticleQuery<V>,
     mut normals_removed: RemovedComponents<WallNormal<V>>,
     scatter: Res<ScatterTick>,
+    slots: Res<ArraySlots>,
     ticks: bevy_ecs::system::SystemChangeTick,
     mut counts: ResMut<GatherCounts>,
     mut grid_index: ResMut<GridIndex>,
@@ -108,27 +129,72 @@ pub fn gather_particles<V: Vector>(
     // Every removal is read (and so cleared) whichever path is taken.
     let normal_removed = normals_removed.read().count() > 0;
     let (last_run, this_run) = (ticks.last_run(), ticks.this_run());
-    let written_since = |changed: &[bevy_ecs::change_detection::Tick]| {
-        changed
-            .par_iter()
-            .any(|t| t.is_newer_than(last_run, this_run) && Some(*t) != scatter.0)
+    let in_arrays = n > 0 && n == a.entity.len() && scatter.0.is_some() && !normal_removed;
+    // Each table's rows written since the last gather by anything but the scatter.
+    let written = |t: &bevy_ecs::change_detection::Tick| {
+        t.is_newer_than(last_run, this_run) && Some(*t) != scatter.0
     };
-    let in_arrays = n > 0
-        && n == a.entity.len()
-        && scatter.0.is_some()
-        && !normal_removed
-        && tables.iter().all(|(_, kind, x, u, p, rho, vol, normal)| {
-            !(written_since(kind.changed_ticks_slice())
-                || written_since(x.changed_ticks_slice())
-                || written_since(u.changed_ticks_slice())
-                || written_since(p.changed_ticks_slice())
-                || written_since(rho.changed_ticks_slice())
-                || written_since(vol.changed_ticks_slice())
-                || normal
-                    .as_ref()
-                    .is_some_and(|m| written_since(m.changed_ticks_slice())))
-        });
-    if in_arrays {
+    let written_rows: Vec<Vec<u32>> = if in_arrays {
+        tables
+            .iter()
+            .map(|(e, kind, x, u, p, rho, vol, normal)| {
+                let ticks = [
+                    kind.changed_ticks_slice(),
+                    x.changed_ticks_slice(),
+                    u.changed_ticks_slice(),
+                    p.changed_ticks_slice(),
+                    rho.changed_ticks_slice(),
+                    vol.changed_ticks_slice(),
+                ];
+                let normal = normal.as_ref().map(|m| m.changed_ticks_slice());
+                // Column by column first (a sequential scan each): most steps find none.
+                let any = |t: &[bevy_ecs::change_detection::Tick]| t.par_iter().any(written);
+                if !(ticks.iter().any(|t| any(t)) || normal.is_some_and(any)) {
+                    return Vec::new();
+                }
+                (0..e.len())
+                    .into_par_iter()
+                    .filter(|&r| {
+                        ticks.iter().any(|t| written(&t[r]))
+                            || normal.is_some_and(|t| written(&t[r]))
+                    })
+                    .map(|r| r as u32)
+                    .collect()
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    // Where those are few and all in the arrays, they are copied into their places there.
+    let patched: usize = written_rows.iter().map(Vec::len).sum();
+    let places: Option<Vec<(usize, usize, usize)>> = (in_arrays && patched <= n / 8)
+        .then(|| {
+            tables
+                .iter()
+                .zip(&written_rows)
+                .enumerate()
+                .flat_map(|(t, (table, rows))| {
+                    rows.iter().map(move |&r| {
+                        let r = r as usize;
+                        (t, r, table.0[r])
+                    })
+                })
+                .map(|(t, r, e)| Some((t, r, slots.place_of(e, &a.entity)?)))
+                .collect()
+        })
+        .flatten();
+    if let Some(places) = places {
+        for (t, r, i) in places {
+            let (_, kind, x, u, p, rho, vol, normal) = &tables[t];
+            a.kind[i] = kind[r];
+            a.position[i] = x[r].0;
+            a.velocity[i] = u[r].0;
+            a.pressure[i] = p[r].0;
+            a.density[i] = rho[r].0;
+            a.volume[i] = vol[r].0;
+            a.normal[i] = normal.as_ref().map_or(V::zero(), |m| m[r].0);
+        }
+        counts.rows_patched += patched as u64;
         // (morton code, entity bits, index in last step's order): the same unique keys as
         // the copy's below, so the same order.
         s.keys.resize(n, (0, 0, 0));

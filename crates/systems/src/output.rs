@@ -1,7 +1,7 @@
 //! Stage 7, output: advance the clock, sample the probes, and scatter the packed arrays back to
 //! the particle components (the ECS state between steps).
 
-use crate::neighbour_search::ScatterTick;
+use crate::neighbour_search::{ArraySlots, ScatterTick};
 use bevy_ecs::prelude::*;
 use rayon::prelude::*;
 use sim_core::prelude::*;
@@ -164,31 +164,38 @@ pub fn scatter_particles<V: Vector>(
     mut particles: ScatterQuery<V>,
     ticks: bevy_ecs::system::SystemChangeTick,
     mut scatter_tick: ResMut<ScatterTick>,
-    mut slot: Local<Vec<AtomicU32>>,
+    mut slots: ResMut<ArraySlots>,
     mut timers: ResMut<StageTimers>,
 ) {
     let start = Instant::now();
     let a = &*arrays;
-    let slots = a
+    let slots_needed = a
         .entity
         .par_iter()
         .map(|e| e.index_u32() as usize + 1)
         .max()
         .unwrap_or(0);
-    if slot.len() < slots {
-        slot.resize_with(slots, || AtomicU32::new(u32::MAX));
+    // Every particle's place (the next gather's map for the particles written since), the
+    // walls' included.
+    let slot = &mut slots.0;
+    if slot.len() < slots_needed {
+        slot.resize_with(slots_needed, || AtomicU32::new(u32::MAX));
     }
     slot.par_iter().for_each(|s| s.store(u32::MAX, Relaxed));
     a.entity
         .par_iter()
         .enumerate()
-        .filter(|(i, _)| a.kind[*i].is_fluid())
         .for_each(|(i, e)| slot[e.index_u32() as usize].store(i as u32, Relaxed));
+    let slots = &*slots;
     // The arrays' particle of each table row, if it is one of the fluid's.
     let index_of = |e: &Entity| -> Option<usize> {
-        let i = slot.get(e.index_u32() as usize)?.load(Relaxed);
-        (i != u32::MAX && a.entity[i as usize] == *e).then_some(i as usize)
+        slots
+            .place_of(*e, &a.entity)
+            .filter(|&i| a.kind[i].is_fluid())
     };
+    // Whether every row the scatter marks holds the arrays' values (no table mixes fluid
+    // with other particles, whose rows it marks without writing them).
+    let mut marks_only_its_own = true;
     let tables = particles
         .contiguous_iter_mut()
         .expect("the particle components are table components (dense queries)");
@@ -211,7 +218,9 @@ pub fn scatter_particles<V: Vector>(
             });
         // bevy marks contiguous writes a table at a time: a table holding a fluid particle
         // is marked changed as a whole (walls that share it included).
-        if entity.par_iter().any(|e| index_of(e).is_some()) {
+        let fluid_rows = entity.par_iter().filter(|e| index_of(e).is_some()).count();
+        if fluid_rows > 0 {
+            marks_only_its_own &= fluid_rows == entity.len();
             x.mark_all_as_changed();
             u.mark_all_as_changed();
             p.mark_all_as_changed();
@@ -219,7 +228,9 @@ pub fn scatter_particles<V: Vector>(
             fs.mark_all_as_changed();
         }
     }
-    scatter_tick.0 = Some(ticks.this_run());
+    // A table that mixes fluid with walls has its walls' rows marked too: a write to one of
+    // them since the gather would be hidden, so the next gather copies the components.
+    scatter_tick.0 = marks_only_its_own.then(|| ticks.this_run());
     let elapsed = start.elapsed().as_secs_f64();
     timers.seconds[Stage::Output as usize] += elapsed;
     timers.ecs_sync_s += elapsed;

@@ -222,6 +222,7 @@ pub fn populate_world<V: Vector>(world: &mut World, case: &Case) -> (usize, usiz
     world.insert_resource(ParticleArrays::<V>::default());
     world.insert_resource(crate::neighbour_search::ScatterTick::default());
     world.insert_resource(crate::neighbour_search::GatherCounts::default());
+    world.insert_resource(crate::neighbour_search::ArraySlots::default());
     world.insert_resource(NeighbourList::default());
     world.insert_resource(PpeSystem::default());
     world.insert_resource(SolverStats::default());
