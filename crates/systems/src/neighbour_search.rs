@@ -208,85 +208,80 @@ pub fn gather_particles<V: Vector>(
                 *key = (grid.morton(c), e.to_bits(), i as u32);
                 *cell = grid.linear(c) as u32;
             });
-        s.keys.par_sort();
-        finish_gather(a, s, &mut grid_index, n);
         counts.from_arrays += 1;
-        let elapsed = start.elapsed().as_secs_f64();
-        timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
-        timers.ecs_sync_s += elapsed;
-        return;
-    }
-    // Only growth past last step's length is filled here; every entry is written below.
-    s.table_keys.resize(n, (0, 0, 0));
-    a.entity.resize(n, Entity::PLACEHOLDER);
-    a.kind.resize(n, ParticleKind::Fluid);
-    a.position.resize(n, V::zero());
-    a.velocity.resize(n, V::zero());
-    a.pressure.resize(n, 0.0);
-    a.volume.resize(n, 0.0);
-    a.normal.resize(n, V::zero());
-    a.cell.resize(n, 0);
-    a.density.resize(n, 0.0);
-    let mut first = 0;
-    for (entity, kind, pos, vel, p, rho, vol, normal) in tables {
-        let (kind, pos, vel, p) = (
-            kind.into_inner(),
-            pos.into_inner(),
-            vel.into_inner(),
-            p.into_inner(),
-        );
-        let (rho, vol) = (rho.into_inner(), vol.into_inner());
-        let normal = normal.map(|m| m.into_inner());
-        let r = first..first + entity.len();
-        // (morton code, entity bits, query order) is unique, so the order is the same on
-        // any number of threads.
-        s.table_keys[r.clone()]
-            .par_iter_mut()
-            .zip(a.cell[r.clone()].par_iter_mut())
-            .enumerate()
-            .for_each(|(k, (key, cell))| {
-                let c = grid.cell_of(pos[k].0);
-                *key = (grid.morton(c), entity[k].to_bits(), (first + k) as u32);
-                *cell = grid.linear(c) as u32;
-            });
-        copy_in(&mut a.entity[r.clone()], entity, |e| *e);
-        copy_in(&mut a.kind[r.clone()], kind, |k| *k);
-        copy_in(&mut a.position[r.clone()], pos, |x| x.0);
-        copy_in(&mut a.velocity[r.clone()], vel, |u| u.0);
-        copy_in(&mut a.pressure[r.clone()], p, |p| p.0);
-        copy_in(&mut a.volume[r.clone()], vol, |v| v.0);
-        match normal {
-            Some(normal) => copy_in(&mut a.normal[r.clone()], normal, |n| n.0),
-            None => a.normal[r.clone()]
-                .par_iter_mut()
-                .for_each(|n| *n = V::zero()),
-        }
-        // The density is state under WCSPH (continuity equation); ISPH recomputes it.
-        copy_in(&mut a.density[r.clone()], rho, |d| d.0);
-        first = r.end;
-    }
-    // The keys are put in last step's sorted order before they are sorted: particles move
-    // little in a step, so that order is nearly this step's, and a merge sort of it takes
-    // 9 ms where a sort from the tables' order took 60 (1 M particles, 2 threads). Any
-    // permutation of the keys sorts to the same order, as they are unique.
-    if s.keys.len() == n {
-        let table_keys = &s.table_keys;
-        s.keys
-            .par_iter_mut()
-            .for_each(|k| *k = table_keys[k.2 as usize]);
     } else {
-        s.keys.clear();
-        s.keys.extend_from_slice(&s.table_keys);
+        // Only growth past last step's length is filled here; every entry is written below.
+        s.table_keys.resize(n, (0, 0, 0));
+        a.entity.resize(n, Entity::PLACEHOLDER);
+        a.kind.resize(n, ParticleKind::Fluid);
+        a.position.resize(n, V::zero());
+        a.velocity.resize(n, V::zero());
+        a.pressure.resize(n, 0.0);
+        a.volume.resize(n, 0.0);
+        a.normal.resize(n, V::zero());
+        a.cell.resize(n, 0);
+        a.density.resize(n, 0.0);
+        let mut first = 0;
+        for (entity, kind, pos, vel, p, rho, vol, normal) in tables {
+            let (kind, pos, vel, p) = (
+                kind.into_inner(),
+                pos.into_inner(),
+                vel.into_inner(),
+                p.into_inner(),
+            );
+            let (rho, vol) = (rho.into_inner(), vol.into_inner());
+            let normal = normal.map(|m| m.into_inner());
+            let r = first..first + entity.len();
+            // (morton code, entity bits, query order) is unique, so the order is the same on
+            // any number of threads.
+            s.table_keys[r.clone()]
+                .par_iter_mut()
+                .zip(a.cell[r.clone()].par_iter_mut())
+                .enumerate()
+                .for_each(|(k, (key, cell))| {
+                    let c = grid.cell_of(pos[k].0);
+                    *key = (grid.morton(c), entity[k].to_bits(), (first + k) as u32);
+                    *cell = grid.linear(c) as u32;
+                });
+            copy_in(&mut a.entity[r.clone()], entity, |e| *e);
+            copy_in(&mut a.kind[r.clone()], kind, |k| *k);
+            copy_in(&mut a.position[r.clone()], pos, |x| x.0);
+            copy_in(&mut a.velocity[r.clone()], vel, |u| u.0);
+            copy_in(&mut a.pressure[r.clone()], p, |p| p.0);
+            copy_in(&mut a.volume[r.clone()], vol, |v| v.0);
+            match normal {
+                Some(normal) => copy_in(&mut a.normal[r.clone()], normal, |n| n.0),
+                None => a.normal[r.clone()]
+                    .par_iter_mut()
+                    .for_each(|n| *n = V::zero()),
+            }
+            // The density is state under WCSPH (continuity equation); ISPH recomputes it.
+            copy_in(&mut a.density[r.clone()], rho, |d| d.0);
+            first = r.end;
+        }
+        // The keys are put in last step's sorted order before they are sorted: particles move
+        // little in a step, so that order is nearly this step's, and a merge sort of it takes
+        // 9 ms where a sort from the tables' order took 60 (1 M particles, 2 threads). Any
+        // permutation of the keys sorts to the same order, as they are unique.
+        if s.keys.len() == n {
+            let table_keys = &s.table_keys;
+            s.keys
+                .par_iter_mut()
+                .for_each(|k| *k = table_keys[k.2 as usize]);
+        } else {
+            s.keys.clear();
+            s.keys.extend_from_slice(&s.table_keys);
+        }
+        counts.from_components += 1;
     }
     s.keys.par_sort();
     finish_gather(a, s, &mut grid_index, n);
-    counts.from_components += 1;
     let elapsed = start.elapsed().as_secs_f64();
     timers.seconds[Stage::NeighbourSearch as usize] += elapsed;
     timers.ecs_sync_s += elapsed;
 }
 
-/// Both gathers' end: every array permuted into the sorted keys' order (`keys[r].2` is each
+/// The gather's end: every array permuted into the sorted keys' order (`keys[r].2` is each
 /// particle's place before), the step's fresh fields, and the cells' ranges.
 fn finish_gather<V: Vector>(
     a: &mut ParticleArrays<V>,
