@@ -26,7 +26,8 @@ type ParticleQuery<'w, 's, V> = Query<
 
 /// The change tick of the last scatter of the arrays to the components
 /// ([`crate::output::scatter_particles`]): its writes hold the arrays' own values, so the
-/// next gather need not read them back.
+/// next gather need not read them back. `None` before the first scatter, and where the
+/// scatter marked a table that also holds walls (their rows marked, not written).
 #[derive(Resource, Default, Clone, Copy, Debug)]
 pub struct ScatterTick(pub Option<bevy_ecs::change_detection::Tick>);
 
@@ -99,11 +100,13 @@ fn copy_in<T: Send + Sync, U: Send>(dst: &mut [U], src: &[T], f: impl Fn(&T) -> 
 /// arrays' own values back), no particle was spawned or despawned and no wall lost its
 /// normal, the arrays already hold the components, in last step's curve order: only the
 /// new keys are formed, and each array is permuted from that nearly sorted order, a nearly
-/// sequential pass. Otherwise (the first step, a kinematic system moving walls, a user's
-/// write, spawns) the components are copied table by table (bevy's contiguous access:
-/// each table's components as slices) into last step's arrays, then each array is permuted
-/// into Morton order. Both paths give the same arrays, on all threads, and no step faults
-/// in fresh pages.
+/// sequential pass. Particles written since (walls a kinematic system moved, a user's
+/// writes; at most an eighth of them) are first copied into their places ([`ArraySlots`]).
+/// Otherwise (the first step, spawns, despawns, a removed normal, more writes, a table the
+/// scatter marked that also holds walls) the components are copied table by table (bevy's
+/// contiguous access: each table's components as slices) into last step's arrays, then
+/// each array is permuted into Morton order. Both paths give the same arrays, on all
+/// threads, and no step faults in fresh pages.
 #[allow(clippy::too_many_arguments)]
 pub fn gather_particles<V: Vector>(
     particles: ParticleQuery<V>,
