@@ -9,7 +9,7 @@
 //!  [--refinement device|host] [--sync-submits]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
-//! is timed on the last warm-up step's PPE matrix either way. `--operator matrix-free` runs the
+//! is timed on the PPE matrix of one step after the timed ones either way. `--operator matrix-free` runs the
 //! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
 //! `--stages host` computes the corrector's pressure gradient, the viscosity, the
 //! shifting, the free-surface detection's kernel-sum density, the PPE assembly's pair
@@ -17,14 +17,21 @@
 //! (`gpu.corrector`, `gpu.viscosity`, `gpu.shifting`, `gpu.free_surface`,
 //! `gpu.ppe_assembly`, `gpu.galerkin`, `gpu.refinement: Host`; the default is the device).
 //! `--refinement host` moves only the solve's f64 refinement residual to the host (which
-//! then forms the PPE rows). The last warm-up step's system is kept for the operator
-//! comparison (a dump, so that step forms the host's rows), not a timed step's.
+//! then forms the PPE rows). The operator comparison runs on the system of one more step
+//! after the timed ones, which keeps its PPE system (a dump: that step forms the host's rows
+//! and copies the matrix), so that the row's memory figures are a run's without the dump.
+//!
+//! Each row's host memory is the peak over that configuration alone (its set-up, warm-up and
+//! timed steps; the process's high-water mark is reset before it): the peak resident set
+//! (`peak RSS`, which on a software adapter includes the device's memory, since lavapipe's
+//! device memory is host memory) and the peak of the Rust heap (`peak host heap`, counted by
+//! this binary's allocator: the host's own arrays on any adapter, without the driver's).
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
-//! at the first count: 90 % of the device memory (`--device-memory-gb`, else what
-//! `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo), the host's share being
-//! the process's peak resident memory per particle at the first count (the host assembles
-//! the PPE in f64).
+//! at the last GPU MGCG count before it: 90 % of the device memory (`--device-memory-gb`,
+//! else what `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo), the host's
+//! share being that configuration's peak resident memory per particle (or its heap's peak,
+//! where larger).
 //! Timings from a software adapter (lavapipe) prove correctness only; the adapter is named
 //! in the output.
 //!
@@ -39,6 +46,66 @@ use isph::gpu::{Backend, CpuBackend, WgpuBackend};
 use isph::prelude::*;
 use std::path::PathBuf;
 use std::time::Instant;
+
+/// The Rust heap's bytes in use and their peak, counted at every allocation (two relaxed
+/// atomics each; a step allocates little, so this costs nothing the report can see).
+mod heap {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+
+    pub struct Counting;
+    static LIVE: AtomicUsize = AtomicUsize::new(0);
+    static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+    fn grew(bytes: usize) {
+        let live = LIVE.fetch_add(bytes, Relaxed) + bytes;
+        PEAK.fetch_max(live, Relaxed);
+    }
+
+    // SAFETY: every call goes to the system allocator unchanged; the counts are only read
+    // for the report.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            let p = unsafe { System.alloc(layout) };
+            if !p.is_null() {
+                grew(layout.size());
+            }
+            p
+        }
+        unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+            let p = unsafe { System.alloc_zeroed(layout) };
+            if !p.is_null() {
+                grew(layout.size());
+            }
+            p
+        }
+        unsafe fn dealloc(&self, p: *mut u8, layout: Layout) {
+            LIVE.fetch_sub(layout.size(), Relaxed);
+            unsafe { System.dealloc(p, layout) }
+        }
+        unsafe fn realloc(&self, p: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            let q = unsafe { System.realloc(p, layout, new_size) };
+            if !q.is_null() {
+                LIVE.fetch_sub(layout.size(), Relaxed);
+                grew(new_size);
+            }
+            q
+        }
+    }
+
+    /// The peak from now on starts at what is in use now.
+    pub fn reset_peak() {
+        PEAK.store(LIVE.load(Relaxed), Relaxed);
+    }
+
+    /// The most bytes in use at once since the last reset.
+    pub fn peak_bytes() -> usize {
+        PEAK.load(Relaxed)
+    }
+}
+
+#[global_allocator]
+static HEAP: heap::Counting = heap::Counting;
 
 /// Fluid volume of dam_break_3d: a x 2a x a/2 with a = 0.146 m.
 const FLUID_VOLUME_M3: f64 = 0.146 * 0.292 * 0.073;
@@ -88,13 +155,11 @@ struct Row {
 /// a step stopped, as a count too large for the device's memory does.
 fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Option<Row> {
     let on_gpu = backend.device().is_some();
+    // This configuration's peaks alone: the earlier ones' memory has been freed.
+    heap::reset_peak();
+    let rss_reset = reset_peak_rss();
     let mut sim = Simulation::with_backend(case, backend);
     sim.initialize().expect("schedule");
-    // Keep the last warm-up step's PPE system for the operator comparison (a dumped step
-    // forms the host's rows, which a timed step of the device refinement does not).
-    sim.world
-        .resource_mut::<isph::systems::ppe_assembly::PpeDumpRequest>()
-        .0 = Some(warmup.max(1) as u64);
     let fluid_count = sim.particle_counts.fluid;
     let stopped = |f: Fault| {
         println!(
@@ -137,19 +202,23 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
     let device_bytes = (solver.0.device_bytes()
         + sim.world.resource::<isph::gpu::Backend>().device_bytes()) as f64;
     let host_bytes = sim.memory_bytes() as f64;
-    // The process's peak resident memory so far: what the host really needs per particle
+    // This configuration's peak resident memory: what the host really needs per particle
     // (the resources' own count misses the transient buffers of the step; 3.6 kB against
-    // 1.7 kB per particle at 1 M 3D). The largest count is sized from this one.
+    // 1.7 kB per particle at 1 M 3D). The largest count is sized from this one. Where the
+    // high-water mark could not be reset, it is the process's since it started.
     let peak_rss = peak_rss_bytes().unwrap_or(host_bytes);
+    let peak_heap = heap::peak_bytes() as f64;
     let stats = sim.world.resource::<SolverStats>();
     print!(
-        "{label:<16} fluid {:>9}  us/particle-step {:>8.3}  it/step {:>7.1}  device B/particle {:>6.0}  host B/particle {:>6.0}  peak RSS B/particle {:>6.0} |",
+        "{label:<16} fluid {:>9}  us/particle-step {:>8.3}  it/step {:>7.1}  device B/particle {:>6.0}  host B/particle {:>6.0}  peak RSS B/particle {:>6.0}{}  peak host heap B/particle {:>6.0} |",
         fluid as usize,
         total * 1e6 / (fluid * steps as f64),
         its as f64 / steps as f64,
         device_bytes / fluid,
         host_bytes / fluid,
         peak_rss / fluid,
+        if rss_reset { "" } else { " (process's)" },
+        peak_heap / fluid,
     );
     // What crossed the host link in the timed steps, by stage: device-independent, so
     // lavapipe's count is a GPU's (a floor on the step's time at the link's bandwidth).
@@ -225,11 +294,24 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         }
         println!();
         diagnostic_divergence_bytes(&sim);
-        operator_comparison(&sim);
+        // One more step keeps its PPE system for the operator comparison: a dump forms the
+        // host's rows, which a step of the device refinement does not, so it is not one of
+        // the timed steps, and it comes after the row's memory was read.
+        let next = sim.world.resource::<SimClock>().step + 1;
+        sim.world
+            .resource_mut::<isph::systems::ppe_assembly::PpeDumpRequest>()
+            .0 = Some(next);
+        match sim.step() {
+            Ok(()) => operator_comparison(&sim),
+            Err(f) => println!(
+                "  operator comparison skipped: step {} stopped in {}: {}",
+                f.step, f.stage, f.message
+            ),
+        }
     }
     Some(Row {
         device_bytes_per_particle: device_bytes / fluid,
-        host_bytes_per_particle: peak_rss.max(host_bytes) / fluid,
+        host_bytes_per_particle: peak_rss.max(peak_heap).max(host_bytes) / fluid,
     })
 }
 
@@ -345,7 +427,7 @@ fn main() {
             let by_host = 0.8 * host_memory_bytes() / row.host_bytes_per_particle.max(1.0);
             let n = by_device.min(by_host);
             println!(
-                "max: {n:.3e} fluid particles (device {gb:.0} GB allows {by_device:.3e}, host allows {by_host:.3e})"
+                "max: {n:.3e} fluid particles (device {gb:.1} GB allows {by_device:.3e}, host allows {by_host:.3e})"
             );
             n
         } else {
@@ -367,7 +449,8 @@ fn main() {
                     stopped += 1;
                     continue;
                 };
-                if backend == "gpu" && solver == "mgcg" && measured.is_none() {
+                // "max" is sized from the largest GPU MGCG count measured before it.
+                if backend == "gpu" && solver == "mgcg" {
                     measured = Some(row);
                 }
             }
@@ -396,6 +479,12 @@ fn nvidia_smi_memory_gb() -> Option<f64> {
     Some(mib * 1024.0 * 1024.0 / 1e9)
 }
 
+/// Reset this process's peak resident set to what it holds now (`/proc/self/clear_refs`,
+/// Linux 4.0 and later); false where that is refused.
+fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
 /// VmHWM (peak resident set) of this process from /proc/self/status, bytes.
 fn peak_rss_bytes() -> Option<f64> {
     std::fs::read_to_string("/proc/self/status")
@@ -422,9 +511,6 @@ fn host_memory_bytes() -> f64 {
         .map_or(64e9, |kb| kb * 1024.0)
 }
 
-/// The PPE operator on the device, assembled (CSR, f32 values) against matrix-free (from the
-/// particles and the neighbour list), on the last warm-up step's system: time per product and the
-/// bytes each keeps on the device.
 /// What the run's per-step diagnostic max |div u| (the Rerun recording's scalar) moves
 /// across the host link after the last step: on the device while the list's index is there,
 /// against the index the host would fetch to sum it.
@@ -448,6 +534,10 @@ fn diagnostic_divergence_bytes(sim: &Simulation) {
     );
 }
 
+/// The PPE operator on the device, assembled (CSR, f32 values) against matrix-free (from
+/// the particles and the neighbour list), on the system of the step after the timed ones
+/// (its neighbour list and volumes are that step's too): time per product and the bytes
+/// each keeps on the device.
 fn operator_comparison(sim: &Simulation) {
     use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles};
     use isph::gpu::device::{time_launches, DeviceArray, DeviceMatrix, GpuContext, SpmvLayout};
