@@ -5,7 +5,7 @@
 #   2. the gpu_bench report on the GPU with MGCG at 1 M, 4 M and the largest count that fits
 #      (us per particle-step, per-stage time, device bytes per particle, the host-link bytes
 #      per particle-step by stage, the host's own work by stage (what the device does not
-#      shorten: the step's floor on that host), every SpMV layout's product time at each count, the
+#      shorten: the step's floor on that host), every SpMV layout's product time at each count but max, the
 #      matrix-free product's, and the time to form the matrix on the device beside the CSR
 #      upload's: what ranks gpu.operator);
 #   3. the GPU with MGCG at 1 M with the pair stages (the corrector's gradient, the

@@ -19,7 +19,8 @@
 //! `--refinement host` moves only the solve's f64 refinement residual to the host (which
 //! then forms the PPE rows). The operator comparison runs on the system of one more step
 //! after the timed ones, which keeps its PPE system (a dump: that step forms the host's rows
-//! and copies the matrix), so that the row's memory figures are a run's without the dump.
+//! and copies the matrix), so that the row's memory figures are a run's without the dump;
+//! not at "max", where the dump's matrix and its copy would not fit beside the run.
 //!
 //! Each row's host memory is the peak over that configuration alone (its set-up, warm-up and
 //! timed steps; the process's high-water mark is reset before it): the peak resident set
@@ -29,9 +30,9 @@
 //!
 //! "max" is the largest count that fits both memories, from the bytes per particle measured
 //! at the last GPU MGCG count before it: 90 % of the device memory (`--device-memory-gb`,
-//! else what `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo), the host's
-//! share being that configuration's peak resident memory per particle (or its heap's peak,
-//! where larger).
+//! else what `nvidia-smi` reports) and 80 % of the host memory (/proc/meminfo, or the
+//! control group's limit where lower), the host's share being that configuration's peak
+//! resident memory per particle (or its heap's peak, where larger).
 //! Timings from a software adapter (lavapipe) prove correctness only; the adapter is named
 //! in the output.
 //!
@@ -153,13 +154,26 @@ struct Row {
 
 /// One configuration's timed steps, printed as a row; `None` (with the fault printed) where
 /// a step stopped, as a count too large for the device's memory does.
-fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) -> Option<Row> {
+/// `compare_operators`: after the row, one more step whose system the operator comparison
+/// times (not at "max", which the dump's host matrix and its copy would not fit beside).
+fn run(
+    label: &str,
+    case: &Case,
+    backend: Backend,
+    warmup: usize,
+    steps: usize,
+    compare_operators: bool,
+) -> Option<Row> {
     let on_gpu = backend.device().is_some();
     // This configuration's peaks alone: the earlier ones' memory has been freed.
     heap::reset_peak();
     let rss_reset = reset_peak_rss();
+    // The set-up (spawning the particles and cells, the schedule) is timed apart: at the
+    // largest counts it is minutes of the device check's time limit.
+    let setup = Instant::now();
     let mut sim = Simulation::with_backend(case, backend);
     sim.initialize().expect("schedule");
+    let setup_s = setup.elapsed().as_secs_f64();
     let fluid_count = sim.particle_counts.fluid;
     let stopped = |f: Fault| {
         println!(
@@ -167,12 +181,14 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
             f.step, f.stage, f.message
         );
     };
+    let warm = Instant::now();
     for _ in 0..warmup {
         if let Err(f) = sim.step() {
             stopped(f);
             return None;
         }
     }
+    let warmup_s = warm.elapsed().as_secs_f64();
     let t0 = sim.world.resource::<StageTimers>().clone();
     let it0 = sim.world.resource::<SolverStats>().iterations_total;
     let wall = Instant::now();
@@ -281,7 +297,9 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         " | ECS sync {:.1}ms",
         1e3 * (t1.ecs_sync_s - t0.ecs_sync_s) / steps as f64
     );
-    println!("  (wall {wall_s:.1} s, {steps} steps)");
+    println!(
+        "  (wall {wall_s:.1} s, {steps} steps; set-up {setup_s:.1} s, warm-up {warmup_s:.1} s)"
+    );
     if on_gpu {
         print!("  host link, B per particle-step to device / to host:");
         for (s, [up, down]) in Stage::ALL.iter().zip(&link) {
@@ -294,6 +312,10 @@ fn run(label: &str, case: &Case, backend: Backend, warmup: usize, steps: usize) 
         }
         println!();
         diagnostic_divergence_bytes(&sim);
+    }
+    if on_gpu && !compare_operators {
+        println!("  operator comparison: not at max (the dump's host matrix would not fit beside the run)");
+    } else if on_gpu {
         // One more step keeps its PPE system for the operator comparison: a dump forms the
         // host's rows, which a step of the device refinement does not, so it is not one of
         // the timed steps, and it comes after the row's memory was read.
@@ -424,10 +446,11 @@ fn main() {
                 continue;
             };
             let by_device = 0.9 * gb * 1e9 / row.device_bytes_per_particle.max(1.0);
-            let by_host = 0.8 * host_memory_bytes() / row.host_bytes_per_particle.max(1.0);
+            let host_gb = host_memory_bytes() / 1e9;
+            let by_host = 0.8 * host_gb * 1e9 / row.host_bytes_per_particle.max(1.0);
             let n = by_device.min(by_host);
             println!(
-                "max: {n:.3e} fluid particles (device {gb:.1} GB allows {by_device:.3e}, host allows {by_host:.3e})"
+                "max: {n:.3e} fluid particles (device {gb:.1} GB allows {by_device:.3e}, host {host_gb:.1} GB allows {by_host:.3e})"
             );
             n
         } else {
@@ -445,7 +468,7 @@ fn main() {
                     },
                     _ => Backend(Box::new(CpuBackend)),
                 };
-                let Some(row) = run(&label, &c, b, warmup, steps) else {
+                let Some(row) = run(&label, &c, b, warmup, steps, count != "max") else {
                     stopped += 1;
                     continue;
                 };
@@ -498,9 +521,11 @@ fn peak_rss_bytes() -> Option<f64> {
         .map(|kb| kb * 1024.0)
 }
 
-/// MemTotal from /proc/meminfo, bytes (64 GB if unreadable).
+/// The host memory this process may fill, bytes: MemTotal from /proc/meminfo (64 GB if
+/// unreadable), or less where the process's control group has a lower limit (a container's:
+/// cgroup v2 `memory.max`, v1 `memory.limit_in_bytes`), which "max" would otherwise overrun.
 fn host_memory_bytes() -> f64 {
-    std::fs::read_to_string("/proc/meminfo")
+    let total = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|t| {
             t.lines()
@@ -508,7 +533,21 @@ fn host_memory_bytes() -> f64 {
                 .and_then(|l| l.split_whitespace().nth(1))
                 .and_then(|kb| kb.parse::<f64>().ok())
         })
-        .map_or(64e9, |kb| kb * 1024.0)
+        .map_or(64e9, |kb| kb * 1024.0);
+    // "max" (v2) and v1's unlimited value (near 2^63) do not parse or exceed the total.
+    [
+        "/sys/fs/cgroup/memory.max",
+        "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+    ]
+    .iter()
+    .filter_map(|path| {
+        std::fs::read_to_string(path)
+            .ok()?
+            .trim()
+            .parse::<f64>()
+            .ok()
+    })
+    .fold(total, f64::min)
 }
 
 /// What the run's per-step diagnostic max |div u| (the Rerun recording's scalar) moves
