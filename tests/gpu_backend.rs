@@ -2374,3 +2374,96 @@ fn a_device_too_small_for_the_neighbour_search_stops_the_run() {
     assert_eq!(sim.steps(), 0);
     assert!(sim.step().is_err(), "a faulted simulation stays stopped");
 }
+
+/// A value printed after `key` in a report line (`... key 1234 ...`).
+fn field(line: &str, key: &str) -> f64 {
+    let rest = line
+        .split_once(key)
+        .unwrap_or_else(|| panic!("`{key}` in `{line}`"))
+        .1;
+    rest.split_whitespace()
+        .next()
+        .and_then(|v| v.trim_end_matches(['|', ',', ')']).parse().ok())
+        .unwrap_or_else(|| panic!("a number after `{key}` in `{line}`"))
+}
+
+/// `gpu_bench`, the report a machine with a real GPU runs once (scripts/device_check.sh),
+/// at a small count and at "max" on lavapipe: each row's memory figures, "max" sized from
+/// the row before it by the rule its doc states (90 % of the device memory, 80 % of the
+/// host's, over that row's bytes per particle), the operator comparison after the first
+/// row and not at "max", and a zero exit.
+#[test]
+fn the_gpu_benchmark_sizes_max_from_the_row_before_it() {
+    if device().is_none() {
+        return;
+    }
+    let device_gb = 0.05;
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gpu_bench"))
+        .args(["--particles", "1.2e4,max", "--steps", "1", "--warmup", "1"])
+        .args(["--backends", "gpu", "--solvers", "mgcg"])
+        .args(["--device-memory-gb", &device_gb.to_string()])
+        .output()
+        .expect("gpu_bench runs");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(out.status.code(), Some(0), "{text}");
+    assert!(!text.contains("panicked"), "{text}");
+    let lines: Vec<&str> = text.lines().collect();
+    let rows: Vec<usize> = (0..lines.len())
+        .filter(|&i| lines[i].starts_with("gpu mgcg"))
+        .collect();
+    assert_eq!(rows.len(), 2, "one row per count:\n{text}");
+    let first = lines[rows[0]];
+    let device_b = field(first, "device B/particle");
+    let resources_b = field(first, "host B/particle");
+    let rss_b = field(first, "peak RSS B/particle");
+    let heap_b = field(first, "peak host heap B/particle");
+    // The heap holds the resources the simulation counts, and more (the step's buffers).
+    assert!(
+        heap_b >= resources_b,
+        "heap {heap_b} against {resources_b}:\n{first}"
+    );
+    assert!(device_b > 0.0 && rss_b > 0.0, "{first}");
+    assert!(
+        first.contains("set-up") && first.contains("warm-up"),
+        "{first}"
+    );
+    // The operator comparison follows the first row, on its own step, and not the max row.
+    let between = &lines[rows[0]..rows[1]];
+    assert!(
+        between
+            .iter()
+            .any(|l| l.contains("PPE operator on the device")),
+        "{text}"
+    );
+    assert!(
+        lines[rows[1]..]
+            .iter()
+            .any(|l| l.contains("operator comparison: not at max")),
+        "{text}"
+    );
+    // "max": the smaller of the two memories' counts, from the first row's figures.
+    let max_line = *between
+        .iter()
+        .find(|l| l.starts_with("max:"))
+        .unwrap_or_else(|| panic!("a max line:\n{text}"));
+    let n = field(max_line, "max:");
+    let host_gb = field(max_line, "host");
+    let by_device = 0.9 * device_gb * 1e9 / device_b;
+    let by_host = 0.8 * host_gb * 1e9 / rss_b.max(heap_b).max(resources_b);
+    let expected = by_device.min(by_host);
+    // The printed figures are rounded (whole bytes, four digits of the count).
+    assert!(
+        (n / expected - 1.0).abs() < 2e-3,
+        "max {n:.4e} against {expected:.4e} (device {by_device:.4e}, host {by_host:.4e}):\n{max_line}"
+    );
+    // The max row runs about that many fluid particles (the lattice rounds the spacing).
+    let fluid = field(lines[rows[1]], "fluid");
+    assert!(
+        (fluid / n - 1.0).abs() < 0.15,
+        "max row {fluid} fluid particles against {n:.4e}"
+    );
+}
