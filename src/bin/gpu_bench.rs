@@ -9,8 +9,9 @@
 //!  [--refinement device|host] [--sync-submits]`
 //!
 //! `--spmv` is the device solve's matrix layout (`gpu.spmv`); the product of every layout
-//! is timed on the PPE matrix of one step after the timed ones either way. `--operator matrix-free` runs the
-//! device solve without the particle matrix on the device (`gpu.operator: MatrixFree`).
+//! is timed either way, on the PPE matrix of one step after the timed ones (at every count
+//! but "max"). `--operator matrix-free` runs the device solve without the particle matrix
+//! on the device (`gpu.operator: MatrixFree`).
 //! `--stages host` computes the corrector's pressure gradient, the viscosity, the
 //! shifting, the free-surface detection's kernel-sum density, the PPE assembly's pair
 //! loops and the multigrid's level-1 Galerkin product on the host under the GPU backend
