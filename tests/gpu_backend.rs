@@ -7,7 +7,7 @@ mod common;
 use isph::driver::{run_case, RunOptions};
 use isph::gpu::device::pcg::{DevicePcg, DevicePreconditioner};
 use isph::gpu::device::{DeviceOperator, SpmvLayout};
-use isph::gpu::{CpuBackend, GpuContext};
+use isph::gpu::{CpuBackend, FluidResults, GpuContext};
 use isph::prelude::*;
 use isph::sim_core::case::{CellOperator, GpuOptions, MgCycle, MgShape, StagePlace};
 use isph::systems::pressure_solve::cell_geometry;
@@ -15,6 +15,16 @@ use isph::systems::solver::{
     ConjugateGradient, JacobiPreconditioner, MultigridPreconditioner, Preconditioner,
 };
 use std::sync::Arc;
+
+/// Words `first..first + DIM` of a device stage's packed results, spread over every particle
+/// (zero for a boundary particle), in f64.
+fn spread<V: Vector>(packed: &FluidResults, kind: &[ParticleKind], first: usize) -> Vec<f64> {
+    let mut out = Vec::new();
+    packed
+        .expand_into(kind, first..first + V::DIM, &mut out)
+        .expect("one record per fluid particle");
+    out
+}
 
 fn device() -> Option<Arc<GpuContext>> {
     match GpuContext::shared() {
@@ -30,6 +40,75 @@ fn device() -> Option<Arc<GpuContext>> {
             None
         }
     }
+}
+
+/// The device stages' packed results (one record of `per` words per fluid particle, in the
+/// particles' order) reach each fluid particle in place, on all threads, across the
+/// walks' chunks of 4,096 particles: fluid particle i gets its rank's record (words `take`
+/// of it), a boundary particle is not visited, and the spread form holds the same values
+/// with zeros for the walls. Records that do not match the particles, or a target that is
+/// not one per particle, are errors, not a wrong walk. No device is needed.
+#[test]
+fn the_packed_results_reach_each_fluid_particle_in_order() {
+    let n = 3 * 4096 + 123;
+    let mut seed = 12345u64;
+    let kind: Vec<ParticleKind> = (0..n)
+        .map(|i| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            // Runs of walls and of fluid, and a whole chunk of walls (the second).
+            if (4096..8192).contains(&i) || (seed >> 33) % 3 == 0 {
+                ParticleKind::Wall
+            } else {
+                ParticleKind::Fluid
+            }
+        })
+        .collect();
+    let fluid = kind.iter().filter(|k| k.is_fluid()).count();
+    let per = 8;
+    let words: Vec<f32> = (0..fluid * per).map(|w| w as f32).collect();
+    let mut packed = FluidResults::default();
+    packed.set(&words, per);
+    let mut target = vec![[-1.0f64; 4]; n];
+    packed
+        .for_each_fluid(&kind, 4..7, &mut target, |i, t, w| {
+            t[..3].copy_from_slice(&[w[0] as f64, w[1] as f64, w[2] as f64]);
+            t[3] = i as f64;
+        })
+        .expect("one record per fluid particle");
+    let mut spread: Vec<f64> = Vec::new();
+    packed
+        .expand_into(&kind, 4..7, &mut spread)
+        .expect("one record per fluid particle");
+    let mut rank = 0;
+    for i in 0..n {
+        if kind[i].is_fluid() {
+            let expected = [
+                (rank * per + 4) as f64,
+                (rank * per + 5) as f64,
+                (rank * per + 6) as f64,
+            ];
+            assert_eq!(target[i][..3], expected, "fluid particle {i}, rank {rank}");
+            assert_eq!(target[i][3], i as f64, "fluid particle {i}'s index");
+            assert_eq!(spread[3 * i..3 * i + 3], expected, "spread, particle {i}");
+            rank += 1;
+        } else {
+            assert_eq!(target[i], [-1.0; 4], "boundary particle {i} was visited");
+            assert_eq!(spread[3 * i..3 * i + 3], [0.0; 3], "boundary particle {i}");
+        }
+    }
+    assert_eq!(rank, fluid);
+    // One record short, a range past the record, a target of the wrong length.
+    let mut short = FluidResults::default();
+    short.set(&words[per..], per);
+    let err = short.for_each_fluid(&kind, 0..3, &mut target, |_, _, _| {});
+    assert!(format!("{:?}", err.expect_err("short")).contains("fluid particles"));
+    assert!(packed
+        .for_each_fluid(&kind, 6..9, &mut target, |_, _, _| {})
+        .is_err());
+    let err = packed.for_each_fluid(&kind, 0..3, &mut target[1..], |_, _, _| {});
+    assert!(format!("{:?}", err.expect_err("target")).contains("targets"));
 }
 
 /// The PPE system and cells of the dam break after `steps` CPU steps.
@@ -1556,17 +1635,24 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
     let host = host_pressure_gradients(a, list, params, rho0_over_dt);
     let q = gradient_query(a, list, params, origin_m, rho0_over_dt);
     let mut arrays = PairArrays::default();
-    let mut dev = Vec::new();
-    gradient::compute(ctx, &mut arrays, &q, &mut dev, None, None).expect("device gradient");
+    let mut packed = FluidResults::default();
+    gradient::compute(ctx, &mut arrays, &q, &mut packed, None, None).expect("device gradient");
+    let dev = spread::<V>(&packed, &a.kind, 0);
     // With the neighbour index split into blocks of at most 5,000 entries (as past one
-    // binding): the same gradients, bit for bit, into an array that held NaN (a kept
-    // array's earlier values are all overwritten).
-    let mut dev_split = vec![f64::NAN; dev.len()];
-    gradient::compute(ctx, &mut arrays, &q, &mut dev_split, None, Some(5000))
+    // binding): the same gradients, bit for bit, into a kept array that held NaN and one
+    // word more (its earlier values are all overwritten, its length set).
+    let mut split = FluidResults::default();
+    split.set(&vec![f32::NAN; packed.words().len() + 1], packed.per());
+    gradient::compute(ctx, &mut arrays, &q, &mut split, None, Some(5000))
         .expect("device gradient, split");
     let blocks = arrays.uploaded_blocks();
     assert!(blocks > 1, "{case}: {blocks} blocks");
-    assert_eq!(dev_split, dev, "{case}: split neighbour index");
+    assert_eq!(
+        split.words(),
+        packed.words(),
+        "{case}: split neighbour index"
+    );
+    assert_eq!(split.per(), 4, "{case}: words per fluid particle");
     // Through a GPU backend whose latest neighbour build is this list: once a gradient has
     // asked for it, the device reads its resident copy (no upload), with the same result;
     // built in blocks of 5,000 too.
@@ -1598,7 +1684,7 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         }
         assert_ne!(built.device_tag, 0);
         let q = gradient_query(a, &built, params, origin_m, rho0_over_dt);
-        let mut expected = Vec::new();
+        let mut expected = FluidResults::default();
         let read = gradient::compute(
             ctx,
             &mut PairArrays::default(),
@@ -1609,6 +1695,7 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         )
         .expect("device gradient");
         assert!(!read);
+        let expected = spread::<V>(&expected, &a.kind, 0);
         let resident = backend
             .pressure_gradient(&q)
             .expect("the GPU backend computes it")
@@ -2112,9 +2199,11 @@ fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&st
         std::mem::take(&mut out.acceleration)
     };
     // The list split into blocks of at most 5,000 entries: the same, bit for bit, into a
-    // kept array of an earlier step's values (NaN here: every value must be written).
+    // kept array of an earlier step's values (NaN here, and one word more: every value
+    // must be written, the length set).
     backend.max_block_words = Some(5000);
-    out.acceleration = vec![f64::NAN; dev.len()];
+    out.acceleration
+        .set(&vec![f32::NAN; dev.words().len() + 1], dev.per());
     let split = {
         let b = Backend(Box::new(backend));
         backend_viscous_accelerations(&b, a, list, params, origin_m, &mut out)
@@ -2122,7 +2211,8 @@ fn viscosity_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&st
             .expect("device viscosity");
         out.acceleration
     };
-    assert_eq!(split, dev, "{case}: split neighbour index");
+    assert_eq!(split.words(), dev.words(), "{case}: split neighbour index");
+    let dev = spread::<V>(&dev, &a.kind, 0);
     let scale = host.iter().fold(0.0f64, |m, g| m.max(g.norm()));
     assert!(scale > 0.0, "{case}: no viscous acceleration to compare");
     let (mut worst, mut sum2, mut fluid) = (0.0f64, 0.0f64, 0usize);
@@ -2199,14 +2289,16 @@ fn shifting_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         )
         .expect("the GPU backend computes it")
         .expect("device shifting");
-        // The next call's arrays hold this one's values, and NaN past them: each call
-        // must write every value.
+        // The next call's kept array holds NaN, and three words more: each call must
+        // write every value and set the length.
         let taken = std::mem::take(&mut out.shifts);
-        out.shifts = (
-            vec![f64::NAN; taken.0.len() + 3],
-            vec![f64::NAN; taken.1.len()],
-        );
-        taken
+        out.shifts
+            .set(&vec![f32::NAN; taken.words().len() + 3], taken.per());
+        assert_eq!(taken.per(), 8, "{case}: words per fluid particle");
+        (
+            spread::<V>(&taken, &a.kind, 0),
+            spread::<V>(&taken, &a.kind, isph::gpu::SHIFT_CORRECTION),
+        )
     };
     let (dr, du) = run(None);
     // The list split into blocks of at most 5,000 entries: the same, bit for bit.

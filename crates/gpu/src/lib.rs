@@ -15,8 +15,9 @@ pub use device::density::DensityQuery;
 pub use device::detached::{Detached, DetachedQuery};
 pub use device::divergence::DivergenceQuery;
 pub use device::gradient::GradientQuery;
-pub use device::list::PairParticles;
+pub use device::list::{FluidResults, PairParticles};
 pub use device::ppe::{PpeQuery, PpeTerms};
+pub use device::shifting::SHIFT_CORRECTION;
 pub use device::shifting::{ShiftQuery, Shifts};
 pub use device::viscosity::ViscosityQuery;
 pub use device::{GpuContext, GpuError};
@@ -38,6 +39,18 @@ pub struct NeighbourQuery<'a> {
     pub grid: &'a CellGrid,
     pub cell_range: &'a [(u32, u32)],
     pub radius_m: f64,
+}
+
+/// Words `first..first + dim` of each fluid particle's packed results, spread over every
+/// particle of `p` (zeros for a boundary particle), in f64.
+fn spread(
+    packed: &FluidResults,
+    p: &PairParticles<'_>,
+    first: usize,
+) -> Result<Vec<f64>, GpuError> {
+    let mut out = Vec::new();
+    packed.expand_into(p.kind, first..first + p.dim, &mut out)?;
+    Ok(out)
 }
 
 /// Kernels a backend provides. Reductions must not depend on the thread count, so that runs
@@ -118,44 +131,61 @@ pub trait ComputeBackend: Send + Sync {
     fn ppe_terms(&self, _q: &PpeQuery<'_>, _out: &mut PpeTerms) -> Option<Result<(), GpuError>> {
         None
     }
-    /// The corrector's pressure gradient of every particle (`dim` entries each, zero for
-    /// boundary particles) computed by this backend, or `None` where the backend leaves it
-    /// to the host's f64 code (the CPU backend). The GPU backend computes it on the device.
-    fn pressure_gradient(&self, _q: &GradientQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
-        None
-    }
-    /// As [`ComputeBackend::pressure_gradient`], into `out` (the caller's, kept between
-    /// steps: at 1 M 3D fluid particles the gradient over all the particles is 46 MB).
+    /// The corrector's pressure gradient of every fluid particle computed by this backend,
+    /// packed into `out` (the caller's, kept between steps): words 0..dim of
+    /// [`FluidResults::per`] for each fluid particle in the particles' order, read in place
+    /// with [`FluidResults::for_each_fluid`]; or `None` where the backend leaves it to the
+    /// host's f64 code (the CPU backend). The GPU backend computes it on the device.
     fn pressure_gradient_into(
         &self,
-        q: &GradientQuery<'_>,
-        out: &mut Vec<f64>,
+        _q: &GradientQuery<'_>,
+        _out: &mut FluidResults,
     ) -> Option<Result<(), GpuError>> {
-        Some(self.pressure_gradient(q)?.map(|v| *out = v))
-    }
-    /// The laminar viscous acceleration of every particle (`dim` entries each, zero for
-    /// boundary particles) computed by this backend, or `None` where the host computes it.
-    fn viscous_acceleration(&self, _q: &ViscosityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
         None
     }
-    /// As [`ComputeBackend::viscous_acceleration`], into `out` (the caller's, kept between
-    /// steps).
+    /// As [`ComputeBackend::pressure_gradient_into`], spread over every particle (`dim`
+    /// entries each, zero for boundary particles) in a fresh array.
+    fn pressure_gradient(&self, q: &GradientQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut packed = FluidResults::default();
+        let ran = self.pressure_gradient_into(q, &mut packed)?;
+        Some(ran.and_then(|()| spread(&packed, &q.particles, 0)))
+    }
+    /// The laminar viscous acceleration of every fluid particle computed by this backend,
+    /// packed into `out` as [`ComputeBackend::pressure_gradient_into`]'s gradient, or `None`
+    /// where the host computes it.
     fn viscous_acceleration_into(
         &self,
-        q: &ViscosityQuery<'_>,
-        out: &mut Vec<f64>,
+        _q: &ViscosityQuery<'_>,
+        _out: &mut FluidResults,
     ) -> Option<Result<(), GpuError>> {
-        Some(self.viscous_acceleration(q)?.map(|v| *out = v))
-    }
-    /// Each particle's shift and velocity correction (particle shifting; `dim` entries each,
-    /// zero for boundary particles) computed by this backend, or `None` where the host
-    /// computes them.
-    fn shift(&self, _q: &ShiftQuery<'_>) -> Option<Result<Shifts, GpuError>> {
         None
     }
-    /// As [`ComputeBackend::shift`], into `out` (the caller's, kept between steps).
-    fn shift_into(&self, q: &ShiftQuery<'_>, out: &mut Shifts) -> Option<Result<(), GpuError>> {
-        Some(self.shift(q)?.map(|v| *out = v))
+    /// As [`ComputeBackend::viscous_acceleration_into`], spread over every particle (`dim`
+    /// entries each, zero for boundary particles) in a fresh array.
+    fn viscous_acceleration(&self, q: &ViscosityQuery<'_>) -> Option<Result<Vec<f64>, GpuError>> {
+        let mut packed = FluidResults::default();
+        let ran = self.viscous_acceleration_into(q, &mut packed)?;
+        Some(ran.and_then(|()| spread(&packed, &q.particles, 0)))
+    }
+    /// Each fluid particle's shift and velocity correction (particle shifting) computed by
+    /// this backend, packed into `out` (words 0..dim the shift, from [`SHIFT_CORRECTION`]
+    /// the correction), or `None` where the host computes them.
+    fn shift_into(
+        &self,
+        _q: &ShiftQuery<'_>,
+        _out: &mut FluidResults,
+    ) -> Option<Result<(), GpuError>> {
+        None
+    }
+    /// As [`ComputeBackend::shift_into`], spread over every particle (`dim` entries each,
+    /// zero for boundary particles) in fresh arrays.
+    fn shift(&self, q: &ShiftQuery<'_>) -> Option<Result<Shifts, GpuError>> {
+        let mut packed = FluidResults::default();
+        let ran = self.shift_into(q, &mut packed)?;
+        Some(ran.and_then(|()| {
+            let shift = spread(&packed, &q.particles, 0)?;
+            Ok((shift, spread(&packed, &q.particles, SHIFT_CORRECTION)?))
+        }))
     }
     /// Handles on this backend's device copy of `list` (its latest neighbour build, kept on
     /// the device), for a reader on the same device that would otherwise upload the list

@@ -41,6 +41,15 @@ pub trait Vector:
     fn flatten(values: &[Self]) -> &[f64];
     /// Build from the first `DIM` entries of `values`.
     fn from_slice(values: &[f64]) -> Self;
+    /// Build from the first `DIM` entries of `values`, widened to f64 (a device's results).
+    #[inline]
+    fn from_f32_slice(values: &[f32]) -> Self {
+        let mut v = Self::zero();
+        for (k, &x) in values.iter().take(Self::DIM).enumerate() {
+            v.set_axis(k, f64::from(x));
+        }
+        v
+    }
     #[inline]
     fn to_vec(self) -> Vec<f64> {
         (0..Self::DIM).map(|k| self.axis(k)).collect()

@@ -189,10 +189,10 @@ pub fn gradient_query<'a, V: Vector>(
     }
 }
 
-/// The ISPH pressure gradient of every particle from the backend where it computes it (the
-/// GPU backend: kernel `pressure_gradient`, in f32 from split positions and pressures),
-/// flattened, `DIM` entries per particle, into `out` (the caller's, kept between steps);
-/// `None` leaves it to the host.
+/// The ISPH pressure gradient of every fluid particle from the backend where it computes it
+/// (the GPU backend: kernel `pressure_gradient`, in f32 from split positions and
+/// pressures), packed, words 0..DIM of each fluid particle's, into `out` (the caller's,
+/// kept between steps); `None` leaves it to the host.
 pub fn backend_pressure_gradients<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
@@ -200,7 +200,7 @@ pub fn backend_pressure_gradients<V: Vector>(
     params: &SimParams<V>,
     origin_m: [f64; 3],
     rho0_over_dt: f64,
-    out: &mut Vec<f64>,
+    out: &mut gpu::FluidResults,
 ) -> Option<Result<(), gpu::GpuError>> {
     backend.pressure_gradient_into(
         &gradient_query(a, list, params, origin_m, rho0_over_dt),
@@ -226,7 +226,7 @@ pub fn correct_velocity_and_position<V: Vector>(
     grid: Res<GridIndex>,
     mut fault: ResMut<RunFault>,
     mut timers: ResMut<StageTimers>,
-    mut device_gradient: Local<Vec<f64>>,
+    mut device_gradient: Local<gpu::FluidResults>,
 ) {
     let start = Instant::now();
     let dt = clock.dt_s;
@@ -255,15 +255,16 @@ pub fn correct_velocity_and_position<V: Vector>(
     // u^{n+1} = u* - dt / rho0 grad p, in f64 on either backend.
     let scale = kick * dt / rho0;
     let (vs, kind) = (&a.velocity_star, &a.kind);
-    match from_device {
-        Some(Ok(())) => {
-            let g = &*device_gradient;
-            a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
-                if kind[i].is_fluid() {
-                    *u = vs[i] - V::from_slice(&g[i * V::DIM..]) * scale;
-                }
+    // The device's gradient is read packed, in place: the fluid particles' alone.
+    let from_device = from_device.map(|ran| {
+        ran.and_then(|()| {
+            device_gradient.for_each_fluid(kind, 0..V::DIM, &mut a.velocity, |i, u, g| {
+                *u = vs[i] - V::from_f32_slice(g) * scale;
             })
-        }
+        })
+    });
+    match from_device {
+        Some(Ok(())) => {}
         Some(Err(e)) => {
             crate::fault::report_device(&mut fault, &clock, "corrector", "pressure gradient", &e);
             timers.add(Stage::Corrector, start);

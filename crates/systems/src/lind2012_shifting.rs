@@ -204,16 +204,16 @@ pub fn host_shifts<V: Vector>(
 /// and the shifts and velocity corrections it reads back, kept by the caller between steps.
 #[derive(Default)]
 pub struct DeviceShifts {
-    /// Each particle's shift (m) and velocity correction (m/s), flattened, `DIM` entries
-    /// each (zero for boundary particles).
-    pub shifts: gpu::Shifts,
+    /// Each fluid particle's shift (m, words 0..DIM) and velocity correction (m/s, words
+    /// from `gpu::SHIFT_CORRECTION`), packed in the particles' order.
+    pub shifts: gpu::FluidResults,
     pub coefficient_m2: Vec<f64>,
     pub near_surface: Vec<bool>,
 }
 
 /// The shifts and velocity corrections from the backend where it computes them (the GPU
-/// backend, kernel `shifting`), flattened, into `out.shifts`; `None` leaves them to the
-/// host.
+/// backend, kernel `shifting`), packed for the fluid particles, into `out.shifts`; `None`
+/// leaves them to the host.
 pub fn backend_shifts<V: Vector>(
     backend: &Backend,
     a: &ParticleArrays<V>,
@@ -282,25 +282,24 @@ pub fn shift_particles<V: Vector>(
         None
     };
     let a = &mut *arrays;
-    match from_device {
-        Some(Ok(())) => {
-            let (dr, du) = &device.shifts;
-            // The f64 positions and velocities take the device's f32 shifts and corrections.
-            let d = V::DIM;
-            let kind = &a.kind;
+    // The f64 positions and velocities take the device's f32 shifts and corrections, read
+    // packed, in place: the fluid particles' alone.
+    let from_device = from_device.map(|ran| {
+        ran.and_then(|()| {
+            let (packed, kind) = (&device.shifts, &a.kind);
             if st.correct_velocity {
-                a.velocity.par_iter_mut().enumerate().for_each(|(i, u)| {
-                    if kind[i].is_fluid() {
-                        *u += V::from_slice(&du[i * d..]);
-                    }
-                });
+                let du = gpu::SHIFT_CORRECTION..gpu::SHIFT_CORRECTION + V::DIM;
+                packed.for_each_fluid(kind, du, &mut a.velocity, |_, u, du| {
+                    *u += V::from_f32_slice(du);
+                })?;
             }
-            a.position.par_iter_mut().enumerate().for_each(|(i, x)| {
-                if kind[i].is_fluid() {
-                    *x += V::from_slice(&dr[i * d..]);
-                }
-            });
-        }
+            packed.for_each_fluid(kind, 0..V::DIM, &mut a.position, |_, x, dr| {
+                *x += V::from_f32_slice(dr);
+            })
+        })
+    });
+    match from_device {
+        Some(Ok(())) => {}
         Some(Err(e)) => {
             crate::fault::report_device(&mut fault, &clock, "shifting", "shifting", &e);
         }

@@ -408,18 +408,10 @@ impl ComputeBackend for WgpuBackend {
             + lock(&self.search_arrays).bytes()
     }
 
-    fn viscous_acceleration(
-        &self,
-        q: &crate::ViscosityQuery<'_>,
-    ) -> Option<Result<Vec<f64>, GpuError>> {
-        let mut out = Vec::new();
-        Some(self.viscous_acceleration_into(q, &mut out)?.map(|()| out))
-    }
-
     fn viscous_acceleration_into(
         &self,
         q: &crate::ViscosityQuery<'_>,
-        out: &mut Vec<f64>,
+        out: &mut crate::FluidResults,
     ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(1, q.particles.neighbours, |a, r, cap| {
             super::viscosity::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
@@ -478,33 +470,20 @@ impl ComputeBackend for WgpuBackend {
         }))
     }
 
-    fn shift(&self, q: &crate::ShiftQuery<'_>) -> Option<Result<crate::Shifts, GpuError>> {
-        let mut out = crate::Shifts::default();
-        Some(self.shift_into(q, &mut out)?.map(|()| out))
-    }
-
     fn shift_into(
         &self,
         q: &crate::ShiftQuery<'_>,
-        out: &mut crate::Shifts,
+        out: &mut crate::FluidResults,
     ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(2, q.particles.neighbours, |a, r, cap| {
             super::shifting::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))
         }))
     }
 
-    fn pressure_gradient(
-        &self,
-        q: &crate::GradientQuery<'_>,
-    ) -> Option<Result<Vec<f64>, GpuError>> {
-        let mut out = Vec::new();
-        Some(self.pressure_gradient_into(q, &mut out)?.map(|()| out))
-    }
-
     fn pressure_gradient_into(
         &self,
         q: &crate::GradientQuery<'_>,
-        out: &mut Vec<f64>,
+        out: &mut crate::FluidResults,
     ) -> Option<Result<(), GpuError>> {
         Some(self.pair_stage(0, q.particles.neighbours, |a, r, cap| {
             super::gradient::compute(&self.ctx, a, q, out, Some(r), cap).map(|used| ((), used))

@@ -8,7 +8,7 @@
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
 use super::list::{
-    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -24,8 +24,9 @@ pub struct GradientQuery<'a> {
     pub min_det: f64,
 }
 
-/// The gradient of every particle, `dim` entries each (zero for boundary particles), into
-/// `out` (the caller's, kept between steps).
+/// The gradient of every fluid particle, packed: words 0..dim of 4 per fluid particle in
+/// the particles' order (a boundary particle's is zero and not sent), into `out` (the
+/// caller's, kept between steps).
 /// `resident` is the backend's device copy of the neighbour list: it is read when it holds
 /// `q.neighbours`, and otherwise the list is uploaded into `arrays.list` in blocks of at
 /// most `max_block_pairs` entries; the flag says whether the resident copy was read.
@@ -33,7 +34,7 @@ pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &GradientQuery<'_>,
-    out: &mut Vec<f64>,
+    out: &mut FluidResults,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
 ) -> Result<bool, GpuError> {
@@ -51,7 +52,13 @@ pub fn compute(
             u[k] = q.velocity_star_m_s[i * dim + k] as f32;
         }
     })?;
-    let used = arrays.run(ctx, "pressure_gradient", p, 1, resident, max_block_pairs)?;
-    expand_fluid_into(arrays.results(), p.kind, 4, 0..dim, out)?;
-    Ok(used)
+    arrays.run_into(
+        ctx,
+        "pressure_gradient",
+        p,
+        1,
+        resident,
+        max_block_pairs,
+        out,
+    )
 }

@@ -748,6 +748,29 @@ impl PairArrays {
         Ok(used)
     }
 
+    /// As [`PairArrays::run`], the packed results read back into `out` (the caller's, kept
+    /// between steps) instead of [`PairArrays::results`]: a stage that reads them in place
+    /// holds no second copy.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_into(
+        &mut self,
+        ctx: &GpuContext,
+        kernel: &'static str,
+        p: &PairParticles<'_>,
+        out_per: usize,
+        resident: Option<&DeviceList>,
+        max_block_pairs: Option<usize>,
+        out: &mut FluidResults,
+    ) -> Result<bool, GpuError> {
+        // The kept staging array gives its place to the caller's for the readback.
+        let own = std::mem::replace(&mut self.staging.results, std::mem::take(&mut out.words));
+        let ran = self.run(ctx, kernel, p, out_per, resident, max_block_pairs);
+        out.words = std::mem::replace(&mut self.staging.results, own);
+        let used = ran?;
+        out.per = 4 * out_per;
+        Ok(used)
+    }
+
     /// As [`PairArrays::run_reading`] for a kernel that writes one word per neighbour entry
     /// (into the block's own array, entry k at k - the block's first), read back into `out`
     /// in the list's order (`p.neighbours.entries()` words). `out` is the caller's, kept
@@ -863,6 +886,39 @@ fn check_list(stage: &str, list: &NeighbourList, n: usize) -> Result<(), GpuErro
     Ok(())
 }
 
+/// Particles per parallel chunk of the walks over the fluid particles' packed results;
+/// each chunk's first fluid rank comes from a serial sum of the chunks' counts (n / 4096).
+const FLUID_CHUNK: usize = 4096;
+
+/// The rank among the fluid particles of each chunk's first fluid particle (chunks of
+/// [`FLUID_CHUNK`] particles of `kind`), and the fluid count.
+fn chunk_first_ranks(kind: &[ParticleKind]) -> (Vec<usize>, usize) {
+    use rayon::prelude::*;
+    let mut first_rank: Vec<usize> = kind
+        .par_chunks(FLUID_CHUNK)
+        .map(|c| c.iter().filter(|k| k.is_fluid()).count())
+        .collect();
+    let mut run = 0;
+    for r in &mut first_rank {
+        (*r, run) = (run, run + *r);
+    }
+    (first_rank, run)
+}
+
+fn check_packed(
+    packed: usize,
+    fluid: usize,
+    per: usize,
+    take: &std::ops::Range<usize>,
+) -> Result<(), GpuError> {
+    if fluid * per != packed || take.end > per {
+        return Err(GpuError::Device(format!(
+            "{packed} words of packed results for {fluid} fluid particles of {per} words (words {take:?} taken)"
+        )));
+    }
+    Ok(())
+}
+
 /// Every particle's values from the fluid particles' packed results `packed` ([`PairArrays::run_reading`]:
 /// `per` words per fluid particle, in the particles' order): words `take` of each fluid
 /// particle's, and zeros for a boundary particle, `take.len()` values per particle, into
@@ -870,7 +926,9 @@ fn check_list(stage: &str, list: &NeighbourList, n: usize) -> Result<(), GpuErro
 /// particles one f64 vector field over all the particles is 46 MB, which glibc maps afresh
 /// for every allocation of 32 MB or more, so each step faulted its pages in again). Every
 /// value is written, the boundary particles' zeros included. An error where `packed` does
-/// not hold `per` words for each fluid particle of `kind`.
+/// not hold `per` words for each fluid particle of `kind`. The schedule's stages read the
+/// packed results in place instead ([`FluidResults::for_each_fluid`]); this serves the
+/// backends' `Vec`-returning methods (tests, benchmarks).
 pub fn expand_fluid_into<T>(
     packed: &[f32],
     kind: &[ParticleKind],
@@ -882,31 +940,16 @@ where
     T: From<f32> + Copy + Default + Send + Sync,
 {
     use rayon::prelude::*;
-    // Particles per parallel chunk; each chunk's first fluid rank from a serial sum of the
-    // chunks' counts (n / 4096 of them).
-    const CHUNK: usize = 4096;
     let m = take.len();
-    let mut first_rank: Vec<usize> = kind
-        .par_chunks(CHUNK)
-        .map(|c| c.iter().filter(|k| k.is_fluid()).count())
-        .collect();
-    let mut run = 0;
-    for r in &mut first_rank {
-        (*r, run) = (run, run + *r);
-    }
-    if run * per != packed.len() || take.end > per {
-        return Err(GpuError::Device(format!(
-            "{} words of packed results for {run} fluid particles of {per} words (words {take:?} taken)",
-            packed.len()
-        )));
-    }
+    let (first_rank, fluid) = chunk_first_ranks(kind);
+    check_packed(packed.len(), fluid, per, &take)?;
     // Only growth is filled here; every value is written below.
     out.resize(kind.len() * m, T::default());
     if m == 0 {
         return Ok(());
     }
-    out.par_chunks_mut(CHUNK * m)
-        .zip(kind.par_chunks(CHUNK))
+    out.par_chunks_mut(FLUID_CHUNK * m)
+        .zip(kind.par_chunks(FLUID_CHUNK))
         .zip(first_rank)
         .for_each(|((o, kinds), mut r)| {
             for (o, k) in o.chunks_mut(m).zip(kinds) {
@@ -922,6 +965,91 @@ where
             }
         });
     Ok(())
+}
+
+/// A pair stage's results for the fluid particles alone, `per` f32 words each, in the
+/// particles' order, as the device packed them (kernel `gather_fluid`; every pair stage's
+/// result is zero for a boundary particle). The caller keeps it between steps and reads it
+/// in place ([`FluidResults::for_each_fluid`]): spread over every particle in f64 (what
+/// the stages took until 2026-12-24) the gradient, the viscosity and the shift with its
+/// correction held 96 B per particle of every kind, about 180 B per fluid particle of
+/// the 1 M dam break, and each was written and read again in a pass over all particles.
+#[derive(Default, Debug, Clone)]
+pub struct FluidResults {
+    words: Vec<f32>,
+    per: usize,
+}
+
+impl FluidResults {
+    /// Words per fluid particle.
+    pub fn per(&self) -> usize {
+        self.per
+    }
+
+    /// The packed words, `per` for each fluid particle in the particles' order.
+    pub fn words(&self) -> &[f32] {
+        &self.words
+    }
+
+    /// `words` (`per` for each fluid particle) as the results, into the kept array.
+    pub fn set(&mut self, words: &[f32], per: usize) {
+        self.words.clear();
+        self.words.extend_from_slice(words);
+        self.per = per;
+    }
+
+    /// `f(i, &mut target[i], words)` for every fluid particle i of `kind`, with its words
+    /// `take` of the `per`, on all threads; `target` has one entry per particle. An error
+    /// where the results do not hold `per` words for each fluid particle of `kind`, or
+    /// `target` is not one per particle.
+    pub fn for_each_fluid<T: Send>(
+        &self,
+        kind: &[ParticleKind],
+        take: std::ops::Range<usize>,
+        target: &mut [T],
+        f: impl Fn(usize, &mut T, &[f32]) + Sync + Send,
+    ) -> Result<(), GpuError> {
+        use rayon::prelude::*;
+        let (first_rank, fluid) = chunk_first_ranks(kind);
+        check_packed(self.words.len(), fluid, self.per, &take)?;
+        if target.len() != kind.len() {
+            return Err(GpuError::Device(format!(
+                "{} targets for the results of {} particles",
+                target.len(),
+                kind.len()
+            )));
+        }
+        let (per, words) = (self.per, &self.words);
+        target
+            .par_chunks_mut(FLUID_CHUNK)
+            .zip(kind.par_chunks(FLUID_CHUNK))
+            .zip(first_rank)
+            .enumerate()
+            .for_each(|(c, ((t, kinds), mut r))| {
+                for (k, (t, kind)) in t.iter_mut().zip(kinds).enumerate() {
+                    if kind.is_fluid() {
+                        let w = &words[r * per + take.start..r * per + take.end];
+                        f(c * FLUID_CHUNK + k, t, w);
+                        r += 1;
+                    }
+                }
+            });
+        Ok(())
+    }
+
+    /// Every particle's words `take` (zeros for a boundary particle), into `out`
+    /// ([`expand_fluid_into`]).
+    pub fn expand_into<T>(
+        &self,
+        kind: &[ParticleKind],
+        take: std::ops::Range<usize>,
+        out: &mut Vec<T>,
+    ) -> Result<(), GpuError>
+    where
+        T: From<f32> + Copy + Default + Send + Sync,
+    {
+        expand_fluid_into(&self.words, kind, self.per, take, out)
+    }
 }
 
 /// The list a pair stage reads: `resident` where it holds `list`, else `own` with `list`

@@ -4,12 +4,16 @@
 //! velocity correction; the host adds them to the f64 positions and velocities.
 
 use super::list::{
-    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
 /// Each particle's shift (m) and velocity correction (m/s), flattened, `dim` entries each.
 pub type Shifts = (Vec<f64>, Vec<f64>);
+
+/// The first word of the velocity correction in each fluid particle's packed shifting
+/// results (words 0..dim are the shift).
+pub const SHIFT_CORRECTION: usize = 4;
 
 /// What the shifting reads: the particles, each one's coefficient and surface flag, and
 /// the step's settings.
@@ -29,14 +33,15 @@ pub struct ShiftQuery<'a> {
     pub min_det: f64,
 }
 
-/// Each particle's shift and velocity correction, `dim` entries each (zero for boundary
-/// particles, and the correction zero when it is not wanted), into `out` (the caller's,
-/// kept between steps). `resident` as for the pressure gradient.
+/// Each fluid particle's shift and velocity correction, packed: words 0..dim (the shift)
+/// and [`SHIFT_CORRECTION`].. + dim (the correction, zero when it is not wanted) of 8 per fluid particle in
+/// the particles' order (a boundary particle's are zero and not sent), into `out` (the
+/// caller's, kept between steps). `resident` as for the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &ShiftQuery<'_>,
-    out: &mut Shifts,
+    out: &mut FluidResults,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
 ) -> Result<bool, GpuError> {
@@ -59,9 +64,5 @@ pub fn compute(
         u[3] = q.coefficient_m2[i] as f32;
         w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
     })?;
-    let used = arrays.run(ctx, "shifting", p, 2, resident, max_block_pairs)?;
-    let v = arrays.results();
-    expand_fluid_into(v, p.kind, 8, 0..dim, &mut out.0)?;
-    expand_fluid_into(v, p.kind, 8, 4..4 + dim, &mut out.1)?;
-    Ok(used)
+    arrays.run_into(ctx, "shifting", p, 2, resident, max_block_pairs, out)
 }

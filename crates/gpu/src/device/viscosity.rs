@@ -4,7 +4,7 @@
 //! acceleration only; the host adds it to the particles' f64 accelerations.
 
 use super::list::{
-    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -22,14 +22,15 @@ pub struct ViscosityQuery<'a> {
     pub wall_depth_m: Option<&'a [f64]>,
 }
 
-/// The viscous acceleration of every particle, `dim` entries each (zero for boundary
-/// particles), into `out` (the caller's, kept between steps). `resident` as for the
+/// The viscous acceleration of every fluid particle, packed: words 0..dim of 4 per fluid
+/// particle in the particles' order (a boundary particle's is zero and not sent), into
+/// `out` (the caller's, kept between steps). `resident` as for the
 /// pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
     q: &ViscosityQuery<'_>,
-    out: &mut Vec<f64>,
+    out: &mut FluidResults,
     resident: Option<&DeviceList>,
     max_block_pairs: Option<usize>,
 ) -> Result<bool, GpuError> {
@@ -47,7 +48,5 @@ pub fn compute(
             (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
     })?;
-    let used = arrays.run(ctx, "viscosity", p, 1, resident, max_block_pairs)?;
-    expand_fluid_into(arrays.results(), p.kind, 4, 0..dim, out)?;
-    Ok(used)
+    arrays.run_into(ctx, "viscosity", p, 1, resident, max_block_pairs, out)
 }

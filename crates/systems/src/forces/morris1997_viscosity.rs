@@ -185,9 +185,9 @@ pub fn backend_viscous_accelerations<V: Vector>(
 /// accelerations it reads back, kept by the caller between steps.
 #[derive(Default)]
 pub struct DeviceViscosity {
-    /// Each particle's viscous acceleration, `DIM` entries each (zero for boundary
-    /// particles), m/s^2.
-    pub acceleration: Vec<f64>,
+    /// Each fluid particle's viscous acceleration, m/s^2, packed (words 0..DIM of each
+    /// fluid particle's, in the particles' order).
+    pub acceleration: gpu::FluidResults,
     /// Each boundary particle's depth outside the tank (0 for fluid), m; empty unless the
     /// no-slip is extrapolated.
     pub wall_depth_m: Vec<f64>,
@@ -214,18 +214,19 @@ pub fn apply_viscosity<V: Vector>(
     } else {
         None
     };
+    // The device's accelerations are read packed, in place: the fluid particles' alone.
+    let from_device = from_device.map(|ran| {
+        ran.and_then(|()| {
+            let acc = &mut a.acceleration;
+            device
+                .acceleration
+                .for_each_fluid(&a.kind, 0..V::DIM, acc, |_, acc, v| {
+                    *acc += V::from_f32_slice(v);
+                })
+        })
+    });
     match from_device {
-        Some(Ok(())) => {
-            let (kind, v) = (&a.kind, &device.acceleration);
-            a.acceleration
-                .par_iter_mut()
-                .enumerate()
-                .for_each(|(i, acc)| {
-                    if kind[i].is_fluid() {
-                        *acc += V::from_slice(&v[i * V::DIM..]);
-                    }
-                });
-        }
+        Some(Ok(())) => {}
         Some(Err(e)) => {
             crate::fault::report_device(&mut fault, &clock, "forces", "viscosity", &e);
         }
