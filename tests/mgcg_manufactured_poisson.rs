@@ -76,7 +76,7 @@ fn problem(n: usize) -> Problem {
         for i in 0..side {
             let pi = pos(i, j);
             if !inside(i, j) {
-                geometry.free_surface_cells.push(cell(pi));
+                geometry.free_surface_cells.push((cell(pi), 1));
                 continue;
             }
             let u = unknown[(j * side + i) as usize];

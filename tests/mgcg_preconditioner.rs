@@ -188,11 +188,11 @@ fn cell_classification_at_walls_corners_and_free_surface() {
         }
     }
     for k in 0..=6 {
-        g.wall_cells.push([0, k, 0]);
-        g.wall_cells.push([k, 0, 0]);
+        g.wall_cells.push(([0, k, 0], 1));
+        g.wall_cells.push(([k, 0, 0], 1));
     }
     for x in 1..=3 {
-        g.free_surface_cells.push([x, 4, 0]);
+        g.free_surface_cells.push(([x, 4, 0], 1));
     }
     let n = g.cell_of_unknown.len();
     let identity = CsrMatrix {
@@ -381,4 +381,64 @@ fn mgcg_apply_is_identical_on_one_and_two_threads() {
             "{v:?}: 1 and 2 threads differ"
         );
     }
+}
+
+/// The cell geometry, built on all threads in tasks with run-length wall and free-surface
+/// lists, is each particle's own cell in the particles' order, and the same to the bit on
+/// one and on two threads.
+#[test]
+fn the_cell_geometry_is_each_particles_cell_on_any_thread_count() {
+    let mut sim = Simulation::new(&common::load_case(
+        "dam_break_2d.ron",
+        &["spacing_m=0.000811"],
+    ));
+    sim.step().expect("step");
+    let ppe = sim.world.resource::<PpeSystem>();
+    let a = sim.arrays::<DVec2>();
+    let grid = &sim.world.resource::<GridIndex>().grid;
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        pool.install(|| cell_geometry(a, ppe, grid))
+    };
+    let (g1, g2) = (on(1), on(2));
+    assert_eq!(g1, g2, "1 and 2 threads differ");
+    assert_eq!(
+        g1.particle_volume_m3.to_bits(),
+        g2.particle_volume_m3.to_bits()
+    );
+
+    // The reference: one serial pass over the particles.
+    let cell = |i: usize| grid.coord_of_linear(a.cell[i] as usize);
+    let unknowns = &ppe.particle_of_unknown;
+    assert!(unknowns.len() > 60_000, "{} unknowns", unknowns.len());
+    let expected: Vec<[i32; 3]> = unknowns.iter().map(|&i| cell(i as usize)).collect();
+    assert_eq!(g1.cell_of_unknown, expected);
+    let volume =
+        unknowns.iter().map(|&i| a.volume[i as usize]).sum::<f64>() / unknowns.len() as f64;
+    assert!((g1.particle_volume_m3 - volume).abs() <= 1e-12 * volume);
+    let outside = |fluid: bool| -> Vec<[i32; 3]> {
+        (0..a.len())
+            .filter(|&i| ppe.unknown_of_particle[i] == u32::MAX && a.kind[i].is_fluid() == fluid)
+            .map(cell)
+            .collect()
+    };
+    let expand = |runs: &[([i32; 3], u32)]| -> Vec<[i32; 3]> {
+        assert!(runs.iter().all(|r| r.1 > 0), "an empty run");
+        runs.iter()
+            .flat_map(|&(c, n)| std::iter::repeat_n(c, n as usize))
+            .collect()
+    };
+    let (walls, free) = (outside(false), outside(true));
+    assert!(walls.len() > 5_000 && !free.is_empty());
+    assert_eq!(expand(&g1.wall_cells), walls);
+    assert_eq!(expand(&g1.free_surface_cells), free);
+    // One entry per cell, or two where a task's boundary splits one.
+    let distinct = |cells: &[[i32; 3]]| cells.chunk_by(|p, q| p == q).count();
+    let tasks = a.len().div_ceil(8192);
+    assert!(g1.wall_cells.len() <= distinct(&walls) + tasks);
+    assert!(g1.free_surface_cells.len() <= distinct(&free) + tasks);
+    assert!(g1.wall_cells.len() * 4 < walls.len());
 }

@@ -1,5 +1,8 @@
 //! Sparse matrix storage shared by the PPE assembly, the solvers and the compute backends.
 
+/// Rows per task of [`CsrMatrix::from_row_fn`].
+pub const ROWS_PER_TASK: usize = 1024;
+
 /// Compressed sparse row matrix with f64 values. Columns of each row are sorted ascending.
 #[derive(Clone, Debug, Default)]
 pub struct CsrMatrix {
@@ -63,24 +66,66 @@ impl CsrMatrix {
     /// A matrix from its rows, each a list of (column, value) in ascending column order,
     /// with the diagonal hint of every row that holds its diagonal.
     pub fn from_rows(rows: Vec<Vec<(u32, f64)>>) -> CsrMatrix {
-        let mut m = CsrMatrix {
-            rows: rows.len(),
-            row_start: Vec::with_capacity(rows.len() + 1),
-            ..Default::default()
-        };
-        m.row_start.push(0);
-        let nnz = rows.iter().map(|r| r.len()).sum();
-        m.col.reserve(nnz);
-        m.val.reserve(nnz);
-        m.diagonal_at.reserve(m.rows);
-        for (r, row) in rows.into_iter().enumerate() {
-            let at = row.iter().position(|e| e.0 as usize == r);
-            m.diagonal_at.push(at.map_or(u32::MAX, |k| k as u32));
-            for (c, v) in row {
-                m.col.push(c);
-                m.val.push(v);
+        let lengths: Vec<usize> = rows.iter().map(Vec::len).collect();
+        Self::from_row_fn(&lengths, |r, col, val| {
+            for (k, &(c, v)) in rows[r].iter().enumerate() {
+                col[k] = c;
+                val[k] = v;
             }
-            m.row_start.push(m.col.len());
+        })
+    }
+
+    /// A matrix of `lengths.len()` rows, row `r` holding `lengths[r]` entries that
+    /// `fill(r, columns, values)` writes in ascending column order, on all threads (blocks
+    /// of [`ROWS_PER_TASK`] rows), with the diagonal hint of every row that holds its
+    /// diagonal. The level-1 Galerkin product's 14 k rows at 240 k particles took 1.6 ms
+    /// in a serial copy out of one `Vec` per row, after the rows were formed in parallel.
+    pub fn from_row_fn(
+        lengths: &[usize],
+        fill: impl Fn(usize, &mut [u32], &mut [f64]) + Sync,
+    ) -> CsrMatrix {
+        use rayon::prelude::*;
+        let rows = lengths.len();
+        let mut row_start = Vec::with_capacity(rows + 1);
+        row_start.push(0);
+        for &l in lengths {
+            row_start.push(row_start[row_start.len() - 1] + l);
+        }
+        let nnz = row_start[rows];
+        let mut m = CsrMatrix {
+            rows,
+            col: vec![0; nnz],
+            val: vec![0.0; nnz],
+            diagonal_at: vec![u32::MAX; rows],
+            row_start,
+        };
+        // Each block of rows takes its own range of the entries.
+        let mut blocks = Vec::with_capacity(rows.div_ceil(ROWS_PER_TASK));
+        let (mut col, mut val) = (&mut m.col[..], &mut m.val[..]);
+        for (b, diag) in m.diagonal_at.chunks_mut(ROWS_PER_TASK).enumerate() {
+            let first = b * ROWS_PER_TASK;
+            let len = m.row_start[first + diag.len()] - m.row_start[first];
+            let (c, c_rest) = std::mem::take(&mut col).split_at_mut(len);
+            let (v, v_rest) = std::mem::take(&mut val).split_at_mut(len);
+            (col, val) = (c_rest, v_rest);
+            blocks.push((first, diag, c, v));
+        }
+        let row_start = &m.row_start;
+        let fill_block = |(first, diag, col, val): (usize, &mut [u32], &mut [u32], &mut [f64])| {
+            let base = row_start[first];
+            for (k, d) in diag.iter_mut().enumerate() {
+                let r = first + k;
+                let (lo, hi) = (row_start[r] - base, row_start[r + 1] - base);
+                fill(r, &mut col[lo..hi], &mut val[lo..hi]);
+                if let Some(at) = col[lo..hi].iter().position(|&c| c as usize == r) {
+                    *d = at as u32;
+                }
+            }
+        };
+        if blocks.len() > 1 {
+            blocks.into_par_iter().for_each(fill_block);
+        } else {
+            blocks.into_iter().for_each(fill_block);
         }
         m
     }
@@ -180,5 +225,37 @@ mod tests {
         let mut other = m.clone();
         other.diagonal_at.clear();
         assert_eq!(m, other);
+    }
+
+    #[test]
+    fn rows_built_in_blocks_are_the_rows_given() {
+        // 3.5 blocks of rows: empty rows, rows without their diagonal, and rows whose
+        // diagonal is first, inside or last.
+        let rows: Vec<Vec<(u32, f64)>> = (0..3 * super::ROWS_PER_TASK + 517)
+            .map(|r| {
+                let len = (r * 7 + r / 3) % 6;
+                let first = r.saturating_sub(len / 2 + r % 2) as u32;
+                (0..len as u32)
+                    .map(|k| (first + k, (r * 31 + k as usize) as f64 * 0.25))
+                    .collect()
+            })
+            .collect();
+        let m = CsrMatrix::from_rows(rows.clone());
+        assert_eq!(m.rows, rows.len());
+        let mut with_diagonal = 0;
+        for (r, row) in rows.iter().enumerate() {
+            let (lo, hi) = (m.row_start[r], m.row_start[r + 1]);
+            let got: Vec<(u32, f64)> = (lo..hi).map(|k| (m.col[k], m.val[k])).collect();
+            assert_eq!(&got, row, "row {r}");
+            let at = row.iter().position(|e| e.0 as usize == r);
+            assert_eq!(
+                m.diagonal_at[r],
+                at.map_or(u32::MAX, |k| k as u32),
+                "row {r}"
+            );
+            with_diagonal += at.is_some() as usize;
+        }
+        assert_eq!(m.nnz(), rows.iter().map(Vec::len).sum::<usize>());
+        assert!(with_diagonal > 1000 && with_diagonal < rows.len() - 1000);
     }
 }

@@ -191,35 +191,80 @@ pub fn with_ppe_particles<V: Vector, R>(
     })
 }
 
-/// The background cells of the unknowns, of the free-surface fluid and of the walls.
+/// Particles per task of [`cell_geometry`]. A fixed size, not the thread pool's splits, so
+/// that the mean volume's partial sums and the runs of the cell lists (and so the result,
+/// to the bit) do not depend on the thread count.
+const GEOMETRY_CHUNK: usize = 8192;
+
+/// The background cells of the unknowns, of the free-surface fluid and of the walls, on all
+/// threads (it was one serial loop).
+///
+/// The free-surface and wall lists hold one (cell, particles) entry per run of such
+/// particles in one cell within a task, in the particles' order: the particles are sorted
+/// by cell, so a cell is one run, or two where a task's boundary splits it. At 240 k fluid
+/// particles that is 25.5 k wall entries for 376 k wall and free-surface particles.
 pub fn cell_geometry<V: Vector>(
     a: &ParticleArrays<V>,
     ppe: &PpeSystem,
     grid: &CellGrid,
 ) -> CellGeometry {
+    // A particle mostly shares the last one's cell: keeping its coordinates saves the two
+    // integer divisions of `coord_of_linear`.
+    let coord = |last: &mut Option<(u32, [i32; 3])>, cell: u32| match *last {
+        Some((c, xyz)) if c == cell => xyz,
+        _ => {
+            let xyz = grid.coord_of_linear(cell as usize);
+            *last = Some((cell, xyz));
+            xyz
+        }
+    };
     let mut g = CellGeometry {
         dimension: V::DIM,
         cell_size_m: grid.cell_size_m,
         ..Default::default()
     };
-    g.cell_of_unknown.reserve(ppe.particle_of_unknown.len());
-    let mut volume = 0.0;
-    for &i in &ppe.particle_of_unknown {
-        g.cell_of_unknown
-            .push(grid.coord_of_linear(a.cell[i as usize] as usize));
-        volume += a.volume[i as usize];
-    }
-    g.particle_volume_m3 = volume / ppe.particle_of_unknown.len().max(1) as f64;
-    for i in 0..a.len() {
-        if ppe.unknown_of_particle[i] != crate::ppe_assembly::NOT_UNKNOWN {
-            continue;
-        }
-        let c = grid.coord_of_linear(a.cell[i] as usize);
-        if a.kind[i].is_fluid() {
-            g.free_surface_cells.push(c);
-        } else {
-            g.wall_cells.push(c);
-        }
+    let unknowns = &ppe.particle_of_unknown;
+    unknowns
+        .par_iter()
+        .with_min_len(GEOMETRY_CHUNK)
+        .map_init(|| None, |last, &i| coord(last, a.cell[i as usize]))
+        .collect_into_vec(&mut g.cell_of_unknown);
+    let partial_volumes: Vec<f64> = unknowns
+        .par_chunks(GEOMETRY_CHUNK)
+        .map(|c| c.iter().map(|&i| a.volume[i as usize]).sum::<f64>())
+        .collect();
+    g.particle_volume_m3 = partial_volumes.iter().sum::<f64>() / unknowns.len().max(1) as f64;
+
+    type Runs = Vec<([i32; 3], u32)>;
+    let n = a.len();
+    let per_task: Vec<(Runs, Runs)> = (0..n.div_ceil(GEOMETRY_CHUNK))
+        .into_par_iter()
+        .map(|k| {
+            let (mut free, mut walls) = (Vec::new(), Vec::new());
+            let (mut free_cell, mut wall_cell) = (None, None);
+            for i in k * GEOMETRY_CHUNK..((k + 1) * GEOMETRY_CHUNK).min(n) {
+                if ppe.unknown_of_particle[i] != crate::ppe_assembly::NOT_UNKNOWN {
+                    continue;
+                }
+                let (runs, last): (&mut Runs, _) = if a.kind[i].is_fluid() {
+                    (&mut free, &mut free_cell)
+                } else {
+                    (&mut walls, &mut wall_cell)
+                };
+                match runs.last_mut() {
+                    Some((_, count)) if *last == Some(a.cell[i]) => *count += 1,
+                    _ => {
+                        runs.push((grid.coord_of_linear(a.cell[i] as usize), 1));
+                        *last = Some(a.cell[i]);
+                    }
+                }
+            }
+            (free, walls)
+        })
+        .collect();
+    for (free, walls) in per_task {
+        g.free_surface_cells.extend(free);
+        g.wall_cells.extend(walls);
     }
     g
 }

@@ -837,21 +837,29 @@ impl DevicePcg {
         if slots.chunks(W).any(|row| row[0][0] == GALERKIN_OVERFLOW) {
             return Ok(None);
         }
-        // Each row's slots in column order (the host product's order), as f64.
-        let rows: Vec<Vec<(u32, f64)>> = slots
-            .par_chunks(W)
-            .map(|row| {
-                let mut row: Vec<(u32, f64)> = row
-                    .iter()
-                    .filter(|e| e[0] != GALERKIN_EMPTY)
-                    .map(|e| (e[0], f32::from_bits(e[1]) as f64))
-                    .collect();
-                row.sort_unstable_by_key(|e| e.0);
-                row
-            })
-            .collect();
+        // Each row's slots in column order (the host product's order), as f64, written
+        // straight into the matrix's arrays on all threads (one `Vec` per row, sorted, then
+        // copied: 5 ms at 14 k cells).
+        fn filled(row: &[[u32; 2]]) -> impl Iterator<Item = &[u32; 2]> {
+            row.iter().filter(|e| e[0] != GALERKIN_EMPTY)
+        }
+        let lengths: Vec<usize> = slots.par_chunks(W).map(|row| filled(row).count()).collect();
+        let product = CsrMatrix::from_row_fn(&lengths, |r, col, val| {
+            let mut entries = [(0u32, 0f32); W];
+            let mut len = 0;
+            for e in filled(&slots[r * W..(r + 1) * W]) {
+                entries[len] = (e[0], f32::from_bits(e[1]));
+                len += 1;
+            }
+            let entries = &mut entries[..len];
+            entries.sort_unstable_by_key(|e| e.0);
+            for (k, &(c, v)) in entries.iter().enumerate() {
+                col[k] = c;
+                val[k] = v as f64;
+            }
+        });
         self.level1_products += 1;
-        Ok(Some(CsrMatrix::from_rows(rows)))
+        Ok(Some(product))
     }
 
     fn upload(

@@ -692,9 +692,9 @@ impl MultigridPreconditioner {
             for (k, c) in agg_coords.iter().enumerate() {
                 fills.insert(*c, (agg_start[k + 1] - agg_start[k]) as f64 / full);
             }
-            for run in g.wall_cells.chunk_by(|a, b| a == b) {
-                let fill = fills.entry(run[0]).or_insert(0.0);
-                for _ in run {
+            for &(cell, particles) in &g.wall_cells {
+                let fill = fills.entry(cell).or_insert(0.0);
+                for _ in 0..particles {
                     *fill += 1.0 / full; // one particle at a time, as the sum was always taken
                 }
             }
@@ -838,16 +838,16 @@ fn up(c: &[i32; 3]) -> [i32; 3] {
     [c[0] >> 1, c[1] >> 1, c[2] >> 1]
 }
 
-/// Occupied non-fluid level-1 cells and their classes, from the geometry. The cell lists
-/// hold one entry per particle in Morton order, so a cell's particles are one run: one map
-/// operation per run (about 0.9 M wall particles at 1 M fluid).
+/// Occupied non-fluid level-1 cells and their classes, from the geometry: one map
+/// operation per run of particles in one cell (the particles are sorted by cell, so about
+/// one per cell, for about 0.9 M wall particles at 1 M fluid).
 fn level1_classes(g: &CellGeometry) -> HashMap<[i32; 3], CellClass> {
     let mut occupied: HashMap<[i32; 3], CellClass> = HashMap::default();
-    for run in g.wall_cells.chunk_by(|a, b| a == b) {
-        occupied.insert(run[0], CellClass::Wall);
+    for &(cell, _) in &g.wall_cells {
+        occupied.insert(cell, CellClass::Wall);
     }
-    for run in g.free_surface_cells.chunk_by(|a, b| a == b) {
-        occupied.insert(run[0], CellClass::FreeSurface); // fluid wins over wall
+    for &(cell, _) in &g.free_surface_cells {
+        occupied.insert(cell, CellClass::FreeSurface); // fluid wins over wall
     }
     occupied
 }

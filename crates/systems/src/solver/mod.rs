@@ -71,18 +71,19 @@ pub struct CellGeometry {
     /// Mean volume of the unknown particles, m^d (scales the re-discretised operator).
     pub particle_volume_m3: f64,
     pub cell_of_unknown: Vec<[i32; 3]>,
-    /// Cells holding fluid particles on the free surface (p = 0); may repeat.
-    pub free_surface_cells: Vec<[i32; 3]>,
-    /// Cells holding wall or dummy particles; may repeat.
-    pub wall_cells: Vec<[i32; 3]>,
+    /// Cells holding fluid particles on the free surface (p = 0), as (cell, particles) for
+    /// each run of such particles in one cell; a cell may hold more than one run.
+    pub free_surface_cells: Vec<([i32; 3], u32)>,
+    /// Cells holding wall or dummy particles, as (cell, particles) for each run of them in
+    /// one cell; a cell may hold more than one run. (One entry per particle was 12 B per
+    /// wall particle, about 0.9 M of them at 1 M fluid, only to be merged by cell again.)
+    pub wall_cells: Vec<([i32; 3], u32)>,
 }
 
 impl CellGeometry {
     pub fn memory_bytes(&self) -> usize {
-        (self.cell_of_unknown.capacity()
-            + self.free_surface_cells.capacity()
-            + self.wall_cells.capacity())
-            * 12
+        self.cell_of_unknown.capacity() * 12
+            + (self.free_surface_cells.capacity() + self.wall_cells.capacity()) * 16
     }
 }
 
