@@ -5,7 +5,8 @@
 mod common;
 use isph::prelude::*;
 use isph::sim_core::case::{CellOperator, MgCycle, MgShape};
-use isph::systems::pressure_solve::cell_geometry;
+use isph::systems::ppe_assembly::NOT_UNKNOWN;
+use isph::systems::pressure_solve::{cell_geometry, GEOMETRY_CHUNK};
 use isph::systems::solver::{
     CellGeometry, ConjugateGradient, IdentityPreconditioner, MultigridPreconditioner,
 };
@@ -421,7 +422,7 @@ fn the_cell_geometry_is_each_particles_cell_on_any_thread_count() {
     assert!((g1.particle_volume_m3 - volume).abs() <= 1e-12 * volume);
     let outside = |fluid: bool| -> Vec<[i32; 3]> {
         (0..a.len())
-            .filter(|&i| ppe.unknown_of_particle[i] == u32::MAX && a.kind[i].is_fluid() == fluid)
+            .filter(|&i| ppe.unknown_of_particle[i] == NOT_UNKNOWN && a.kind[i].is_fluid() == fluid)
             .map(cell)
             .collect()
     };
@@ -437,7 +438,7 @@ fn the_cell_geometry_is_each_particles_cell_on_any_thread_count() {
     assert_eq!(expand(&g1.free_surface_cells), free);
     // One entry per cell, or two where a task's boundary splits one.
     let distinct = |cells: &[[i32; 3]]| cells.chunk_by(|p, q| p == q).count();
-    let tasks = a.len().div_ceil(8192);
+    let tasks = a.len().div_ceil(GEOMETRY_CHUNK);
     assert!(g1.wall_cells.len() <= distinct(&walls) + tasks);
     assert!(g1.free_surface_cells.len() <= distinct(&free) + tasks);
     assert!(g1.wall_cells.len() * 4 < walls.len());

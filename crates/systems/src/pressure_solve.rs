@@ -194,7 +194,7 @@ pub fn with_ppe_particles<V: Vector, R>(
 /// Particles per task of [`cell_geometry`]. A fixed size, not the thread pool's splits, so
 /// that the mean volume's partial sums and the runs of the cell lists (and so the result,
 /// to the bit) do not depend on the thread count.
-const GEOMETRY_CHUNK: usize = 8192;
+pub const GEOMETRY_CHUNK: usize = 8192;
 
 /// The background cells of the unknowns, of the free-surface fluid and of the walls, on all
 /// threads (it was one serial loop).
