@@ -118,14 +118,17 @@ impl CellGrid {
     pub fn cell_of<V: Vector>(&self, p: V) -> [i32; 3] {
         let mut c = [0i32; 3];
         for (k, ck) in c.iter_mut().enumerate().take(V::DIM) {
-            let f = ((p.axis(k) - self.origin_m[k]) / self.cell_size_m).floor();
+            let f = (p.axis(k) - self.origin_m[k]) / self.cell_size_m;
             let max = self.dims[k] as f64 - 1.0;
             *ck = if f.is_nan() {
                 0
             } else if self.periodic.axes[k] {
-                f.rem_euclid(self.dims[k] as f64).clamp(0.0, max) as i32
+                f.floor().rem_euclid(self.dims[k] as f64).clamp(0.0, max) as i32
             } else {
-                f.clamp(0.0, max) as i32
+                // Truncation is the floor wherever the clamp keeps it (f >= 0; below, both
+                // clamp to 0), and is one instruction where `floor` is a software routine
+                // (the x86-64 baseline has no SSE4.1 rounding).
+                (f as i64).clamp(0, self.dims[k] as i64 - 1) as i32
             };
         }
         c
@@ -221,4 +224,73 @@ fn spread3(mut x: u64) -> u64 {
     x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
     x = (x | (x << 2)) & 0x1249_2492_4924_9249;
     x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    /// The cell of each axis as the floor of the offset over the cell size, clamped into
+    /// the grid (0 for NaN): the definition `cell_of`'s truncation must keep.
+    fn floor_clamped(g: &CellGrid, p: DVec3) -> [i32; 3] {
+        let mut c = [0i32; 3];
+        for (k, ck) in c.iter_mut().enumerate() {
+            let f = ((p.axis(k) - g.origin_m[k]) / g.cell_size_m).floor();
+            let max = g.dims[k] as f64 - 1.0;
+            *ck = if f.is_nan() {
+                0
+            } else if g.periodic.axes[k] {
+                f.rem_euclid(g.dims[k] as f64).clamp(0.0, max) as i32
+            } else {
+                f.clamp(0.0, max) as i32
+            };
+        }
+        c
+    }
+
+    #[test]
+    fn a_position_is_in_the_cell_its_floor_gives_inside_and_outside_the_grid() {
+        let h = 0.0125;
+        let open = CellGrid::new(3, &[-0.1, 0.0, 0.2], &[1.5, 0.7, 0.8], h);
+        let periodic = CellGrid::new(3, &[0.0, 0.0, 0.0], &[1.0, 0.5, 0.25], h)
+            .with_periodic([true, false, true]);
+        // Offsets in cells along each axis: inside, on the cells' borders (and one ulp
+        // either side), just below the grid's start, far outside, and not numbers.
+        let mut cells: Vec<f64> = vec![
+            0.0, 0.5, 1.0, 7.0, 7.999, 63.0, 127.5, -0.0, -1e-12, -0.5, -1.0, -1.5, -3.7, 1e6,
+            -1e6, 1e300, -1e300,
+        ];
+        for k in [1.0f64, 13.0, 40.0] {
+            cells.push(f64::from_bits(k.to_bits() - 1));
+            cells.push(f64::from_bits(k.to_bits() + 1));
+        }
+        let special = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY];
+        let mut checked = 0;
+        for g in [&open, &periodic] {
+            for (i, &a) in cells.iter().enumerate() {
+                let b = cells[(i * 7 + 3) % cells.len()];
+                let c = cells[(i * 5 + 1) % cells.len()];
+                for p in [
+                    DVec3::new(a, b, c),
+                    DVec3::new(b, c, a),
+                    DVec3::new(special[i % 3], a, b),
+                ] {
+                    let p = DVec3::from_array(std::array::from_fn(|k| {
+                        g.origin_m[k] + p.axis(k) * g.cell_size_m
+                    }));
+                    let cell = g.cell_of(p);
+                    assert_eq!(cell, floor_clamped(g, p), "position {p:?}");
+                    for k in 0..3 {
+                        assert!(
+                            (0..g.dims[k] as i32).contains(&cell[k]),
+                            "{p:?} -> {cell:?}"
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert_eq!(checked, 2 * 3 * cells.len());
+    }
 }

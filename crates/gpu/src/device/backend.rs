@@ -638,15 +638,20 @@ impl WgpuBackend {
             ranges_host,
         } = &mut *search;
         relative_m.resize(positions.len(), 0.0);
+        // One particle's axes at a time: its cell's coordinates take two 32-bit divisions.
+        // Six 64-bit divisions per axis entry took 7.2 ms of host work per step at 376 k
+        // particles on two threads; this takes 2.3 (BENCHMARKS.md).
+        let (dx, dy) = (dx as u32, dy as u32);
         relative_m
-            .par_iter_mut()
-            .zip(positions.par_iter())
-            .enumerate()
-            .for_each(|(e, (r, &x))| {
-                let (i, k) = (e / dim, e % dim);
-                let lin = cell_of[i] as usize;
-                let c = [lin % dx, (lin / dx) % dy, lin / (dx * dy)][k];
-                *r = (x - grid.origin_m[k] - c as f64 * cell_m) as f32;
+            .par_chunks_mut(dim)
+            .zip(positions.par_chunks(dim))
+            .zip(cell_of.par_iter())
+            .for_each(|((r, x), &lin)| {
+                let (row, z) = (lin / dx, lin / (dx * dy));
+                let c = [lin - row * dx, row - z * dy, z];
+                for k in 0..dim {
+                    r[k] = (x[k] - grid.origin_m[k] - f64::from(c[k]) * cell_m) as f32;
+                }
             });
         tp.upload(ctx, relative_m)?;
         tcell.upload(ctx, cell_of)?;
