@@ -1343,6 +1343,44 @@ fn the_transfer_count_is_every_byte_that_crossed() {
     );
 }
 
+/// Uploads and readbacks large enough to be split over the threads (pieces of 1 MiB up,
+/// 256 KiB back, in writes of 16 MiB and reads of 64 MiB) arrive whole and in place: every
+/// word, across the pieces' and chunks' borders, with a last piece shorter than the rest;
+/// a second upload over the first replaces it. Lavapipe binds at most 128 MiB.
+#[test]
+fn large_uploads_and_readbacks_split_over_threads_arrive_whole() {
+    use gpu::device::{DeviceArray, GpuContext, PARALLEL_COPY_BYTES, WRITE_CHUNK_BYTES};
+    if device().is_none() {
+        return;
+    }
+    let ctx = GpuContext::open().expect("a context");
+    let words = (WRITE_CHUNK_BYTES + 3 * PARALLEL_COPY_BYTES) / 4 + 4099;
+    let max_words = (ctx.max_binding_bytes() / 4) as usize;
+    let words = words.min(max_words);
+    assert!(4 * words > WRITE_CHUNK_BYTES, "{words} words fit one write");
+    let mut rng = Rng(0x5eed_cafe);
+    let data: Vec<u32> = (0..words).map(|_| (rng.next() * 4e9) as u32).collect();
+    let mut a = DeviceArray::new("large");
+    a.upload(&ctx, &data).expect("upload");
+    let mut back = vec![0u32; words];
+    ctx.read_words_into(a.buffer(), &mut back).expect("read");
+    let first_wrong = back.iter().zip(&data).position(|(b, d)| b != d);
+    assert_eq!(first_wrong, None, "of {words} words");
+    // The same array again, reversed: no word of the first upload is left.
+    let reversed: Vec<u32> = data.iter().rev().copied().collect();
+    a.upload(&ctx, &reversed).expect("second upload");
+    ctx.read_words_into(a.buffer(), &mut back).expect("read");
+    assert_eq!(back.iter().zip(&reversed).position(|(b, d)| b != d), None);
+    // A read shorter than one piece, and one that ends inside a piece.
+    let mut short = vec![0u32; 1000];
+    ctx.read_words_into(a.buffer(), &mut short)
+        .expect("short read");
+    assert_eq!(short[..], reversed[..1000]);
+    let mut odd = vec![0u32; PARALLEL_COPY_BYTES / 4 + 12_345];
+    ctx.read_words_into(a.buffer(), &mut odd).expect("read");
+    assert_eq!(odd[..], reversed[..odd.len()]);
+}
+
 /// Every kernel but the device assembly binds at most 8 storage buffers (the least an
 /// adapter may allow), so the GPU backend runs on any adapter; the device assembly (9, and
 /// 10 with its f64 diagonal) is compiled only where the adapter allows it, and its absence

@@ -120,6 +120,32 @@ pub const READBACK_CHUNK_BYTES: u64 = 64 << 20;
 /// 1-32 MiB, the time of a memcpy (`cargo run --release -p gpu --example readback_probe`).
 pub const WRITE_CHUNK_BYTES: usize = 16 << 20;
 
+/// Copies between host arrays and wgpu's staging memory of at least this many bytes are
+/// split over the threads ([`copy_on_threads`]); smaller ones are one `memcpy`.
+pub const PARALLEL_COPY_BYTES: usize = 1 << 20;
+
+/// Pieces of the readbacks' copies on all threads.
+const COPY_PIECE_BYTES: usize = 256 << 10;
+
+/// Pieces of a large upload, each one `write_buffer` from a thread of its own.
+const WRITE_PIECE_BYTES: usize = 1 << 20;
+
+/// `dst.copy_from_slice(src)` on all threads, in pieces of 256 KiB: the staging copies of
+/// uploads and readbacks were one thread's memcpy each, a part of the step's host work that
+/// did not divide over the threads. On lavapipe, two threads, 120 MB back into a kept array
+/// took 0.029-0.041 s before and 0.015-0.016 s after, up 0.009-0.010 and 0.007 s
+/// (`readback_probe`; BENCHMARKS.md, "The staging copies on all threads").
+fn copy_on_threads(dst: &mut [u8], src: &[u8]) {
+    use rayon::prelude::*;
+    if src.len() < PARALLEL_COPY_BYTES {
+        dst.copy_from_slice(src);
+        return;
+    }
+    dst.par_chunks_mut(COPY_PIECE_BYTES)
+        .zip(src.par_chunks(COPY_PIECE_BYTES))
+        .for_each(|(d, s)| d.copy_from_slice(s));
+}
+
 /// Bytes that crossed between host and device ([`GpuContext::transferred`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Transferred {
@@ -263,8 +289,22 @@ impl GpuContext {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         self.count_upload(bytes.len());
         for (c, part) in bytes.chunks(WRITE_CHUNK_BYTES).enumerate() {
-            self.queue
-                .write_buffer(buffer, (c * WRITE_CHUNK_BYTES) as u64, part);
+            let offset = (c * WRITE_CHUNK_BYTES) as u64;
+            if part.len() < PARALLEL_COPY_BYTES {
+                self.queue.write_buffer(buffer, offset, part);
+                continue;
+            }
+            // A large write goes as pieces written from all threads: `write_buffer` copies
+            // into its staging memory on the calling thread before it takes the queue's
+            // lock, so the pieces' copies run side by side. They are disjoint, and all are
+            // queued before this returns, so the order of writes is kept.
+            use rayon::prelude::*;
+            part.par_chunks(WRITE_PIECE_BYTES)
+                .enumerate()
+                .for_each(|(k, piece)| {
+                    let at = offset + (k * WRITE_PIECE_BYTES) as u64;
+                    self.queue.write_buffer(buffer, at, piece);
+                });
         }
     }
 
@@ -419,7 +459,7 @@ impl GpuContext {
                 .map_err(|e| GpuError::Device(e.to_string()))?
                 .map_err(|e| GpuError::Device(e.to_string()))?;
             self.count_wait(waited);
-            part.copy_from_slice(&slice.get_mapped_range());
+            copy_on_threads(part, &slice.get_mapped_range());
             staging.unmap();
         }
         Ok(())
