@@ -829,11 +829,11 @@ impl DevicePcg {
             return Ok(None);
         };
         submit_launches(&ctx, launches);
-        let slots: Vec<[u32; 2]> = ctx
-            .read_words(self.a1.buffer(), 2 * cells * W)?
-            .chunks_exact(2)
-            .map(|w| [w[0], w[1]])
-            .collect();
+        // Viewed as (column, value) pairs in place: a copy into pairs was a serial pass and
+        // a second fresh array of 216 B per level-1 cell (at 1 M fluid particles the
+        // pressure solve's host work 80-89 -> 61-64 ms per step; BENCHMARKS.md).
+        let words: Vec<u32> = ctx.read_words(self.a1.buffer(), 2 * cells * W)?;
+        let slots: &[[u32; 2]] = bytemuck::cast_slice(&words);
         if slots.chunks(W).any(|row| row[0][0] == GALERKIN_OVERFLOW) {
             return Ok(None);
         }
