@@ -1,0 +1,63 @@
+//! How long the host's per-particle scans take on 376 k particles (the 240 k fluid-particle
+//! 3D dam break's count of every kind), the figures behind `fault::first_where` and
+//! `CellGrid::cell_of`'s truncation (BENCHMARKS.md, "The non-finite checks in chunks"):
+//! rayon's `position_first` over the values against a serial scan and the chunked scan the
+//! checks use; `cell_of` against the same cell by `floor`.
+//! `cargo run --release -p systems --example scan_probe`
+
+use rayon::prelude::*;
+use sim_core::grid::CellGrid;
+use sim_core::prelude::*;
+use std::time::Instant;
+
+fn ms(f: &mut dyn FnMut()) -> f64 {
+    let t = Instant::now();
+    f();
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn main() {
+    let n = 376_000;
+    println!("{n} values, {} threads", rayon::current_num_threads());
+    let v: Vec<DVec3> = (0..n).map(|i| DVec3::new(i as f64, 1.0, 2.0)).collect();
+    for _ in 0..3 {
+        let (mut a, mut b, mut c) = (None, None, None);
+        let rayon_first = ms(&mut || a = v.par_iter().position_first(|x| !x.is_finite()));
+        let serial = ms(&mut || b = v.iter().position(|x| !x.is_finite()));
+        let chunked = ms(&mut || c = systems::fault::first_non_finite_vector(&v));
+        assert!(a.is_none() && b.is_none() && c.is_none());
+        println!(
+            "first non-finite of {n} vectors (none): rayon position_first {rayon_first:.2} ms, \
+             serial {serial:.2} ms, fault::first_where's chunks {chunked:.2} ms"
+        );
+    }
+    // Positions spread over the 3D dam break's tank, in its grid's cells.
+    let grid = CellGrid::new(3, &[0.0; 3], &[1.6, 0.67, 0.6], 0.0125);
+    let mut s = 0x2545_f491u64;
+    let mut next = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s % 1_000_000) as f64 / 1e6
+    };
+    let x: Vec<DVec3> = (0..n)
+        .map(|_| DVec3::new(1.6 * next(), 0.67 * next(), 0.6 * next()))
+        .collect();
+    let by_floor = |p: DVec3| -> [i32; 3] {
+        std::array::from_fn(|k| {
+            let f = ((p.axis(k) - grid.origin_m[k]) / grid.cell_size_m).floor();
+            if f.is_nan() {
+                0
+            } else {
+                f.clamp(0.0, grid.dims[k] as f64 - 1.0) as i32
+            }
+        })
+    };
+    for _ in 0..3 {
+        let (mut a, mut b) = (0u64, 0u64);
+        let floor = ms(&mut || a = x.iter().map(|p| grid.linear(by_floor(*p)) as u64).sum());
+        let trunc = ms(&mut || b = x.iter().map(|p| grid.linear(grid.cell_of(*p)) as u64).sum());
+        assert_eq!(a, b, "the same cells");
+        println!("cells of {n} positions, serial: by floor {floor:.2} ms, cell_of {trunc:.2} ms");
+    }
+}
