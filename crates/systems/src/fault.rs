@@ -16,10 +16,11 @@ pub const SCAN_CHUNK: usize = 8192;
 
 /// The first index whose value is `bad`, on all threads: a serial scan per chunk of
 /// [`SCAN_CHUNK`] values, the chunks in parallel. Rayon's `position_first` over the values
-/// themselves split the scan into tasks of single values: 3.8 ms for 376 k vectors on two
-/// threads, against 0.36 ms for one thread's serial scan and 0.23 ms in chunks, and the
-/// corrector's two checks were 12 ms of its 33 ms of host work per step at 240 k fluid
-/// particles (BENCHMARKS.md).
+/// themselves split the scan into tasks of single values: 3.3-3.5 ms for 376 k vectors on
+/// two threads, against 0.31-0.35 ms for one thread's serial scan and 0.20-0.22 ms in
+/// chunks (`cargo run --release -p systems --example scan_probe`), and the corrector's two
+/// checks were 12 ms of its 33 ms of host work per step at 240 k fluid particles
+/// (BENCHMARKS.md, "The non-finite checks in chunks").
 pub fn first_where<T: Sync>(values: &[T], bad: impl Fn(&T) -> bool + Sync) -> Option<usize> {
     values
         .par_chunks(SCAN_CHUNK)
