@@ -159,6 +159,25 @@ impl CellGrid {
         }
     }
 
+    /// Each cell's place along the Z-order curve, by linear index: `morton_ranks()[a] <
+    /// morton_ranks()[b]` exactly where `morton(a) < morton(b)` (the codes are unique). The
+    /// particles' sort reads its rank from this table (4 bytes per cell, formed once per
+    /// grid) instead of spreading the bits of each particle's cell every step: 1.9 M
+    /// particles' keys took 34 ms of one thread with the codes and 16 with the ranks
+    /// (BENCHMARKS.md, "The gather's keys by the cells' ranks").
+    pub fn morton_ranks(&self) -> Vec<u32> {
+        let n = self.cell_count();
+        let mut by_code: Vec<(u64, u32)> = (0..n)
+            .map(|l| (self.morton(self.coord_of_linear(l)), l as u32))
+            .collect();
+        by_code.sort_unstable();
+        let mut rank = vec![0u32; n];
+        for (r, &(_, l)) in by_code.iter().enumerate() {
+            rank[l as usize] = r as u32;
+        }
+        rank
+    }
+
     /// Linear indices of the cells adjacent to `c` (itself included), within the grid; on a
     /// periodic axis the neighbours wrap around.
     #[inline]
@@ -230,6 +249,35 @@ fn spread3(mut x: u64) -> u64 {
 mod tests {
     use super::*;
     use glam::DVec3;
+
+    /// The ranks order the cells as their Morton codes do, in 2D and 3D, on grids whose
+    /// sides are not powers of two, and each rank is taken once.
+    #[test]
+    fn the_cells_ranks_follow_their_morton_codes() {
+        for (dim, size) in [(2, [1.3, 0.7, 0.0]), (3, [0.9, 0.5, 0.35])] {
+            let g = CellGrid::new(dim, &[-0.1, 0.2, 0.0], &size, 0.05);
+            let rank = g.morton_ranks();
+            assert_eq!(rank.len(), g.cell_count());
+            let mut seen = vec![false; rank.len()];
+            for &r in &rank {
+                assert!(
+                    !std::mem::replace(&mut seen[r as usize], true),
+                    "rank {r} twice"
+                );
+            }
+            let code = |l: usize| g.morton(g.coord_of_linear(l));
+            let mut by_rank: Vec<usize> = (0..rank.len()).collect();
+            by_rank.sort_by_key(|&l| rank[l]);
+            for w in by_rank.windows(2) {
+                assert!(
+                    code(w[0]) < code(w[1]),
+                    "cells {} and {} out of order",
+                    w[0],
+                    w[1]
+                );
+            }
+        }
+    }
 
     /// The cell of each axis as the floor of the offset over the cell size, clamped into
     /// the grid (0 for NaN): the definition `cell_of`'s truncation must keep.

@@ -2,7 +2,10 @@
 //! 3D dam break's count of every kind), the figures behind `fault::first_where` and
 //! `CellGrid::cell_of`'s truncation (BENCHMARKS.md, "The non-finite checks in chunks"):
 //! rayon's `position_first` over the values against a serial scan and the chunked scan the
-//! checks use; `cell_of` against the same cell by `floor`.
+//! checks use; `cell_of` against the same cell by `floor`; the gather's sort keys with each
+//! particle's Morton code against its cell's rank from `CellGrid::morton_ranks` (1.9 M
+//! positions, the 1 M fluid-particle dam break's count of every kind; BENCHMARKS.md, "The
+//! gather's keys by the cells' ranks").
 //! `cargo run --release -p systems --example scan_probe`
 
 use rayon::prelude::*;
@@ -59,5 +62,40 @@ fn main() {
         let trunc = ms(&mut || b = x.iter().map(|p| grid.linear(grid.cell_of(*p)) as u64).sum());
         assert_eq!(a, b, "the same cells");
         println!("cells of {n} positions, serial: by floor {floor:.2} ms, cell_of {trunc:.2} ms");
+    }
+    // The gather's keys (cell order, entity bits, place) and cells, one thread, over
+    // positions already in curve order (as the gather finds last step's).
+    let m = 1_900_000;
+    let mut x: Vec<DVec3> = (0..m)
+        .map(|_| DVec3::new(1.6 * next(), 0.67 * next(), 0.6 * next()))
+        .collect();
+    x.sort_by_key(|p| grid.morton(grid.cell_of(*p)));
+    let rank = grid.morton_ranks();
+    let mut by_code = vec![(0u64, 0u64, 0u32); m];
+    let mut by_rank = vec![(0u32, 0u64, 0u32); m];
+    let mut cell = vec![0u32; m];
+    for _ in 0..3 {
+        let code = ms(&mut || {
+            for (i, ((k, ce), p)) in by_code.iter_mut().zip(&mut cell).zip(&x).enumerate() {
+                let c = grid.cell_of(*p);
+                *k = (grid.morton(c), 7 * i as u64, i as u32);
+                *ce = grid.linear(c) as u32;
+            }
+        });
+        let ranked = ms(&mut || {
+            for (i, ((k, ce), p)) in by_rank.iter_mut().zip(&mut cell).zip(&x).enumerate() {
+                let c = grid.linear(grid.cell_of(*p));
+                *k = (rank[c], 7 * i as u64, i as u32);
+                *ce = c as u32;
+            }
+        });
+        assert!(by_code.windows(2).all(|w| w[0] <= w[1]));
+        assert!(by_rank.windows(2).all(|w| w[0] <= w[1]), "the same order");
+        println!(
+            "sort keys of {m} positions, serial: Morton codes ({} B each) {code:.2} ms, \
+             cells' ranks ({} B each) {ranked:.2} ms",
+            std::mem::size_of_val(&by_code[0]),
+            std::mem::size_of_val(&by_rank[0])
+        );
     }
 }

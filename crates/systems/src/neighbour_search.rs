@@ -65,8 +65,14 @@ impl ArraySlots {
 /// of a copy of every component.
 #[derive(Default)]
 pub struct GatherScratch<V: Vector> {
-    keys: Vec<(u64, u64, u32)>,
-    table_keys: Vec<(u64, u64, u32)>,
+    keys: Vec<(u32, u64, u32)>,
+    table_keys: Vec<(u32, u64, u32)>,
+    /// Each cell's rank along the Z-order curve ([`CellGrid::morton_ranks`]), formed with
+    /// the first gather on this grid.
+    morton_rank: Vec<u32>,
+    /// The sorted keys' places before (`keys[r].2`), 4 bytes where a key takes 16: each
+    /// array's permutation reads these.
+    order: Vec<u32>,
     entity: Vec<Entity>,
     kind: Vec<ParticleKind>,
     vector: Vec<V>,
@@ -74,15 +80,11 @@ pub struct GatherScratch<V: Vector> {
     cell: Vec<u32>,
 }
 
-/// `field[r] = field[keys[r].2]` for every r, on all threads: the gather into the spare
+/// `field[r] = field[order[r]]` for every r, on all threads: the gather into the spare
 /// array, which then takes the field's place (the field's buffer becomes the spare).
-fn permute<T: Copy + Send + Sync>(
-    field: &mut Vec<T>,
-    spare: &mut Vec<T>,
-    keys: &[(u64, u64, u32)],
-) {
+fn permute<T: Copy + Send + Sync>(field: &mut Vec<T>, spare: &mut Vec<T>, order: &[u32]) {
     spare.clear();
-    spare.par_extend(keys.par_iter().map(|k| field[k.2 as usize]));
+    spare.par_extend(order.par_iter().map(|&i| field[i as usize]));
     std::mem::swap(field, spare);
 }
 
@@ -122,6 +124,9 @@ pub fn gather_particles<V: Vector>(
 ) {
     let start = Instant::now();
     let grid = grid_index.grid.clone();
+    if scratch.morton_rank.len() != grid.cell_count() {
+        scratch.morton_rank = grid.morton_ranks();
+    }
     let a = &mut *arrays;
     let s = &mut *scratch;
     let tables: Vec<_> = particles
@@ -150,8 +155,11 @@ pub fn gather_particles<V: Vector>(
                     vol.changed_ticks_slice(),
                 ];
                 let normal = normal.as_ref().map(|m| m.changed_ticks_slice());
-                // Column by column first (a sequential scan each): most steps find none.
-                let any = |t: &[bevy_ecs::change_detection::Tick]| t.par_iter().any(written);
+                // Column by column first (a sequential scan each): most steps find none. In
+                // chunks: rayon's `any` tests a shared flag between single ticks.
+                let any = |t: &[bevy_ecs::change_detection::Tick]| {
+                    crate::fault::first_where(t, written).is_some()
+                };
                 if !(ticks.iter().any(|t| any(t)) || normal.is_some_and(any)) {
                     return Vec::new();
                 }
@@ -198,18 +206,19 @@ pub fn gather_particles<V: Vector>(
             a.normal[i] = normal.as_ref().map_or(V::zero(), |m| m[r].0);
         }
         counts.rows_patched += patched as u64;
-        // (morton code, entity bits, index in last step's order): the same unique keys as
-        // the copy's below, so the same order.
+        // (the cell's Morton rank, entity bits, index in last step's order): the same unique
+        // keys as the copy's below, so the same order.
         s.keys.resize(n, (0, 0, 0));
+        let rank = &s.morton_rank;
         s.keys
             .par_iter_mut()
             .zip(a.cell.par_iter_mut())
             .zip(a.position.par_iter().zip(a.entity.par_iter()))
             .enumerate()
             .for_each(|(i, ((key, cell), (x, e)))| {
-                let c = grid.cell_of(*x);
-                *key = (grid.morton(c), e.to_bits(), i as u32);
-                *cell = grid.linear(c) as u32;
+                let c = grid.linear(grid.cell_of(*x));
+                *key = (rank[c], e.to_bits(), i as u32);
+                *cell = c as u32;
             });
         counts.from_arrays += 1;
     } else {
@@ -235,16 +244,17 @@ pub fn gather_particles<V: Vector>(
             let (rho, vol) = (rho.into_inner(), vol.into_inner());
             let normal = normal.map(|m| m.into_inner());
             let r = first..first + entity.len();
-            // (morton code, entity bits, query order) is unique, so the order is the same on
-            // any number of threads.
+            // (the cell's Morton rank, entity bits, query order) is unique, so the order is
+            // the same on any number of threads.
+            let rank = &s.morton_rank;
             s.table_keys[r.clone()]
                 .par_iter_mut()
                 .zip(a.cell[r.clone()].par_iter_mut())
                 .enumerate()
                 .for_each(|(k, (key, cell))| {
-                    let c = grid.cell_of(pos[k].0);
-                    *key = (grid.morton(c), entity[k].to_bits(), (first + k) as u32);
-                    *cell = grid.linear(c) as u32;
+                    let c = grid.linear(grid.cell_of(pos[k].0));
+                    *key = (rank[c], entity[k].to_bits(), (first + k) as u32);
+                    *cell = c as u32;
                 });
             copy_in(&mut a.entity[r.clone()], entity, |e| *e);
             copy_in(&mut a.kind[r.clone()], kind, |k| *k);
@@ -292,16 +302,18 @@ fn finish_gather<V: Vector>(
     grid_index: &mut GridIndex,
     n: usize,
 ) {
-    let keys = &s.keys;
-    permute(&mut a.entity, &mut s.entity, keys);
-    permute(&mut a.kind, &mut s.kind, keys);
-    permute(&mut a.position, &mut s.vector, keys);
-    permute(&mut a.velocity, &mut s.vector, keys);
-    permute(&mut a.normal, &mut s.vector, keys);
-    permute(&mut a.pressure, &mut s.scalar, keys);
-    permute(&mut a.volume, &mut s.scalar, keys);
-    permute(&mut a.density, &mut s.scalar, keys);
-    permute(&mut a.cell, &mut s.cell, keys);
+    s.order.clear();
+    s.order.par_extend(s.keys.par_iter().map(|k| k.2));
+    let order = &s.order;
+    permute(&mut a.entity, &mut s.entity, order);
+    permute(&mut a.kind, &mut s.kind, order);
+    permute(&mut a.position, &mut s.vector, order);
+    permute(&mut a.velocity, &mut s.vector, order);
+    permute(&mut a.normal, &mut s.vector, order);
+    permute(&mut a.pressure, &mut s.scalar, order);
+    permute(&mut a.volume, &mut s.scalar, order);
+    permute(&mut a.density, &mut s.scalar, order);
+    permute(&mut a.cell, &mut s.cell, order);
     a.velocity_star.clear();
     a.velocity_star.par_extend(a.velocity.par_iter().copied());
     a.acceleration.clear();

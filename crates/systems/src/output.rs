@@ -200,25 +200,27 @@ pub fn scatter_particles<V: Vector>(
         .contiguous_iter_mut()
         .expect("the particle components are table components (dense queries)");
     for (entity, mut x, mut u, mut p, mut rho, mut fs) in tables {
-        x.bypass_change_detection()
+        // The fluid rows written, counted in the same pass.
+        let fluid_rows: usize = x
+            .bypass_change_detection()
             .par_iter_mut()
             .zip(u.bypass_change_detection().par_iter_mut())
             .zip(p.bypass_change_detection().par_iter_mut())
             .zip(rho.bypass_change_detection().par_iter_mut())
             .zip(fs.bypass_change_detection().par_iter_mut())
             .zip(entity.par_iter())
-            .for_each(|(((((x, u), p), rho), fs), e)| {
-                if let Some(i) = index_of(e) {
-                    x.0 = a.position[i];
-                    u.0 = a.velocity[i];
-                    p.0 = a.pressure[i];
-                    rho.0 = a.density[i];
-                    fs.0 = a.free_surface[i];
-                }
-            });
+            .map(|(((((x, u), p), rho), fs), e)| {
+                let Some(i) = index_of(e) else { return 0 };
+                x.0 = a.position[i];
+                u.0 = a.velocity[i];
+                p.0 = a.pressure[i];
+                rho.0 = a.density[i];
+                fs.0 = a.free_surface[i];
+                1
+            })
+            .sum();
         // bevy marks contiguous writes a table at a time: a table holding a fluid particle
         // is marked changed as a whole (walls that share it included).
-        let fluid_rows = entity.par_iter().filter(|e| index_of(e).is_some()).count();
         if fluid_rows > 0 {
             marks_only_its_own &= fluid_rows == entity.len();
             x.mark_all_as_changed();
