@@ -5,9 +5,13 @@
 //! checks use; `cell_of` against the same cell by `floor`; the gather's sort keys with each
 //! particle's Morton code against its cell's rank from `CellGrid::morton_ranks` (1.9 M
 //! positions, the 1 M fluid-particle dam break's count of every kind; BENCHMARKS.md, "The
-//! gather's keys by the cells' ranks").
+//! gather's keys by the cells' ranks"); the gather's scan of six columns of change ticks
+//! for writes, rayon's `any` against `fault::first_where`'s chunks, and the pair stages'
+//! comparison of the positions with the last upload's, rayon's `all` against chunks (not
+//! kept: no faster).
 //! `cargo run --release -p systems --example scan_probe`
 
+use bevy_ecs::change_detection::Tick;
 use rayon::prelude::*;
 use sim_core::grid::CellGrid;
 use sim_core::prelude::*;
@@ -96,6 +100,35 @@ fn main() {
              cells' ranks ({} B each) {ranked:.2} ms",
             std::mem::size_of_val(&by_code[0]),
             std::mem::size_of_val(&by_rank[0])
+        );
+    }
+    // Six columns of 1.9 M change ticks, none written since the last gather.
+    let ticks = vec![Tick::new(100); m];
+    let (last_run, this_run) = (Tick::new(200), Tick::new(300));
+    let written = |t: &Tick| t.is_newer_than(last_run, this_run);
+    // The positions' comparison with the last upload's (equal: every value is compared).
+    let flat: Vec<f64> = x.iter().flat_map(|p| p.to_array()).collect();
+    let kept = flat.clone();
+    for _ in 0..3 {
+        let (mut a, mut b) = (false, false);
+        let rayon_any = ms(&mut || a = (0..6).any(|_| ticks.par_iter().any(written)));
+        let chunks =
+            ms(&mut || b = (0..6).any(|_| systems::fault::first_where(&ticks, written).is_some()));
+        assert!(!a && !b);
+        let (mut c, mut d) = (false, false);
+        let rayon_all = ms(&mut || c = kept.par_iter().zip(&flat).all(|(p, q)| p == q));
+        let chunked = ms(&mut || {
+            d = kept
+                .par_chunks(8192)
+                .zip(flat.par_chunks(8192))
+                .all(|(p, q)| p == q)
+        });
+        assert!(c && d);
+        println!(
+            "six columns of {m} change ticks (none written): rayon any {rayon_any:.2} ms, \
+             chunks {chunks:.2} ms; {} positions compared (equal): rayon all {rayon_all:.2} \
+             ms, chunks {chunked:.2} ms",
+            flat.len()
         );
     }
 }

@@ -263,10 +263,11 @@ pub fn shift_particles<V: Vector>(
     mut timers: ResMut<StageTimers>,
     mut device: Local<DeviceShifts>,
 ) {
+    // Timed from here: the settings take the fluid's largest speed with `speed: Largest`.
+    let start = Instant::now();
     let Some(st) = ShiftSettings::of(&arrays, &params, clock.dt_s) else {
         return;
     };
-    let start = Instant::now();
     let from_device = if gpu_options.shifting == StagePlace::Device {
         let origin_m = grid.grid.origin_m;
         backend_shifts(
