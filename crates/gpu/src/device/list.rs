@@ -299,26 +299,73 @@ impl Default for WallStore {
     }
 }
 
-/// Upload `staged` into `device` unless `kept` says the device holds the same records, bit
-/// for bit (the f32 values the device would get; a NaN's bits match); `staged` is then what
-/// `kept` holds. Returns whether it went up.
-fn upload_if_changed(
+/// Whether the boundary particles' records, `W` per wall, are those the device holds
+/// (`kept`, what went up last), bit for bit (the f32 values the device would get; a NaN's
+/// bits match): each wall's are checked where they are formed, in the fluid particles'
+/// pass of [`for_each_ranked`], and staged and uploaded only where one differs. Walls that
+/// did not move (every step of most scenes) are then neither written to a staging array
+/// nor read from it: staged and compared, a stage's inputs took 7.3-9.9 ms of host work per
+/// call at 240 k fluid particles on two threads, checked where they are formed 5.3-9.3
+/// (BENCHMARKS.md, "The walls' records checked where they are formed").
+struct WallCheck<'a, const W: usize> {
+    kept: &'a [[f32; 4]],
+    same: std::sync::atomic::AtomicBool,
+}
+
+impl<'a, const W: usize> WallCheck<'a, W> {
+    fn new(device: &DeviceArray, kept: &'a [[f32; 4]], walls: usize) -> Self {
+        Self {
+            kept,
+            same: (device.buffer.is_some() && kept.len() == W * walls).into(),
+        }
+    }
+
+    /// Wall `rank`'s records as formed now.
+    fn check(&self, rank: usize, records: &[[f32; 4]; W]) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let bits = |r: [f32; 4]| -> [u32; 4] { bytemuck::cast(r) };
+        // Once one differs (or the device holds none), nothing more is compared.
+        if !self.same.load(Relaxed) {
+            return;
+        }
+        let kept = &self.kept[W * rank..W * rank + W];
+        if (0..W).any(|k| bits(records[k]) != bits(kept[k])) {
+            self.same.store(false, Relaxed);
+        }
+    }
+
+    fn unchanged(self) -> bool {
+        self.same.into_inner()
+    }
+}
+
+/// Form every wall's records (`record(i, rank)`) into `staged`, on all threads.
+fn stage_walls<const W: usize>(
+    kind: &[ParticleKind],
+    staged: &mut Vec<[f32; 4]>,
+    walls: usize,
+    record: impl Fn(usize, usize) -> [[f32; 4]; W] + Sync,
+) {
+    staged.resize(W * walls, [0.0; 4]);
+    let no_fluid: &mut [[f32; 4]] = &mut [];
+    for_each_ranked(
+        kind,
+        no_fluid,
+        0,
+        staged,
+        W,
+        |_, _| {},
+        |i, rank, r| r.copy_from_slice(&record(i, rank)),
+    );
+}
+
+/// Upload `staged` into `device`; `staged` is then what `kept` holds.
+fn upload_walls(
     ctx: &GpuContext,
     device: &mut DeviceArray,
     kept: &mut Vec<[f32; 4]>,
     staged: &mut Vec<[f32; 4]>,
-) -> Result<bool, GpuError> {
-    use rayon::prelude::*;
-    let bits = |r: &[f32; 4]| bytemuck::cast::<[f32; 4], [u32; 4]>(*r);
-    if device.buffer.is_some()
-        && kept.len() == staged.len()
-        && kept
-            .par_iter()
-            .zip(&*staged)
-            .all(|(a, b)| bits(a) == bits(b))
-    {
-        return Ok(false);
-    }
+) -> Result<(), GpuError> {
     // Forgotten first: a failed upload leaves nothing that claims the device holds them.
     kept.clear();
     // One record at least: a kernel binds the array as records (16 bytes) with no walls too.
@@ -327,7 +374,7 @@ fn upload_if_changed(
         ctx.write(device.buffer(), words(staged));
     }
     std::mem::swap(kept, staged);
-    Ok(true)
+    Ok(())
 }
 
 /// Particles per chunk of the parallel passes that need each particle's rank among its
@@ -511,36 +558,42 @@ impl PairArrays {
         let per = aux_per.max(1);
         let (st, walls) = (&mut self.staging, &mut self.walls);
         st.fluid.resize((1 + per) * nf, [0.0; 4]);
-        walls.staged.resize(3 * (n - nf), [0.0; 4]);
         let kept = &walls.inputs_kept;
         let kept_depth = |rank: usize| kept.get(3 * rank + 2).map_or(0.0, |r| r[3]);
+        let wall_inputs = |i: usize, rank: usize| {
+            let mut r = [[0.0f32; 4]; 3];
+            for k in 0..dim {
+                (r[0][k], r[1][k]) = split_f32(p.velocity_m_s[i * dim + k]);
+                r[2][k] = p.normal[i * dim + k] as f32;
+            }
+            r[2][3] = wall_depth_m.map_or_else(|| kept_depth(rank), |d| d[i] as f32);
+            r
+        };
+        let check = WallCheck::<3>::new(&walls.inputs, kept, n - nf);
+        let no_walls: &mut [[f32; 4]] = &mut [];
         for_each_ranked(
             p.kind,
             &mut st.fluid,
             1 + per,
-            &mut walls.staged,
-            3,
+            no_walls,
+            0,
             |i, r| {
                 r.fill([0.0; 4]);
                 let (u, a) = r.split_at_mut(1);
                 fill(i, &mut u[0], a);
             },
-            |i, rank, r| {
-                r.fill([0.0; 4]);
-                for k in 0..dim {
-                    (r[0][k], r[1][k]) = split_f32(p.velocity_m_s[i * dim + k]);
-                    r[2][k] = p.normal[i * dim + k] as f32;
-                }
-                r[2][3] = wall_depth_m.map_or_else(|| kept_depth(rank), |d| d[i] as f32);
-            },
+            |i, rank, _| check.check(rank, &wall_inputs(i, rank)),
         );
+        if !check.unchanged() {
+            stage_walls(p.kind, &mut walls.staged, n - nf, wall_inputs);
+            upload_walls(
+                ctx,
+                &mut walls.inputs,
+                &mut walls.inputs_kept,
+                &mut walls.staged,
+            )?;
+        }
         upload_packed(ctx, &mut self.packed, &st.fluid, nf)?;
-        upload_if_changed(
-            ctx,
-            &mut walls.inputs,
-            &mut walls.inputs_kept,
-            &mut walls.staged,
-        )?;
         self.uhi.reserve(ctx, 4 * n.max(1))?;
         self.aux.reserve(ctx, 4 * per * n.max(1))?;
         let prm = Params::n(n)
@@ -591,27 +644,36 @@ impl PairArrays {
         st.kinds.clear();
         super::pack_bits(&mut st.kinds, n, |i| p.kind[i].is_fluid());
         st.fluid.resize(2 * nf, [0.0; 4]);
-        walls.staged.resize(2 * (n - nf), [0.0; 4]);
+        let wall_records = |i: usize, _: usize| {
+            let mut r = [[0.0f32; 4]; 2];
+            particle_records(p, i, &mut r);
+            r
+        };
+        let check = WallCheck::<2>::new(&walls.records, &walls.records_kept, n - nf);
+        let no_walls: &mut [[f32; 4]] = &mut [];
         for_each_ranked(
             p.kind,
             &mut st.fluid,
             2,
-            &mut walls.staged,
-            2,
+            no_walls,
+            0,
             |i, r| {
                 particle_records(p, i, r);
                 r[1][3] = 1.0;
             },
-            |i, _, r| particle_records(p, i, r),
+            |i, rank, _| check.check(rank, &wall_records(i, rank)),
         );
+        if !check.unchanged() {
+            stage_walls(p.kind, &mut walls.staged, n - nf, wall_records);
+            upload_walls(
+                ctx,
+                &mut walls.records,
+                &mut walls.records_kept,
+                &mut walls.staged,
+            )?;
+        }
         self.kinds.upload(ctx, &st.kinds)?;
         upload_packed(ctx, &mut self.packed, &st.fluid, nf)?;
-        upload_if_changed(
-            ctx,
-            &mut walls.records,
-            &mut walls.records_kept,
-            &mut walls.staged,
-        )?;
         let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
         self.fluid_groups.reserve(ctx, groups)?;
         self.fluid_index.reserve(ctx, nf)?;
