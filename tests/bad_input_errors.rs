@@ -30,7 +30,7 @@ fn isph(args: &[&str]) -> (i32, String) {
 }
 
 /// `isph run` of the default dam break into a fresh folder, with extra arguments.
-fn run_dam_break(tag: &str, extra: &[&str]) -> (i32, String, std::path::PathBuf) {
+fn run_dam_break(tag: &str, extra: &[&str]) -> (i32, String, common::TempDir) {
     let dir = common::temp_dir(tag);
     let case = common::case_path("dam_break_2d.ron");
     let mut args = vec![

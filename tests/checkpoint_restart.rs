@@ -9,7 +9,7 @@ use isph::output::checkpoint::{
     temporary_path, Checkpoint, CHECKPOINT_FILE, CHECKPOINT_VERSION, FAULT_ENV,
 };
 use isph::prelude::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 /// A coarse 2D dam break (1,250 fluid particles): 0.06 s is about 90 steps.
@@ -57,7 +57,7 @@ fn run_args(out: &Path) -> Vec<String> {
 }
 
 /// The uninterrupted run: its final checkpoint and probes.csv.
-fn reference_run(tag: &str) -> (Checkpoint, Vec<u8>, PathBuf) {
+fn reference_run(tag: &str) -> (Checkpoint, Vec<u8>, TempDir) {
     let out = temp_dir(tag);
     run_case(&options(&out)).expect("reference run");
     let c = Checkpoint::read(&out.join(CHECKPOINT_FILE)).expect("final checkpoint");

@@ -39,7 +39,7 @@ fn dam_break_2d_front_matches_martin_moyce() {
     let out = common::temp_dir("dam-break");
     let summary = run_case(&RunOptions {
         case_path,
-        out_dir: Some(out.clone()),
+        out_dir: Some(out.to_path_buf()),
         ..Default::default()
     })
     .expect("run completes");

@@ -25,7 +25,7 @@ fn failed_run_writes_no_non_finite_value_and_stops_at_the_last_good_step() {
     let result = isph::driver::run_case_with(
         &RunOptions {
             case_path: case_path("dam_break_2d.ron"),
-            out_dir: Some(dir.clone()),
+            out_dir: Some(dir.to_path_buf()),
             // A frame and a checkpoint after every step.
             overrides: vec![
                 "spacing_m=0.00584".into(),

@@ -7,14 +7,15 @@ use common::rrd::read_recording;
 use common::*;
 use isph::output::checkpoint::{Checkpoint, CHECKPOINT_FILE};
 use isph::prelude::*;
-use std::path::PathBuf;
+
 use std::sync::OnceLock;
 use vtkio::model::{Attribute, DataSet, IOBuffer};
 
 const END_S: f64 = 0.02;
 
 struct Run {
-    dir: PathBuf,
+    /// Held by the static, so never dropped: the folder stays, as the tests share it.
+    dir: TempDir,
     summary: Summary,
 }
 
@@ -26,7 +27,7 @@ fn run() -> &'static Run {
         let dir = temp_dir("outputs");
         let summary = run_case(&RunOptions {
             case_path: case_path("dam_break_2d.ron"),
-            out_dir: Some(dir.clone()),
+            out_dir: Some(dir.to_path_buf()),
             overrides: vec!["spacing_m=0.00584".into()],
             until_s: Some(END_S),
             checkpoint_every_s: Some(END_S),
@@ -234,7 +235,7 @@ fn recording_of_a_3d_run_has_3d_points_and_cell_boxes() {
     let dir = temp_dir("outputs-3d");
     let s = run_case(&RunOptions {
         case_path: case_path("dam_break_3d.ron"),
-        out_dir: Some(dir.clone()),
+        out_dir: Some(dir.to_path_buf()),
         until_s: Some(0.004),
         no_vtk: true,
         no_pictures: true,

@@ -122,7 +122,7 @@ fn isph_stays_stable_on_both_sides_of_cfl_0_05_with_a_relaxation_time_scale() {
         let out = common::temp_dir(&format!("relaxation-time-{cfl}"));
         let options = RunOptions {
             case_path: common::case_path("dam_break_2d.ron"),
-            out_dir: Some(out.clone()),
+            out_dir: Some(out.to_path_buf()),
             overrides: vec![
                 "time.dt_max_s=0.1".into(),
                 format!("time.cfl={cfl}"),
@@ -168,7 +168,7 @@ fn the_tensile_term_of_the_shifting_keeps_pairs_apart_to_the_end_of_the_dam_brea
         let out = common::temp_dir(&format!("tensile-{r}"));
         let options = RunOptions {
             case_path: common::case_path("dam_break_2d.ron"),
-            out_dir: Some(out.clone()),
+            out_dir: Some(out.to_path_buf()),
             overrides: vec![
                 "spacing_m=0.00584".into(),
                 format!("shifting=Some(Lind(coefficient: 2.0, tensile_correction: {r}))"),

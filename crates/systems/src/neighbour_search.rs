@@ -68,8 +68,9 @@ pub struct GatherScratch<V: Vector> {
     keys: Vec<(u32, u64, u32)>,
     table_keys: Vec<(u32, u64, u32)>,
     /// Each cell's rank along the Z-order curve ([`CellGrid::morton_ranks`]), formed with
-    /// the first gather on this grid.
+    /// the first gather on a grid of these dimensions (the ranks depend on nothing else).
     morton_rank: Vec<u32>,
+    morton_rank_dims: (usize, [usize; 3]),
     /// The sorted keys' places before (`keys[r].2`), 4 bytes where a key takes 16: each
     /// array's permutation reads these.
     order: Vec<u32>,
@@ -124,8 +125,9 @@ pub fn gather_particles<V: Vector>(
 ) {
     let start = Instant::now();
     let grid = grid_index.grid.clone();
-    if scratch.morton_rank.len() != grid.cell_count() {
+    if scratch.morton_rank_dims != (grid.dim, grid.dims) || scratch.morton_rank.is_empty() {
         scratch.morton_rank = grid.morton_ranks();
+        scratch.morton_rank_dims = (grid.dim, grid.dims);
     }
     let a = &mut *arrays;
     let s = &mut *scratch;
