@@ -305,8 +305,9 @@ impl Default for WallStore {
 /// pass of [`for_each_ranked`], and staged and uploaded only where one differs. Walls that
 /// did not move (every step of most scenes) are then neither written to a staging array
 /// nor read from it: staged and compared, a stage's inputs took 7.3-9.9 ms of host work per
-/// call at 240 k fluid particles on two threads, checked where they are formed 5.3-9.3
-/// (BENCHMARKS.md, "The walls' records checked where they are formed").
+/// call at 240 k fluid particles on two threads, checked where they are formed 5.3-9.3 (a
+/// temporary lap in this function; the `gpu_bench` command and its stage figures are in
+/// BENCHMARKS.md, "The walls' records checked where they are formed").
 struct WallCheck<'a, const W: usize> {
     kept: &'a [[f32; 4]],
     same: std::sync::atomic::AtomicBool,
