@@ -1016,11 +1016,15 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     };
     // Every particle moved: the walls' records go up again, their inputs do not (the
     // walls' velocities are base's again, which the store no longer holds: they do). A
-    // changed kind changes which particles the walls are: all of it goes up, as at first.
+    // changed kind changes which particles the walls are: all of it goes up, as at first,
+    // with one fluid particle fewer and one wall more: its records cost the same (32 B
+    // either way), its stage inputs 48 B as a wall (velocity, remainder, normal) against 32
+    // as fluid (velocity and remainder: a fluid particle's second `aux` record is read by
+    // no kernel and is cleared on the device, not sent).
     for (p, expected, what) in [
         (moved_p, first_bytes, "moved particles"),
         (grown_p, first_bytes - wall_inputs, "changed volumes"),
-        (walls_p, first_bytes, "a changed kind"),
+        (walls_p, first_bytes + 48 - 32, "a changed kind"),
     ] {
         let (out, bytes, _) = uploaded(&|| {
             let q = viscosity(p);

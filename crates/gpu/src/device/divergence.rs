@@ -31,7 +31,7 @@ pub fn compute(
     let op = pair_constants(p, 13);
     arrays.upload_inputs(ctx, &op, p, 1, WallLayout::Velocity, None, |i, u, w| {
         for k in 0..dim {
-            (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
+            (u[k], w[k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
     })?;
     let used = arrays.run_reading(

@@ -47,7 +47,7 @@ pub fn compute(
     // wall's pressure (its ghost pressure jump is formed from u* and the normal).
     let layout = WallLayout::Normal;
     arrays.upload_inputs(ctx, &op, p, 1, layout, None, |i, u, m| {
-        (u[3], m[0][3]) = split_f32(q.pressure_pa[i]);
+        (u[3], m[3]) = split_f32(q.pressure_pa[i]);
         for k in 0..dim {
             u[k] = q.velocity_star_m_s[i * dim + k] as f32;
         }

@@ -226,9 +226,14 @@ pub struct PairArrays {
     uploaded: UploadedParticles,
 }
 
-/// Words per fluid particle of `packed`: the largest stage's inputs (`uhi` and two `aux`
-/// records: 12 words) and results (the shifting's shift and velocity correction, 8).
-const PACKED_WORDS: usize = 12;
+/// Records per fluid particle of a stage's packed inputs: `uhi` and the first `aux` record
+/// ([`PairArrays::upload_inputs`]).
+const FLUID_INPUTS: usize = 2;
+
+/// Words per fluid particle of `packed`: the largest of a stage's inputs
+/// ([`FLUID_INPUTS`] records: 8 words), the records (8) and the results (the shifting's
+/// shift and velocity correction, 8).
+const PACKED_WORDS: usize = 8;
 
 /// Reserve `packed` for `nf` fluid particles' `words` words (at least the largest stage's,
 /// [`PACKED_WORDS`], so that it is not grown stage by stage, and one record: the kernels bind
@@ -537,7 +542,10 @@ impl PairArrays {
     /// Pack and upload one stage's inputs: `op` (its constants; see [`pair_constants`]), the
     /// particles' records `xhi`/`xlo` ([`PairArrays::upload_positions`]: uploaded only when
     /// they changed since the last stage), and what `fill(i, uhi, aux)` sets of fluid
-    /// particle i's own records (`uhi`, and `aux_per` records of `aux`; zero on entry). A
+    /// particle i's own records (`uhi` and the first of its `aux_per` records of `aux`; zero
+    /// on entry). A fluid particle's further records of `aux` are zero: every kernel reads the
+    /// second record only of a boundary particle (its normal and depth), so they are cleared
+    /// on the device, not sent (16 B per fluid particle and stage that went up as zeros). A
     /// boundary particle's records are its velocity, normal and `wall_depth_m` (kept by the
     /// last stage that gave one) in the stage's `layout`, from the data kept on the device,
     /// which goes up only where it changed.
@@ -549,7 +557,7 @@ impl PairArrays {
         aux_per: usize,
         layout: WallLayout,
         wall_depth_m: Option<&[f64]>,
-        fill: impl Fn(usize, &mut [f32; 4], &mut [[f32; 4]]) + Sync,
+        fill: impl Fn(usize, &mut [f32; 4], &mut [f32; 4]) + Sync,
     ) -> Result<(), GpuError> {
         self.upload_positions(ctx, op, p)?;
         let nf = self.fluid_count.ok_or_else(|| {
@@ -558,7 +566,7 @@ impl PairArrays {
         let (dim, n) = (p.dim, p.kind.len());
         let per = aux_per.max(1);
         let (st, walls) = (&mut self.staging, &mut self.walls);
-        st.fluid.resize((1 + per) * nf, [0.0; 4]);
+        st.fluid.resize(FLUID_INPUTS * nf, [0.0; 4]);
         let kept = &walls.inputs_kept;
         let kept_depth = |rank: usize| kept.get(3 * rank + 2).map_or(0.0, |r| r[3]);
         let wall_inputs = |i: usize, rank: usize| {
@@ -575,13 +583,13 @@ impl PairArrays {
         for_each_ranked(
             p.kind,
             &mut st.fluid,
-            1 + per,
+            FLUID_INPUTS,
             no_walls,
             0,
             |i, r| {
                 r.fill([0.0; 4]);
                 let (u, a) = r.split_at_mut(1);
-                fill(i, &mut u[0], a);
+                fill(i, &mut u[0], &mut a[0]);
             },
             |i, rank, _| check.check(rank, &wall_inputs(i, rank)),
         );
@@ -621,7 +629,7 @@ impl PairArrays {
     /// (compared on the host, bit for bit): the kernel sum, the viscosity, the PPE's pair
     /// terms and the corrector's gradient all read the positions of one neighbour search,
     /// so a step uploads them once, and again after the position update for the shifting.
-    /// 32 of the 64-80 bytes per particle of each later stage's upload are saved. Of those
+    /// 32 of the 64 bytes per fluid particle of each later stage's upload are saved. Of those
     /// that go up, the boundary particles' go only where they differ from the walls' records
     /// kept on the device (`WallStore`); one bit per particle says which is which, and the
     /// device builds the fluid and boundary particles' indices from it.

@@ -42,8 +42,8 @@ pub struct PpeTerms {
     pub source: Vec<f32>,
 }
 
-/// The PPE's pair terms of every particle, into `out`: the inputs go up once (48 bytes per
-/// particle, and the particles' records, 32, where no earlier stage left them on the
+/// The PPE's pair terms of every particle, into `out`: the inputs go up once (32 bytes per
+/// fluid particle, and the particles' records, 32, where no earlier stage left them on the
 /// device) and both kernels read them; 4 bytes per neighbour entry (where `coefficients`
 /// asks for them) and 8 per particle come back. `resident` as for the pressure gradient;
 /// the flag says whether it was read.
@@ -65,7 +65,7 @@ pub fn compute(
     let layout = WallLayout::VelocityAndNormal;
     arrays.upload_inputs(ctx, &op, p, 2, layout, None, |i, u, w| {
         for k in 0..dim {
-            (u[k], w[0][k]) = split_f32(q.velocity_star_m_s[i * dim + k]);
+            (u[k], w[k]) = split_f32(q.velocity_star_m_s[i * dim + k]);
         }
     })?;
     let used = if q.coefficients {

@@ -1732,8 +1732,9 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 };
 
 /// A pair stage's own inputs `uhi` and `aux` (`prm.b` records per particle) of every
-/// particle, from the fluid particles' (`pin`, 1 + `prm.b` records each in their order,
-/// uploaded) and the boundary particles' data kept on the device (`winp`, three records each
+/// particle, from the fluid particles' (`pin`, two records each in their order, uploaded:
+/// `uhi` and the first of `aux`; a fluid particle's further records of `aux` are read by no
+/// kernel and are cleared) and the boundary particles' data kept on the device (`winp`, three records each
 /// in their order: the velocity's f32 rounding, its remainder, and the wall normal with the
 /// depth outside the tank in w), laid out as the stage's kernel reads a wall (`prm.c`): 0,
 /// the velocity's remainder in `aux[b i]`; 1, the normal there (the pressure gradient); 2,
@@ -1755,9 +1756,9 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     let per = prm.b;
     if (t < prm.a) {
         let i = fluid[t];
-        let s = (1u + per) * t;
-        uhi[i] = pin[s];
-        for (var k = 0u; k < per; k = k + 1u) { aux[per * i + k] = pin[s + 1u + k]; }
+        uhi[i] = pin[2u * t];
+        aux[per * i] = pin[2u * t + 1u];
+        for (var k = 1u; k < per; k = k + 1u) { aux[per * i + k] = vec4<f32>(0.0); }
         return;
     }
     let r = t - prm.a;

@@ -59,10 +59,10 @@ pub fn compute(
     let layout = WallLayout::VelocityAndNormal;
     arrays.upload_inputs(ctx, &op, p, 2, layout, None, |i, u, w| {
         for k in 0..dim {
-            (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
+            (u[k], w[k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
         u[3] = q.coefficient_m2[i] as f32;
-        w[0][3] = if q.near_surface[i] { 1.0 } else { 0.0 };
+        w[3] = if q.near_surface[i] { 1.0 } else { 0.0 };
     })?;
     arrays.run_into(ctx, "shifting", p, 2, resident, max_block_pairs, out)
 }

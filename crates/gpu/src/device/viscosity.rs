@@ -45,7 +45,7 @@ pub fn compute(
     let layout = WallLayout::VelocityAndNormal;
     arrays.upload_inputs(ctx, &op, p, 2, layout, q.wall_depth_m, |i, u, w| {
         for k in 0..dim {
-            (u[k], w[0][k]) = split_f32(p.velocity_m_s[i * dim + k]);
+            (u[k], w[k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
     })?;
     arrays.run_into(ctx, "viscosity", p, 1, resident, max_block_pairs, out)
