@@ -1652,7 +1652,8 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         packed.words(),
         "{case}: split neighbour index"
     );
-    assert_eq!(split.per(), 4, "{case}: words per fluid particle");
+    // The gradient's `dim` words (not the kernel's fourth, padding word).
+    assert_eq!(split.per(), V::DIM, "{case}: words per fluid particle");
     // Through a GPU backend whose latest neighbour build is this list: once a gradient has
     // asked for it, the device reads its resident copy (no upload), with the same result;
     // built in blocks of 5,000 too.
@@ -2294,11 +2295,24 @@ fn shifting_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
         let taken = std::mem::take(&mut out.shifts);
         out.shifts
             .set(&vec![f32::NAN; taken.words().len() + 3], taken.per());
-        assert_eq!(taken.per(), 8, "{case}: words per fluid particle");
-        (
-            spread::<V>(&taken, &a.kind, 0),
-            spread::<V>(&taken, &a.kind, isph::gpu::SHIFT_CORRECTION),
-        )
+        // The shift's `dim` words, and the correction's only where the case corrects the
+        // velocity (no padding word, no record of zeros).
+        let records = 1 + st.correct_velocity as usize;
+        assert_eq!(
+            taken.per(),
+            records * V::DIM,
+            "{case}: words per fluid particle"
+        );
+        let du = if st.correct_velocity {
+            spread::<V>(
+                &taken,
+                &a.kind,
+                isph::gpu::shift_correction_words(V::DIM).start,
+            )
+        } else {
+            vec![0.0; a.len() * V::DIM]
+        };
+        (spread::<V>(&taken, &a.kind, 0), du)
     };
     let (dr, du) = run(None);
     // The list split into blocks of at most 5,000 entries: the same, bit for bit.

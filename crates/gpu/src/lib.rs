@@ -17,7 +17,7 @@ pub use device::divergence::DivergenceQuery;
 pub use device::gradient::GradientQuery;
 pub use device::list::{FluidResults, PairParticles};
 pub use device::ppe::{PpeQuery, PpeTerms};
-pub use device::shifting::SHIFT_CORRECTION;
+pub use device::shifting::shift_correction_words;
 pub use device::shifting::{ShiftQuery, Shifts};
 pub use device::viscosity::ViscosityQuery;
 pub use device::{GpuContext, GpuError};
@@ -168,8 +168,9 @@ pub trait ComputeBackend: Send + Sync {
         Some(ran.and_then(|()| spread(&packed, &q.particles, 0)))
     }
     /// Each fluid particle's shift and velocity correction (particle shifting) computed by
-    /// this backend, packed into `out` (words 0..dim the shift, from [`SHIFT_CORRECTION`]
-    /// the correction), or `None` where the host computes them.
+    /// this backend, packed into `out` (words 0..dim the shift, [`shift_correction_words`]
+    /// the correction where `q.correct_velocity` asks for it), or `None` where the host
+    /// computes them.
     fn shift_into(
         &self,
         _q: &ShiftQuery<'_>,
@@ -178,13 +179,20 @@ pub trait ComputeBackend: Send + Sync {
         None
     }
     /// As [`ComputeBackend::shift_into`], spread over every particle (`dim` entries each,
-    /// zero for boundary particles) in fresh arrays.
+    /// zero for boundary particles) in fresh arrays; the corrections are zero where
+    /// `q.correct_velocity` does not ask for them.
     fn shift(&self, q: &ShiftQuery<'_>) -> Option<Result<Shifts, GpuError>> {
         let mut packed = FluidResults::default();
         let ran = self.shift_into(q, &mut packed)?;
         Some(ran.and_then(|()| {
             let shift = spread(&packed, &q.particles, 0)?;
-            Ok((shift, spread(&packed, &q.particles, SHIFT_CORRECTION)?))
+            let dim = q.particles.dim;
+            let corrections = if q.correct_velocity {
+                spread(&packed, &q.particles, shift_correction_words(dim).start)?
+            } else {
+                vec![0.0; shift.len()]
+            };
+            Ok((shift, corrections))
         }))
     }
     /// Handles on this backend's device copy of `list` (its latest neighbour build, kept on

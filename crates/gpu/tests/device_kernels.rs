@@ -926,12 +926,12 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
         records_upload + wall_records + wall_inputs,
         "the unchanged particles went up again"
     );
-    // Only the fluid particles' accelerations come back (one four-word record each), and
-    // the walls' are zero.
+    // Only the fluid particles' accelerations come back (`dim` words each: not the
+    // kernel's fourth, padding word), and the walls' are zero.
     assert_eq!(
         again_back,
-        (16 * fluid) as u64,
-        "the walls' results came back"
+        (4 * dim * fluid) as u64,
+        "the walls' results, or the padding, came back"
     );
     for (i, k) in kind.iter().enumerate() {
         if !k.is_fluid() {

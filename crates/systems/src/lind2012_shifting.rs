@@ -205,7 +205,8 @@ pub fn host_shifts<V: Vector>(
 #[derive(Default)]
 pub struct DeviceShifts {
     /// Each fluid particle's shift (m, words 0..DIM) and velocity correction (m/s, words
-    /// from `gpu::SHIFT_CORRECTION`), packed in the particles' order.
+    /// `gpu::shift_correction_words`, where the settings correct the velocity), packed in
+    /// the particles' order.
     pub shifts: gpu::FluidResults,
     pub coefficient_m2: Vec<f64>,
     pub near_surface: Vec<bool>,
@@ -289,7 +290,7 @@ pub fn shift_particles<V: Vector>(
         ran.and_then(|()| {
             let (packed, kind) = (&device.shifts, &a.kind);
             if st.correct_velocity {
-                let du = gpu::SHIFT_CORRECTION..gpu::SHIFT_CORRECTION + V::DIM;
+                let du = gpu::shift_correction_words(V::DIM);
                 packed.for_each_fluid(kind, du, &mut a.velocity, |_, u, du| {
                     *u += V::from_f32_slice(du);
                 })?;

@@ -4,7 +4,9 @@
 //! the Wendland C2 kernel's shape, sum_j (1 - q)^4 (1 + 4 q) with q = r_ij / R; the host
 //! takes the normalisation, W(0), the density and the threshold in f64.
 
-use super::list::{expand_fluid_into, pair_constants, DeviceList, PairArrays, PairParticles};
+use super::list::{
+    expand_fluid_into, pair_constants, DeviceList, PairArrays, PairParticles, Readback,
+};
 use super::{GpuContext, GpuError};
 
 /// What the kernel sum reads: the particles (positions, and which are fluid).
@@ -28,7 +30,15 @@ pub fn compute(
     let p = &q.particles;
     let op = pair_constants(p, 13);
     arrays.upload_positions(ctx, &op, p)?;
-    let used = arrays.run_reading(ctx, "kernel_density", p, 3, 1, resident, max_block_pairs)?;
+    let used = arrays.run_reading(
+        ctx,
+        "kernel_density",
+        p,
+        3,
+        Readback::words(1),
+        resident,
+        max_block_pairs,
+    )?;
     expand_fluid_into(arrays.results(), p.kind, 1, 0..1, out)?;
     Ok(used)
 }

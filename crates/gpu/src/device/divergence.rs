@@ -7,7 +7,8 @@
 //! particle comes back.
 
 use super::list::{
-    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, Readback,
+    WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -39,7 +40,7 @@ pub fn compute(
         "velocity_divergence",
         p,
         5,
-        1,
+        Readback::words(1),
         resident,
         max_block_pairs,
     )?;

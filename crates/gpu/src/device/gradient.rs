@@ -8,7 +8,8 @@
 //! kernel's pair differences keep f64's digits where they matter (see the kernel's comment).
 
 use super::list::{
-    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, WallLayout,
+    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, Readback,
+    WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -24,8 +25,8 @@ pub struct GradientQuery<'a> {
     pub min_det: f64,
 }
 
-/// The gradient of every fluid particle, packed: words 0..dim of 4 per fluid particle in
-/// the particles' order (a boundary particle's is zero and not sent), into `out` (the
+/// The gradient of every fluid particle, packed: `dim` words per fluid particle in the
+/// particles' order (a boundary particle's is zero and not sent), into `out` (the
 /// caller's, kept between steps).
 /// `resident` is the backend's device copy of the neighbour list: it is read when it holds
 /// `q.neighbours`, and otherwise the list is uploaded into `arrays.list` in blocks of at
@@ -56,7 +57,7 @@ pub fn compute(
         ctx,
         "pressure_gradient",
         p,
-        1,
+        Readback::vectors(1, 1, dim),
         resident,
         max_block_pairs,
         out,

@@ -230,6 +230,45 @@ pub struct PairArrays {
 /// ([`PairArrays::upload_inputs`]).
 const FLUID_INPUTS: usize = 2;
 
+/// What a pair stage's kernel writes per particle (`written` words) and which of it comes
+/// back for each fluid particle: the first `record_words` of each of the first `records`
+/// four-word records (or, for [`Readback::words`], all the words). A vector result's
+/// fourth word is padding, and 2D uses two of the four: each came back as zeros before
+/// (2026-12-24), with the shifting's velocity correction where the case does not correct
+/// the velocity.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Readback {
+    pub written: usize,
+    pub record_words: usize,
+    pub records: usize,
+}
+
+impl Readback {
+    /// All of the `words` words each particle's kernel writes (a scalar stage's).
+    pub fn words(words: usize) -> Self {
+        Self {
+            written: words,
+            record_words: words,
+            records: 1,
+        }
+    }
+
+    /// The first `dim` words of each of the first `records` of the `written` four-word
+    /// records each particle's kernel writes (a vector stage's).
+    pub fn vectors(written: usize, records: usize, dim: usize) -> Self {
+        Self {
+            written: 4 * written,
+            record_words: dim,
+            records: records.min(written),
+        }
+    }
+
+    /// Words per fluid particle that come back.
+    pub fn per(&self) -> usize {
+        self.record_words * self.records
+    }
+}
+
 /// Words per fluid particle of `packed`: the largest of a stage's inputs
 /// ([`FLUID_INPUTS`] records: 8 words), the records (8) and the results (the shifting's
 /// shift and velocity correction, 8).
@@ -741,30 +780,34 @@ impl PairArrays {
     }
 
     /// Launch pair kernel `kernel` over every block of the list (the resident copy where it
-    /// holds `list`, else an upload into `self.list`) and read back `out_per` four-word
-    /// records per fluid particle, in the particles' order, into [`PairArrays::results`]
-    /// (see [`PairArrays::run_reading`]); the flag says whether the resident copy was read.
+    /// holds `list`, else an upload into `self.list`) and read back what `out` names of
+    /// each fluid particle's results, in the particles' order, into
+    /// [`PairArrays::results`] (see [`PairArrays::run_reading`]); the flag says whether the
+    /// resident copy was read.
     pub fn run(
         &mut self,
         ctx: &GpuContext,
         kernel: &'static str,
         p: &PairParticles<'_>,
-        out_per: usize,
+        out: Readback,
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
     ) -> Result<bool, GpuError> {
-        self.run_reading(ctx, kernel, p, 5, 4 * out_per, resident, max_block_pairs)
+        self.run_reading(ctx, kernel, p, 5, out, resident, max_block_pairs)
     }
 
     /// The fluid particles' packed results of the last [`PairArrays::run_reading`] (or
-    /// [`PairArrays::run`]), `out_words` per fluid particle in the particles' order.
+    /// [`PairArrays::run`]), [`Readback::per`] words per fluid particle in the particles'
+    /// order.
     pub fn results(&self) -> &[f32] {
         &self.staging.results
     }
 
     /// As [`PairArrays::run`] for a kernel that binds the first `inputs` of `op`, `xhi`,
     /// `xlo`, `uhi`, `aux` (3: a stage of [`PairArrays::upload_positions`]) and writes
-    /// `out_words` words per particle. Only the fluid particles' words come back, packed in
+    /// `out.written` words per particle. Only the fluid particles' words that `out` names
+    /// come back (a vector's `dim` words of each four-word record: no padding word, nor a
+    /// record the stage does not want), packed in
     /// their order (every pair stage's result is zero for a boundary particle; walls were
     /// 0.48 of the particles of the 1 M dam break and 0.75 at 28,830): [`expand_fluid_into`]
     /// spreads them over the particles. The packing runs on the device, from an index it
@@ -778,14 +821,14 @@ impl PairArrays {
         kernel: &'static str,
         p: &PairParticles<'_>,
         inputs: usize,
-        out_words: usize,
+        out: Readback,
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
     ) -> Result<bool, GpuError> {
         let (dim, list) = (p.dim, p.neighbours);
         let n = p.kind.len();
         check_list(kernel, list, n)?;
-        self.out.reserve(ctx, out_words * n)?;
+        self.out.reserve(ctx, out.written * n)?;
         let (dl, used) = resolve(ctx, &mut self.list, resident, list, max_block_pairs)?;
         let views: Vec<View<'_>> = [&self.op, &self.xhi, &self.xlo, &self.uhi, &self.aux][..inputs]
             .iter()
@@ -800,11 +843,14 @@ impl PairArrays {
                 "{kernel}: the particles' records are not on the device"
             ))
         })?;
-        reserve_packed(ctx, &mut self.packed, out_words, nf)?;
+        reserve_packed(ctx, &mut self.packed, out.per(), nf)?;
         let (gather, _gather_uniform) = Launch::over(
             ctx,
             "gather_fluid",
-            Params::n(nf).with_a(out_words as u32),
+            Params::n(nf)
+                .with_a(out.written as u32)
+                .with_b(out.record_words as u32)
+                .with_c(out.records as u32),
             &[self.fluid_index.view(), self.out.view(), self.packed.view()],
             nf,
         );
@@ -812,7 +858,7 @@ impl PairArrays {
         super::time_launches(ctx, &all, 1)?;
         let results = &mut self.staging.results;
         // Every word is read back below: only growth is zeroed.
-        results.resize(out_words * nf, 0.0);
+        results.resize(out.per() * nf, 0.0);
         if nf > 0 {
             ctx.read_words_into(self.packed.buffer(), results)?;
         }
@@ -828,17 +874,17 @@ impl PairArrays {
         ctx: &GpuContext,
         kernel: &'static str,
         p: &PairParticles<'_>,
-        out_per: usize,
+        read: Readback,
         resident: Option<&DeviceList>,
         max_block_pairs: Option<usize>,
         out: &mut FluidResults,
     ) -> Result<bool, GpuError> {
         // The kept staging array gives its place to the caller's for the readback.
         let own = std::mem::replace(&mut self.staging.results, std::mem::take(&mut out.words));
-        let ran = self.run(ctx, kernel, p, out_per, resident, max_block_pairs);
+        let ran = self.run(ctx, kernel, p, read, resident, max_block_pairs);
         out.words = std::mem::replace(&mut self.staging.results, own);
         let used = ran?;
-        out.per = 4 * out_per;
+        out.per = read.per();
         Ok(used)
     }
 

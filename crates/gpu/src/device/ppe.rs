@@ -9,7 +9,8 @@
 //! side from the two sums and the density in f64.
 
 use super::list::{
-    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, WallLayout,
+    expand_fluid_into, pair_constants, split_f32, DeviceList, PairArrays, PairParticles, Readback,
+    WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -85,7 +86,15 @@ pub fn compute(
         arrays.entry_out.clear();
         None
     };
-    let used_source = arrays.run_reading(ctx, "ppe_source", p, 5, 2, resident, max_block_pairs)?;
+    let used_source = arrays.run_reading(
+        ctx,
+        "ppe_source",
+        p,
+        5,
+        Readback::words(2),
+        resident,
+        max_block_pairs,
+    )?;
     expand_fluid_into(arrays.results(), p.kind, 2, 0..2, &mut out.source)?;
     Ok(used.unwrap_or(used_source))
 }

@@ -1775,10 +1775,12 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-/// The fluid particles' `prm.a` words each of a pair stage's results `src` (one record per
-/// particle), packed into `dst` in the fluid particles' order ([`FLUID_INDEX`]): every pair
-/// stage's result is zero for a boundary particle, so only the fluid particles' come back
-/// (`prm.n` of them).
+/// The fluid particles' results of a pair stage, `src` (`prm.a` words per particle), packed
+/// into `dst` in the fluid particles' order ([`FLUID_INDEX`]): every pair stage's result is
+/// zero for a boundary particle, so only the fluid particles' come back (`prm.n` of them),
+/// and of each, the first `prm.b` words of each of its first `prm.c` four-word records (a
+/// vector's `dim` words, without the padding; `prm.c` = 1 and `prm.b` = `prm.a`: all of a
+/// scalar stage's words).
 pub const GATHER_FLUID: KernelSource = KernelSource {
     name: "gather_fluid",
     body: r#"
@@ -1790,7 +1792,12 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     let r = index(g, nw);
     if (r >= prm.n) { return; }
     let i = fluid[r];
-    for (var k = 0u; k < prm.a; k = k + 1u) { dst[r * prm.a + k] = src[i * prm.a + k]; }
+    let per = prm.b * prm.c;
+    for (var q = 0u; q < prm.c; q = q + 1u) {
+        for (var k = 0u; k < prm.b; k = k + 1u) {
+            dst[r * per + q * prm.b + k] = src[i * prm.a + 4u * q + k];
+        }
+    }
 }
 "#,
 };

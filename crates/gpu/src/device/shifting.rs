@@ -4,16 +4,20 @@
 //! velocity correction; the host adds them to the f64 positions and velocities.
 
 use super::list::{
-    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, WallLayout,
+    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, Readback,
+    WallLayout,
 };
 use super::{GpuContext, GpuError};
 
 /// Each particle's shift (m) and velocity correction (m/s), flattened, `dim` entries each.
 pub type Shifts = (Vec<f64>, Vec<f64>);
 
-/// The first word of the velocity correction in each fluid particle's packed shifting
-/// results (words 0..dim are the shift).
-pub const SHIFT_CORRECTION: usize = 4;
+/// The words of the velocity correction in each fluid particle's packed shifting results,
+/// in `dim` dimensions (words 0..dim are the shift). They come back only where the
+/// correction is wanted (`ShiftQuery::correct_velocity`).
+pub fn shift_correction_words(dim: usize) -> std::ops::Range<usize> {
+    dim..2 * dim
+}
 
 /// What the shifting reads: the particles, each one's coefficient and surface flag, and
 /// the step's settings.
@@ -34,8 +38,8 @@ pub struct ShiftQuery<'a> {
 }
 
 /// Each fluid particle's shift and velocity correction, packed: words 0..dim (the shift)
-/// and [`SHIFT_CORRECTION`].. + dim (the correction, zero when it is not wanted) of 8 per fluid particle in
-/// the particles' order (a boundary particle's are zero and not sent), into `out` (the
+/// and [`shift_correction_words`] (the correction, only where it is wanted: `dim` or 2 dim
+/// words per fluid particle) in the particles' order (a boundary particle's are zero and not sent), into `out` (the
 /// caller's, kept between steps). `resident` as for the pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
@@ -64,5 +68,7 @@ pub fn compute(
         u[3] = q.coefficient_m2[i] as f32;
         w[3] = if q.near_surface[i] { 1.0 } else { 0.0 };
     })?;
-    arrays.run_into(ctx, "shifting", p, 2, resident, max_block_pairs, out)
+    // The correction's record is zero where it is not wanted, and is then not read back.
+    let read = Readback::vectors(2, 1 + q.correct_velocity as usize, dim);
+    arrays.run_into(ctx, "shifting", p, read, resident, max_block_pairs, out)
 }

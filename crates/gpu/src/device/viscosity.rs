@@ -4,7 +4,8 @@
 //! acceleration only; the host adds it to the particles' f64 accelerations.
 
 use super::list::{
-    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, WallLayout,
+    pair_constants, split_f32, DeviceList, FluidResults, PairArrays, PairParticles, Readback,
+    WallLayout,
 };
 use super::{GpuContext, GpuError};
 
@@ -22,7 +23,7 @@ pub struct ViscosityQuery<'a> {
     pub wall_depth_m: Option<&'a [f64]>,
 }
 
-/// The viscous acceleration of every fluid particle, packed: words 0..dim of 4 per fluid
+/// The viscous acceleration of every fluid particle, packed: `dim` words per fluid
 /// particle in the particles' order (a boundary particle's is zero and not sent), into
 /// `out` (the caller's, kept between steps). `resident` as for the
 /// pressure gradient.
@@ -48,5 +49,6 @@ pub fn compute(
             (u[k], w[k]) = split_f32(p.velocity_m_s[i * dim + k]);
         }
     })?;
-    arrays.run_into(ctx, "viscosity", p, 1, resident, max_block_pairs, out)
+    let read = Readback::vectors(1, 1, dim);
+    arrays.run_into(ctx, "viscosity", p, read, resident, max_block_pairs, out)
 }
