@@ -903,10 +903,14 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     // An upload of the records sends one kind bit per particle, the fluid particles' two
     // records, and launches the building of the two indices (three launches) and the
     // scatter: their parameters. The walls' two records and their three records of a
-    // stage's inputs go up only when they are not on the device already.
+    // stage's inputs go up only when they are not on the device already. A stage's fluid
+    // inputs (two records each, and the launch that places them) go up unless the last
+    // stage's are on the device in the same layout: none where they are the same, 8 B per
+    // fluid particle where only their fourth words differ.
     let params = std::mem::size_of::<gpu::device::Params>() as u64;
     let records_upload = (4 * n.div_ceil(32) + 32 * fluid) as u64 + 4 * params;
     let (wall_records, wall_inputs) = ((32 * walls_n) as u64, (48 * walls_n) as u64);
+    let inputs_upload = (32 * fluid) as u64 + params;
 
     let (first, first_bytes, _) = uploaded(&|| {
         backend
@@ -923,7 +927,7 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
     assert_eq!(again, first);
     assert_eq!(
         first_bytes - again_bytes,
-        records_upload + wall_records + wall_inputs,
+        records_upload + wall_records + wall_inputs + inputs_upload,
         "the unchanged particles went up again"
     );
     // Only the fluid particles' accelerations come back (`dim` words each: not the
@@ -938,14 +942,36 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
             assert_eq!(&again[dim * i..dim * (i + 1)], &[0.0; 3][..dim], "wall {i}");
         }
     }
-    // Another stage on the same particles reads the same records.
-    let (grad, _, _) = uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
+    // Another stage on the same particles reads the same records. The gradient's u* is the
+    // velocity the viscosity sent, in the same layout: only its pressures go up (8 B per
+    // fluid particle where all its inputs are 32), and it gives a fresh backend's answer.
+    // With another u* all of them go up, and again a fresh backend's answer.
+    let (grad, reused_bytes, _) =
+        uploaded(&|| backend.pressure_gradient(&gradient(base)).unwrap().unwrap());
     let fresh = WgpuBackend::new(ctx.clone());
     assert_eq!(
         grad,
         fresh.pressure_gradient(&gradient(base)).unwrap().unwrap()
     );
     assert!(grad.iter().any(|&g| g != 0.0));
+    let other_star: Vec<f64> = velocity.iter().map(|u| 0.5 * u).collect();
+    let other = |p| GradientQuery {
+        velocity_star_m_s: &other_star,
+        ..gradient(p)
+    };
+    let (grad_other, full_bytes, _) =
+        uploaded(&|| backend.pressure_gradient(&other(base)).unwrap().unwrap());
+    assert_eq!(
+        full_bytes - reused_bytes,
+        (24 * fluid) as u64,
+        "the gradient's bytes with the u* on the device and without"
+    );
+    let fresh = WgpuBackend::new(ctx.clone());
+    assert_eq!(
+        grad_other,
+        fresh.pressure_gradient(&other(base)).unwrap().unwrap()
+    );
+    assert_ne!(grad_other, grad, "u* enters the walls' ghost pressures");
 
     // The fluid moved and the walls did not: only the fluid's records go up. Then the
     // walls' velocities changed (their positions did not): only their inputs go up. A wall
@@ -975,8 +1001,16 @@ fn pair_stages_upload_the_particles_only_when_they_changed() {
         ..fluid_moved_p
     };
     for (p, expected, what) in [
-        (fluid_moved_p, records_upload, "the fluid moved"),
-        (walls_moving_p, wall_inputs, "the walls' velocities changed"),
+        (
+            fluid_moved_p,
+            records_upload + inputs_upload,
+            "the fluid moved",
+        ),
+        (
+            walls_moving_p,
+            wall_inputs + inputs_upload,
+            "the walls' velocities changed",
+        ),
     ] {
         let (out, bytes, _) = uploaded(&|| {
             let q = viscosity(p);

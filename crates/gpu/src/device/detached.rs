@@ -77,7 +77,7 @@ pub fn compute(
     pack_bits(&mut masks, n, |i| q.free_surface[i]);
     arrays.out.reserve(ctx, n.max(2 * words))?;
     ctx.write(arrays.out.buffer(), &masks);
-    arrays.uhi.reserve(ctx, n)?;
+    arrays.reserve_labels(ctx, n)?;
     let (l, _uniform) = Launch::over(
         ctx,
         "anchor_labels",

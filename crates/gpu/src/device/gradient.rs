@@ -44,13 +44,15 @@ pub fn compute(
     let mut op = pair_constants(p, 13);
     op[2] = q.rho0_over_dt as f32;
     op[3] = q.min_det as f32;
-    // A wall's u is its own velocity and its record of `aux` its normal; the kernel reads no
-    // wall's pressure (its ghost pressure jump is formed from u* and the normal).
-    let layout = WallLayout::Normal;
-    arrays.upload_inputs(ctx, &op, p, 1, layout, None, |i, u, m| {
-        (u[3], m[3]) = split_f32(q.pressure_pa[i]);
+    // The PPE's pair terms' layout and records, with the pressure split in the fourth
+    // words: where u* is the one they sent, only the pressures go up. A wall's u is its own
+    // velocity and its second record of `aux` its normal; the kernel reads no wall's
+    // pressure (its ghost pressure jump is formed from u* and the normal).
+    let layout = WallLayout::VelocityAndNormal;
+    arrays.upload_inputs(ctx, &op, p, 2, layout, None, |i, u, w| {
+        (u[3], w[3]) = split_f32(q.pressure_pa[i]);
         for k in 0..dim {
-            u[k] = q.velocity_star_m_s[i * dim + k] as f32;
+            (u[k], w[k]) = split_f32(q.velocity_star_m_s[i * dim + k]);
         }
     })?;
     arrays.run_into(

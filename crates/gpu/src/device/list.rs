@@ -12,6 +12,7 @@ use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
 use sim_core::components::ParticleKind;
 use sim_core::grid::Periodic;
 use sim_core::resources::NeighbourList;
+use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 
 /// A value split into its f32 rounding and the f32 of the remainder: hi + lo carries about
 /// 48 bits.
@@ -191,8 +192,11 @@ pub struct PairArrays {
     pub op: DeviceArray,
     pub xhi: DeviceArray,
     pub xlo: DeviceArray,
-    pub uhi: DeviceArray,
-    pub aux: DeviceArray,
+    /// A stage's own inputs (`PairArrays::upload_inputs`); not public, so that every writer
+    /// of them forgets `held_inputs` (the search for detached fluid reserves `uhi` for its
+    /// labels through [`PairArrays::reserve_labels`]).
+    pub(super) uhi: DeviceArray,
+    aux: DeviceArray,
     pub out: DeviceArray,
     /// Per-neighbour-entry results, one array per block of the list (the PPE's pair
     /// coefficients: 4 bytes per entry).
@@ -224,6 +228,10 @@ pub struct PairArrays {
     /// What `xhi`/`xlo` hold on the device, kept on the host to compare the next stage's
     /// particles with.
     uploaded: UploadedParticles,
+    /// What `uhi` and `aux` hold where the last [`PairArrays::upload_inputs`] left them:
+    /// its records of `aux` per particle and its walls' layout (the fluid particles' records
+    /// are `staging.fluid`). `None` once anything else may have written them.
+    held_inputs: Option<(usize, WallLayout)>,
 }
 
 /// Records per fluid particle of a stage's packed inputs: `uhi` and the first `aux` record
@@ -307,11 +315,9 @@ fn upload_packed(
 pub enum WallLayout {
     /// The velocity's remainder in the first `aux` record (the velocity divergence).
     Velocity = 0,
-    /// The wall normal in the first `aux` record (the pressure gradient).
-    Normal = 1,
     /// The remainder in the first, the normal and the depth outside the tank in the second
-    /// (the viscosity, the PPE's pair terms, the shifting).
-    VelocityAndNormal = 2,
+    /// (the viscosity, the PPE's pair terms, the corrector's gradient, the shifting).
+    VelocityAndNormal = 1,
 }
 
 /// The boundary particles' data on the device, in their order among the boundary particles
@@ -473,6 +479,11 @@ fn for_each_ranked<R: Send>(
         });
 }
 
+/// Whether two records' first `words` words are the same, bit for bit.
+fn same_words(a: &[f32; 4], b: &[f32; 4], words: usize) -> bool {
+    (0..words).all(|k| a[k].to_bits() == b[k].to_bits())
+}
+
 /// The host's copy of what the particles' records on the device were made from.
 #[derive(Default)]
 struct UploadedParticles {
@@ -537,6 +548,9 @@ impl UploadedParticles {
 #[derive(Default)]
 struct Staging {
     fluid: Vec<[f32; 4]>,
+    /// The fluid particles' fourth words of their two input records, where only they go up
+    /// ([`PairArrays::upload_inputs`]).
+    fourth: Vec<f32>,
     kinds: Vec<u32>,
     /// The fluid particles' packed results of the last `run_reading`, read back here.
     results: Vec<f32>,
@@ -563,6 +577,7 @@ impl Default for PairArrays {
             walls: WallStore::default(),
             staging: Staging::default(),
             uploaded: UploadedParticles::default(),
+            held_inputs: None,
         }
     }
 }
@@ -588,6 +603,11 @@ impl PairArrays {
     /// boundary particle's records are its velocity, normal and `wall_depth_m` (kept by the
     /// last stage that gave one) in the stage's `layout`, from the data kept on the device,
     /// which goes up only where it changed.
+    ///
+    /// Where the last stage's inputs are still on the device in the same layout and the
+    /// fluid's records differ from them only in their fourth words (the corrector's
+    /// gradient after the PPE's pair terms: the same u*, now with the pressure), only
+    /// those words go up, 8 B per fluid particle instead of 32 ([`super::shaders::SCATTER_W`]).
     pub fn upload_inputs(
         &mut self,
         ctx: &GpuContext,
@@ -604,7 +624,10 @@ impl PairArrays {
         })?;
         let (dim, n) = (p.dim, p.kind.len());
         let per = aux_per.max(1);
+        // Forgotten until this upload is done: a failed one leaves nothing claimed.
+        let held = self.held_inputs.take();
         let (st, walls) = (&mut self.staging, &mut self.walls);
+        let reuse = held == Some((per, layout)) && st.fluid.len() == FLUID_INPUTS * nf;
         st.fluid.resize(FLUID_INPUTS * nf, [0.0; 4]);
         let kept = &walls.inputs_kept;
         let kept_depth = |rank: usize| kept.get(3 * rank + 2).map_or(0.0, |r| r[3]);
@@ -618,6 +641,9 @@ impl PairArrays {
             r
         };
         let check = WallCheck::<3>::new(&walls.inputs, kept, n - nf);
+        // Whether every fluid record's first three words, and all four, are those on the
+        // device, bit for bit (checked where they are formed, as the walls' are).
+        let (same_xyz, same_all) = (AtomicBool::new(reuse), AtomicBool::new(reuse));
         let no_walls: &mut [[f32; 4]] = &mut [];
         for_each_ranked(
             p.kind,
@@ -626,13 +652,52 @@ impl PairArrays {
             no_walls,
             0,
             |i, r| {
-                r.fill([0.0; 4]);
-                let (u, a) = r.split_at_mut(1);
-                fill(i, &mut u[0], &mut a[0]);
+                let (mut u, mut a) = ([0.0f32; 4], [0.0f32; 4]);
+                fill(i, &mut u, &mut a);
+                if same_xyz.load(Relaxed) {
+                    if !(same_words(&u, &r[0], 3) && same_words(&a, &r[1], 3)) {
+                        same_xyz.store(false, Relaxed);
+                        same_all.store(false, Relaxed);
+                    } else if same_all.load(Relaxed)
+                        && !(same_words(&u, &r[0], 4) && same_words(&a, &r[1], 4))
+                    {
+                        same_all.store(false, Relaxed);
+                    }
+                }
+                (r[0], r[1]) = (u, a);
             },
             |i, rank, _| check.check(rank, &wall_inputs(i, rank)),
         );
-        if !check.unchanged() {
+        let walls_same = check.unchanged();
+        if walls_same && same_all.into_inner() {
+            // All of it is on the device already (a stage run again on the same inputs).
+            self.held_inputs = Some((per, layout));
+            return Ok(());
+        }
+        if walls_same && same_xyz.into_inner() {
+            use rayon::prelude::*;
+            st.fourth.resize(2 * nf, 0.0);
+            st.fourth
+                .par_chunks_mut(2)
+                .zip(st.fluid.par_chunks(FLUID_INPUTS))
+                .for_each(|(w, r)| (w[0], w[1]) = (r[0][3], r[1][3]));
+            reserve_packed(ctx, &mut self.packed, 2, nf)?;
+            if nf > 0 {
+                ctx.write(self.packed.buffer(), &st.fourth);
+            }
+            let prm = Params::n(nf).with_b(per as u32);
+            let views = [
+                self.fluid_index.view(),
+                self.packed.view(),
+                self.uhi.view(),
+                self.aux.view(),
+            ];
+            let (l, _uniform) = Launch::over(ctx, "scatter_w", prm, &views, nf);
+            super::submit_launches(ctx, &[l]);
+            self.held_inputs = Some((per, layout));
+            return Ok(());
+        }
+        if !walls_same {
             stage_walls(p.kind, &mut walls.staged, n - nf, wall_inputs);
             upload_walls(
                 ctx,
@@ -658,7 +723,16 @@ impl PairArrays {
         ];
         let (l, _uniform) = Launch::over(ctx, "scatter_inputs", prm, &views, n);
         super::submit_launches(ctx, &[l]);
+        self.held_inputs = Some((per, layout));
         Ok(())
+    }
+
+    /// Reserve `uhi` for `n` words, as the search for detached fluid's labels
+    /// ([`super::detached`], which writes them after this call): the stages' inputs there
+    /// are forgotten.
+    pub fn reserve_labels(&mut self, ctx: &GpuContext, n: usize) -> Result<(), GpuError> {
+        self.held_inputs = None;
+        self.uhi.reserve(ctx, n)
     }
 
     /// Upload `op` and the records every pair kernel reads of the particles: `xhi` (the
@@ -684,7 +758,9 @@ impl PairArrays {
             return Ok(());
         }
         // Forgotten first: a failed upload leaves no key that claims the device holds them.
+        // The stages' inputs are laid out by the fluid index that this upload builds again.
         self.uploaded.clear();
+        self.held_inputs = None;
         self.fluid_count = None;
         let n = p.kind.len();
         let nf = p.kind.par_iter().filter(|k| k.is_fluid()).count();

@@ -1005,8 +1005,10 @@ fn solve_renormalised(m0: vec3<f32>, m1: vec3<f32>, m2: vec3<f32>, s: vec3<f32>,
 ///
 /// `xhi`: position relative to the grid origin, hi (xyz), and volume (w); `xlo`: position
 /// lo (xyz) and 1 for fluid, 0 for wall (w), the records every pair stage shares; `uv`: u*
-/// of a fluid particle or the velocity of a wall particle (xyz) and pressure hi (w); `nrm`:
-/// the wall normal (xyz) and pressure lo (w). `op`: support radius, 20 alpha / R^2,
+/// of a fluid particle or the velocity of a wall particle, hi (xyz), and pressure hi (w);
+/// `aux`, two records per particle in the PPE's pair terms' layout (so that the gradient
+/// reuses their u* on the device and sends only the pressures): `aux[2i]` u* lo or the
+/// wall's velocity lo (xyz) and pressure lo (w), `aux[2i + 1]` the wall normal (xyz). `op`: support radius, 20 alpha / R^2,
 /// rho0 / dt of the kick, min_det, the periods split hi (4..7) and lo (7..10), the
 /// periodic flags (10..13). `prm.b` is the dimension; a launch covers particles
 /// [`prm.c`, `prm.n`), whose neighbour entries `nindex` holds from entry `prm.a` of the
@@ -1019,7 +1021,7 @@ pub const PRESSURE_GRADIENT: KernelSource = KernelSource {
 @group(0) @binding(2) var<storage, read> xhi: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> xlo: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> uv: array<vec4<f32>>;
-@group(0) @binding(5) var<storage, read> nrm: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> aux: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> nstart: array<u32>;
 @group(0) @binding(7) var<storage, read> nindex: array<u32>;
 @group(0) @binding(8) var<storage, read_write> grad: array<vec4<f32>>;
@@ -1034,7 +1036,7 @@ fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f3
     let c20 = op[1];
     let rho0_over_dt = op[2];
     let p_hi = uv[i].w;
-    let p_lo = nrm[i].w;
+    let p_lo = aux[2u * i].w;
     let usi = uv[i].xyz;
     var m0 = vec3<f32>(0.0);
     var m1 = vec3<f32>(0.0);
@@ -1052,9 +1054,9 @@ fn renormalised(i: u32, k0: u32, k1: u32, walls: bool, fo: vec3<f32>) -> vec3<f3
         m0 = m0 - gw.x * d;
         m1 = m1 - gw.y * d;
         m2 = m2 - gw.z * d;
-        var jump = (uv[j].w - p_hi) + (nrm[j].w - p_lo);
+        var jump = (uv[j].w - p_hi) + (aux[2u * j].w - p_lo);
         if (!fluid) {
-            let n = nrm[j].xyz;
+            let n = aux[2u * j + 1u].xyz;
             let db = -d;
             jump = rho0_over_dt * dot(usi - uv[j].xyz, n) * dot(n, db)
                 + dot(fo, db - n * dot(db, n));
@@ -1737,8 +1739,8 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// kernel and are cleared) and the boundary particles' data kept on the device (`winp`, three records each
 /// in their order: the velocity's f32 rounding, its remainder, and the wall normal with the
 /// depth outside the tank in w), laid out as the stage's kernel reads a wall (`prm.c`): 0,
-/// the velocity's remainder in `aux[b i]`; 1, the normal there (the pressure gradient); 2,
-/// the remainder there and the normal and depth in `aux[b i + 1]`. A wall's `uhi` is its
+/// the velocity's remainder in `aux[b i]`; 1, the remainder there and the normal and depth
+/// in `aux[b i + 1]`. A wall's `uhi` is its
 /// velocity's rounding, and every slot not named is zero.
 pub const SCATTER_INPUTS: KernelSource = KernelSource {
     name: "scatter_inputs",
@@ -1765,12 +1767,30 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     let i = wall[r];
     uhi[i] = vec4<f32>(winp[3u * r].xyz, 0.0);
     for (var k = 0u; k < per; k = k + 1u) { aux[per * i + k] = vec4<f32>(0.0); }
-    if (prm.c == 1u) {
-        aux[per * i] = vec4<f32>(winp[3u * r + 2u].xyz, 0.0);
-    } else {
-        aux[per * i] = vec4<f32>(winp[3u * r + 1u].xyz, 0.0);
-        if (prm.c == 2u) { aux[per * i + 1u] = winp[3u * r + 2u]; }
-    }
+    aux[per * i] = vec4<f32>(winp[3u * r + 1u].xyz, 0.0);
+    if (prm.c == 1u) { aux[per * i + 1u] = winp[3u * r + 2u]; }
+}
+"#,
+};
+
+/// The fourth words of the fluid particles' two input records (`pin`: one pair per fluid
+/// particle in their order), written into `uhi` and the first of `prm.b` records of `aux`
+/// where the rest of the stage's inputs are on the device already
+/// (`PairArrays::upload_inputs`: the gradient's pressures beside the PPE's u*).
+pub const SCATTER_W: KernelSource = KernelSource {
+    name: "scatter_w",
+    body: r#"
+@group(0) @binding(1) var<storage, read> fluid: array<u32>;
+@group(0) @binding(2) var<storage, read> pin: array<vec2<f32>>;
+@group(0) @binding(3) var<storage, read_write> uhi: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> aux: array<vec4<f32>>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let t = index(g, nw);
+    if (t >= prm.n) { return; }
+    let i = fluid[t];
+    uhi[i].w = pin[t].x;
+    aux[prm.b * i].w = pin[t].y;
 }
 "#,
 };
@@ -1802,7 +1822,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 44] = [
+pub const ALL: [&KernelSource; 45] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1847,6 +1867,7 @@ pub const ALL: [&KernelSource; 44] = [
     &SCATTER_RECORDS,
     &SCATTER_INPUTS,
     &GATHER_FLUID,
+    &SCATTER_W,
 ];
 
 pub fn source(k: &KernelSource) -> String {
