@@ -211,6 +211,10 @@ fn main() {
 }
 
 #[cfg(test)]
+#[path = "../tests/common/temp_dir.rs"]
+mod temp_dir;
+
+#[cfg(test)]
 fn front_at_end(dir: &Path) -> f64 {
     let text = std::fs::read_to_string(dir.join("probes.csv")).expect("probes.csv");
     let last = text.lines().last().expect("a sample");
@@ -231,7 +235,7 @@ fn fluid_past(dir: &Path, x_m: f64) -> usize {
 
 #[test]
 fn gate_holds_the_water_until_it_is_lifted_and_the_opening_limits_the_outflow() {
-    let tmp = std::env::temp_dir().join(format!("isph-example-gate-{}", std::process::id()));
+    let tmp = temp_dir::temp_dir("example-gate");
     let dx = 0.00584;
     let coarse = [
         "spacing_m=0.00584",
@@ -272,7 +276,7 @@ fn gate_holds_the_water_until_it_is_lifted_and_the_opening_limits_the_outflow() 
 #[test]
 fn the_gate_drags_a_film_up_its_face_only_with_gate_drag() {
     use isph::output::checkpoint::{Checkpoint, CHECKPOINT_FILE};
-    let tmp = std::env::temp_dir().join(format!("isph-example-drag-{}", std::process::id()));
+    let tmp = temp_dir::temp_dir("example-drag");
     let coarse = [
         "spacing_m=0.00584",
         "output.rerun=false",

@@ -68,11 +68,13 @@ fn main() -> anyhow::Result<()> {
 #[path = "../tests/common/rrd.rs"]
 mod rrd;
 
+#[cfg(test)]
+#[path = "../tests/common/temp_dir.rs"]
+mod temp_dir;
+
 #[test]
 fn vorticity_field_is_in_the_recording_and_the_vtk_files() {
-    let out =
-        std::env::temp_dir().join(format!("isph-example-record-field-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = temp_dir::temp_dir("example-record-field");
     let s = run(&out, 0.03, &["spacing_m=0.00584", "output.pictures=false"]).expect("run");
     let (rec, _) = rrd::read_recording(&out.join("recording.rrd"));
     let field = &rec["particles/fluid"]["Fields:vorticity_1_s"];

@@ -2,6 +2,10 @@
 #![allow(dead_code)]
 
 pub mod rrd;
+mod temp_dir;
+
+#[allow(unused_imports)]
+pub use temp_dir::{temp_dir, TempDir};
 
 use isph::prelude::*;
 use std::path::{Path, PathBuf};
@@ -22,48 +26,6 @@ pub fn validation_file(name: &str) -> PathBuf {
 pub fn load_case(name: &str, overrides: &[&str]) -> Case {
     let o: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
     Case::load_with_overrides(&case_path(name), &o).expect("case loads")
-}
-
-/// A test's output folder under the system's temp folder, fresh, removed when the test
-/// passes (its guard dropped without a panic) and kept where it failed, for a look at what
-/// the run wrote. Kept either way, every CI run left 40 folders (130 MB) behind.
-pub fn temp_dir(tag: &str) -> TempDir {
-    let d = std::env::temp_dir().join(format!("isph-test-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("temp dir");
-    TempDir(d)
-}
-
-/// See [`temp_dir`]; derefs to the folder's path.
-pub struct TempDir(PathBuf);
-
-impl std::ops::Deref for TempDir {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for TempDir {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<std::ffi::OsStr> for TempDir {
-    fn as_ref(&self) -> &std::ffi::OsStr {
-        self.0.as_os_str()
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        if std::thread::panicking() {
-            eprintln!("kept for a look: {}", self.0.display());
-        } else {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
 }
 
 /// Read a probes.csv: header names and rows.
