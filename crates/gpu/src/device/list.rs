@@ -360,7 +360,7 @@ impl Default for WallStore {
 /// BENCHMARKS.md, "The walls' records checked where they are formed").
 struct WallCheck<'a, const W: usize> {
     kept: &'a [[f32; 4]],
-    same: std::sync::atomic::AtomicBool,
+    same: AtomicBool,
 }
 
 impl<'a, const W: usize> WallCheck<'a, W> {
@@ -373,7 +373,6 @@ impl<'a, const W: usize> WallCheck<'a, W> {
 
     /// Wall `rank`'s records as formed now.
     fn check(&self, rank: usize, records: &[[f32; 4]; W]) {
-        use std::sync::atomic::Ordering::Relaxed;
         let bits = |r: [f32; 4]| -> [u32; 4] { bytemuck::cast(r) };
         // Once one differs (or the device holds none), nothing more is compared.
         if !self.same.load(Relaxed) {

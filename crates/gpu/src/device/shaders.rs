@@ -1008,7 +1008,8 @@ fn solve_renormalised(m0: vec3<f32>, m1: vec3<f32>, m2: vec3<f32>, s: vec3<f32>,
 /// of a fluid particle or the velocity of a wall particle, hi (xyz), and pressure hi (w);
 /// `aux`, two records per particle in the PPE's pair terms' layout (so that the gradient
 /// reuses their u* on the device and sends only the pressures): `aux[2i]` u* lo or the
-/// wall's velocity lo (xyz) and pressure lo (w), `aux[2i + 1]` the wall normal (xyz). `op`: support radius, 20 alpha / R^2,
+/// wall's velocity lo (xyz) and pressure lo (w), `aux[2i + 1]` the wall normal (xyz).
+/// `op`: support radius, 20 alpha / R^2,
 /// rho0 / dt of the kick, min_det, the periods split hi (4..7) and lo (7..10), the
 /// periodic flags (10..13). `prm.b` is the dimension; a launch covers particles
 /// [`prm.c`, `prm.n`), whose neighbour entries `nindex` holds from entry `prm.a` of the
@@ -1736,12 +1737,12 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 /// A pair stage's own inputs `uhi` and `aux` (`prm.b` records per particle) of every
 /// particle, from the fluid particles' (`pin`, two records each in their order, uploaded:
 /// `uhi` and the first of `aux`; a fluid particle's further records of `aux` are read by no
-/// kernel and are cleared) and the boundary particles' data kept on the device (`winp`, three records each
-/// in their order: the velocity's f32 rounding, its remainder, and the wall normal with the
-/// depth outside the tank in w), laid out as the stage's kernel reads a wall (`prm.c`): 0,
-/// the velocity's remainder in `aux[b i]`; 1, the remainder there and the normal and depth
-/// in `aux[b i + 1]`. A wall's `uhi` is its
-/// velocity's rounding, and every slot not named is zero.
+/// kernel and are cleared) and the boundary particles' data kept on the device (`winp`,
+/// three records each in their order: the velocity's f32 rounding, its remainder, and the
+/// wall normal with the depth outside the tank in w), laid out as the stage's kernel reads
+/// a wall (`prm.c`): 0, the velocity's remainder in `aux[b i]`; 1, the remainder there and
+/// the normal and depth in `aux[b i + 1]`. A wall's `uhi` is its velocity's rounding, and
+/// every slot not named is zero.
 pub const SCATTER_INPUTS: KernelSource = KernelSource {
     name: "scatter_inputs",
     body: r#"

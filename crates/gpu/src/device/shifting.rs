@@ -39,8 +39,9 @@ pub struct ShiftQuery<'a> {
 
 /// Each fluid particle's shift and velocity correction, packed: words 0..dim (the shift)
 /// and [`shift_correction_words`] (the correction, only where it is wanted: `dim` or 2 dim
-/// words per fluid particle) in the particles' order (a boundary particle's are zero and not sent), into `out` (the
-/// caller's, kept between steps). `resident` as for the pressure gradient.
+/// words per fluid particle) in the particles' order (a boundary particle's are zero and
+/// not sent), into `out` (the caller's, kept between steps). `resident` as for the
+/// pressure gradient.
 pub fn compute(
     ctx: &GpuContext,
     arrays: &mut PairArrays,
