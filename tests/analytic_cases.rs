@@ -281,6 +281,7 @@ fn periodic_neighbour_search_matches_brute_force_through_the_nearest_image() {
         grid: &grid,
         cell_range: &ranges,
         radius_m: radius,
+        records: None,
     };
     let list = CpuBackend.neighbour_list(&query).expect("the search fits");
     // Built into a used list (as every step builds into the last one), longer and holding

@@ -1671,6 +1671,7 @@ fn gradient_case<V: Vector>(ctx: &Arc<GpuContext>, case: &str, overrides: &[&str
                 grid: &grid.grid,
                 cell_range: &grid.cell_range,
                 radius_m: params.kernel.support_m,
+                records: None,
             })
             .expect("the search fits");
         if round == 0 {
@@ -2459,19 +2460,21 @@ fn a_device_too_small_for_the_neighbour_search_stops_the_run() {
     };
     let before = positions(&mut sim);
     assert!(
-        8 * before.len() > 16 << 10,
+        4 * before.len() > 16 << 10,
         "{} particles fit the binding",
         before.len()
     );
     let fault = sim.step().expect_err("the search does not fit");
     assert_eq!((fault.step, fault.stage), (1, "neighbour search"));
+    // The case's stages read the list on the device, so the search sends the records they
+    // read and no coordinates of its own: the first array refused is the particles' cells.
     assert!(
         fault
             .message
-            .contains("neighbour search's cell-relative positions")
+            .contains("neighbour search's cell of each particle")
             && fault
                 .message
-                .contains(&format!("{} bytes", 8 * before.len()))
+                .contains(&format!("{} bytes", 4 * before.len()))
             && fault.message.contains("limit of 16384 bytes"),
         "{}",
         fault.message

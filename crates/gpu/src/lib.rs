@@ -15,7 +15,7 @@ pub use device::density::DensityQuery;
 pub use device::detached::{Detached, DetachedQuery};
 pub use device::divergence::DivergenceQuery;
 pub use device::gradient::GradientQuery;
-pub use device::list::{FluidResults, PairParticles};
+pub use device::list::{FluidResults, PairParticles, ParticleRecords};
 pub use device::ppe::{PpeQuery, PpeTerms};
 pub use device::shifting::shift_correction_words;
 pub use device::shifting::{ShiftQuery, Shifts};
@@ -39,6 +39,23 @@ pub struct NeighbourQuery<'a> {
     pub grid: &'a CellGrid,
     pub cell_range: &'a [(u32, u32)],
     pub radius_m: f64,
+    /// The particles' volumes and kinds, where the caller has them: a GPU backend whose
+    /// pair stages read the list on the device then uploads the particles' records the
+    /// stages read (their split positions relative to the grid's origin, volumes and fluid
+    /// flags, [`device::list::PairArrays::upload_records`]) and forms the search's
+    /// cell-relative coordinates from them on the device (kernel `cell_offsets`), instead
+    /// of uploading f32 coordinates of its own that no stage reads; the first stage finds
+    /// the records there. `None`, or a backend whose stages are on the host: the
+    /// coordinates go up (12 B per 3D particle).
+    pub records: Option<SearchRecords<'a>>,
+}
+
+/// What the pair stages' records hold besides the positions, in the search's order
+/// ([`NeighbourQuery::records`]).
+#[derive(Clone, Copy)]
+pub struct SearchRecords<'a> {
+    pub volume_m3: &'a [f64],
+    pub kind: &'a [sim_core::components::ParticleKind],
 }
 
 /// Words `first..first + dim` of each fluid particle's packed results, spread over every

@@ -326,6 +326,7 @@ fn pairs_a_hair_from_the_radius_far_from_the_origin_are_classed_as_on_the_cpu() 
             grid: &grid,
             cell_range: &ranges,
             radius_m: h,
+            records: None,
         };
         let cpu = CpuBackend.neighbour_list(&query).expect("the search fits");
         let dev = gpu.neighbour_list(&query).expect("the search fits");
@@ -340,16 +341,36 @@ fn pairs_a_hair_from_the_radius_far_from_the_origin_are_classed_as_on_the_cpu() 
         if periodic {
             assert!(placed[1] > 250, "{} pairs inside", placed[1]);
         }
-        let wrong: Vec<(usize, &[u32], &[u32])> = (0..n)
-            .filter(|&i| cpu.of(i) != dev.of(i))
-            .map(|i| (i, cpu.of(i), dev.of(i)))
-            .collect();
-        assert!(
-            wrong.is_empty(),
-            "periodic {periodic}: {} of {n} particles' lists differ from the CPU's, first {:?}",
-            wrong.len(),
-            wrong.first()
-        );
+        // The same search with its coordinates formed on the device from the pair stages'
+        // records (split positions relative to the origin, 4,000 cells away at the far
+        // end): each cell's corner is split too, so the offsets keep a cell's digits, where
+        // f32 corners would keep the grid's (2e-4 of the radius at the far end).
+        let from_records = WgpuBackend::new(gpu.context().clone());
+        from_records.keep_neighbour_lists();
+        let volume = vec![1e-6; n];
+        let kind = vec![sim_core::components::ParticleKind::Fluid; n];
+        let rec = from_records
+            .neighbour_list(&NeighbourQuery {
+                records: Some(gpu::SearchRecords {
+                    volume_m3: &volume,
+                    kind: &kind,
+                }),
+                ..query
+            })
+            .expect("the search fits");
+        for (name, list) in [("uploaded coordinates", &dev), ("the records", &rec)] {
+            let wrong: Vec<(usize, &[u32], &[u32])> = (0..n)
+                .filter(|&i| cpu.of(i) != list.of(i))
+                .map(|i| (i, cpu.of(i), list.of(i)))
+                .collect();
+            assert!(
+                wrong.is_empty(),
+                "periodic {periodic}, from {name}: {} of {n} particles' lists differ from \
+                 the CPU's, first {:?}",
+                wrong.len(),
+                wrong.first()
+            );
+        }
     }
 }
 
@@ -393,15 +414,37 @@ fn neighbour_lists_match_the_cpu_within_f32_of_the_radius() {
             grid: &grid,
             cell_range: &ranges,
             radius_m: h,
+            records: None,
         };
         let cpu = CpuBackend.neighbour_list(&query).expect("the search fits");
         let dev = gpu.neighbour_list(&query).expect("the search fits");
         assert_eq!(dev.start.len(), n + 1);
-        let kept_arrays = across.neighbour_list(&query).expect("the search fits");
+        // `across` forms its coordinates from the pair stages' records (kinds as the
+        // wants), on this case's grid: the corners of the last grid would give other lists.
+        let volume = vec![1e-3; n];
+        let kind: Vec<sim_core::components::ParticleKind> = wants
+            .iter()
+            .map(|&w| {
+                if w {
+                    sim_core::components::ParticleKind::Fluid
+                } else {
+                    sim_core::components::ParticleKind::Wall
+                }
+            })
+            .collect();
+        let kept_arrays = across
+            .neighbour_list(&NeighbourQuery {
+                records: Some(gpu::SearchRecords {
+                    volume_m3: &volume,
+                    kind: &kind,
+                }),
+                ..query
+            })
+            .expect("the search fits");
         assert_eq!(
             (&kept_arrays.start, kept_arrays.index()),
             (&dev.start, dev.index()),
-            "{n} particles: a build into the search arrays of earlier builds"
+            "{n} particles: a build from the records, into the search arrays of earlier builds"
         );
         // Filled in blocks of at most 3,000 indices: the same list.
         let mut split = WgpuBackend::new(gpu.context().clone());
@@ -536,6 +579,7 @@ fn a_search_too_large_for_the_device_is_an_error_that_leaves_nothing_behind() {
             grid: &grid,
             cell_range: ranges,
             radius_m: h,
+            records: None,
         };
         let want = gpu.neighbour_list(&query).expect("the shared device fits");
         let mut list = NeighbourList::from_parts(vec![7; 9], vec![3; 20]);
@@ -623,6 +667,7 @@ fn pair_stage_cases(
                     grid: &grid,
                     cell_range: &ranges,
                     radius_m: h,
+                    records: None,
                 })
                 .expect("the search fits");
             let kind = (0..n)
@@ -787,6 +832,7 @@ fn velocity_divergence_and_detached_fluid_match_the_cpu() {
                 grid: &grid,
                 cell_range: &ranges,
                 radius_m: radius,
+                records: None,
             })
             .expect("the search fits");
         let surface: Vec<bool> = (0..n).map(|i| wants[i] && rng.next() < 0.02).collect();
@@ -1335,6 +1381,142 @@ fn device_cg_reaches_an_f64_tolerance_by_refinement() {
             info.iterations, info.refinement_passes
         );
     }
+}
+
+/// Where the pair stages read the list on the device, the neighbour search uploads their
+/// records (split positions, volumes, fluid flags) instead of f32 coordinates of its own
+/// and forms its cell-relative coordinates from them on the device: the same list, the
+/// first stage finds the records there and sends none, and the step sends 12 B per 3D
+/// particle less, less the first stage's records, which now go up with the search. Counted
+/// exactly, on a context of its own.
+#[test]
+fn the_search_forms_its_coordinates_from_the_records_the_stages_read() {
+    use gpu::device::{GpuContext, Params};
+    use gpu::{PairParticles, SearchRecords, ViscosityQuery};
+    use sim_core::components::ParticleKind;
+    if device().is_none() {
+        return;
+    }
+    let ctx = std::sync::Arc::new(GpuContext::open().expect("a context of its own"));
+    let mut rng = Rng(43);
+    let h = 0.1;
+    let size = [0.6, 0.5, 0.4];
+    let grid = CellGrid::new(3, &[0.0, 0.0, 0.0], &size, h);
+    let n = 6000;
+    let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, size);
+    let kind: Vec<ParticleKind> = (0..n)
+        .map(|i| {
+            if i % 3 == 1 {
+                ParticleKind::Wall
+            } else {
+                ParticleKind::Fluid
+            }
+        })
+        .collect();
+    let wants: Vec<bool> = kind.iter().map(|k| k.is_fluid()).collect();
+    let volume = vec![1e-3; n];
+    let velocity = rng.vec(3 * n);
+    let normal: Vec<f64> = (0..n).flat_map(|_| [0.0, 0.0, 1.0]).collect();
+    let plain = NeighbourQuery {
+        positions: &pos,
+        dim: 3,
+        cell_of: &cells,
+        wants: &wants,
+        grid: &grid,
+        cell_range: &ranges,
+        radius_m: h,
+        records: None,
+    };
+    let with_records = NeighbourQuery {
+        records: Some(SearchRecords {
+            volume_m3: &volume,
+            kind: &kind,
+        }),
+        ..plain
+    };
+    // A build and the viscosity after it, on a backend whose stages read the list on the
+    // device: the list, the accelerations, and the bytes each sent.
+    let step = |q: &NeighbourQuery<'_>| {
+        let b = WgpuBackend::new(ctx.clone());
+        b.keep_neighbour_lists();
+        let t0 = ctx.transferred();
+        let list = b.neighbour_list(q).expect("the search fits");
+        let t1 = ctx.transferred();
+        let p = PairParticles {
+            dim: 3,
+            positions_m: &pos,
+            origin_m: grid.origin_m,
+            velocity_m_s: &velocity,
+            volume_m3: &volume,
+            kind: &kind,
+            normal: &normal,
+            neighbours: &list,
+            support_m: h,
+            kernel_c20: 20.0 / (h * h),
+            periodic: grid.periodic,
+        };
+        let acc = b
+            .viscous_acceleration(&ViscosityQuery {
+                particles: p,
+                eta2_m2: 0.01 * h * h,
+                nu_m2_s: 1e-3,
+                normalised: false,
+                wall_depth_m: None,
+            })
+            .expect("the viscosity fits")
+            .expect("on the device");
+        let t2 = ctx.transferred();
+        assert!(b.viscosity_read_resident_list());
+        let lists = (list.start.clone(), list.index().to_vec());
+        (
+            lists,
+            acc,
+            (t1 - t0).to_device_bytes,
+            (t2 - t1).to_device_bytes,
+        )
+    };
+    let (list_plain, acc_plain, search_plain, stage_plain) = step(&plain);
+    let (list_rec, acc_rec, search_rec, stage_rec) = step(&with_records);
+    let first_start = (0..list_plain.0.len()).find(|&i| list_plain.0[i] != list_rec.0[i]);
+    let first_index =
+        (0..list_plain.1.len().min(list_rec.1.len())).find(|&i| list_plain.1[i] != list_rec.1[i]);
+    assert!(
+        list_rec == list_plain,
+        "the list from the records: first start that differs {first_start:?}, first index \
+         {first_index:?}, lengths {} and {}",
+        list_rec.1.len(),
+        list_plain.1.len()
+    );
+    // (The plain search against the CPU's, within f32 of the radius: the tests above.)
+    assert!(
+        list_plain.1.len() > 50 * fluid_count(&wants),
+        "a list worth the name"
+    );
+    assert_eq!(
+        acc_rec, acc_plain,
+        "the viscosity after the search that sent the records"
+    );
+    assert!(acc_rec.iter().any(|&a| a != 0.0));
+    let fluid = fluid_count(&wants);
+    let params = std::mem::size_of::<Params>() as u64;
+    // An upload of the records: one kind bit per particle, two records per fluid particle
+    // and per wall, and four launches' parameters.
+    let records = (4 * n.div_ceil(32) + 32 * fluid + 32 * (n - fluid)) as u64 + 4 * params;
+    let corners = 8 * grid.dims.iter().map(|&d| d.max(1)).sum::<usize>() as u64;
+    assert_eq!(
+        stage_plain - stage_rec,
+        records,
+        "the viscosity sent the records the search had sent"
+    );
+    assert_eq!(
+        search_plain + records,
+        search_rec + (12 * n) as u64 - corners - params,
+        "the search sent its coordinates, or not the records, the corners and a launch"
+    );
+}
+
+fn fluid_count(wants: &[bool]) -> usize {
+    wants.iter().filter(|&&w| w).count()
 }
 
 /// The host-link count (`GpuContext::transferred`, what `gpu_bench` reports per

@@ -399,6 +399,10 @@ pub fn build_neighbour_list<V: Vector>(
         grid: &grid_index.grid,
         cell_range: &grid_index.cell_range,
         radius_m: params.kernel.support_m,
+        records: Some(gpu::SearchRecords {
+            volume_m3: &arrays.volume,
+            kind: &arrays.kind,
+        }),
     };
     if let Err(e) = backend.neighbour_list_into(&query, &mut list) {
         crate::fault::report_device(

@@ -58,14 +58,19 @@ struct SearchArrays {
     wants: DeviceArray,
     ranges: DeviceArray,
     grid: DeviceArray,
+    /// Each axis's cell corners, split in two f32, where the coordinates are formed from the
+    /// pair stages' records (kernel `cell_offsets`).
+    corners: DeviceArray,
     counts: DeviceArray,
     group_sums: DeviceArray,
     /// The count pass's stand-in for the starts, which it does not bind.
     unused: DeviceArray,
-    /// Host staging: the cell-relative f32 coordinates, the wants' bits, the cells' ranges.
+    /// Host staging: the cell-relative f32 coordinates, the wants' bits, the cells' ranges,
+    /// and the corners on the device.
     relative_m: Vec<f32>,
     wants_bits: Vec<u32>,
     ranges_host: Vec<u32>,
+    corners_host: Vec<[f32; 2]>,
 }
 
 impl Default for SearchArrays {
@@ -76,12 +81,14 @@ impl Default for SearchArrays {
             wants: DeviceArray::new("neighbour search's particles that want a list"),
             ranges: DeviceArray::new("neighbour search's cell ranges"),
             grid: DeviceArray::new("neighbour search's grid"),
+            corners: DeviceArray::new("neighbour search's cell corners"),
             counts: DeviceArray::new("neighbour counts"),
             group_sums: DeviceArray::new("neighbour counts per workgroup"),
             unused: DeviceArray::new("neighbour search's stand-in"),
             relative_m: Vec::new(),
             wants_bits: Vec::new(),
             ranges_host: Vec::new(),
+            corners_host: Vec::new(),
         }
     }
 }
@@ -94,6 +101,7 @@ impl SearchArrays {
             &self.wants,
             &self.ranges,
             &self.grid,
+            &self.corners,
             &self.counts,
             &self.group_sums,
             &self.unused,
@@ -403,9 +411,12 @@ impl ComputeBackend for WgpuBackend {
     }
 
     fn device_bytes(&self) -> usize {
-        lock(&self.pair_arrays).bytes()
-            + lock(&self.resident_list).bytes()
-            + lock(&self.search_arrays).bytes()
+        // One lock at a time: the neighbour search holds its own while it takes the pair
+        // stages' (to upload their records), so no one may hold those in the other order.
+        let pair = lock(&self.pair_arrays).bytes();
+        let list = lock(&self.resident_list).bytes();
+        let search = lock(&self.search_arrays).bytes();
+        pair + list + search
     }
 
     fn viscous_acceleration_into(
@@ -607,6 +618,7 @@ impl WgpuBackend {
             grid,
             cell_range,
             radius_m,
+            records,
         } = *q;
         let ctx = &*self.ctx;
         let n = wants.len();
@@ -623,6 +635,23 @@ impl WgpuBackend {
         // of it could be classed differently from the CPU's f64.
         let cell_m = grid.cell_size_m;
         let (dx, dy) = (grid.dims[0].max(1), grid.dims[1].max(1));
+        let keep = self.keep_list.load(Ordering::Relaxed);
+        if let Some(r) = records {
+            if r.volume_m3.len() != n || r.kind.len() != n || positions.len() != dim * n {
+                return Err(GpuError::Device(format!(
+                    "neighbour search: records of {} volumes and {} kinds for {n} particles \
+                     of {} coordinates",
+                    r.volume_m3.len(),
+                    r.kind.len(),
+                    positions.len()
+                )));
+            }
+        }
+        // The pair stages on the device read the particles' records: uploaded here, they
+        // give the search its coordinates too (kernel `cell_offsets`), and the first stage
+        // finds them on the device. Where the stages are on the host, no one else reads
+        // them, and the search's own f32 coordinates (12 B per 3D particle) are less.
+        let from_records = records.filter(|_| keep);
         let mut search = lock(&self.search_arrays);
         let SearchArrays {
             positions: tp,
@@ -630,30 +659,34 @@ impl WgpuBackend {
             wants: tw,
             ranges: tr,
             grid: tg,
+            corners,
             counts,
             group_sums,
             unused,
             relative_m,
             wants_bits,
             ranges_host,
+            corners_host,
         } = &mut *search;
-        relative_m.resize(positions.len(), 0.0);
-        // One particle's axes at a time: its cell's coordinates take two 32-bit divisions.
-        // Six 64-bit divisions per axis entry took 7.2 ms of host work per step at 376 k
-        // particles on two threads; this takes 2.3 (BENCHMARKS.md).
-        let (dx, dy) = (dx as u32, dy as u32);
-        relative_m
-            .par_chunks_mut(dim)
-            .zip(positions.par_chunks(dim))
-            .zip(cell_of.par_iter())
-            .for_each(|((r, x), &lin)| {
-                let (row, z) = (lin / dx, lin / (dx * dy));
-                let c = [lin - row * dx, row - z * dy, z];
-                for k in 0..dim {
-                    r[k] = (x[k] - grid.origin_m[k] - f64::from(c[k]) * cell_m) as f32;
-                }
-            });
-        tp.upload(ctx, relative_m)?;
+        if from_records.is_none() {
+            relative_m.resize(positions.len(), 0.0);
+            // One particle's axes at a time: its cell's coordinates take two 32-bit
+            // divisions. Six 64-bit divisions per axis entry took 7.2 ms of host work per
+            // step at 376 k particles on two threads; this takes 2.3 (BENCHMARKS.md).
+            let (dx, dy) = (dx as u32, dy as u32);
+            relative_m
+                .par_chunks_mut(dim)
+                .zip(positions.par_chunks(dim))
+                .zip(cell_of.par_iter())
+                .for_each(|((r, x), &lin)| {
+                    let (row, z) = (lin / dx, lin / (dx * dy));
+                    let c = [lin - row * dx, row - z * dy, z];
+                    for k in 0..dim {
+                        r[k] = (x[k] - grid.origin_m[k] - f64::from(c[k]) * cell_m) as f32;
+                    }
+                });
+            tp.upload(ctx, relative_m)?;
+        }
         tcell.upload(ctx, cell_of)?;
         // One bit per particle: the kernel tests bit i.
         wants_bits.clear();
@@ -679,6 +712,51 @@ impl WgpuBackend {
             (cell_m as f32).to_bits(),
         ];
         tg.upload(ctx, &g)?;
+        if let Some(r) = from_records {
+            // The host's coordinates of a build before the stages kept the list: not
+            // needed again.
+            *relative_m = Vec::new();
+            // Each axis's cell corners relative to the origin, split as the records are
+            // (a few kB; sent again only when the grid changes).
+            let table: Vec<[f32; 2]> = (0..3)
+                .flat_map(|k| 0..grid.dims[k].max(1))
+                .map(|c| {
+                    let (hi, lo) = super::list::split_f32(c as f64 * cell_m);
+                    [hi, lo]
+                })
+                .collect();
+            if *corners_host != table || corners.len_words != 2 * table.len() {
+                corners.upload(ctx, bytemuck::cast_slice::<[f32; 2], f32>(&table))?;
+                *corners_host = table;
+            }
+            tp.reserve(ctx, dim * n)?;
+            let particles = super::list::ParticleRecords {
+                dim,
+                positions_m: positions,
+                origin_m: grid.origin_m,
+                volume_m3: r.volume_m3,
+                kind: r.kind,
+            };
+            // The pair stages' lock alone, released before the resident list's is taken
+            // (the stages take that one first).
+            let mut arrays = lock(&self.pair_arrays);
+            arrays.upload_records(ctx, &particles)?;
+            let (l, _u) = Launch::over(
+                ctx,
+                "cell_offsets",
+                Params::n(n).with_b(dim as u32),
+                &[
+                    arrays.xhi.view(),
+                    arrays.xlo.view(),
+                    tcell.view(),
+                    tg.view(),
+                    corners.view(),
+                    tp.view(),
+                ],
+                n,
+            );
+            self.run(&[l]);
+        }
         // Every count is written by the count pass (and every workgroup's sum by the first
         // prefix pass below): neither is zeroed, and nothing crosses the link for them.
         counts.reserve(ctx, n)?;
@@ -727,7 +805,6 @@ impl WgpuBackend {
             .min((ctx.max_binding_bytes() / 4) as usize)
             .max(1);
         resident.plan(ctx, start, cap)?;
-        let keep = self.keep_list.load(Ordering::Relaxed);
         if keep {
             index.clear();
         } else {

@@ -5,7 +5,9 @@
 //! backend does not hold uploads its own copy, [`resolve`]), the one set of arrays they
 //! share ([`PairArrays`]; the particles' records in it, split positions, volumes and fluid
 //! flags, go up only when they changed since the last stage,
-//! [`PairArrays::upload_positions`]), their constants' layout, and the splitting of f64
+//! [`PairArrays::upload_positions`], and the neighbour search sends them where these stages
+//! read its list, forming its own cell-relative coordinates from them on the device,
+//! [`crate::SearchRecords`]), their constants' layout, and the splitting of f64
 //! values into two f32 that they use for their differences.
 
 use super::{DeviceArray, GpuContext, GpuError, Launch, Params, View};
@@ -175,6 +177,32 @@ pub struct PairParticles<'a> {
     /// -dW/dr / r of the kernel at r = 0 (20 alpha / R^2 for Wendland C2), 1/m^(D+2).
     pub kernel_c20: f64,
     pub periodic: Periodic,
+}
+
+impl<'a> PairParticles<'a> {
+    /// What the particles' records on the device are made of.
+    pub fn records(&self) -> ParticleRecords<'a> {
+        ParticleRecords {
+            dim: self.dim,
+            positions_m: self.positions_m,
+            origin_m: self.origin_m,
+            volume_m3: self.volume_m3,
+            kind: self.kind,
+        }
+    }
+}
+
+/// What the particles' records on the device (`xhi`, `xlo`: the split positions relative
+/// to `origin_m`, the volumes and the fluid flags) are made of, in the neighbour list's
+/// order: what [`PairArrays::upload_records`] sends, from a pair stage or from the
+/// neighbour search that comes before them all.
+#[derive(Clone, Copy)]
+pub struct ParticleRecords<'a> {
+    pub dim: usize,
+    pub positions_m: &'a [f64],
+    pub origin_m: [f64; 3],
+    pub volume_m3: &'a [f64],
+    pub kind: &'a [ParticleKind],
 }
 
 /// The arrays a pair stage uploads (constants, four per-particle inputs) and its output,
@@ -497,7 +525,7 @@ struct UploadedParticles {
 impl UploadedParticles {
     /// Whether the records were made from exactly these particles (bit for bit; a NaN
     /// never matches, so it is uploaded again).
-    fn holds(&self, p: &PairParticles<'_>) -> bool {
+    fn holds(&self, p: &ParticleRecords<'_>) -> bool {
         use rayon::prelude::*;
         self.valid
             && self.dim == p.dim
@@ -526,7 +554,7 @@ impl UploadedParticles {
         self.valid = false;
     }
 
-    fn set(&mut self, p: &PairParticles<'_>) {
+    fn set(&mut self, p: &ParticleRecords<'_>) {
         use rayon::prelude::*;
         self.dim = p.dim;
         self.origin_m = p.origin_m;
@@ -583,7 +611,7 @@ impl Default for PairArrays {
 
 /// The split position (relative to `origin_m`) and volume of particle i, as its two
 /// records `xhi`, `xlo` (the fluid flag, w of the second, left 0).
-fn particle_records(p: &PairParticles<'_>, i: usize, r: &mut [[f32; 4]]) {
+fn particle_records(p: &ParticleRecords<'_>, i: usize, r: &mut [[f32; 4]]) {
     (r[0], r[1]) = ([0.0; 4], [0.0; 4]);
     for k in 0..p.dim {
         (r[0][k], r[1][k]) = split_f32(p.positions_m[i * p.dim + k] - p.origin_m[k]);
@@ -734,26 +762,38 @@ impl PairArrays {
         self.uhi.reserve(ctx, n)
     }
 
-    /// Upload `op` and the records every pair kernel reads of the particles: `xhi` (the
-    /// position relative to the origin, its f32 rounding, and the volume in w) and `xlo`
-    /// (the position's remainder, and 1 for fluid, 0 for boundary in w). They go up only
-    /// when the positions, the origin, the volumes or the kinds differ from the last upload
-    /// (compared on the host, bit for bit): the kernel sum, the viscosity, the PPE's pair
-    /// terms and the corrector's gradient all read the positions of one neighbour search,
-    /// so a step uploads them once, and again after the position update for the shifting.
-    /// 32 of the 64 bytes per fluid particle of each later stage's upload are saved. Of those
-    /// that go up, the boundary particles' go only where they differ from the walls' records
-    /// kept on the device (`WallStore`); one bit per particle says which is which, and the
-    /// device builds the fluid and boundary particles' indices from it.
+    /// Upload `op` (a stage's constants) and the records every pair kernel reads of the
+    /// particles ([`PairArrays::upload_records`]).
     pub fn upload_positions(
         &mut self,
         ctx: &GpuContext,
         op: &[f32],
         p: &PairParticles<'_>,
     ) -> Result<(), GpuError> {
-        use rayon::prelude::*;
         self.op.upload(ctx, op)?;
-        if self.holds_records(p) {
+        self.upload_records(ctx, &p.records())
+    }
+
+    /// Upload the records every pair kernel reads of the particles: `xhi` (the
+    /// position relative to the origin, its f32 rounding, and the volume in w) and `xlo`
+    /// (the position's remainder, and 1 for fluid, 0 for boundary in w). They go up only
+    /// when the positions, the origin, the volumes or the kinds differ from the last upload
+    /// (compared on the host, bit for bit): the kernel sum, the viscosity, the PPE's pair
+    /// terms and the corrector's gradient all read the positions of one neighbour search
+    /// (which uploads them itself where the stages read its list on the device,
+    /// [`crate::SearchRecords`]), so a step uploads them once, and again after the
+    /// position update for the shifting.
+    /// 32 of the 64 bytes per fluid particle of each later stage's upload are saved. Of those
+    /// that go up, the boundary particles' go only where they differ from the walls' records
+    /// kept on the device (`WallStore`); one bit per particle says which is which, and the
+    /// device builds the fluid and boundary particles' indices from it.
+    pub fn upload_records(
+        &mut self,
+        ctx: &GpuContext,
+        p: &ParticleRecords<'_>,
+    ) -> Result<(), GpuError> {
+        use rayon::prelude::*;
+        if self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1) {
             return Ok(());
         }
         // Forgotten first: a failed upload leaves no key that claims the device holds them.
@@ -845,7 +885,8 @@ impl PairArrays {
 
     /// Whether the particles' records (`xhi`, `xlo`) on the device were made from `p`.
     fn holds_records(&self, p: &PairParticles<'_>) -> bool {
-        self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1)
+        let p = p.records();
+        self.uploaded.holds(&p) && self.xhi.len_words == 4 * p.kind.len().max(1)
     }
 
     /// Handles on the particles' records where they were made from `p`.

@@ -605,6 +605,44 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// The neighbour search's cell-relative coordinates ([`NEIGHBOURS`]' `pos`) formed on the
+/// device from the pair stages' records (`xhi`, `xlo`: the position relative to the grid
+/// origin split into its f32 rounding and the remainder), where the search uploaded those
+/// for the stages that follow instead of f32 coordinates of its own. `corner` holds each
+/// axis's cell corners relative to the origin, c times the cell size, split the same way
+/// (`grid[0]` of x, then `grid[1]` of y, then `grid[2]` of z). A particle lies in or next
+/// to its cell, so its rounded coordinate and its corner's are within a factor 2 of each
+/// other (or the corner is 0): their difference is exact in f32 (Sterbenz), and the
+/// remainders' difference is a few ulps of the position's own, so the one rounding left is
+/// that of the sum, as the host's f32 rounding of its f64 difference. The corners taken
+/// in f32 alone would be off by up to 1e-7 of the grid. prm.b = dimension.
+pub const CELL_OFFSETS: KernelSource = KernelSource {
+    name: "cell_offsets",
+    body: r#"
+@group(0) @binding(1) var<storage, read> xhi: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> xlo: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> cell: array<u32>;
+@group(0) @binding(4) var<storage, read> grid: array<u32>;
+@group(0) @binding(5) var<storage, read> corner: array<vec2<f32>>;
+@group(0) @binding(6) var<storage, read_write> pos: array<f32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let i = index(g, nw);
+    if (i >= prm.n) { return; }
+    let dims = vec3<u32>(max(grid[0], 1u), max(grid[1], 1u), max(grid[2], 1u));
+    let ci = cell[i];
+    let c = vec3<u32>(ci % dims.x, (ci / dims.x) % dims.y, ci / (dims.x * dims.y));
+    let first = vec3<u32>(0u, dims.x, dims.x + dims.y);
+    let hi = xhi[i];
+    let lo = xlo[i];
+    for (var k = 0u; k < prm.b; k = k + 1u) {
+        let cc = corner[first[k] + c[k]];
+        pos[i * prm.b + k] = (hi[k] - cc.x) + (lo[k] - cc.y);
+    }
+}
+"#,
+};
+
 /// Counting sort by cell, pass 1: count the particles of every cell (atomics).
 pub const CELL_COUNT: KernelSource = KernelSource {
     name: "cell_count",
@@ -1823,7 +1861,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 45] = [
+pub const ALL: [&KernelSource; 46] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1842,6 +1880,7 @@ pub const ALL: [&KernelSource; 45] = [
     &DENSE_MATVEC,
     &AXPY,
     &NEIGHBOURS,
+    &CELL_OFFSETS,
     &CELL_COUNT,
     &CELL_SCATTER,
     &SCAN,
