@@ -793,7 +793,7 @@ impl PairArrays {
         p: &ParticleRecords<'_>,
     ) -> Result<(), GpuError> {
         use rayon::prelude::*;
-        if self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1) {
+        if self.holds_records(p) {
             return Ok(());
         }
         // Forgotten first: a failed upload leaves no key that claims the device holds them.
@@ -884,14 +884,13 @@ impl PairArrays {
     }
 
     /// Whether the particles' records (`xhi`, `xlo`) on the device were made from `p`.
-    fn holds_records(&self, p: &PairParticles<'_>) -> bool {
-        let p = p.records();
-        self.uploaded.holds(&p) && self.xhi.len_words == 4 * p.kind.len().max(1)
+    fn holds_records(&self, p: &ParticleRecords<'_>) -> bool {
+        self.uploaded.holds(p) && self.xhi.len_words == 4 * p.kind.len().max(1)
     }
 
     /// Handles on the particles' records where they were made from `p`.
     pub fn records_of(&self, p: &PairParticles<'_>) -> Option<[DeviceArray; 2]> {
-        self.holds_records(p)
+        self.holds_records(&p.records())
             .then(|| [self.xhi.share(), self.xlo.share()])
     }
 
