@@ -420,6 +420,98 @@ fn the_level1_galerkin_product_on_the_device_is_the_hosts() {
     }
 }
 
+/// The solve's level-1 matrix is formed on the device from the level-1 product's slots
+/// (kernel `galerkin_rows`), not uploaded from the host's copy of the same product, and
+/// every level's cell maps from the cells' starts (kernel `cell_maps`: each cell's rows one
+/// run, the cells numbered in the rows' order): the same arrays bit for bit, so the same
+/// iterations and the same solution to the last bit, and less to the device by 8 B per
+/// nonzero of level 1 (its columns and values; the row starts go up either way) and 8 B
+/// per row of every level (its cells and the cells' rows), less one launch's parameters
+/// each, counted exactly on a context of its own. Without the product (`gpu.galerkin:
+/// Host`) the host's level 1 is uploaded.
+#[test]
+fn the_level1_matrix_is_formed_on_the_device_from_the_product() {
+    use isph::gpu::device::Params;
+    if device().is_none() {
+        return;
+    }
+    let ctx = Arc::new(GpuContext::open().expect("a context of its own"));
+    let (op, cycle, shape) = VARIANTS[0];
+    let tol = 1e-8;
+    let (a, b, cells) = frozen_case::<DVec3>("dam_break_3d.ron", &[], 4);
+    // One solve with the device's product: (solution, iterations, level-1 nonzeros, levels
+    // formed on the device, bytes to the device in the set-up and solve).
+    let solve = |form: bool, galerkin: bool| {
+        let mut pcg = DevicePcg::new(ctx.clone());
+        pcg.operator = DeviceOperator::Assembled;
+        pcg.form_level1_on_device = form;
+        pcg.galerkin_on_device = galerkin;
+        let t0 = ctx.transferred();
+        let mut mg = multigrid(op, cycle, shape);
+        mg.set_geometry(cells.clone());
+        mg.setup_with_level1(&a, &mut |parent, start, child, coords| {
+            pcg.level1_galerkin(&a, parent, start, child, coords)
+                .expect("device product")
+        });
+        let pre = DevicePreconditioner::Multigrid(mg.export_device().expect("hierarchy"));
+        let mut x = vec![0.0; a.rows];
+        let info = pcg
+            .solve(&a, &b, &mut x, &pre, tol, 1000)
+            .expect("device MGCG");
+        let sent = (ctx.transferred() - t0).to_device_bytes;
+        assert!(
+            info.relative_residual <= tol,
+            "{:.1e}",
+            info.relative_residual
+        );
+        let nnz1 = mg.level_operator(0).nnz();
+        // The rows of every level's maps: the particle level's, then each cell level's.
+        let maps = match &pre {
+            DevicePreconditioner::Multigrid(d) => std::iter::once(d.parent0.len())
+                .chain(d.levels.iter().map(|l| l.parent.len()))
+                .collect::<Vec<_>>(),
+            _ => unreachable!(),
+        };
+        let formed = (pcg.level1_formed_on_device, pcg.cell_maps_formed);
+        (x, info.iterations, (nnz1, maps), formed, sent)
+    };
+    let (x_formed, it_formed, (nnz1, maps), formed, sent_formed) = solve(true, true);
+    let (x_sent, it_sent, (nnz1_sent, _), not_formed, sent_sent) = solve(false, true);
+    // The coarsest level has no maps (no coarser cells).
+    let with_maps = maps.iter().filter(|&&rows| rows > 0).count();
+    assert_eq!(
+        formed,
+        (1, with_maps),
+        "level 1 and every level's maps: {maps:?}"
+    );
+    assert_eq!(not_formed, (0, 0));
+    assert_eq!(nnz1, nnz1_sent);
+    assert!(nnz1 > 1000, "{nnz1} level-1 nonzeros");
+    assert_eq!(it_formed, it_sent, "the same matrix, the same iterations");
+    assert!(
+        x_formed
+            .iter()
+            .zip(&x_sent)
+            .all(|(p, q)| p.to_bits() == q.to_bits()),
+        "the same matrix, the same solution"
+    );
+    let params = std::mem::size_of::<Params>() as u64;
+    let map_rows: usize = maps.iter().sum();
+    let launches = 1 + with_maps as u64;
+    assert_eq!(
+        sent_sent - sent_formed,
+        (8 * nnz1 + 8 * map_rows) as u64 - launches * params,
+        "level 1's columns and values and the levels' maps stayed on the device ({maps:?})"
+    );
+    println!(
+        "level 1: {nnz1} nonzeros formed on the device; {sent_formed} B to the device \
+         against {sent_sent}, {it_formed} iterations"
+    );
+    // The host's product (no slots on the device): uploaded.
+    let (_, _, _, host_formed, _) = solve(true, false);
+    assert_eq!(host_formed, (0, with_maps));
+}
+
 /// The multigrid's particle-level inverse diagonal taken on the device from its copy of the
 /// matrix (kernel `inverse_diagonal`; the set-up then skips it) gives the cycle of the
 /// host's D0^-1 to f32 rounding, on the 2D and 3D dam breaks, the matrix whole and in row

@@ -29,7 +29,9 @@ use sim_core::resources::NeighbourList;
 
 /// What a neighbour-list build reads: the cell-sorted positions (`dim` coordinates per
 /// particle, flattened), each particle's cell, which particles want a list, the grid and
-/// each cell's (first, end) particle range, and the radius.
+/// each cell's (first, end) particle range, and the radius. Where the ranges are the runs
+/// of `cell_of` (each occupied cell's particles one run, as the schedule sorts them), a GPU
+/// backend sends only the runs and forms both on the device (kernel `cell_runs`).
 #[derive(Clone, Copy)]
 pub struct NeighbourQuery<'a> {
     pub positions: &'a [f64],

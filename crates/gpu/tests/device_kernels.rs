@@ -1515,6 +1515,100 @@ fn the_search_forms_its_coordinates_from_the_records_the_stages_read() {
     );
 }
 
+/// The neighbour search forms each particle's cell and the cells' particle ranges on the
+/// device from the occupied cells' runs of the cell-sorted particles (kernel `cell_runs`):
+/// 8 B per occupied cell go up instead of 4 B per particle and 8 B per cell of the grid,
+/// counted exactly on a context of its own, for the same list. Where the ranges are not the
+/// runs of the particles' cells (here one occupied cell's range left empty), both go up as
+/// given, and the list is the one those ranges say: no particle sees that cell's particles.
+#[test]
+fn the_search_forms_the_cells_and_their_ranges_from_the_runs() {
+    use gpu::device::{GpuContext, Params};
+    if device().is_none() {
+        return;
+    }
+    let ctx = std::sync::Arc::new(GpuContext::open().expect("a context of its own"));
+    let mut rng = Rng(59);
+    let h = 0.1;
+    // The particles fill the lowest 3 of the grid's 8 layers of cells: the others are
+    // empty, as the air above a dam break's water.
+    let grid = CellGrid::new(3, &[0.0, 0.0, 0.0], &[0.6, 0.5, 0.8], h);
+    let n = 5000;
+    let (pos, cells, ranges) = sorted_particles(&mut rng, &grid, n, [0.6, 0.5, 0.3]);
+    let wants: Vec<bool> = (0..n).map(|i| i % 4 != 0).collect();
+    let query = NeighbourQuery {
+        positions: &pos,
+        dim: 3,
+        cell_of: &cells,
+        wants: &wants,
+        grid: &grid,
+        cell_range: &ranges,
+        radius_m: h,
+        records: None,
+    };
+    let occupied: Vec<usize> = (0..ranges.len())
+        .filter(|&c| ranges[c].0 < ranges[c].1)
+        .collect();
+    assert!(
+        occupied.len() < ranges.len() / 2 && occupied.len() > 50,
+        "{} of {} cells occupied",
+        occupied.len(),
+        ranges.len()
+    );
+    // The middle occupied cell's range left empty: its particles are not in the ranges.
+    let dropped = occupied[occupied.len() / 2];
+    let mut holed = ranges.clone();
+    holed[dropped] = (0, 0);
+    let search = |q: &NeighbourQuery<'_>| {
+        let b = WgpuBackend::new(ctx.clone());
+        let t0 = ctx.transferred();
+        let list = b.neighbour_list(q).expect("the search fits");
+        (
+            (list.start.clone(), list.index().to_vec()),
+            ctx.transferred() - t0,
+        )
+    };
+    let (runs_list, runs_bytes) = search(&query);
+    let (holed_list, holed_bytes) = search(&NeighbourQuery {
+        cell_range: &holed,
+        ..query
+    });
+    let cpu = CpuBackend.neighbour_list(&query).expect("the search fits");
+    assert_eq!(runs_list.0.len(), n + 1);
+    assert!(runs_list.1.len() > 20 * n, "a list worth the name");
+    // Within f32 of the radius of the CPU's f64 (the tests above): here, the same lengths
+    // to a few pairs.
+    assert!(
+        runs_list.1.len().abs_diff(cpu.entries()) <= n / 100,
+        "{} pairs on the device, {} on the CPU",
+        runs_list.1.len(),
+        cpu.entries()
+    );
+    // The holed ranges' list: each particle's list from the runs, less the dropped cell's
+    // particles.
+    let (first, end) = ranges[dropped];
+    let mut expected = (vec![0u32], Vec::new());
+    for i in 0..n {
+        let of_i = &runs_list.1[runs_list.0[i] as usize..runs_list.0[i + 1] as usize];
+        expected
+            .1
+            .extend(of_i.iter().filter(|&&j| j < first || j >= end));
+        expected.0.push(expected.1.len() as u32);
+    }
+    assert!(expected.1.len() < runs_list.1.len());
+    assert!(
+        holed_list == expected,
+        "the holed ranges' list is the list without the dropped cell's particles"
+    );
+    let params = std::mem::size_of::<Params>() as u64;
+    assert_eq!(
+        holed_bytes.to_device_bytes + (8 * occupied.len()) as u64 + params,
+        runs_bytes.to_device_bytes + (4 * n + 8 * ranges.len()) as u64,
+        "the runs (8 B per occupied cell and one launch) went up instead of the cells and \
+         the ranges"
+    );
+}
+
 fn fluid_count(wants: &[bool]) -> usize {
     wants.iter().filter(|&&w| w).count()
 }

@@ -65,11 +65,15 @@ struct SearchArrays {
     group_sums: DeviceArray,
     /// The count pass's stand-in for the starts, which it does not bind.
     unused: DeviceArray,
-    /// Host staging: the cell-relative f32 coordinates, the wants' bits, the cells' ranges,
-    /// and the corners on the device.
+    /// Each occupied cell's run of particles (the cell, the run's end), from which the
+    /// device forms `cells` and `ranges` (kernel `cell_runs`).
+    runs: DeviceArray,
+    /// Host staging: the cell-relative f32 coordinates, the wants' bits, the cells' ranges
+    /// (where they go up as they are), the runs, and the corners on the device.
     relative_m: Vec<f32>,
     wants_bits: Vec<u32>,
     ranges_host: Vec<u32>,
+    runs_host: Vec<[u32; 2]>,
     corners_host: Vec<[f32; 2]>,
 }
 
@@ -85,9 +89,11 @@ impl Default for SearchArrays {
             counts: DeviceArray::new("neighbour counts"),
             group_sums: DeviceArray::new("neighbour counts per workgroup"),
             unused: DeviceArray::new("neighbour search's stand-in"),
+            runs: DeviceArray::new("neighbour search's runs of particles by cell"),
             relative_m: Vec::new(),
             wants_bits: Vec::new(),
             ranges_host: Vec::new(),
+            runs_host: Vec::new(),
             corners_host: Vec::new(),
         }
     }
@@ -105,11 +111,38 @@ impl SearchArrays {
             &self.counts,
             &self.group_sums,
             &self.unused,
+            &self.runs,
         ]
         .iter()
         .map(|a| a.bytes())
         .sum()
     }
+}
+
+/// Each occupied cell's run of the particles, (the cell, the run's end) in the particles'
+/// order, into `runs`, and whether they are exactly what `cell_range` says: each run's cell's
+/// range is that run, and no other cell holds a particle. Then the ranges and every
+/// particle's cell follow from the runs (kernel `cell_runs`). Not where a cell's particles
+/// are not one run (particles not sorted by cell) or the ranges do not hold the particles
+/// of `cell_of` (a caller's own ranges): the search then uploads both as given.
+fn cell_runs_into(runs: &mut Vec<[u32; 2]>, cell_of: &[u32], cell_range: &[(u32, u32)]) -> bool {
+    let n = cell_of.len();
+    runs.clear();
+    // A run ends at i where the next particle's cell differs (or none follows); rayon's
+    // indexed extend keeps the particles' order.
+    runs.par_extend(
+        (0..n)
+            .into_par_iter()
+            .filter(|&i| i + 1 == n || cell_of[i + 1] != cell_of[i])
+            .map(|i| [cell_of[i], (i + 1) as u32]),
+    );
+    let runs = &runs[..];
+    let each_run_is_its_range = (0..runs.len()).into_par_iter().all(|k| {
+        let first = if k == 0 { 0 } else { runs[k - 1][1] };
+        let [c, end] = runs[k];
+        cell_range.get(c as usize) == Some(&(first, end))
+    });
+    each_run_is_its_range && cell_range.par_iter().filter(|r| r.0 < r.1).count() == runs.len()
 }
 
 /// Tags of device-resident neighbour lists, unique in the process.
@@ -665,7 +698,9 @@ impl WgpuBackend {
             unused,
             relative_m,
             wants_bits,
+            runs,
             ranges_host,
+            runs_host,
             corners_host,
         } = &mut *search;
         if from_records.is_none() {
@@ -687,17 +722,36 @@ impl WgpuBackend {
                 });
             tp.upload(ctx, relative_m)?;
         }
-        tcell.upload(ctx, cell_of)?;
+        // The cells and their ranges: formed on the device from the occupied cells' runs
+        // where those are what the ranges say (the particles sorted by cell, as the schedule
+        // sorts them), else uploaded as they are.
+        tcell.reserve(ctx, n)?;
+        if cell_of.len() == n && cell_runs_into(runs_host, cell_of, cell_range) {
+            tr.zero(ctx, 2 * cell_range.len())?;
+            runs.upload(ctx, bytemuck::cast_slice::<[u32; 2], u32>(runs_host))?;
+            if !runs_host.is_empty() {
+                let (l, _u) = Launch::over(
+                    ctx,
+                    "cell_runs",
+                    Params::n(runs_host.len()),
+                    &[runs.view(), tr.view(), tcell.view()],
+                    runs_host.len(),
+                );
+                self.run(&[l]);
+            }
+        } else {
+            tcell.upload(ctx, cell_of)?;
+            ranges_host.resize(2 * cell_range.len(), 0);
+            ranges_host
+                .par_chunks_mut(2)
+                .zip(cell_range.par_iter())
+                .for_each(|(r, &(a, b))| (r[0], r[1]) = (a, b));
+            tr.upload(ctx, ranges_host)?;
+        }
         // One bit per particle: the kernel tests bit i.
         wants_bits.clear();
         super::pack_bits(wants_bits, n, |i| wants[i]);
         tw.upload(ctx, wants_bits)?;
-        ranges_host.resize(2 * cell_range.len(), 0);
-        ranges_host
-            .par_chunks_mut(2)
-            .zip(cell_range.par_iter())
-            .for_each(|(r, &(a, b))| (r[0], r[1]) = (a, b));
-        tr.upload(ctx, ranges_host)?;
         let per = grid.periodic;
         let g: [u32; 10] = [
             grid.dims[0] as u32,

@@ -216,6 +216,20 @@ pub struct DevicePcg {
     a0_ready: Option<(usize, usize)>,
     /// (unknowns, cells) of the level-1 cell maps `level1_galerkin` uploaded.
     cells_ready: Option<(usize, usize)>,
+    /// The row starts of the level-1 product `level1_galerkin` gave the host, whose slots
+    /// are still in `a1`: the solve's level 1 forms its matrix from them on the device
+    /// (kernel `galerkin_rows`) instead of uploading the host's copy.
+    a1_ready: Option<Vec<usize>>,
+    /// Form on the device what follows from what is there already, where it can (the
+    /// default): level 1's matrix from the level-1 product's slots, and the levels' cell
+    /// maps from the cells' starts; false uploads the host's copies, as before (for tests
+    /// that compare).
+    pub form_level1_on_device: bool,
+    /// Level-1 matrices formed on the device from the product's slots, not uploaded.
+    pub level1_formed_on_device: usize,
+    /// Levels' cell maps (the particle level's included) formed on the device from the
+    /// cells' starts.
+    pub cell_maps_formed: usize,
     /// Take the refinement's f64 residual on the device where it can
     /// ([`DevicePcg::refines_on_device`]; the case's `gpu.refinement`).
     pub refine_on_device: bool,
@@ -250,6 +264,78 @@ pub struct DevicePcg {
     levels: Vec<LevelBuffers>,
 }
 
+/// Upload a level's cell maps: each row's cell `parent`, each cell's first row
+/// `child_start` and the cells' rows `child`. Where every row has a cell, each cell's rows
+/// are one run and the cells are numbered in the rows' order (`child` the identity: the
+/// particle unknowns of cell-sorted particles, the Morton-numbered cell levels), only the
+/// starts go up and the device forms the rest (kernel `cell_maps`), unless `form` is off;
+/// the arrays are the same either way. True where they were formed on the device.
+fn upload_cell_maps(
+    ctx: &GpuContext,
+    [p, cs, ch]: [&mut DeviceArray; 3],
+    parent: &[u32],
+    child_start: &[usize],
+    child: &[u32],
+    form: bool,
+) -> Result<bool, GpuError> {
+    cs.upload_usize(ctx, child_start)?;
+    let cells = child_start.len().saturating_sub(1);
+    let runs = form
+        && child.len() == parent.len()
+        && child_start.last() == Some(&child.len())
+        && child.par_iter().enumerate().all(|(k, &r)| r as usize == k)
+        && parent.par_iter().enumerate().all(|(r, &c)| {
+            let c = c as usize;
+            c < cells && (child_start[c]..child_start[c + 1]).contains(&r)
+        });
+    if !runs {
+        p.upload(ctx, parent)?;
+        ch.upload(ctx, child)?;
+        return Ok(false);
+    }
+    p.reserve(ctx, parent.len())?;
+    ch.reserve(ctx, child.len())?;
+    if cells > 0 {
+        let l = Launch::over(
+            ctx,
+            "cell_maps",
+            Params::n(cells),
+            &[cs.view(), p.view(), ch.view()],
+            cells,
+        );
+        submit_launches(ctx, vec![l]);
+    }
+    Ok(true)
+}
+
+/// Form level 1's CSR matrix `m` on the device from the level-1 product's slots `slots`
+/// (kernel `galerkin_rows`), with the row starts of `a1`, the host's copy of the same
+/// product: only the row starts go up. False (nothing formed) where the matrix needs more
+/// than one row block; the caller then uploads `a1`.
+fn form_level1(
+    ctx: &GpuContext,
+    m: &mut DeviceMatrix,
+    a1: &CsrMatrix,
+    slots: &DeviceArray,
+) -> Result<bool, GpuError> {
+    let row_start: Vec<u32> = a1.row_start.par_iter().map(|&k| k as u32).collect();
+    let blocks = m.reserve_csr(ctx, &row_start)?;
+    let [b] = &blocks[..] else {
+        return Ok(false);
+    };
+    if a1.rows > 0 {
+        let l = Launch::over(
+            ctx,
+            "galerkin_rows",
+            Params::n(a1.rows),
+            &[slots.view(), b.rs, b.col, b.val],
+            a1.rows,
+        );
+        submit_launches(ctx, vec![l]);
+    }
+    Ok(true)
+}
+
 impl DevicePcg {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
         Self {
@@ -269,6 +355,10 @@ impl DevicePcg {
             level1_products: 0,
             a0_ready: None,
             cells_ready: None,
+            a1_ready: None,
+            form_level1_on_device: true,
+            level1_formed_on_device: 0,
+            cell_maps_formed: 0,
             refine_on_device: true,
             diag64_fresh: false,
             d64: DeviceArray::new("f64 diagonal"),
@@ -738,6 +828,7 @@ impl DevicePcg {
     pub fn forget_prepared(&mut self) {
         self.a0_ready = None;
         self.cells_ready = None;
+        self.a1_ready = None;
     }
 
     /// Whether the solve can take the multigrid's particle-level inverse diagonal from the
@@ -808,9 +899,14 @@ impl DevicePcg {
                 self.a0_ready = Some((n, a.nnz()));
             }
         }
-        self.parent0.upload(&ctx, parent0)?;
-        self.cs0.upload_usize(&ctx, child_start0)?;
-        self.ch0.upload(&ctx, child0)?;
+        self.cell_maps_formed += upload_cell_maps(
+            &ctx,
+            [&mut self.parent0, &mut self.cs0, &mut self.ch0],
+            parent0,
+            child_start0,
+            child0,
+            self.form_level1_on_device,
+        )? as usize;
         self.cells_ready = Some((parent0.len(), child_start0.len()));
         let flat: Vec<i32> = cell_coords.iter().flatten().copied().collect();
         self.a1_cells.upload(&ctx, &flat)?;
@@ -859,6 +955,7 @@ impl DevicePcg {
             }
         });
         self.level1_products += 1;
+        self.a1_ready = Some(product.row_start.clone());
         Ok(Some(product))
     }
 
@@ -965,21 +1062,45 @@ impl DevicePcg {
             self.t0.zero(&ctx, n)?;
             // `level1_galerkin` uploaded the cell maps of this hierarchy already.
             if self.cells_ready.take() != Some((mg.parent0.len(), mg.child_start0.len())) {
-                self.parent0.upload(&ctx, mg.parent0)?;
-                self.cs0.upload_usize(&ctx, mg.child_start0)?;
-                self.ch0.upload(&ctx, mg.child0)?;
+                self.cell_maps_formed += upload_cell_maps(
+                    &ctx,
+                    [&mut self.parent0, &mut self.cs0, &mut self.ch0],
+                    mg.parent0,
+                    mg.child_start0,
+                    mg.child0,
+                    self.form_level1_on_device,
+                )? as usize;
             }
             while self.levels.len() < mg.levels.len() {
                 self.levels.push(LevelBuffers::new());
             }
-            for (lv, buf) in mg.levels.iter().zip(self.levels.iter_mut()) {
+            // Level 1's matrix is the product `level1_galerkin` formed on the device this
+            // step where its row starts are those of the product it gave the host (the
+            // multigrid takes that product as level 1 unchanged).
+            let a1_slots = self.a1_ready.take().filter(|rs| {
+                self.form_level1_on_device
+                    && self.spmv_layout != SpmvLayout::SlicedEll
+                    && mg.levels.first().is_some_and(|lv| lv.a.row_start == *rs)
+            });
+            for (k, (lv, buf)) in mg.levels.iter().zip(self.levels.iter_mut()).enumerate() {
                 buf.rows = lv.a.rows;
+                let formed =
+                    k == 0 && a1_slots.is_some() && form_level1(&ctx, &mut buf.a, lv.a, &self.a1)?;
                 buf.a.layout = self.spmv_layout;
-                buf.a.upload(&ctx, lv.a)?;
+                if formed {
+                    self.level1_formed_on_device += 1;
+                } else {
+                    buf.a.upload(&ctx, lv.a)?;
+                }
                 buf.d.upload_f64(&ctx, lv.inv_diag)?;
-                buf.parent.upload(&ctx, lv.parent)?;
-                buf.cs.upload_usize(&ctx, lv.child_start)?;
-                buf.ch.upload(&ctx, lv.child)?;
+                self.cell_maps_formed += upload_cell_maps(
+                    &ctx,
+                    [&mut buf.parent, &mut buf.cs, &mut buf.ch],
+                    lv.parent,
+                    lv.child_start,
+                    lv.child,
+                    self.form_level1_on_device,
+                )? as usize;
                 for v in [&mut buf.b, &mut buf.x, &mut buf.tmp] {
                     v.reserve(&ctx, lv.a.rows)?;
                 }

@@ -475,6 +475,72 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
+/// The level-1 Galerkin product's slots ([`GALERKIN_LEVEL1`]' `out`, `GALERKIN_WIDTH`
+/// (column, f32 bits) per cell) written into the CSR arrays of the level-1 matrix on the
+/// device: each row's filled slots in column order, at its start in `row_start` (the rows'
+/// lengths are the host's, from the same slots read back), so the matrix is the one the
+/// host forms from them (`DevicePcg::level1_galerkin`) bit for bit, and it does not go
+/// back up (8 B per nonzero). A row's columns are distinct, so the order is unique: an
+/// insertion sort of at most 27. prm.n = the rows (one block).
+pub const GALERKIN_ROWS: KernelSource = KernelSource {
+    name: "galerkin_rows",
+    body: r#"
+@group(0) @binding(1) var<storage, read> slots: array<vec2<u32>>;
+@group(0) @binding(2) var<storage, read> row_start: array<u32>;
+@group(0) @binding(3) var<storage, read_write> col: array<u32>;
+@group(0) @binding(4) var<storage, read_write> vals: array<f32>;
+const W: u32 = 27u;
+const EMPTY: u32 = 0xffffffffu;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let r = index(g, nw);
+    if (r >= prm.n) { return; }
+    var e: array<vec2<u32>, 27>;
+    var len = 0u;
+    for (var s = 0u; s < W; s = s + 1u) {
+        let v = slots[r * W + s];
+        if (v.x == EMPTY) { continue; }
+        var at = len;
+        while (at > 0u && e[at - 1u].x > v.x) {
+            e[at] = e[at - 1u];
+            at = at - 1u;
+        }
+        e[at] = v;
+        len = len + 1u;
+    }
+    let k0 = row_start[r];
+    for (var k = 0u; k < len; k = k + 1u) {
+        col[k0 + k] = e[k].x;
+        vals[k0 + k] = bitcast<f32>(e[k].y);
+    }
+}
+"#,
+};
+
+/// A multigrid level's cell maps where each cell's rows are one run in the rows' order and
+/// the cells are numbered in that order (the particle unknowns of the cell-sorted
+/// particles; a cell level's Morton-numbered cells): `child` is then the identity and
+/// `parent` follows from the cells' starts `child_start`, which is all that goes up (4 B
+/// per cell instead of 8 B per row more). One thread per cell, which writes its rows.
+/// prm.n = the cells.
+pub const CELL_MAPS: KernelSource = KernelSource {
+    name: "cell_maps",
+    body: r#"
+@group(0) @binding(1) var<storage, read> child_start: array<u32>;
+@group(0) @binding(2) var<storage, read_write> parent: array<u32>;
+@group(0) @binding(3) var<storage, read_write> child: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let c = index(g, nw);
+    if (c >= prm.n) { return; }
+    for (var r = child_start[c]; r < child_start[c + 1u]; r = r + 1u) {
+        parent[r] = c;
+        child[r] = r;
+    }
+}
+"#,
+};
+
 /// Coarsest level: x = A^-1 b with the dense inverse (at most a few hundred cells).
 pub const DENSE_MATVEC: KernelSource = KernelSource {
     name: "dense_matvec",
@@ -638,6 +704,35 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     for (var k = 0u; k < prm.b; k = k + 1u) {
         let cc = corner[first[k] + c[k]];
         pos[i * prm.b + k] = (hi[k] - cc.x) + (lo[k] - cc.y);
+    }
+}
+"#,
+};
+
+/// The neighbour search's cells of the particles and the cells' particle ranges
+/// ([`NEIGHBOURS`]' `cell` and `ranges`) formed on the device from each occupied cell's run
+/// of the cell-sorted particles, in the particles' order: `runs[k]` = (the cell, the end of
+/// its run), the run starting where the one before ends (0 for the first). 8 B per occupied
+/// cell go up where the cells (4 B per particle) and the ranges (8 B per cell of the grid,
+/// most of them empty) did; `ranges` is cleared on the device before (an empty cell is
+/// (0, 0), as the host's). One thread per run, which writes its particles' cells (a few to
+/// a few tens). prm.n = the runs.
+pub const CELL_RUNS: KernelSource = KernelSource {
+    name: "cell_runs",
+    body: r#"
+@group(0) @binding(1) var<storage, read> runs: array<vec2<u32>>;
+@group(0) @binding(2) var<storage, read_write> ranges: array<vec2<u32>>;
+@group(0) @binding(3) var<storage, read_write> cell: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let k = index(g, nw);
+    if (k >= prm.n) { return; }
+    let run = runs[k];
+    var first = 0u;
+    if (k > 0u) { first = runs[k - 1u].y; }
+    ranges[run.x] = vec2<u32>(first, run.y);
+    for (var i = first; i < run.y; i = i + 1u) {
+        cell[i] = run.x;
     }
 }
 "#,
@@ -1861,7 +1956,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 46] = [
+pub const ALL: [&KernelSource; 49] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -1876,11 +1971,14 @@ pub const ALL: [&KernelSource; 46] = [
     &RESTRICT,
     &PROLONG_ADD,
     &GALERKIN_LEVEL1,
+    &GALERKIN_ROWS,
+    &CELL_MAPS,
     &INVERSE_DIAGONAL,
     &DENSE_MATVEC,
     &AXPY,
     &NEIGHBOURS,
     &CELL_OFFSETS,
+    &CELL_RUNS,
     &CELL_COUNT,
     &CELL_SCATTER,
     &SCAN,
