@@ -983,6 +983,70 @@ fn matrix_free_ppe_operator_matches_the_assembled_matrix() {
     matrix_free_case::<DVec2>(&ctx, "taylor_green_2d.ron", 3);
 }
 
+/// The PPE operator's particle codes (each particle's unknown, Dirichlet or wall) and the
+/// unknowns' particles are formed on the device from one unknown bit and one fluid bit per
+/// particle (kernels `fluid_index`, `unknown_codes`) where the unknowns are numbered in the
+/// particles' order, as the PPE assembly numbers them: the arrays the host uploads
+/// otherwise, word for word, for 4 B per particle and 4 B per unknown less 2 bits per
+/// particle and four launches' parameters, counted exactly on a context of its own. A
+/// numbering out of the particles' order (the first two unknowns swapped) goes up as given.
+#[test]
+fn the_operators_codes_are_formed_on_the_device_from_two_bits_per_particle() {
+    use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles, DIRICHLET, WALL};
+    use isph::gpu::device::Params;
+    if device().is_none() {
+        return;
+    }
+    let ctx = Arc::new(GpuContext::open().expect("a context of its own"));
+    let frozen = Frozen::at("dam_break_2d.ron", &[], 30);
+    let particles = frozen.particles::<DVec2>();
+    let upload = |form: bool, p: &PpeParticles<'_>| {
+        let mut op = MatrixFreeOperator::new();
+        op.form_codes_on_device = form;
+        let t0 = ctx.transferred();
+        op.upload(&ctx, p).expect("upload");
+        let sent = (ctx.transferred() - t0).to_device_bytes;
+        (op.read_codes(&ctx).expect("codes"), op.codes_formed, sent)
+    };
+    let (formed, formed_count, sent_formed) = upload(true, &particles);
+    let (uploaded, uploaded_count, sent_uploaded) = upload(false, &particles);
+    assert_eq!((formed_count, uploaded_count), (1, 0));
+    let (n, rows) = (
+        particles.volumes_m3.len(),
+        particles.particle_of_unknown.len(),
+    );
+    assert!(
+        rows > 100 && formed.0.contains(&WALL) && formed.0.contains(&DIRICHLET),
+        "unknowns, walls and free-surface particles"
+    );
+    assert_eq!(formed.0.len(), n);
+    assert!(formed == uploaded, "the same codes and unknowns' particles");
+    let params = std::mem::size_of::<Params>() as u64;
+    assert_eq!(
+        sent_uploaded + (2 * 4 * n.div_ceil(32)) as u64 + 4 * params,
+        sent_formed + (4 * n + 4 * rows) as u64,
+        "two bits per particle went up instead of the codes and the unknowns' particles"
+    );
+    // The first two unknowns swapped: a numbering the device does not form.
+    let (a, b) = (
+        particles.particle_of_unknown[0] as usize,
+        particles.particle_of_unknown[1] as usize,
+    );
+    let mut unknown_of = particles.unknown_of_particle.to_vec();
+    unknown_of.swap(a, b);
+    let mut part_of = particles.particle_of_unknown.to_vec();
+    part_of.swap(0, 1);
+    let swapped = PpeParticles {
+        unknown_of_particle: &unknown_of,
+        particle_of_unknown: &part_of,
+        ..particles
+    };
+    let ((codes, of_unknown), swapped_count, _) = upload(true, &swapped);
+    assert_eq!(swapped_count, 0);
+    assert_eq!((codes[a], codes[b]), (1, 0));
+    assert_eq!(of_unknown, part_of);
+}
+
 /// A case's PPE system at one step of a CPU run (its dump), with what the device's
 /// operator needs of its particles ([`Frozen::particles`]).
 struct Frozen {

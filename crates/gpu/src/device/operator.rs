@@ -17,6 +17,7 @@ pub const DIRICHLET: u32 = u32::MAX;
 pub const WALL: u32 = u32::MAX - 1;
 
 /// What the operator needs of the particles, in the order the PPE was assembled (sorted).
+#[derive(Clone, Copy)]
 pub struct PpeParticles<'a> {
     pub dim: usize,
     /// Flattened positions, `dim` per particle, m.
@@ -61,6 +62,13 @@ pub struct MatrixFreeOperator {
     lengths: DeviceArray,
     code: DeviceArray,
     part_of: DeviceArray,
+    /// Where the codes are formed on the device (kernel `unknown_codes`): the unknown and
+    /// the fluid bits, the other particles' index and the workgroups' counts.
+    unknown_bits: DeviceArray,
+    fluid_bits: DeviceArray,
+    others: DeviceArray,
+    groups: DeviceArray,
+    bits_host: Vec<u32>,
     nstart: DeviceArray,
     blocks: Vec<IndexBlock>,
     block_count: usize,
@@ -74,6 +82,12 @@ pub struct MatrixFreeOperator {
     rows: usize,
     /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
     pub max_block_pairs: Option<usize>,
+    /// Form the particle codes and the unknowns' particles on the device from two bits per
+    /// particle where the unknowns are numbered in the particles' order (the default);
+    /// false uploads them (for tests that compare).
+    pub form_codes_on_device: bool,
+    /// Uploads whose codes were formed on the device.
+    pub codes_formed: usize,
 }
 
 /// Unknowns [u0, u1) and the neighbour entries of their particles, from entry `k0` of the
@@ -101,6 +115,11 @@ impl MatrixFreeOperator {
             lengths: DeviceArray::new("matrix row lengths"),
             code: DeviceArray::new("particle codes"),
             part_of: DeviceArray::new("particle of unknown"),
+            unknown_bits: DeviceArray::new("unknowns' bits"),
+            fluid_bits: DeviceArray::new("fluid particles' bits"),
+            others: DeviceArray::new("particles that are not unknowns"),
+            groups: DeviceArray::new("unknowns per workgroup"),
+            bits_host: Vec::new(),
             nstart: DeviceArray::new("neighbour starts"),
             blocks: Vec::new(),
             block_count: 0,
@@ -108,7 +127,98 @@ impl MatrixFreeOperator {
             records: None,
             rows: 0,
             max_block_pairs: None,
+            form_codes_on_device: true,
+            codes_formed: 0,
         }
+    }
+
+    /// The particle codes and the unknowns' particles on the device, read back (tests).
+    pub fn read_codes(&self, ctx: &GpuContext) -> Result<(Vec<u32>, Vec<u32>), GpuError> {
+        Ok((
+            ctx.read_words(self.code.buffer(), self.code.len_words)?,
+            ctx.read_words(self.part_of.buffer(), self.part_of.len_words)?,
+        ))
+    }
+
+    /// Each particle's code for the kernels (its unknown, `DIRICHLET` or `WALL`) and each
+    /// unknown's particle. Where the unknowns are numbered in the particles' order (unknown
+    /// u is the u-th particle that is one, as the PPE assembly numbers them), one bit per
+    /// particle says which are unknowns and one which are fluid, and the device forms both
+    /// arrays (kernels `fluid_index` over the unknowns' bits, then `unknown_codes`): 0.25 B
+    /// per particle up instead of 4 B per particle and 4 B per unknown. Otherwise both go
+    /// up as the host has them.
+    fn upload_codes(&mut self, ctx: &GpuContext, p: &PpeParticles<'_>) -> Result<(), GpuError> {
+        use rayon::prelude::*;
+        let n = p.volumes_m3.len();
+        let (unknown_of, part_of) = (p.unknown_of_particle, p.particle_of_unknown);
+        let is_unknown = |i: usize| p.is_fluid[i] && unknown_of[i] != u32::MAX;
+        let in_order = self.form_codes_on_device
+            && unknown_of.len() == n
+            && p.is_fluid.len() == n
+            && part_of
+                .par_iter()
+                .enumerate()
+                .all(|(u, &i)| (i as usize) < n && unknown_of[i as usize] as usize == u)
+            && part_of.par_windows(2).all(|w| w[0] < w[1])
+            && (0..n).into_par_iter().filter(|&i| is_unknown(i)).count() == part_of.len();
+        if !in_order {
+            let code: Vec<u32> = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    if !p.is_fluid[i] {
+                        WALL
+                    } else if unknown_of[i] == u32::MAX {
+                        DIRICHLET
+                    } else {
+                        unknown_of[i]
+                    }
+                })
+                .collect();
+            self.code.upload(ctx, &code)?;
+            self.part_of.upload(ctx, part_of)?;
+            return Ok(());
+        }
+        let rows = part_of.len();
+        self.bits_host.clear();
+        super::pack_bits(&mut self.bits_host, n, is_unknown);
+        self.unknown_bits.upload(ctx, &self.bits_host)?;
+        self.bits_host.clear();
+        super::pack_bits(&mut self.bits_host, n, |i| p.is_fluid[i]);
+        self.fluid_bits.upload(ctx, &self.bits_host)?;
+        self.code.reserve(ctx, n)?;
+        self.part_of.reserve(ctx, rows)?;
+        self.others.reserve(ctx, n - rows)?;
+        let groups = n.div_ceil(super::shaders::WORKGROUP as usize);
+        self.groups.reserve(ctx, groups)?;
+        if n > 0 {
+            let index_views = [
+                self.unknown_bits.view(),
+                self.groups.view(),
+                self.part_of.view(),
+                self.others.view(),
+            ];
+            let code_views = [
+                self.part_of.view(),
+                self.others.view(),
+                self.fluid_bits.view(),
+                self.code.view(),
+            ];
+            let launches = vec![
+                Launch::over(ctx, "fluid_index", Params::n(n), &index_views, n),
+                Launch::groups(ctx, "scan", Params::n(groups), &[self.groups.view()], 1),
+                Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &index_views, n),
+                Launch::over(
+                    ctx,
+                    "unknown_codes",
+                    Params::n(n).with_a(rows as u32),
+                    &code_views,
+                    n,
+                ),
+            ];
+            submit(ctx, launches);
+        }
+        self.codes_formed += 1;
+        Ok(())
     }
 
     pub fn rows(&self) -> usize {
@@ -169,20 +279,8 @@ impl MatrixFreeOperator {
             }
             self.pv.upload(ctx, &pv)?;
         }
-        let code: Vec<u32> = (0..n)
-            .map(|i| {
-                if !p.is_fluid[i] {
-                    WALL
-                } else if p.unknown_of_particle[i] == u32::MAX {
-                    DIRICHLET
-                } else {
-                    p.unknown_of_particle[i]
-                }
-            })
-            .collect();
         self.op.upload(ctx, &op)?;
-        self.code.upload(ctx, &code)?;
-        self.part_of.upload(ctx, p.particle_of_unknown)?;
+        self.upload_codes(ctx, p)?;
         self.rows = p.particle_of_unknown.len();
         if let Some(list) = p.resident_list.filter(|r| r.holds(p.neighbours)) {
             // The unknowns are in particle order, so each particle block of the list holds

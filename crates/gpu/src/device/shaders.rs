@@ -1799,6 +1799,36 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
     ),
 };
 
+/// The PPE operator's particle codes (`code`: each particle's unknown, or `DIRICHLET`
+/// (0xffffffff) for a fluid particle that is not one, or `WALL` (0xfffffffe)) from the
+/// unknowns' index (`unknown`, rank to particle: [`FLUID_INDEX`] over one bit per particle
+/// that says whether it is an unknown) and the others' (`other`), with one fluid bit per
+/// particle (`fluid`). Where the unknowns are numbered in the particles' order (the PPE
+/// assembly numbers them so), the unknowns' index is the operator's `part_of` and these
+/// codes are the host's, from 2 bits per particle instead of 4 B per particle and 4 B per
+/// unknown. prm.n = the particles, prm.a = the unknowns.
+pub const UNKNOWN_CODES: KernelSource = KernelSource {
+    name: "unknown_codes",
+    body: r#"
+@group(0) @binding(1) var<storage, read> unknown: array<u32>;
+@group(0) @binding(2) var<storage, read> other: array<u32>;
+@group(0) @binding(3) var<storage, read> fluid: array<u32>;
+@group(0) @binding(4) var<storage, read_write> code: array<u32>;
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw: vec3<u32>) {
+    let t = index(g, nw);
+    if (t >= prm.n) { return; }
+    if (t < prm.a) {
+        code[unknown[t]] = t;
+        return;
+    }
+    let j = other[t - prm.a];
+    let f = (fluid[j >> 5u] >> (j & 31u)) & 1u;
+    code[j] = select(0xfffffffeu, 0xffffffffu, f == 1u);
+}
+"#,
+};
+
 /// The neighbour list's starts from its counts on the device: `dst[0]` = 0 and `dst[i + 1]`
 /// = `src[0]` + ... + `src[i]` for the `prm.n` counts, in two launches as [`FLUID_INDEX`]
 /// (`prm.a == 0`: each workgroup's total into `group`; [`SCAN`]; `prm.a == 1`: each
@@ -1956,7 +1986,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(num_workgroups) nw
 "#,
 };
 
-pub const ALL: [&KernelSource; 49] = [
+pub const ALL: [&KernelSource; 50] = [
     &SPMV,
     &SPMV_SELL,
     &SPMV_VECTOR,
@@ -2001,6 +2031,7 @@ pub const ALL: [&KernelSource; 49] = [
     &ANCHOR_COLLECT,
     &VELOCITY_DIVERGENCE,
     &FLUID_INDEX,
+    &UNKNOWN_CODES,
     &PREFIX_SUM,
     &SCATTER_RECORDS,
     &SCATTER_INPUTS,
