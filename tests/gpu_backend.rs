@@ -990,31 +990,67 @@ fn matrix_free_ppe_operator_matches_the_assembled_matrix() {
 /// otherwise, word for word, for 4 B per particle and 4 B per unknown less 2 bits per
 /// particle and four launches' parameters, counted exactly on a context of its own. A
 /// numbering out of the particles' order (the first two unknowns swapped) goes up as given.
+/// The matrix the operator then assembles on the device (`DeviceAssembled`) takes its row
+/// starts from its rows' lengths there (kernel `prefix_sum`): the same matrix (products
+/// equal bit for bit), the starts read back instead of the lengths, and 4 B per row less to
+/// the device (less three launches' parameters).
 #[test]
 fn the_operators_codes_are_formed_on_the_device_from_two_bits_per_particle() {
     use isph::gpu::device::operator::{MatrixFreeOperator, PpeParticles, DIRICHLET, WALL};
-    use isph::gpu::device::Params;
+    use isph::gpu::device::{time_launches, DeviceArray, DeviceMatrix, Params};
     if device().is_none() {
         return;
     }
     let ctx = Arc::new(GpuContext::open().expect("a context of its own"));
     let frozen = Frozen::at("dam_break_2d.ron", &[], 30);
     let particles = frozen.particles::<DVec2>();
+    let rows = particles.particle_of_unknown.len();
+    let x: Vec<f32> = (0..rows)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
+        .collect();
+    let (mut xd, mut yd) = (DeviceArray::new("x"), DeviceArray::new("y"));
+    xd.upload(&ctx, &x).expect("x");
+    yd.reserve(&ctx, rows).expect("y");
+    // The operator's upload and its matrix assembled on the device: (codes, codes formed,
+    // bytes up; the matrix's product with x, bytes up and back in the assembly).
     let upload = |form: bool, p: &PpeParticles<'_>| {
         let mut op = MatrixFreeOperator::new();
-        op.form_codes_on_device = form;
+        op.form_on_device = form;
         let t0 = ctx.transferred();
         op.upload(&ctx, p).expect("upload");
         let sent = (ctx.transferred() - t0).to_device_bytes;
-        (op.read_codes(&ctx).expect("codes"), op.codes_formed, sent)
+        let mut m = DeviceMatrix::new();
+        let t1 = ctx.transferred();
+        op.assemble(&ctx, p, &mut m, None).expect("assemble");
+        let assembly = ctx.transferred() - t1;
+        let (launches, _u): (Vec<_>, Vec<_>) =
+            m.spmv(&ctx, xd.view(), yd.view()).into_iter().unzip();
+        time_launches(&ctx, &launches, 1).expect("product");
+        let y: Vec<f32> = ctx.read_words(yd.buffer(), rows).expect("y");
+        let bits: Vec<u32> = y.iter().map(|v| v.to_bits()).collect();
+        let codes = op.read_codes(&ctx).expect("codes");
+        (codes, op.codes_formed, sent, (bits, assembly))
     };
-    let (formed, formed_count, sent_formed) = upload(true, &particles);
-    let (uploaded, uploaded_count, sent_uploaded) = upload(false, &particles);
-    assert_eq!((formed_count, uploaded_count), (1, 0));
-    let (n, rows) = (
-        particles.volumes_m3.len(),
-        particles.particle_of_unknown.len(),
+    let (formed, formed_count, sent_formed, (y_formed, assembly_formed)) = upload(true, &particles);
+    let (uploaded, uploaded_count, sent_uploaded, (y_uploaded, assembly_uploaded)) =
+        upload(false, &particles);
+    assert!(
+        y_formed == y_uploaded,
+        "the same matrix from the starts summed on the device"
     );
+    assert!(y_formed.iter().any(|&b| f32::from_bits(b) != 0.0));
+    assert_eq!(
+        assembly_uploaded.to_device_bytes + 3 * std::mem::size_of::<Params>() as u64,
+        assembly_formed.to_device_bytes + 4 * (rows as u64 + 1),
+        "the row starts did not go down"
+    );
+    assert_eq!(
+        assembly_formed.to_host_bytes,
+        assembly_uploaded.to_host_bytes + 4,
+        "the starts (one more than the lengths) came back instead of the lengths"
+    );
+    assert_eq!((formed_count, uploaded_count), (1, 0));
+    let n = particles.volumes_m3.len();
     assert!(
         rows > 100 && formed.0.contains(&WALL) && formed.0.contains(&DIRICHLET),
         "unknowns, walls and free-surface particles"
@@ -1041,7 +1077,7 @@ fn the_operators_codes_are_formed_on_the_device_from_two_bits_per_particle() {
         particle_of_unknown: &part_of,
         ..particles
     };
-    let ((codes, of_unknown), swapped_count, _) = upload(true, &swapped);
+    let ((codes, of_unknown), swapped_count, _, _) = upload(true, &swapped);
     assert_eq!(swapped_count, 0);
     assert_eq!((codes[a], codes[b]), (1, 0));
     assert_eq!(of_unknown, part_of);

@@ -827,16 +827,36 @@ impl DeviceMatrix {
         ctx: &GpuContext,
         row_start: &[u32],
     ) -> Result<Vec<CsrBlockViews<'_>>, GpuError> {
+        self.reserve_csr_from(ctx, row_start, None)
+    }
+
+    /// As [`DeviceMatrix::reserve_csr`], where `on_device` holds the same row starts on the
+    /// device already: a matrix of one block copies them there (nothing crosses the link);
+    /// one of several blocks, whose starts count from each block's first entry, uploads them.
+    pub fn reserve_csr_from(
+        &mut self,
+        ctx: &GpuContext,
+        row_start: &[u32],
+        on_device: Option<&DeviceArray>,
+    ) -> Result<Vec<CsrBlockViews<'_>>, GpuError> {
         self.layout = SpmvLayout::Csr;
         let rows = row_start.len().saturating_sub(1);
         let entries = |r0: usize, r1: usize| (row_start[r1] - row_start[r0]) as usize;
         let plan = self.plan_blocks(ctx, rows, entries)?;
+        let copied = on_device.filter(|d| plan.len() == 1 && d.len_words >= rows + 1);
         let mut stored = 0;
         for (k, &(r0, r1, n)) in plan.iter().enumerate() {
             let b = self.block_mut(k, r0, r1);
-            let k0 = row_start[r0];
-            let rs: Vec<u32> = row_start[r0..=r1].iter().map(|&s| s - k0).collect();
-            b.rs.upload(ctx, &rs)?;
+            if let Some(d) = copied {
+                b.rs.reserve(ctx, rows + 1)?;
+                let mut enc = ctx.device.create_command_encoder(&Default::default());
+                enc.copy_buffer_to_buffer(d.buffer(), 0, b.rs.buffer(), 0, 4 * (rows as u64 + 1));
+                ctx.submit(enc);
+            } else {
+                let k0 = row_start[r0];
+                let rs: Vec<u32> = row_start[r0..=r1].iter().map(|&s| s - k0).collect();
+                b.rs.upload(ctx, &rs)?;
+            }
             b.col.reserve(ctx, n)?;
             b.val.reserve(ctx, n)?;
             stored += n;

@@ -69,6 +69,8 @@ pub struct MatrixFreeOperator {
     others: DeviceArray,
     groups: DeviceArray,
     bits_host: Vec<u32>,
+    /// The matrix's row starts summed on the device from `lengths` (`form_on_device`).
+    starts: DeviceArray,
     nstart: DeviceArray,
     blocks: Vec<IndexBlock>,
     block_count: usize,
@@ -82,10 +84,11 @@ pub struct MatrixFreeOperator {
     rows: usize,
     /// Cap on the neighbour entries of one block (default: one binding); tests lower it.
     pub max_block_pairs: Option<usize>,
-    /// Form the particle codes and the unknowns' particles on the device from two bits per
-    /// particle where the unknowns are numbered in the particles' order (the default);
-    /// false uploads them (for tests that compare).
-    pub form_codes_on_device: bool,
+    /// Form on the device what follows from what is there (the default): the particle
+    /// codes and the unknowns' particles from two bits per particle where the unknowns are
+    /// numbered in the particles' order, and the assembled matrix's row starts from its
+    /// rows' lengths; false uploads them (for tests that compare).
+    pub form_on_device: bool,
     /// Uploads whose codes were formed on the device.
     pub codes_formed: usize,
 }
@@ -120,6 +123,7 @@ impl MatrixFreeOperator {
             others: DeviceArray::new("particles that are not unknowns"),
             groups: DeviceArray::new("unknowns per workgroup"),
             bits_host: Vec::new(),
+            starts: DeviceArray::new("matrix row starts summed on the device"),
             nstart: DeviceArray::new("neighbour starts"),
             blocks: Vec::new(),
             block_count: 0,
@@ -127,7 +131,7 @@ impl MatrixFreeOperator {
             records: None,
             rows: 0,
             max_block_pairs: None,
-            form_codes_on_device: true,
+            form_on_device: true,
             codes_formed: 0,
         }
     }
@@ -152,7 +156,7 @@ impl MatrixFreeOperator {
         let n = p.volumes_m3.len();
         let (unknown_of, part_of) = (p.unknown_of_particle, p.particle_of_unknown);
         let is_unknown = |i: usize| p.is_fluid[i] && unknown_of[i] != u32::MAX;
-        let in_order = self.form_codes_on_device
+        let in_order = self.form_on_device
             && unknown_of.len() == n
             && p.is_fluid.len() == n
             && part_of
@@ -440,6 +444,12 @@ impl MatrixFreeOperator {
         // Each row's length (its diagonal and one entry per unknown neighbour) counted on
         // the device; only the lengths come back, for the row starts and the blocks.
         self.lengths.reserve(ctx, rows)?;
+        let form = self.form_on_device && rows > 0;
+        let groups = rows.div_ceil(super::shaders::WORKGROUP as usize);
+        if form {
+            self.groups.reserve(ctx, groups)?;
+            self.starts.reserve(ctx, rows + 1)?;
+        }
         let segments = self.segments(part_of);
         let counts: Vec<(Launch, wgpu::Buffer)> = segments
             .iter()
@@ -454,17 +464,43 @@ impl MatrixFreeOperator {
             })
             .collect();
         submit(ctx, counts);
-        let lengths: Vec<u32> = ctx.read_words(self.lengths.buffer(), rows)?;
-        let mut row_start = Vec::with_capacity(rows + 1);
-        row_start.push(0u32);
-        for l in &lengths {
-            let last = *row_start.last().expect("non-empty");
-            row_start.push(last.checked_add(*l).ok_or(GpuError::TooLarge {
-                what: "PPE matrix",
-                bytes: 4 * (last as u64 + *l as u64),
-                limit: 4 * u32::MAX as u64,
-            })?);
-        }
+        let too_large = |entries: u64| GpuError::TooLarge {
+            what: "PPE matrix",
+            bytes: 4 * entries,
+            limit: 4 * u32::MAX as u64,
+        };
+        let row_start: Vec<u32> = if form {
+            // The row starts summed on the device (kernel `prefix_sum`), copied to the
+            // matrix's where it is one block, and read back for the blocks: they do not go
+            // down.
+            let views = [self.lengths.view(), self.groups.view(), self.starts.view()];
+            submit(
+                ctx,
+                vec![
+                    Launch::over(ctx, "prefix_sum", Params::n(rows), &views, rows),
+                    Launch::groups(ctx, "scan", Params::n(groups), &[self.groups.view()], 1),
+                    Launch::over(ctx, "prefix_sum", Params::n(rows).with_a(1), &views, rows),
+                ],
+            );
+            let starts: Vec<u32> = ctx.read_words(self.starts.buffer(), rows + 1)?;
+            // A sum past u32 wraps: a start below the one before.
+            if let Some(w) = starts.par_windows(2).position_any(|w| w[1] < w[0]) {
+                return Err(too_large(starts[w] as u64 + u32::MAX as u64));
+            }
+            starts
+        } else {
+            let lengths: Vec<u32> = ctx.read_words(self.lengths.buffer(), rows)?;
+            let mut row_start = Vec::with_capacity(rows + 1);
+            row_start.push(0u32);
+            for l in &lengths {
+                let last = *row_start.last().expect("non-empty");
+                row_start.push(
+                    last.checked_add(*l)
+                        .ok_or_else(|| too_large(last as u64 + *l as u64))?,
+                );
+            }
+            row_start
+        };
         if diag64.is_some() && !ctx.has_kernel("ppe_assemble_f64") {
             return Err(GpuError::Device(
                 "the f64 diagonal needs kernel ppe_assemble_f64 (f64 in shaders, 10 storage \
@@ -472,7 +508,7 @@ impl MatrixFreeOperator {
                     .into(),
             ));
         }
-        let blocks = m.reserve_csr(ctx, &row_start)?;
+        let blocks = m.reserve_csr_from(ctx, &row_start, form.then_some(&self.starts))?;
         let mut launches = Vec::new();
         for blk in &blocks {
             let (row0, block_rows) = (blk.row0, blk.rows);
