@@ -843,7 +843,7 @@ impl DeviceMatrix {
         let rows = row_start.len().saturating_sub(1);
         let entries = |r0: usize, r1: usize| (row_start[r1] - row_start[r0]) as usize;
         let plan = self.plan_blocks(ctx, rows, entries)?;
-        let copied = on_device.filter(|d| plan.len() == 1 && d.len_words >= rows + 1);
+        let copied = on_device.filter(|d| plan.len() == 1 && d.len_words > rows);
         let mut stored = 0;
         for (k, &(r0, r1, n)) in plan.iter().enumerate() {
             let b = self.block_mut(k, r0, r1);
