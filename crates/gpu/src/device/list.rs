@@ -857,26 +857,15 @@ impl PairArrays {
             self.xhi.view(),
             self.xlo.view(),
         ];
-        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = [
-            Launch::over(ctx, "fluid_index", Params::n(n), &index_views, n),
-            Launch::groups(
-                ctx,
-                "scan",
-                Params::n(groups),
-                &[self.fluid_groups.view()],
-                1,
-            ),
-            Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &index_views, n),
-            Launch::over(
-                ctx,
-                "scatter_records",
-                Params::n(n).with_a(nf as u32),
-                &scatter_views,
-                n,
-            ),
-        ]
-        .into_iter()
-        .unzip();
+        let mut launches = super::bit_index_launches(ctx, n, index_views);
+        launches.push(Launch::over(
+            ctx,
+            "scatter_records",
+            Params::n(n).with_a(nf as u32),
+            &scatter_views,
+            n,
+        ));
+        let (launches, _uniforms): (Vec<Launch>, Vec<wgpu::Buffer>) = launches.into_iter().unzip();
         super::submit_launches(ctx, &launches);
         self.fluid_count = Some(nf);
         self.uploaded.set(p);

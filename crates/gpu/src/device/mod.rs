@@ -1133,6 +1133,25 @@ pub fn pack_bits(out: &mut Vec<u32>, n: usize, f: impl Fn(usize) -> bool + Sync)
     }));
 }
 
+/// The launches that index `n` particles by one bit each (`bits`, 32 particles a word;
+/// kernel [`shaders::FLUID_INDEX`] twice with [`shaders::SCAN`] between): `ones` gets the
+/// particles whose bit is 1 in the particles' order (rank to particle), `zeros` the others,
+/// and `groups` (one word per 256 particles) the workgroups' counts. The pair stages index
+/// the fluid particles so; the PPE operator, its unknowns.
+pub fn bit_index_launches(
+    ctx: &GpuContext,
+    n: usize,
+    [bits, groups, ones, zeros]: [View<'_>; 4],
+) -> Vec<(Launch, wgpu::Buffer)> {
+    let group_count = n.div_ceil(shaders::WORKGROUP as usize);
+    let views = [bits, groups, ones, zeros];
+    vec![
+        Launch::over(ctx, "fluid_index", Params::n(n), &views, n),
+        Launch::groups(ctx, "scan", Params::n(group_count), &[groups], 1),
+        Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &views, n),
+    ]
+}
+
 /// Record `launches` into one compute pass and submit them without waiting: what the queue
 /// runs after them (a later submission, a readback) sees their results.
 pub fn submit_launches(ctx: &GpuContext, launches: &[Launch]) {

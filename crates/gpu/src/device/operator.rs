@@ -207,18 +207,14 @@ impl MatrixFreeOperator {
                 self.fluid_bits.view(),
                 self.code.view(),
             ];
-            let launches = vec![
-                Launch::over(ctx, "fluid_index", Params::n(n), &index_views, n),
-                Launch::groups(ctx, "scan", Params::n(groups), &[self.groups.view()], 1),
-                Launch::over(ctx, "fluid_index", Params::n(n).with_a(1), &index_views, n),
-                Launch::over(
-                    ctx,
-                    "unknown_codes",
-                    Params::n(n).with_a(rows as u32),
-                    &code_views,
-                    n,
-                ),
-            ];
+            let mut launches = super::bit_index_launches(ctx, n, index_views);
+            launches.push(Launch::over(
+                ctx,
+                "unknown_codes",
+                Params::n(n).with_a(rows as u32),
+                &code_views,
+                n,
+            ));
             submit(ctx, launches);
         }
         self.codes_formed += 1;
