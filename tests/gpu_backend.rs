@@ -444,7 +444,7 @@ fn the_level1_matrix_is_formed_on_the_device_from_the_product() {
     let solve = |form: bool, galerkin: bool| {
         let mut pcg = DevicePcg::new(ctx.clone());
         pcg.operator = DeviceOperator::Assembled;
-        pcg.form_level1_on_device = form;
+        pcg.form_hierarchy_on_device = form;
         pcg.galerkin_on_device = galerkin;
         let t0 = ctx.transferred();
         let mut mg = multigrid(op, cycle, shape);

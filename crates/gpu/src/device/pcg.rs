@@ -224,7 +224,7 @@ pub struct DevicePcg {
     /// default): level 1's matrix from the level-1 product's slots, and the levels' cell
     /// maps from the cells' starts; false uploads the host's copies, as before (for tests
     /// that compare).
-    pub form_level1_on_device: bool,
+    pub form_hierarchy_on_device: bool,
     /// Level-1 matrices formed on the device from the product's slots, not uploaded.
     pub level1_formed_on_device: usize,
     /// Levels' cell maps (the particle level's included) formed on the device from the
@@ -356,7 +356,7 @@ impl DevicePcg {
             a0_ready: None,
             cells_ready: None,
             a1_ready: None,
-            form_level1_on_device: true,
+            form_hierarchy_on_device: true,
             level1_formed_on_device: 0,
             cell_maps_formed: 0,
             refine_on_device: true,
@@ -905,7 +905,7 @@ impl DevicePcg {
             parent0,
             child_start0,
             child0,
-            self.form_level1_on_device,
+            self.form_hierarchy_on_device,
         )? as usize;
         self.cells_ready = Some((parent0.len(), child_start0.len()));
         let flat: Vec<i32> = cell_coords.iter().flatten().copied().collect();
@@ -1068,7 +1068,7 @@ impl DevicePcg {
                     mg.parent0,
                     mg.child_start0,
                     mg.child0,
-                    self.form_level1_on_device,
+                    self.form_hierarchy_on_device,
                 )? as usize;
             }
             while self.levels.len() < mg.levels.len() {
@@ -1078,7 +1078,7 @@ impl DevicePcg {
             // step where its row starts are those of the product it gave the host (the
             // multigrid takes that product as level 1 unchanged).
             let a1_slots = self.a1_ready.take().filter(|rs| {
-                self.form_level1_on_device
+                self.form_hierarchy_on_device
                     && self.spmv_layout != SpmvLayout::SlicedEll
                     && mg.levels.first().is_some_and(|lv| lv.a.row_start == *rs)
             });
@@ -1099,7 +1099,7 @@ impl DevicePcg {
                     lv.parent,
                     lv.child_start,
                     lv.child,
-                    self.form_level1_on_device,
+                    self.form_hierarchy_on_device,
                 )? as usize;
                 for v in [&mut buf.b, &mut buf.x, &mut buf.tmp] {
                     v.reserve(&ctx, lv.a.rows)?;
